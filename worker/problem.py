@@ -1,0 +1,254 @@
+"""The problem model: plain dataclasses, no numerics beyond shape checks.
+
+A query is a :class:`Problem` (system, horizon, target tube, input set) plus
+one or more initial states and :class:`Options`.  Results are
+:class:`QueryResult` (one per x0) inside a :class:`SolveResult`.
+Only these plain objects cross a process boundary.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .sets import Box, ConvexSet, Polytope
+
+__all__ = ["Gaussian", "System", "Problem", "Options", "QueryResult", "SolveResult",
+           "Timing", "PSD_TOL"]
+
+PSD_TOL = 1e-9
+"""Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
+
+
+def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.ndim != 2:
+        raise ValueError(f"{name}: expected a matrix, got an array with {a.ndim} dimensions")
+    for want, got, what in zip(shape, a.shape, ("rows", "columns")):
+        if want is not None and want != got:
+            raise ValueError(f"{name}: expected {want} {what}, got {got}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: entries must be finite")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Gaussian:
+    """Disturbance ``w ~ N(mean, cov)``; ``cov`` symmetric PSD, singular allowed."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+
+    def __post_init__(self) -> None:
+        mean = np.asarray(self.mean, dtype=float).reshape(-1)
+        cov = _matrix("disturbance.cov", self.cov, (mean.size, mean.size))
+        if not np.isfinite(mean).all():
+            raise ValueError("disturbance.mean: entries must be finite")
+        if not np.allclose(cov, cov.T, rtol=1e-10, atol=1e-12):
+            raise ValueError("disturbance.cov: must be symmetric")
+        eig = np.linalg.eigvalsh(cov)
+        if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
+            raise ValueError(f"disturbance.cov: not positive semidefinite (min eigenvalue {eig.min():.3g})")
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", 0.5 * (cov + cov.T))
+
+    @property
+    def dim(self) -> int:
+        return self.mean.size
+
+    def sqrt(self) -> np.ndarray:
+        """A p x r square root ``L`` with ``L L^T = cov`` and r = numerical rank."""
+        vals, vecs = np.linalg.eigh(self.cov)
+        top = vals.max() if vals.size else 0.0
+        keep = vals > PSD_TOL * max(top, 0.0) if top > 0 else np.zeros(vals.size, bool)
+        return vecs[:, keep] * np.sqrt(vals[keep])
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """``size`` draws, shape (size, p)."""
+        L = self.sqrt()
+        return self.mean + rng.standard_normal((size, L.shape[1])) @ L.T
+
+    def key(self) -> bytes:
+        return b"gauss" + self.mean.tobytes() + self.cov.tobytes()
+
+
+@dataclass(frozen=True, eq=False)
+class System:
+    """``x_{k+1} = A_k x_k + B_k u_k + F_k w_k``.
+
+    ``A``, ``B`` and ``F`` are single matrices (time-invariant) or sequences of
+    one matrix per step (time-varying).  ``F=None`` means the identity.
+    """
+
+    A: Any
+    B: Any
+    disturbance: Gaussian
+    F: Any = None
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A terminal-time reach-avoid problem over ``horizon`` steps.
+
+    ``tube[k-1]`` is the set K_k that x_k must lie in (k = 1..N).  The classic
+    form is :meth:`reach_avoid` (K_1..K_{N-1} = S, K_N = T, x0 in S).
+    ``initial_set``, when given, is the set x0 must lie in (otherwise r = 0).
+    After construction ``As``, ``Bs`` and ``Fs`` hold the per-step matrices.
+    """
+
+    system: System
+    horizon: int
+    input_set: ConvexSet
+    tube: tuple[ConvexSet, ...]
+    initial_set: ConvexSet | None = None
+    As: np.ndarray = field(init=False, repr=False)
+    Bs: np.ndarray = field(init=False, repr=False)
+    Fs: np.ndarray = field(init=False, repr=False)
+
+    @classmethod
+    def reach_avoid(cls, system: System, horizon: int, input_set: ConvexSet,
+                    safe_set: ConvexSet, target_set: ConvexSet) -> Problem:
+        tube = (safe_set,) * (horizon - 1) + (target_set,)
+        return cls(system, horizon, input_set, tube, initial_set=safe_set)
+
+    def __post_init__(self) -> None:
+        N = int(self.horizon)
+        if N < 1:
+            raise ValueError("horizon: must be at least 1")
+        As = self._per_step("A", self.system.A, N, None, None)
+        n = As.shape[1]
+        if As.shape[2] != n:
+            raise ValueError(f"system.A: must be square, got {As.shape[1]} x {As.shape[2]}")
+        Bs = self._per_step("B", self.system.B, N, n, None)
+        p = self.system.disturbance.dim
+        if self.system.F is None:
+            if p != n:
+                raise ValueError(f"system.F: omitted (identity) needs a disturbance of dimension {n}, got {p}")
+            Fs = np.broadcast_to(np.eye(n), (N, n, n)).copy()
+        else:
+            Fs = self._per_step("F", self.system.F, N, n, p)
+        if len(self.tube) != N:
+            raise ValueError(f"tube: expected {N} sets (one per step), got {len(self.tube)}")
+        for k, s in enumerate(self.tube):
+            if s.dim != n:
+                raise ValueError(f"tube[{k}]: expected a set in {n} dimensions, got {s.dim}")
+        if self.initial_set is not None and self.initial_set.dim != n:
+            raise ValueError(f"safe_set: expected a set in {n} dimensions, got {self.initial_set.dim}")
+        if self.input_set.dim != Bs.shape[2]:
+            raise ValueError(f"input_set: expected a set in {Bs.shape[2]} dimensions, got {self.input_set.dim}")
+        object.__setattr__(self, "horizon", N)
+        object.__setattr__(self, "tube", tuple(self.tube))
+        object.__setattr__(self, "As", As)
+        object.__setattr__(self, "Bs", Bs)
+        object.__setattr__(self, "Fs", Fs)
+
+    @staticmethod
+    def _per_step(name: str, value: Any, N: int, rows: int | None, cols: int | None) -> np.ndarray:
+        a = np.asarray(value, dtype=float)
+        if a.ndim == 2:
+            a = np.broadcast_to(_matrix(f"system.{name}", a, (rows, cols)), (N,) + a.shape).copy()
+        elif a.ndim == 3:
+            if a.shape[0] != N:
+                raise ValueError(f"system.{name}: a time-varying list needs {N} matrices (the horizon), got {a.shape[0]}")
+            for k in range(N):
+                _matrix(f"system.{name}[{k}]", a[k], (rows, cols))
+        else:
+            raise ValueError(f"system.{name}: expected a matrix or a list of matrices")
+        return a
+
+    @property
+    def n(self) -> int:
+        return self.As.shape[1]
+
+    @property
+    def m(self) -> int:
+        return self.Bs.shape[2]
+
+    @property
+    def p(self) -> int:
+        return self.Fs.shape[2]
+
+    def key(self) -> str:
+        """Content hash of (system, horizon, sets): the precomputation cache key."""
+        h = hashlib.sha256()
+        for part in (self.As, self.Bs, self.Fs):
+            h.update(np.ascontiguousarray(part).tobytes())
+        h.update(self.system.disturbance.key())
+        h.update(str(self.horizon).encode())
+        h.update(self.input_set.key())
+        for s in self.tube:
+            h.update(s.key())
+        h.update(self.initial_set.key() if self.initial_set is not None else b"-")
+        return h.hexdigest()[:24]
+
+    def input_feasible(self, U: np.ndarray) -> bool:
+        """Whether every row of ``U`` (N x m) lies in the input set, exactly."""
+        s = self.input_set
+        if isinstance(s, Box):
+            return bool(np.all((U >= s.lower) & (U <= s.upper)))
+        assert isinstance(s, Polytope)
+        return bool(np.all(U @ s.H.T <= s.g))
+
+
+@dataclass
+class Options:
+    """Solver options shared by all methods (unknown ones are ignored by a method)."""
+
+    confidence: float = 0.99
+    time_limit_s: float = 30.0
+    seed: int = 0
+    tolerance: float = 1e-3          # target certified margin (t * std_error)
+    randomizations: int = 8          # independent RQMC randomizations
+    optimizer_points: int = 128      # points per randomization while optimizing
+    min_points: int = 64             # points per randomization to start certifying
+    max_points: int = 1 << 14        # cap on points per randomization when certifying
+    max_iterations: int = 200
+    mc_samples: int = 0              # > 0: also report a plain Monte Carlo check
+    grid_spacing: float | list[float] = 0.05   # DP only
+    input_spacing: float | list[float] = 0.1   # DP only
+    disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
+    dp_memory_mb: float = 2048.0     # DP only: refuse grids that need more
+    return_value_function: bool = False  # DP only
+
+
+@dataclass
+class QueryResult:
+    """The answer for one initial state."""
+
+    x0: list[float]
+    status: str
+    lower_bound: float | None = None
+    estimate: float | None = None
+    std_error: float | None = None
+    input_sequence: list[list[float]] | None = None
+    bound_source: str | None = None      # "sampled" (RQMC certificate) or "boole" (analytic)
+    chance_bound: float | None = None
+    samples: int | None = None
+    iterations: int | None = None
+    message: str | None = None
+    mc_estimate: float | None = None
+    mc_std_error: float | None = None
+    value: float | None = None            # DP only
+    first_input: list[float] | None = None  # DP only
+    solve_s: float = 0.0
+
+
+@dataclass
+class Timing:
+    queue_s: float = 0.0
+    precompute_s: float = 0.0
+    solve_s: float = 0.0
+    total_s: float = 0.0
+
+
+@dataclass
+class SolveResult:
+    method: str
+    results: list[QueryResult]
+    timing: Timing
+    cache_hit: bool
+    cache_key: str
+    grid: dict[str, Any] | None = None     # DP only: the grid actually used

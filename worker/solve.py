@@ -1,0 +1,54 @@
+"""The front door: ``solve(problem, x0, method, options) -> SolveResult``."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .problem import Options, Problem, SolveResult, Timing
+
+METHODS = ("ftbu", "chance", "dp")
+
+Progress = Callable[[float], None]
+
+
+def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Options | None = None,
+          input_sequence: np.ndarray | None = None, progress: Progress | None = None) -> SolveResult:
+    """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
+
+    ``method`` is ``"ftbu"`` (certified Fourier-transform-based underapproximation),
+    ``"chance"`` (Boole's analytic bound) or ``"dp"`` (grid dynamic programming).
+    With ``input_sequence`` (N x m) the given plan is certified instead of optimized.
+    ``progress`` is called with the fraction of initial states done.
+    """
+    options = options or Options()
+    if method not in METHODS:
+        raise ValueError(f"method: must be one of {', '.join(METHODS)}")
+    x0s = np.atleast_2d(np.asarray(x0, dtype=float))
+    if x0s.ndim != 2 or x0s.shape[1] != problem.n:
+        raise ValueError(f"x0: expected vectors of length {problem.n}")
+    if not np.isfinite(x0s).all():
+        raise ValueError("x0: entries must be finite")
+    if input_sequence is not None:
+        U = np.asarray(input_sequence, dtype=float)
+        if U.shape != (problem.horizon, problem.m):
+            raise ValueError(f"input_sequence: expected {problem.horizon} rows of {problem.m} inputs")
+        if not problem.input_feasible(U):
+            raise ValueError("input_sequence: violates the input set")
+        input_sequence = U
+    t0 = time.perf_counter()
+    if method == "dp":
+        from .dp import solve_dp
+        results, grid, hit, pre_s = solve_dp(problem, x0s, options, progress)
+        timing = Timing(precompute_s=pre_s)
+    else:
+        from .ftbu import solve_open_loop
+        results, hit, pre_s = solve_open_loop(problem, x0s, method, options, input_sequence, progress)
+        grid = None
+        timing = Timing(precompute_s=pre_s)
+    timing.total_s = time.perf_counter() - t0
+    timing.solve_s = timing.total_s - timing.precompute_s
+    return SolveResult(method=method, results=results, timing=timing, cache_hit=hit,
+                       cache_key=problem.key(), grid=grid)
