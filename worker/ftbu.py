@@ -1,0 +1,163 @@
+"""FTBU for Gaussian disturbances: optimize on common random numbers, certify on fresh ones.
+
+Per initial state:
+
+1. x0 outside the safe set: r = 0 for every plan (status ``infeasible``).
+2. Boole's bound and its maximizer U_c (method ``chance`` stops here).
+3. Maximize log r(x0, U) on a fixed RQMC point set (smooth, log-concave, exact
+   gradients), warm-started at U_c; skipped when Boole's bound is already
+   within the tolerance of 1.
+4. Certify the final U on independent point sets: a pilot sizes the final set,
+   the final set alone gives ``estimate``, ``std_error`` and
+   ``lower_bound = max(0, estimate - t_{R-1, conf} * std_error)``.  Boole's
+   bound is exact, so the larger of the two certificates (and of Boole's bound
+   at U_c with U_c returned) is still a valid bound at the same confidence.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .chance import boole_bound, maximize_boole
+from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
+from .inputs import interior_point, make_feasible, maximize
+from .montecarlo import monte_carlo
+from .precompute import Precomputed, cached_precompute
+from .problem import Options, Problem, QueryResult
+
+__all__ = ["solve_open_loop", "certify"]
+
+_OPT_STREAM, _PILOT_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3
+_CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
+
+
+def _pow2(x: float) -> int:
+    return 1 << max(0, int(np.ceil(np.log2(max(x, 1.0)))))
+
+
+class _Points:
+    """Point sets for one problem, drawn once and shared by every x0 of a batch."""
+
+    def __init__(self, dim: int, options: Options) -> None:
+        self.dim = dim
+        self.options = options
+        self._sets: dict[tuple[int, int], PointSet] = {}
+
+    def get(self, stream: int, per_randomization: int) -> PointSet:
+        key = (stream, per_randomization)
+        if key not in self._sets:
+            seed = np.random.SeedSequence([self.options.seed, stream, per_randomization])
+            self._sets[key] = point_set(self.dim, per_randomization, self.options.randomizations, seed)
+        return self._sets[key]
+
+
+def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
+            deadline: float) -> tuple[Estimate, float, bool]:
+    """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets."""
+    tq = t_quantile(options.confidence, options.randomizations)
+    m0 = _pow2(options.min_points)
+    t0 = time.perf_counter()
+    pilot = estimate(pre, x0, U, points.get(_PILOT_STREAM, m0))
+    per_point = (time.perf_counter() - t0) / pilot.samples
+    if pilot.std_error == 0.0:
+        return pilot, max(0.0, pilot.value), False
+    need = m0 * (tq * pilot.std_error / options.tolerance) ** 2
+    budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
+    size = min(_pow2(need), _pow2(options.max_points), max(m0, _pow2(budget) // 2))
+    timed_out = size < min(_pow2(need), _pow2(options.max_points))
+    final = estimate(pre, x0, U, points.get(_FINAL_STREAM, size))
+    return final, max(0.0, final.value - tq * final.std_error), timed_out
+
+
+def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
+    return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
+                       input_sequence=U.tolist(), bound_source="exact", chance_bound=0.0, samples=0,
+                       iterations=0, message="x0 is outside the safe set: the probability is 0 for every input")
+
+
+def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, options: Options,
+         given: np.ndarray | None, points: _Points, deadline: float) -> QueryResult:
+    t_start = time.perf_counter()
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        U = given if given is not None else make_feasible(problem, np.tile(interior_point(problem),
+                                                                           (problem.horizon, 1)))
+        return _infeasible(x0, U)
+    timed_out = False
+    iterations = 0
+    if given is not None:
+        U_c, chance = given, boole_bound(pre, x0, given)
+        converged = True
+    else:
+        out, chance = maximize_boole(problem, pre, x0, deadline, options.max_iterations)
+        U_c, iterations, converged, timed_out = out.U, out.iterations, out.converged, out.timed_out
+    if method == "chance" or timed_out:
+        res = QueryResult(x0=x0.tolist(), status="time_limit" if timed_out else ("checked" if given is not None
+                                                                                  else "optimal"),
+                          lower_bound=chance, estimate=chance, std_error=0.0, input_sequence=U_c.tolist(),
+                          bound_source="boole", chance_bound=chance, samples=0, iterations=iterations)
+        if timed_out and method != "chance":
+            res.message = "time limit reached before sampling: Boole's analytic bound is returned"
+        return res
+
+    U = U_c
+    if given is None and chance < 1.0 - options.tolerance:
+        ps = points.get(_OPT_STREAM, _pow2(options.optimizer_points))
+
+        def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
+            w, dlogw = genz(pre, x0, Ux, ps.points, gradient=True)
+            total = w.sum()
+            if total <= 0.0:
+                return -1e300, np.zeros(Ux.size)
+            return float(np.log(total / w.size)), (dlogw @ w) / total
+
+        remaining = deadline - time.perf_counter()
+        opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining
+        out = maximize(problem, objective, U_c, options.max_iterations, opt_deadline)
+        U, timed_out = out.U, out.timed_out
+        iterations += max(out.iterations, 0)
+        converged = converged and out.converged
+    est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline)
+    timed_out = timed_out or cert_timed_out
+    boole_U = boole_bound(pre, x0, U)
+    lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
+    message = None
+    if chance > lower:
+        # Boole's exact bound at the warm start beats the sampled certificate of the optimum
+        # (near-certain events, where Boole is tight): return the warm start with its bound.
+        U, lower, source = U_c, chance, "boole"
+        est = estimate(pre, x0, U, points.get(_REPORT_STREAM, max(est.samples // options.randomizations, 1)))
+        message = "Boole's analytic bound at the chance-constrained inputs exceeds the sampled certificate"
+    status = "time_limit" if timed_out else ("checked" if given is not None else
+                                             ("optimal" if converged else "iteration_limit"))
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=lower, estimate=est.value,
+                       std_error=est.std_error, input_sequence=U.tolist(), bound_source=source,
+                       chance_bound=chance, samples=est.samples, iterations=iterations, message=message,
+                       solve_s=time.perf_counter() - t_start)
+
+
+def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Options,
+                    given: np.ndarray | None = None,
+                    progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
+    """FTBU or chance for a batch of initial states sharing one precomputation and point sets."""
+    start = time.perf_counter()
+    pre, hit = cached_precompute(problem)
+    pre_s = 0.0 if hit else pre.seconds
+    points = _Points(pre.dim, options)
+    end = start + options.time_limit_s
+    results = []
+    for i, x0 in enumerate(x0s):
+        now = time.perf_counter()
+        deadline = now + max(end - now, 0.0) / (len(x0s) - i)
+        t0 = time.perf_counter()
+        res = _one(problem, pre, x0, method, options, given, points, deadline)
+        if options.mc_samples > 0 and res.input_sequence is not None:
+            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
+            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+        res.solve_s = time.perf_counter() - t0
+        results.append(res)
+        if progress is not None:
+            progress((i + 1) / len(x0s))
+    return results, hit, pre_s

@@ -1,0 +1,48 @@
+"""Plain Monte Carlo check of a plan: simulate, count, no cleverness.
+
+Deliberately independent of the Genz estimator (it draws disturbances with
+the problem's own sampler and tests membership with the original sets), so
+tests and users can check every returned bound against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .problem import Problem
+
+__all__ = ["MonteCarlo", "monte_carlo"]
+
+
+@dataclass(frozen=True)
+class MonteCarlo:
+    probability: float
+    std_error: float
+    samples: int
+
+
+def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, seed: int = 0,
+                chunk: int = 1 << 16) -> MonteCarlo:
+    """Empirical P(x_k in K_k, k = 1..N) under the open-loop inputs ``U`` (N x m)."""
+    x0 = np.asarray(x0, dtype=float)
+    U = np.asarray(U, dtype=float)
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        return MonteCarlo(0.0, 0.0, samples)
+    rng = np.random.default_rng(seed)
+    hits = 0
+    done = 0
+    d = problem.system.disturbance
+    while done < samples:
+        size = min(chunk, samples - done)
+        x = np.tile(x0, (size, 1))
+        ok = np.ones(size, dtype=bool)
+        for k in range(problem.horizon):
+            w = d.sample(rng, size)
+            x = x @ problem.As[k].T + U[k] @ problem.Bs[k].T + w @ problem.Fs[k].T
+            ok &= problem.tube[k].contains(x)
+        hits += int(ok.sum())
+        done += size
+    p = hits / samples
+    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)

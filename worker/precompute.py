@@ -1,0 +1,142 @@
+"""Per-problem precomputation and its bounded LRU cache.
+
+Everything here depends on (system, horizon, sets) only, never on x0 or U, so
+one :class:`Precomputed` serves every query on the same problem.  For step k
+(x_{k+1} = A_k x_k + B_k u_k + F_k mu + G_k z_k, G_k = F_k L, z_k ~ N(0, I_r)):
+
+* the tube set K_{k+1} as interval rows ``lo <= C x <= hi``;
+* the LQ factor of ``C G_k``: ``C G_k = T Q^T`` with T lower-trapezoidal, so in
+  whitened variables ``z' = Q^T z`` row i of the constraint involves only
+  z'_0..z'_{j_i}; rows are grouped by their last nonzero j_i (Genz's
+  separation of variables for singular covariances);
+* the stacked mean maps and per-row standard deviations used by Boole's bound.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from .problem import Problem
+from .sets import Intervals, intervals_of
+
+__all__ = ["Step", "Precomputed", "precompute", "cached_precompute", "CACHE_SIZE"]
+
+CACHE_SIZE = 16
+_ZERO_TOL = 1e-10  # |T_ij| below this times the row norm counts as zero
+
+
+@dataclass(frozen=True)
+class VariableRows:
+    """Rows of one step whose last nonzero whitened coefficient is variable ``j``."""
+
+    j: int
+    rows: np.ndarray     # row indices into the step's interval constraints
+    pivot: np.ndarray    # T[rows, j], nonzero
+    prev: np.ndarray     # T[rows, :j]
+
+
+@dataclass(frozen=True)
+class Step:
+    """The constraint and noise data of one transition (k -> k+1)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    c: np.ndarray            # F_k mu
+    GQ: np.ndarray           # G_k Q: maps whitened z' to the state increment
+    intervals: Intervals     # K_{k+1}
+    variables: tuple[VariableRows, ...]
+    fixed_rows: np.ndarray   # rows with no noise at all: deterministic checks
+    r: int
+
+
+@dataclass(frozen=True)
+class Precomputed:
+    key: str
+    n: int
+    m: int
+    N: int
+    steps: tuple[Step, ...]
+    dim: int                  # total whitened dimension N * r (the integration dimension)
+    mean_x0: np.ndarray       # (N, n, n): d x_k / d x0
+    mean_U: np.ndarray        # (N, n, N*m): d x_k / d U (U flattened row-major)
+    mean_c: np.ndarray        # (N, n): constant part of E[x_k]
+    row_std: tuple[np.ndarray, ...]   # per step: std of each interval row of x_k
+    seconds: float
+
+
+def _step(A: np.ndarray, B: np.ndarray, F: np.ndarray, mu: np.ndarray, L: np.ndarray,
+          intervals: Intervals) -> Step:
+    G = F @ L                                  # n x r
+    r = G.shape[1]
+    M = intervals.C @ G                        # q x r
+    q = M.shape[0]
+    if r == 0 or q == 0:
+        Q = np.eye(r)
+        T = np.zeros((q, r))
+    else:
+        Q, R = np.linalg.qr(M.T, mode="complete")   # M^T = Q R, so M = R^T Q^T
+        T = R.T                                      # q x r, lower-trapezoidal
+    norms = np.linalg.norm(T, axis=1)
+    last = np.full(q, -1)
+    for i in range(q):
+        nz = np.flatnonzero(np.abs(T[i]) > _ZERO_TOL * max(norms[i], 1e-300))
+        if nz.size and norms[i] > _ZERO_TOL * (1.0 + np.abs(M[i]).max()):
+            last[i] = nz[-1]
+    variables = []
+    for j in range(r):
+        rows = np.flatnonzero(last == j)
+        if rows.size:
+            variables.append(VariableRows(j, rows, T[rows, j].copy(), T[rows, :j].copy()))
+    return Step(A=A, B=B, c=F @ mu, GQ=G @ Q, intervals=intervals, variables=tuple(variables),
+                fixed_rows=np.flatnonzero(last < 0), r=r)
+
+
+def precompute(problem: Problem) -> Precomputed:
+    """Build the per-problem matrices (O(N (n^3 + q n r)), no nN x nN factorization)."""
+    t0 = time.perf_counter()
+    d = problem.system.disturbance
+    L = d.sqrt()
+    n, m, N = problem.n, problem.m, problem.horizon
+    steps = tuple(_step(problem.As[k], problem.Bs[k], problem.Fs[k], d.mean, L, intervals_of(problem.tube[k]))
+                  for k in range(N))
+    mean_x0 = np.empty((N, n, n))
+    mean_U = np.zeros((N, n, N * m))
+    mean_c = np.empty((N, n))
+    row_std = []
+    Phi, Psi, c, S = np.eye(n), np.zeros((n, N * m)), np.zeros(n), np.zeros((n, n))
+    for k, st in enumerate(steps):
+        Phi = st.A @ Phi
+        Psi = st.A @ Psi
+        Psi[:, k * m:(k + 1) * m] += st.B
+        c = st.A @ c + st.c
+        S = st.A @ S @ st.A.T + st.GQ @ st.GQ.T
+        mean_x0[k], mean_U[k], mean_c[k] = Phi, Psi, c
+        C = st.intervals.C
+        row_std.append(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0)))
+    return Precomputed(key=problem.key(), n=n, m=m, N=N, steps=steps,
+                       dim=sum(st.r for st in steps), mean_x0=mean_x0, mean_U=mean_U, mean_c=mean_c,
+                       row_std=tuple(row_std), seconds=time.perf_counter() - t0)
+
+
+_cache: OrderedDict[str, Precomputed] = OrderedDict()
+_lock = threading.Lock()
+
+
+def cached_precompute(problem: Problem) -> tuple[Precomputed, bool]:
+    """The precomputation for ``problem`` from this process's LRU cache; (value, hit)."""
+    key = problem.key()
+    with _lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key], True
+    pre = precompute(problem)
+    with _lock:
+        _cache[key] = pre
+        while len(_cache) > CACHE_SIZE:
+            _cache.popitem(last=False)
+    return pre, False
