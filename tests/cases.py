@@ -10,12 +10,15 @@ from worker import Box, Gaussian, Problem, System
 
 
 def chain(n: int, ts: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Chain of integrators: A[i][j] = ts^(j-i)/(j-i)!, B[i] = ts^(n-i)/(n-i)! (1-based i)."""
+    """Chain of integrators (paper eq. 25): A[i][j] = ts^(j-i)/(j-i)!, B[i] = ts^(n-i+1)/(n-i+1)! (1-based i).
+
+    DESIGN section 6 writes B[i] = ts^(n-i)/(n-i)!, one power short of the paper's
+    B = [ts^n/n!, ..., ts^2/2, ts]; the paper's form reproduces its tables."""
     A = np.zeros((n, n))
     for i in range(n):
         for j in range(i, n):
             A[i, j] = ts ** (j - i) / factorial(j - i)
-    B = np.array([[ts ** (n - i) / factorial(n - i)] for i in range(1, n + 1)])
+    B = np.array([[ts ** (n - i + 1) / factorial(n - i + 1)] for i in range(1, n + 1)])
     return A, B
 
 

@@ -1,0 +1,103 @@
+"""FTBU and the chance bound through the front door: honest, feasible, anytime."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tests.cases import X1, X2, double_integrator
+from tests.independent import brute_monte_carlo
+from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
+
+
+def test_double_integrator_reference_points():
+    """DESIGN section 6: W* is about 0.434 at x1 and x2; the bound must be honest and near it."""
+    problem = double_integrator()
+    res = solve(problem, np.vstack([X1, X2]), "ftbu", Options(seed=3))
+    for r in res.results:
+        U = np.asarray(r.input_sequence)
+        p, se = brute_monte_carlo(problem, np.asarray(r.x0), U, 400_000, 17)
+        assert r.lower_bound <= p + 4 * se
+        assert r.lower_bound >= 0.425
+        assert p <= 0.479 + 4 * se      # never above the converged closed-loop DP value
+        assert r.chance_bound <= r.lower_bound
+        assert np.all(np.abs(U) <= 1.0)
+        assert r.status == "optimal"
+
+
+def test_cache_hit_on_repeat_and_batch_consistency():
+    problem = double_integrator()
+    first = solve(problem, X1, "chance")
+    second = solve(double_integrator(), X1, "chance")   # same content, new objects
+    assert second.cache_hit and second.cache_key == first.cache_key
+    assert second.results[0].lower_bound == first.results[0].lower_bound
+
+
+def _random_case(seed: int, polytope_input: bool):
+    rng = np.random.default_rng(seed)
+    n, m, N = 2, 2, 5
+    A = np.eye(n) + 0.1 * rng.standard_normal((n, n))
+    B = 0.4 * np.eye(n) + 0.1 * rng.standard_normal((n, m))
+    R = 0.2 * rng.standard_normal((n, n))
+    system = System(A, B, Gaussian(np.zeros(n), R @ R.T + 0.01 * np.eye(n)))
+    if polytope_input:
+        inputs = Polytope([[1, 1], [-1, 1], [1, -1], [-1, -1]], [1.0, 1.0, 1.0, 1.0])   # a diamond
+    else:
+        inputs = Box([-1, -0.5], [1, 0.5])
+    safe = Box([-1.5, -1.5], [1.5, 1.5])
+    target = Box(rng.uniform(-0.6, -0.2, n), rng.uniform(0.2, 0.6, n))
+    return Problem.reach_avoid(system, N, inputs, safe, target), rng.uniform(-1, 1, n)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 100_000), polytope_input=st.booleans())
+def test_certified_bound_is_below_monte_carlo_truth(seed, polytope_input):
+    problem, x0 = _random_case(seed, polytope_input)
+    r = solve(problem, x0, "ftbu", Options(seed=seed)).results[0]
+    U = np.asarray(r.input_sequence)
+    assert problem.input_feasible(U)             # exactly, no tolerance
+    p, se = brute_monte_carlo(problem, x0, U, 200_000, seed + 5)
+    assert r.lower_bound <= p + 4 * se + 1e-9
+    assert r.chance_bound <= r.lower_bound + 1e-12
+    c = solve(problem, x0, "chance").results[0]
+    pc, sec = brute_monte_carlo(problem, x0, np.asarray(c.input_sequence), 200_000, seed + 6)
+    assert c.lower_bound <= pc + 4 * sec + 1e-9
+    assert problem.input_feasible(np.asarray(c.input_sequence))
+
+
+def test_x0_outside_safe_set_is_zero_with_status():
+    r = solve(double_integrator(), [1.5, 0.0], "ftbu").results[0]
+    assert r.status == "infeasible" and r.lower_bound == 0.0 and "outside" in r.message
+
+
+def test_given_plan_is_certified_not_optimized():
+    problem = double_integrator()
+    U = np.zeros((10, 1))
+    r = solve(problem, X1, "ftbu", Options(seed=1), input_sequence=U).results[0]
+    assert r.status == "checked"
+    np.testing.assert_array_equal(np.asarray(r.input_sequence), U)
+    p, se = brute_monte_carlo(problem, X1, U, 400_000, 2)
+    assert abs(r.estimate - p) <= 4 * np.hypot(r.std_error, se)
+    assert r.lower_bound <= p + 4 * se
+
+
+def test_time_limit_returns_best_certified_so_far():
+    problem = double_integrator()
+    r = solve(problem, X1, "ftbu", Options(time_limit_s=0.02, max_points=1 << 16, tolerance=1e-5)).results[0]
+    assert r.status == "time_limit"
+    assert r.lower_bound is not None and 0.0 <= r.lower_bound <= 0.4344 + 0.002
+
+
+def test_exact_one_without_noise():
+    system = System(np.eye(2), np.eye(2), Gaussian(np.zeros(2), np.zeros((2, 2))))
+    problem = Problem.reach_avoid(system, 4, Box([-1, -1], [1, 1]), Box([-3, -3], [3, 3]), Box([-0.1, -0.1], [0.1, 0.1]))
+    r = solve(problem, [2.0, -2.0], "ftbu").results[0]
+    assert r.lower_bound == 1.0
+    assert np.allclose(np.asarray(r.input_sequence).sum(axis=0) + [2.0, -2.0], 0.0, atol=0.1)
+
+
+def test_monte_carlo_check_option():
+    r = solve(double_integrator(), X1, "chance", Options(mc_samples=20_000)).results[0]
+    assert r.mc_estimate is not None and r.mc_std_error > 0
+    assert r.lower_bound <= r.mc_estimate + 4 * r.mc_std_error
