@@ -17,6 +17,7 @@ Per initial state:
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
@@ -39,24 +40,47 @@ def _pow2(x: float) -> int:
 
 
 class _Points:
-    """Point sets for one problem, drawn once and shared by every x0 of a batch."""
+    """Point sets by (stream, size), drawn once per process and shared by every query.
+
+    Streams keep the optimizer's points independent of the certification points;
+    reusing a stream across queries is harmless (each bound is valid on its own).
+    The cache is bounded in bytes.
+    """
+
+    _cache: OrderedDict[tuple, PointSet] = OrderedDict()
+    _bytes = 0
+    MAX_BYTES = 512 << 20
 
     def __init__(self, dim: int, options: Options) -> None:
         self.dim = dim
         self.options = options
-        self._sets: dict[tuple[int, int], PointSet] = {}
 
     def get(self, stream: int, per_randomization: int) -> PointSet:
-        key = (stream, per_randomization)
-        if key not in self._sets:
-            seed = np.random.SeedSequence([self.options.seed, stream, per_randomization])
-            self._sets[key] = point_set(self.dim, per_randomization, self.options.randomizations, seed)
-        return self._sets[key]
+        o = self.options
+        key = (self.dim, o.seed, o.randomizations, stream, per_randomization)
+        cache = _Points._cache
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        seed = np.random.SeedSequence([o.seed, stream, per_randomization])
+        ps = point_set(self.dim, per_randomization, o.randomizations, seed)
+        cache[key] = ps
+        _Points._bytes += ps.points.nbytes
+        while _Points._bytes > _Points.MAX_BYTES and len(cache) > 1:
+            _, old = cache.popitem(last=False)
+            _Points._bytes -= old.points.nbytes
+        return ps
 
 
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
-            deadline: float) -> tuple[Estimate, float, bool]:
-    """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets."""
+            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, bool]:
+    """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
+
+    A pilot set sizes the final one; the final set alone gives the bound.  When
+    the pilot shows that no sample size can beat ``floor`` (an exact bound
+    already in hand) by more than the tolerance, the pilot is returned with a
+    sampled bound of 0 and the caller keeps ``floor``.
+    """
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
     t0 = time.perf_counter()
@@ -64,6 +88,8 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     per_point = (time.perf_counter() - t0) / pilot.samples
     if pilot.std_error == 0.0:
         return pilot, max(0.0, pilot.value), False
+    if pilot.value - floor < 2.0 * options.tolerance:
+        return pilot, 0.0, False
     need = m0 * (tq * pilot.std_error / options.tolerance) ** 2
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
     size = min(_pow2(need), _pow2(options.max_points), max(m0, _pow2(budget) // 2))
@@ -119,9 +145,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         U, timed_out = out.U, out.timed_out
         iterations += max(out.iterations, 0)
         converged = converged and out.converged
-    est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline)
-    timed_out = timed_out or cert_timed_out
     boole_U = boole_bound(pre, x0, U)
+    est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+    timed_out = timed_out or cert_timed_out
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
     message = None
     if chance > lower:
