@@ -91,7 +91,8 @@ def test_time_limit_returns_best_certified_so_far():
 
 def test_exact_one_without_noise():
     system = System(np.eye(2), np.eye(2), Gaussian(np.zeros(2), np.zeros((2, 2))))
-    problem = Problem.reach_avoid(system, 4, Box([-1, -1], [1, 1]), Box([-3, -3], [3, 3]), Box([-0.1, -0.1], [0.1, 0.1]))
+    problem = Problem.reach_avoid(system, 4, Box([-1, -1], [1, 1]), Box([-3, -3], [3, 3]),
+                                  Box([-0.1, -0.1], [0.1, 0.1]))
     r = solve(problem, [2.0, -2.0], "ftbu").results[0]
     assert r.lower_bound == 1.0
     assert np.allclose(np.asarray(r.input_sequence).sum(axis=0) + [2.0, -2.0], 0.0, atol=0.1)

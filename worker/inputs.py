@@ -98,7 +98,7 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
     try:
         if isinstance(s, Box):
             bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
-                      for lo, hi in zip(np.tile(s.lower, N), np.tile(s.upper, N))]
+                      for lo, hi in zip(np.tile(s.lower, N), np.tile(s.upper, N), strict=True)]
             res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": max_iter, "ftol": ftol, "gtol": 1e-7})
         else:

@@ -27,7 +27,7 @@ def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.n
     a = np.asarray(value, dtype=float)
     if a.ndim != 2:
         raise ValueError(f"{name}: expected a matrix, got an array with {a.ndim} dimensions")
-    for want, got, what in zip(shape, a.shape, ("rows", "columns")):
+    for want, got, what in zip(shape, a.shape, ("rows", "columns"), strict=True):
         if want is not None and want != got:
             raise ValueError(f"{name}: expected {want} {what}, got {got}")
     if not np.isfinite(a).all():
@@ -152,7 +152,8 @@ class Problem:
             a = np.broadcast_to(_matrix(f"system.{name}", a, (rows, cols)), (N,) + a.shape).copy()
         elif a.ndim == 3:
             if a.shape[0] != N:
-                raise ValueError(f"system.{name}: a time-varying list needs {N} matrices (the horizon), got {a.shape[0]}")
+                raise ValueError(f"system.{name}: a time-varying list needs {N} matrices (the horizon), "
+                                 f"got {a.shape[0]}")
             for k in range(N):
                 _matrix(f"system.{name}[{k}]", a[k], (rows, cols))
         else:

@@ -149,7 +149,7 @@ def intervals_of(s: ConvexSet) -> Intervals:
     rows: list[np.ndarray] = []
     lo: list[float] = []
     hi: list[float] = []
-    for h, b in zip(H, g):
+    for h, b in zip(H, g, strict=True):
         norm = float(np.linalg.norm(h))
         if norm == 0.0:
             if b < 0:  # 0 <= b fails: the set is empty; encode as an impossible row
