@@ -1,0 +1,249 @@
+"""Grid DP (``method="dp"``) against independent computations.
+
+References are closed forms (scipy.special.ndtr), quadrature (scipy.integrate.quad),
+scipy's multivariate normal CDF, plain Monte Carlo of the DP policy, and the
+converged double-integrator value of DESIGN section 6 (0.479, confirmed there by
+simulation); none of them calls the DP code.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.special import ndtr
+from scipy.stats import multivariate_normal
+
+from tests.cases import X1, X2, chain, chain_problem, double_integrator
+from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
+from worker.dp import clear_cache, dp_policy, solve_dp
+
+CONVERGED = 0.479          # DESIGN section 6: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
+U21 = np.linspace(-1.0, 1.0, 21)   # the input grid input_spacing=0.1 must produce on [-1, 1]
+
+
+def _values(problem: Problem, x0s, **options) -> list[float]:
+    results, _, _, _ = solve_dp(problem, np.atleast_2d(np.asarray(x0s, float)), Options(**options), None)
+    return [r.value for r in results]
+
+
+def _interval_prob(lo: float, hi: float, mean, std: float):
+    return ndtr((hi - mean) / std) - ndtr((lo - mean) / std)
+
+
+@pytest.fixture(scope="module")
+def fine() -> tuple[float, float]:
+    """Double integrator at grid spacing 0.005 (the paper's finest), both test points in one solve."""
+    v1, v2 = _values(double_integrator(), [X1, X2], grid_spacing=0.005, input_spacing=0.1)
+    return v1, v2
+
+
+# --------------------------------------------------------------------------- 1-D references
+
+def test_one_step_matches_closed_form() -> None:
+    """N = 1: V*(x0) = max_u P(l <= a x0 + b u + F w <= h), F w ~ N(F mu, F^2 var)."""
+    a, b, F, mean, std = 0.9, 0.5, 2.0, 0.025, 0.15
+    lo, hi = -0.5, 0.7
+    system = System([[a]], [[b]], Gaussian([mean], [[std**2]]), F=[[F]])
+    problem = Problem(system, 1, Box([-1.0], [1.0]), (Box([lo], [hi]),))
+    x0s = np.array([[-1.5], [0.2], [1.6]])
+    got = _values(problem, x0s, grid_spacing=0.005, input_spacing=0.1)
+    for x0, v in zip(x0s[:, 0], got, strict=True):
+        want = _interval_prob(lo, hi, a * x0 + b * U21 + F * mean, F * std).max()
+        assert v == pytest.approx(want, abs=1e-3)
+
+
+def test_two_step_time_varying_matches_quadrature() -> None:
+    """N = 2, LTV: V_1 in closed form, V_0 = max_u0 integral of V_1 against the Gaussian density."""
+    a, b, std = (0.9, 1.1), (0.5, 0.3), 0.2
+    k1, k2 = (-1.0, 1.0), (-0.4, 0.6)
+    system = System([[[a[0]]], [[a[1]]]], [[[b[0]]], [[b[1]]]], Gaussian([0.0], [[std**2]]))
+    problem = Problem(system, 2, Box([-1.0], [1.0]), (Box([k1[0]], [k1[1]]), Box([k2[0]], [k2[1]])))
+
+    def v1(y: float) -> float:
+        return float(_interval_prob(*k2, a[1] * y + b[1] * U21, std).max())
+
+    # v1 has kinks where the best grid input switches: a[1] y + b[1] u passes the centre of k2 midway between inputs
+    kinks = (0.5 * sum(k2) - b[1] * 0.5 * (U21[1:] + U21[:-1])) / a[1]
+    kinks = kinks[(kinks > k1[0]) & (kinks < k1[1])]
+
+    def v0(x0: float) -> float:
+        best = 0.0
+        for u in U21:
+            m = a[0] * x0 + b[0] * u
+            val, _ = quad(lambda y, m=m: v1(y) * np.exp(-0.5 * ((y - m) / std) ** 2), *k1, points=kinks, limit=200)
+            best = max(best, val / (std * np.sqrt(2 * np.pi)))
+        return best
+
+    x0s = [-1.4, 0.3, 1.2]
+    got = _values(problem, np.array(x0s)[:, None], grid_spacing=0.005, input_spacing=0.1)
+    for x0, v in zip(x0s, got, strict=True):
+        assert v == pytest.approx(v0(x0), abs=2e-3)
+
+
+# --------------------------------------------------------------------------- double integrator
+
+def test_symmetric_and_converged(fine: tuple[float, float]) -> None:
+    v1, v2 = fine
+    assert v1 == pytest.approx(v2, abs=1e-6)
+    assert v1 == pytest.approx(CONVERGED, abs=0.005)
+
+
+def test_coarse_grids_converge_to_fine_value(fine: tuple[float, float]) -> None:
+    problem = double_integrator()
+    errors = [abs(_values(problem, X1, grid_spacing=h, input_spacing=0.1)[0] - fine[0])
+              for h in (0.1, 0.05, 0.025, 0.0125)]
+    assert all(e2 < e1 for e1, e2 in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < 2e-3
+
+
+def test_simulated_policy_achieves_dp_value() -> None:
+    """Closed-loop Monte Carlo: at each visited state take the grid argmax of E[V_{k+1}]."""
+    problem = double_integrator()
+    policy = dp_policy(problem, Options(grid_spacing=0.01, input_spacing=0.1))
+    value = policy.value(X1)
+    rng = np.random.default_rng(7)
+    runs = 40_000
+    x = np.tile(X1, (runs, 1))
+    alive = np.ones(runs, dtype=bool)
+    for k in range(problem.horizon):
+        u = policy.action(k, x)
+        x = x @ problem.As[k].T + u @ problem.Bs[k].T + 0.1 * rng.standard_normal((runs, 2))
+        alive &= problem.tube[k].contains(x)
+    hit = alive.mean()
+    assert abs(hit - value) < 4 * np.sqrt(hit * (1 - hit) / runs) + 0.005
+    assert value == pytest.approx(CONVERGED, abs=0.005)
+
+
+def test_first_input_pushes_back_into_the_safe_set() -> None:
+    """x1 moves up towards x_2 = 1 at speed 0.9: brake with u = -1; x2 is the mirror image."""
+    results, _, _, _ = solve_dp(double_integrator(), np.array([X1, X2]), Options(grid_spacing=0.05), None)
+    assert results[0].first_input == [-1.0]
+    assert results[1].first_input == [1.0]
+    assert all(r.status == "optimal" and r.lower_bound is None for r in results)
+
+
+# --------------------------------------------------------------------------- kernels and sets
+
+def _one_step_2d(cov: np.ndarray, F: np.ndarray, target) -> Problem:
+    A, B = chain(2)
+    system = System(A, B, Gaussian(np.zeros(F.shape[1]), cov), F=F)
+    return Problem(system, 1, Box([-1.0], [1.0]), (target,))
+
+
+X0 = np.array([0.5, 0.3])      # next x_1 about 0.53: just outside the targets below, values well inside (0, 1)
+
+
+def _means(problem: Problem, x0: np.ndarray) -> np.ndarray:
+    return (problem.As[0] @ x0)[None, :] + U21[:, None] * problem.Bs[0][:, 0][None, :]
+
+
+def test_correlated_disturbance_matches_multivariate_cdf() -> None:
+    cov = 0.01 * np.array([[1.0, 0.6], [0.6, 1.0]])
+    lo, hi = np.array([-0.5, -0.3]), np.array([0.5, 0.6])
+    problem = _one_step_2d(cov, np.eye(2), Box(lo, hi))
+    want = max(multivariate_normal(m, cov).cdf(hi, lower_limit=lo) for m in _means(problem, X0))
+    assert _values(problem, X0, grid_spacing=0.01)[0] == pytest.approx(want, abs=2e-3)
+
+
+def test_singular_disturbance_along_a_diagonal() -> None:
+    """F w = (w, w): P(y + (w, w) in box) is one interval probability for the scalar w."""
+    lo, hi = np.array([-0.5, -0.3]), np.array([0.5, 0.6])
+    problem = _one_step_2d(np.array([[0.01]]), np.array([[1.0], [1.0]]), Box(lo, hi))
+    m = _means(problem, X0)
+    want = _interval_prob(np.max(lo - m, axis=1), np.min(hi - m, axis=1), 0.0, 0.1).max()
+    assert _values(problem, X0, grid_spacing=0.01)[0] == pytest.approx(want, abs=2e-3)
+
+
+def test_disturbance_on_one_axis_only() -> None:
+    """F w = (0, w): a delta kernel along x_1 and a Gaussian along x_2."""
+    lo, hi = np.array([-0.5, -0.3]), np.array([0.5, 0.6])
+    problem = _one_step_2d(np.array([[0.01]]), np.array([[0.0], [1.0]]), Box(lo, hi))
+    x0 = np.array([0.05, 0.45])
+    m = _means(problem, x0)
+    assert np.all((m[:, 0] > lo[0]) & (m[:, 0] < hi[0]))    # x_1 stays well inside: indicator 1
+    want = _interval_prob(lo[1], hi[1], m[:, 1], 0.1).max()
+    assert _values(problem, x0, grid_spacing=0.01)[0] == pytest.approx(want, abs=2e-3)
+
+
+def test_oblique_polytope_target_matches_rotated_box() -> None:
+    """The diamond |x_1| + |x_2| <= r is a box of half-width r / sqrt 2 in 45-degree coordinates."""
+    r = 0.6
+    diamond = Polytope([[1, 1], [1, -1], [-1, 1], [-1, -1]], [r, r, r, r])
+    problem = _one_step_2d(0.01 * np.eye(2), np.eye(2), diamond)
+    z = _means(problem, X0) @ (np.array([[1, 1], [1, -1]]).T / np.sqrt(2))
+    half = r / np.sqrt(2)
+    want = np.prod(_interval_prob(-half, half, z, 0.1), axis=1).max()
+    assert _values(problem, X0, grid_spacing=0.01)[0] == pytest.approx(want, abs=2e-3)
+
+
+def test_polytopes_equal_to_boxes_give_the_box_values() -> None:
+    box = double_integrator()
+    target = Polytope([[2, 0], [0, 1], [-1, 0], [0, -3]], [1.0, 0.5, 0.5, 1.5])   # [-0.5, 0.5]^2, scaled rows
+    inputs = Polytope([[1.0], [-1.0]], [1.0, 1.0])
+    poly = Problem.reach_avoid(box.system, box.horizon, inputs, box.initial_set, target)
+    opts = dict(grid_spacing=0.025, input_spacing=0.1)
+    assert _values(poly, [X1, X2], **opts) == pytest.approx(_values(box, [X1, X2], **opts), abs=1e-12)
+
+
+# --------------------------------------------------------------------------- contract
+
+def test_errors_name_the_problem() -> None:
+    A, B = chain(5)
+    five = Problem.reach_avoid(System(A, B, Gaussian(np.zeros(5), 0.01 * np.eye(5))), 3, Box([-1.0], [1.0]),
+                               Box(-np.ones(5), np.ones(5)), Box(-0.5 * np.ones(5), 0.5 * np.ones(5)))
+    with pytest.raises(ValueError, match=r"dp: state dimension 5 > 4"):
+        solve_dp(five, np.zeros((1, 5)), Options(), None)
+    di = double_integrator()
+    slab = Polytope([[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0])
+    unbounded = Problem.reach_avoid(di.system, 3, di.input_set, slab, di.tube[-1])
+    with pytest.raises(ValueError, match=r"dp needs bounded sets; tube\[0\] is unbounded in x_2"):
+        solve_dp(unbounded, X1[None], Options(), None)
+    with pytest.raises(ValueError, match="grid_spacing") as info:
+        solve_dp(di, X1[None], Options(grid_spacing=0.001, dp_memory_mb=1.0), None)
+    cells = int(re.search(r"(\d+) cells", str(info.value)).group(1))
+    mb = float(re.search(r"about ([\d.]+) MB", str(info.value)).group(1))
+    assert cells >= 2001**2                      # at least S = [-1, 1]^2 at spacing 0.001
+    assert mb >= cells * 8 / 2**20               # at least one float64 per cell
+    with pytest.raises(ValueError, match=r"2000000001 inputs needs about"):     # refused before any allocation
+        solve_dp(di, X1[None], Options(input_spacing=1e-9), None)
+    with pytest.raises(ValueError, match="grid_spacing"):
+        solve_dp(di, X1[None], Options(grid_spacing=[0.1, 0.1, 0.1]), None)
+
+
+def test_cache_reuse_infeasible_and_grid_info() -> None:
+    clear_cache()
+    problem = double_integrator()
+    opts = Options(grid_spacing=[0.05, 0.04], input_spacing=0.3, return_value_function=True)
+    x0s = np.array([X1, [1.5, 0.0]])
+    first = solve(problem, x0s, "dp", opts)
+    again = solve(problem, x0s[:1], "dp", opts)
+    assert not first.cache_hit and again.cache_hit and again.timing.precompute_s == 0.0
+    assert again.results[0].value == first.results[0].value
+    bad = first.results[1]
+    assert bad.status == "infeasible" and bad.value == 0.0
+    grid = first.grid
+    assert grid["spacing"] == [0.05, 0.04]
+    assert grid["input_counts"] == [8] and grid["input_spacing"][0] == pytest.approx(2 / 7)   # ceil(2 / 0.3) + 1
+    assert grid["lower"][0] < -1.0 and grid["upper"][1] > 1.0                                 # padded beyond S
+    assert grid["cells"] == np.prod(grid["counts"]) and grid["memory_mb"] > 0
+    vf = grid["value_function"]
+    values = np.array(vf["values"])
+    assert values.shape == tuple(grid["counts"])
+    assert values.max() <= 1.0 and values.min() >= 0.0
+    i = int(np.argmin(np.abs(np.array(vf["axes"][0]) - X1[0])))
+    j = int(np.argmin(np.abs(np.array(vf["axes"][1]) - X1[1])))
+    on_grid = np.array([vf["axes"][0][i], vf["axes"][1][j]])
+    assert values[i, j] == pytest.approx(solve(problem, on_grid, "dp", opts).results[0].value, abs=1e-9)
+
+
+def test_value_function_slice_in_three_dimensions() -> None:
+    problem = chain_problem(3, 1.0, 0.5, horizon=3)
+    x0 = np.array([0.1, 0.2, -0.3])
+    results, grid, _, _ = solve_dp(problem, x0[None], Options(grid_spacing=0.1, return_value_function=True), None)
+    vf = grid["value_function"]
+    assert np.array(vf["values"]).shape == (grid["counts"][0], grid["counts"][1])
+    assert vf["fixed"] == {"dims": [2], "values": [-0.3]}
+    assert 0.0 < results[0].value <= 1.0
