@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -168,6 +169,7 @@ def figure1(args) -> None:
 
 
 def main() -> None:
+    threadpool_limits(1)      # as in the service's worker processes
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--skip-baseline", action="store_true")

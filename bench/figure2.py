@@ -2,8 +2,9 @@
 
     python bench/figure2.py [--tolerance 0.01] [--dp-spacing 0.005]
 
-One batch FTBU query (method "ftbu", certified lower bounds) and one DP solve
-(many x0 reuse it).  Prints the fraction of points with V* > 0.01 whose
+FTBU as batch queries split over ``--processes`` worker processes (as the
+service's pool would run them; one BLAS thread each) and one DP solve (many x0
+reuse it).  Prints the fraction of points with V* > 0.01 whose
 relative gap (V* - W*)/V* is below 30% (the paper: 77.57% with pattern search),
 and the number of points where W* > V* + tolerance (must be 0 against a
 converged DP).  Writes heatmaps to bench/out/figure2.png.
@@ -14,9 +15,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -26,12 +30,18 @@ from worker import Options, solve  # noqa: E402
 OUT = Path(__file__).resolve().parent / "out"
 
 
+def _ftbu(tolerance: float, x0s: np.ndarray):
+    return solve(double_integrator(), x0s, "ftbu", Options(tolerance=tolerance, time_limit_s=3600)).results
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--tolerance", type=float, default=0.01, help="FTBU certified-margin target")
     ap.add_argument("--dp-spacing", type=float, default=0.005)
+    ap.add_argument("--processes", type=int, default=2, help="worker processes sharing the FTBU batch")
     ap.add_argument("--gap-tolerance", type=float, default=0.005, help="allowed W* - V* (DP discretization)")
     args = ap.parse_args()
+    threadpool_limits(1)
     problem = double_integrator()
     axis = np.round(np.arange(-1.0, 1.0 + 1e-9, 0.05), 10)
     xx, yy = np.meshgrid(axis, axis, indexing="ij")
@@ -41,10 +51,14 @@ def main() -> None:
     dp = solve(problem, x0s, "dp", Options(grid_spacing=args.dp_spacing, input_spacing=0.05))
     t_dp = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ftbu = solve(problem, x0s, "ftbu", Options(tolerance=args.tolerance, time_limit_s=3600))
+    halves = np.array_split(x0s, args.processes)
+    with ProcessPoolExecutor(args.processes, mp_context=get_context("spawn"), initializer=threadpool_limits,
+                             initargs=(1,)) as pool:
+        parts = list(pool.map(_ftbu, [args.tolerance] * len(halves), halves))
     t_ftbu = time.perf_counter() - t0
+    ftbu_results = [r for part in parts for r in part]
     V = np.array([r.value for r in dp.results])
-    W = np.array([r.lower_bound for r in ftbu.results])
+    W = np.array([r.lower_bound for r in ftbu_results])
     mask = V > 0.01
     rel = np.where(mask, (V - W) / np.where(mask, V, 1.0), np.nan)
     frac = float(np.mean(rel[mask] < 0.3))
@@ -53,7 +67,8 @@ def main() -> None:
           f"FTBU batch (tolerance {args.tolerance}) {t_ftbu:.2f} s ({t_ftbu / len(x0s) * 1e3:.1f} ms per point)")
     print(f"points with V* > 0.01: {int(mask.sum())}; relative gap < 30%: {100 * frac:.2f}% (paper: 77.57%)")
     print(f"points with W* > V* + {args.gap_tolerance}: {above} (max W* - V* = {np.max(W - V):.4f})")
-    print(f"statuses: { {s: sum(r.status == s for r in ftbu.results) for s in {r.status for r in ftbu.results}} }")
+    statuses = [r.status for r in ftbu_results]
+    print(f"statuses: { {s: statuses.count(s) for s in set(statuses)} }")
     try:
         import matplotlib
         matplotlib.use("Agg")
