@@ -3,9 +3,10 @@
 The front door is :func:`solve`; everything else is the problem model.
 """
 
-from .problem import Gaussian, Options, Problem, QueryResult, SolveResult, System, Timing
+from .disturbances import GaussianMixture, Laplace, Samples, StudentT, Uniform
+from .problem import Disturbance, Gaussian, Options, Problem, QueryResult, SolveResult, System, Timing
 from .sets import Box, Polytope
 from .solve import METHODS, solve
 
-__all__ = ["Box", "Gaussian", "METHODS", "Options", "Polytope", "Problem", "QueryResult",
-           "SolveResult", "System", "Timing", "solve"]
+__all__ = ["Box", "Disturbance", "Gaussian", "GaussianMixture", "Laplace", "METHODS", "Options", "Polytope",
+           "Problem", "QueryResult", "Samples", "SolveResult", "StudentT", "System", "Timing", "Uniform", "solve"]

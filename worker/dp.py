@@ -19,6 +19,12 @@ The grid covers the bounding box of the tube padded by the kernel radius
 (``disturbance_sigmas`` standard deviations of F_k w per coordinate): a mean
 that leaves the sets still has mass inside them, so V_k > 0 just outside.
 
+Non-Gaussian disturbances (:mod:`worker.disturbances`) supply their own kernel
+of F_k (w - mean): exact per-axis CDF differences for Laplace and Uniform with a
+diagonal F_k (separable), otherwise a histogram of 2^20 fixed-seed Monte Carlo
+draws of F_k w (all rows for ``Samples``), truncated at the type's
+``kernel_extent`` (its support, or the tail mass of the Gaussian truncation).
+
 Solved problems are kept in a small LRU keyed by (problem, grid options) so a
 batch of x0, or a repeated query, reuses one DP solve.  The value at x0 is
 max_u E[V_1(A_0 x0 + B_0 u + F_0 w)] evaluated at the exact x0 (no
@@ -39,7 +45,8 @@ from scipy import ndimage
 from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
-from .problem import Gaussian, Options, Problem, QueryResult
+from .disturbances import Laplace, Uniform
+from .problem import Disturbance, Gaussian, Options, Problem, QueryResult
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
 __all__ = ["MAX_STATE_DIM", "DPPolicy", "clear_cache", "dp_policy", "solve_dp"]
@@ -116,8 +123,6 @@ def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
     if n > MAX_STATE_DIM:
         raise ValueError(f"dp: state dimension {n} > {MAX_STATE_DIM}; grid DP is exponential in n, "
                          "use method ftbu or chance")
-    if not isinstance(problem.system.disturbance, Gaussian):
-        raise ValueError("dp: only gaussian disturbances are supported")
     lo = np.full(n, np.inf)
     hi = np.full(n, -np.inf)
     seen: dict[int, Box] = {}
@@ -249,6 +254,31 @@ def _kernel(cov: np.ndarray, h: np.ndarray, sigmas: float) -> _Kernel:
     return _Kernel(None, (full / full.sum()).reshape(shape), radius)
 
 
+def _is_separable(dist: Disturbance, F: np.ndarray) -> bool:
+    """Whether the kernel of F w is a product of per-axis filters (exact CDF differences)."""
+    if isinstance(dist, Gaussian):
+        return _root(F @ dist.cov @ F.T) is None
+    return isinstance(dist, Laplace | Uniform) and F.shape[0] == F.shape[1] and bool(np.all(F == np.diag(np.diag(F))))
+
+
+def _disturbance_radius(dist: Disturbance, F: np.ndarray, h: np.ndarray, sigmas: float) -> np.ndarray:
+    """Kernel half-widths in cells per axis (non-Gaussian: the type's ``kernel_extent``)."""
+    if isinstance(dist, Gaussian):
+        return _kernel_radius(F @ dist.cov @ F.T, h, sigmas)
+    return np.ceil(dist.kernel_extent(F, sigmas) / h - 1e-9).astype(int)
+
+
+def _disturbance_kernel(dist: Disturbance, F: np.ndarray, h: np.ndarray, sigmas: float,
+                        radius: np.ndarray) -> _Kernel:
+    """The kernel of F (w - mean): Gaussian quadrature as before, else the type's ``grid_masses``."""
+    if isinstance(dist, Gaussian):
+        return _kernel(F @ dist.cov @ F.T, h, sigmas)
+    masses = dist.grid_masses(F, h, radius)
+    if isinstance(masses, list):
+        return _Kernel(masses, None, radius)
+    return _Kernel(None, masses, radius)
+
+
 # --------------------------------------------------------------------------- sets on the grid
 
 def _coverage(s: ConvexSet, grid: _Grid) -> np.ndarray:
@@ -331,9 +361,9 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
         raise ValueError("disturbance_sigmas: must be positive and finite")
     ucounts = _input_counts(ubox, hu)
     dist = problem.system.disturbance
-    covs = {c.tobytes(): c for c in (F @ dist.cov @ F.T for F in problem.Fs)}
-    radii = {key: _kernel_radius(c, h, sigmas) for key, c in covs.items()}
-    general = [key for key, c in covs.items() if _root(c) is not None]
+    Fs = {F.tobytes(): F for F in problem.Fs}
+    radii = {key: _disturbance_radius(dist, F, h, sigmas) for key, F in Fs.items()}
+    general = [key for key, F in Fs.items() if not _is_separable(dist, F)]
     pad = np.max(list(radii.values()), axis=0) + 1
     inner = np.ceil((hi - lo) / h - 1e-9).astype(int)
     counts = tuple(int(c) for c in inner + 1 + 2 * pad)
@@ -346,9 +376,9 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
                          f"{ucells} inputs needs about {mb:.0f} MB, over the cap of {options.dp_memory_mb:g} MB; "
                          "use a coarser grid_spacing or input_spacing")
     inputs, used_hu = _input_grid(problem.input_set, ubox, ucounts)
-    kernels = {key: _kernel(c, h, sigmas) for key, c in covs.items()}
-    step_kernels = [kernels[(F @ dist.cov @ F.T).tobytes()] for F in problem.Fs]
-    shifts = problem.Fs @ dist.mean
+    kernels = {key: _disturbance_kernel(dist, F, h, sigmas, radii[key]) for key, F in Fs.items()}
+    step_kernels = [kernels[F.tobytes()] for F in problem.Fs]
+    shifts = problem.Fs @ dist.mean_vector()
     blurred: list[np.ndarray | None] = [None] * N
     V = _coverage(problem.tube[N - 1], grid)
     weight_key, weight = None, None
@@ -434,7 +464,7 @@ class DPPolicy:
         Vb = self._sol.blurred[k]
         if Vb is None:
             raise ValueError(f"dp: step {k} was not kept; build the policy with dp_policy")
-        shift = p.Fs[k] @ p.system.disturbance.mean
+        shift = p.Fs[k] @ p.system.disturbance.mean_vector()
         return _q_values(Vb, self._sol.grid, p.As[k], p.Bs[k], shift, self.inputs, np.asarray(x, dtype=float))
 
     def action(self, k: int, x: np.ndarray) -> np.ndarray:
@@ -462,7 +492,7 @@ def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict:
     """V_0 on the grid for n <= 2; for n = 3, 4 the 2-D slice over x_1, x_2 with the rest fixed at x0[2:]."""
     g = sol.grid
     A, B = problem.As[0], problem.Bs[0]
-    shift = problem.Fs[0] @ problem.system.disturbance.mean
+    shift = problem.Fs[0] @ problem.system.disturbance.mean_vector()
     init = problem.initial_set
     if problem.n <= 2:
         pts = np.stack(np.meshgrid(*[g.axis(i) for i in range(problem.n)], indexing="ij"), axis=-1)
@@ -500,7 +530,7 @@ def solve_dp(problem: Problem, x0s: np.ndarray, options: Options,
     """
     sol, hit = _cached(problem, options, False, progress)
     A, B = problem.As[0], problem.Bs[0]
-    shift = problem.Fs[0] @ problem.system.disturbance.mean
+    shift = problem.Fs[0] @ problem.system.disturbance.mean_vector()
     results: list[QueryResult] = []
     for i, x0 in enumerate(x0s):
         t = time.perf_counter()

@@ -27,7 +27,7 @@ from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .montecarlo import monte_carlo
 from .precompute import Precomputed, cached_precompute
-from .problem import Options, Problem, QueryResult
+from .problem import Gaussian, Options, Problem, QueryResult
 
 __all__ = ["solve_open_loop", "certify"]
 
@@ -167,7 +167,13 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
 def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Options,
                     given: np.ndarray | None = None,
                     progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
-    """FTBU or chance for a batch of initial states sharing one precomputation and point sets."""
+    """FTBU or chance for a batch of initial states sharing one precomputation and point sets.
+
+    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.sampled.solve_sampled`).
+    """
+    if not isinstance(problem.system.disturbance, Gaussian):
+        from .sampled import solve_sampled
+        return solve_sampled(problem, x0s, method, options, given, progress)
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds

@@ -14,26 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from .disturbances import PSD_TOL, GaussianMixture, Laplace, Samples, StudentT, Uniform, _matrix
 from .sets import Box, ConvexSet, Polytope
 
-__all__ = ["Gaussian", "System", "Problem", "Options", "QueryResult", "SolveResult",
-           "Timing", "PSD_TOL"]
-
-PSD_TOL = 1e-9
-"""Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
-
-
-def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
-    if a.ndim != 2:
-        raise ValueError(f"{name}: expected a matrix, got an array with {a.ndim} dimensions")
-    for want, got, what in zip(shape, a.shape, ("rows", "columns"), strict=True):
-        if want is not None and want != got:
-            raise ValueError(f"{name}: expected {want} {what}, got {got}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: entries must be finite")
-    return a
-
+__all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
+           "SolveResult", "Timing", "PSD_TOL"]
 
 @dataclass(frozen=True, eq=False)
 class Gaussian:
@@ -74,6 +59,37 @@ class Gaussian:
     def key(self) -> bytes:
         return b"gauss" + self.mean.tobytes() + self.cov.tobytes()
 
+    def mean_vector(self) -> np.ndarray:
+        return self.mean
+
+    def covariance(self) -> np.ndarray:
+        return self.cov
+
+
+Disturbance = Gaussian | StudentT | Laplace | Uniform | GaussianMixture | Samples
+"""Every disturbance type (DESIGN section 5); only ``Gaussian`` has the exact Genz estimator."""
+
+_DISTURBANCES: dict[str, tuple[type, tuple[str, ...]]] = {
+    "gaussian": (Gaussian, ("mean", "cov")),
+    "student_t": (StudentT, ("mean", "scale", "dof")),
+    "laplace": (Laplace, ("mean", "scale")),
+    "uniform": (Uniform, ("lower", "upper")),
+    "gaussian_mixture": (GaussianMixture, ("weights", "means", "covs")),
+    "samples": (Samples, ("samples",)),
+}
+
+
+def disturbance_from_spec(spec: dict[str, Any]) -> Disturbance:
+    """The disturbance of a DESIGN section 5 JSON object ``{"type": ..., <fields>}`` (ValueError naming the field)."""
+    kind = spec.get("type")
+    if kind not in _DISTURBANCES:
+        raise ValueError(f"disturbance.type: must be one of {', '.join(_DISTURBANCES)}, got {kind!r}")
+    cls, fields = _DISTURBANCES[kind]
+    missing = [f for f in fields if f not in spec]
+    if missing:
+        raise ValueError(f"disturbance.{missing[0]}: required for type {kind!r}")
+    return cls(*(spec[f] for f in fields))
+
 
 @dataclass(frozen=True, eq=False)
 class System:
@@ -85,7 +101,7 @@ class System:
 
     A: Any
     B: Any
-    disturbance: Gaussian
+    disturbance: Disturbance
     F: Any = None
 
 
@@ -225,7 +241,7 @@ class QueryResult:
     estimate: float | None = None
     std_error: float | None = None
     input_sequence: list[list[float]] | None = None
-    bound_source: str | None = None      # "sampled" (RQMC certificate) or "boole" (analytic)
+    bound_source: str | None = None      # "sampled" (RQMC), "boole", "clopper_pearson"(_holdout), "exact"
     chance_bound: float | None = None
     samples: int | None = None
     iterations: int | None = None

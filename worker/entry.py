@@ -1,0 +1,126 @@
+"""What runs in a worker process: a plain payload in, a plain (JSON-ready) result out.
+
+The payload is a validated request as plain data (nested lists and numbers,
+``None`` for an unbounded side of a box), shaped like the HTTP request body::
+
+    {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"}},
+     "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
+     "input_sequence"?, "method", "options": {<worker.problem.Options fields>}}
+
+:func:`build` turns it into the worker's dataclasses (their constructors raise
+``ValueError`` naming the field); :func:`run` solves it through the front door
+and returns a plain dict with no NaN or infinity anywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .problem import Gaussian, Options, Problem, System
+from .sets import Box, ConvexSet, Polytope
+from .solve import solve
+
+__all__ = ["ENGINE_MODULES", "Query", "build", "build_set", "initialize", "plain", "run"]
+
+ENGINE_MODULES = ("worker.entry", "worker.ftbu", "worker.dp")
+"""Imported once per worker (or once in the fork server) so the first query pays no import cost."""
+
+
+@dataclass(frozen=True, eq=False)
+class Query:
+    """A payload turned into the front door's arguments."""
+
+    problem: Problem
+    x0: np.ndarray
+    method: str
+    options: Options
+    input_sequence: np.ndarray | None
+
+
+def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
+    """``{"lower", "upper"}`` (``None`` = unbounded side) or ``{"H", "g"}``; errors name the set."""
+    try:
+        if "H" in spec:
+            return Polytope(np.asarray(spec["H"], dtype=float), np.asarray(spec["g"], dtype=float))
+        lower = [-math.inf if v is None else v for v in spec["lower"]]
+        upper = [math.inf if v is None else v for v in spec["upper"]]
+        return Box(np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+
+
+def build(payload: Mapping[str, Any]) -> Query:
+    """The payload as worker dataclasses; ``ValueError`` (naming the field) when inconsistent."""
+    sys_spec = payload["system"]
+    dist = sys_spec["disturbance"]
+    if dist.get("type", "gaussian") != "gaussian":
+        raise ValueError(f"system.disturbance.type: {dist['type']!r} is not supported by this engine")
+    disturbance = Gaussian(np.asarray(dist["mean"], dtype=float), np.asarray(dist["cov"], dtype=float))
+    F = sys_spec.get("F")
+    system = System(np.asarray(sys_spec["A"], dtype=float), np.asarray(sys_spec["B"], dtype=float),
+                    disturbance, None if F is None else np.asarray(F, dtype=float))
+    horizon = int(payload["horizon"])
+    input_set = build_set("input_set", payload["input_set"])
+    if payload.get("tube") is not None:
+        tube = tuple(build_set(f"tube[{k}]", s) for k, s in enumerate(payload["tube"]))
+        problem = Problem(system, horizon, input_set, tube)
+    else:
+        safe = build_set("safe_set", payload["safe_set"])
+        target = build_set("target_set", payload["target_set"])
+        problem = Problem.reach_avoid(system, horizon, input_set, safe, target)
+    x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
+    U = payload.get("input_sequence")
+    options = Options(**payload.get("options", {}))
+    return Query(problem, x0, payload.get("method", "ftbu"), options,
+                 None if U is None else np.asarray(U, dtype=float))
+
+
+def plain(value: Any) -> Any:
+    """``value`` as JSON-ready Python data: numpy to lists and scalars, NaN and +-inf to ``None``."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain(value.tolist())
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Build and solve ``payload``; the response body plus where and when it ran.
+
+    Returns ``{"response": {"method", "results", "timing", "cache", "grid"},
+    "worker": {"pid", "started_at"}}`` (``started_at`` is ``time.time()``).
+    """
+    started = time.time()
+    q = build(payload)
+    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
+    response = {
+        "method": res.method,
+        "results": [dataclasses.asdict(r) for r in res.results],
+        "timing": dataclasses.asdict(res.timing),
+        "cache": {"hit": res.cache_hit, "key": res.cache_key},
+        "grid": res.grid,
+    }
+    return {"response": plain(response), "worker": {"pid": os.getpid(), "started_at": started}}
+
+
+def initialize() -> None:
+    """Worker initializer: import the engines now rather than on the first query."""
+    for name in ENGINE_MODULES:
+        importlib.import_module(name)

@@ -1,0 +1,356 @@
+"""Run worker functions off the request path: a process pool behind a small interface.
+
+The service only sees :class:`Executor`: ``submit(fn, payload, timeout=...)``
+returns a :class:`Task` whose ``future`` is a :class:`concurrent.futures.Future`.
+:class:`PoolExecutor` is the local backend (a pebble ``ProcessPool``); a
+distributed backend implements the same protocol.
+
+A task's future ends in one of::
+
+    result               what ``fn`` returned (plain data)
+    TaskTimeout          it outlived its timeout; its worker was killed and replaced
+    WorkerDied           the worker process died under it (signal, os._exit, OOM kill)
+    CancelledError       it was cancelled (a running task's worker is killed and replaced)
+    any other exception  raised by ``fn`` itself (pickled back from the worker)
+
+``submit`` itself raises :class:`QueueFull` when ``capacity`` tasks are
+already queued or running.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import threading
+import uuid
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Protocol
+
+from pebble import ProcessExpired, ProcessPool
+
+__all__ = ["Executor", "PoolExecutor", "QueueFull", "Task", "TaskTimeout", "WorkerDied", "ping"]
+
+log = logging.getLogger("reachavoid.executor")
+
+OnStart = Callable[[int], None]
+OnProgress = Callable[[float], None]
+
+
+class QueueFull(Exception):
+    """The bounded queue is full; try again later."""
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(f"the queue is full ({capacity} tasks queued or running)")
+        self.capacity = capacity
+
+
+class TaskTimeout(Exception):
+    """The task ran past its hard timeout and its worker was stopped."""
+
+    def __init__(self, timeout: float) -> None:
+        super().__init__(f"the computation ran longer than {timeout:g} s and its worker process was stopped")
+        self.timeout = timeout
+
+
+class WorkerDied(Exception):
+    """The worker process running the task terminated abnormally."""
+
+    def __init__(self, exitcode: int | None) -> None:
+        how = (f"killed by signal {-exitcode}" if exitcode is not None and exitcode < 0
+               else f"exited with code {exitcode}")
+        super().__init__(f"the worker process running this computation died ({how}); "
+                         "it has been replaced, other work is unaffected")
+        self.exitcode = exitcode
+
+
+class Task:
+    """A submitted task: ``id``, a ``future`` for its outcome, and ``cancel()``."""
+
+    def __init__(self, task_id: str) -> None:
+        self.id = task_id
+        self.future: Future = Future()
+        self.inner: Future | None = None
+        self.started = False
+
+    def cancel(self) -> bool:
+        """Cancel the task (a running one has its worker killed); False if already finished."""
+        return self.future.cancel()
+
+
+class Executor(Protocol):
+    """What the service needs from an execution backend."""
+
+    workers: int
+    capacity: int
+
+    def start(self) -> None: ...
+
+    def shutdown(self, grace_s: float = 0.0) -> None: ...
+
+    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
+               task_id: str | None = None, on_start: OnStart | None = None,
+               on_progress: OnProgress | None = None) -> Task: ...
+
+    def in_flight(self) -> int: ...
+
+    def ready(self) -> bool: ...
+
+
+# --- the worker side -------------------------------------------------------------------------
+
+_EVENTS: Any = None      # a Manager queue proxy: (task_id, kind, value) events to the parent
+_LIMITS: Any = None      # keeps the threadpoolctl limits alive
+_START, _PROGRESS = "start", "progress"
+
+
+def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
+    """Runs once in every worker process: one BLAS thread, the event queue, the user initializer."""
+    global _EVENTS, _LIMITS
+    from threadpoolctl import threadpool_limits
+
+    _LIMITS = threadpool_limits(limits=1)
+    _EVENTS = events
+    if initializer is not None:
+        initializer()
+
+
+class _Reporter:
+    """The progress callback handed to ``fn`` in the worker; throttled to 1% steps."""
+
+    def __init__(self, task_id: str) -> None:
+        self.task_id = task_id
+        self.last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        if fraction >= 1.0 or fraction - self.last >= 0.01:
+            self.last = fraction
+            _send((self.task_id, _PROGRESS, fraction))
+
+
+def _send(event: tuple) -> None:
+    try:
+        _EVENTS.put(event)
+    except Exception:  # progress is best effort: never fail a computation over it
+        log.debug("progress event lost", exc_info=True)
+
+
+def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) -> Any:
+    """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting."""
+    if not report:
+        return fn(payload)
+    _send((task_id, _START, os.getpid()))
+    return fn(payload, progress=_Reporter(task_id))
+
+
+def ping(_payload: Any = None) -> int:
+    """The worker's pid (used to wait for the pool to come up)."""
+    return os.getpid()
+
+
+# --- the parent side -------------------------------------------------------------------------
+
+
+class PoolExecutor:
+    """A pebble process pool with a bounded queue, hard timeouts, crash recovery and progress relay.
+
+    ``workers`` processes (default ``os.cpu_count()``) are started by ``start()``
+    with the ``context`` start method ("forkserver" or "spawn"; never fork, which
+    can deadlock a threaded server).  With forkserver, ``preload`` modules are
+    imported once in the fork server so a replaced worker starts warm.
+    ``capacity = workers + queue_size`` tasks may be queued or running at once.
+    Progress and start events travel through a ``multiprocessing`` Manager queue
+    (per-process connections: a worker killed mid-message breaks nobody else).
+    """
+
+    def __init__(self, workers: int | None = None, queue_size: int = 128, context: str = "forkserver",
+                 initializer: Callable[[], None] | None = None, preload: Sequence[str] = ()) -> None:
+        if context not in ("forkserver", "spawn"):
+            raise ValueError("context: must be 'forkserver' or 'spawn'")
+        self.workers = workers or os.cpu_count() or 1
+        self.capacity = self.workers + max(0, queue_size)
+        self._ctx = multiprocessing.get_context(context)
+        self._preload = list(preload)
+        self._initializer = initializer
+        self._lock = threading.Lock()
+        self._pool: ProcessPool | None = None
+        self._manager: Any = None
+        self._events: Any = None
+        self._relay: threading.Thread | None = None
+        self._tasks: dict[str, Task] = {}
+        self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
+        self._pids: dict[str, int] = {}
+        self._closed = False
+
+    # lifecycle
+
+    def start(self) -> None:
+        """Start the event relay and the pool, and wait until a worker answers."""
+        if self._preload and self._ctx.get_start_method() == "forkserver":
+            self._ctx.set_forkserver_preload(self._preload)
+        self._manager = self._ctx.Manager()
+        self._events = self._manager.Queue()
+        self._relay = threading.Thread(target=self._relay_events, name="executor-events", daemon=True)
+        self._relay.start()
+        with self._lock:
+            pool = self._ensure_pool()
+        for f in [pool.schedule(ping) for _ in range(self.workers)]:
+            f.result(timeout=300)
+
+    def shutdown(self, grace_s: float = 0.0) -> None:
+        """Stop accepting tasks, let running ones finish for up to ``grace_s``, then stop the workers.
+
+        Tasks still unfinished afterwards are cancelled.
+        """
+        with self._lock:
+            self._closed = True
+            pool = self._pool
+        if pool is not None:
+            pool.close()
+            try:
+                pool.join(timeout=grace_s)
+            except TimeoutError:
+                pool.stop()
+                pool.join()
+        with self._lock:
+            leftover = list(self._tasks.values())
+        for task in leftover:
+            task.future.cancel()
+        if self._events is not None:
+            try:
+                self._events.put(None)
+            except Exception:
+                log.debug("event queue already gone", exc_info=True)
+        if self._relay is not None:
+            self._relay.join(timeout=2.0)
+        if self._manager is not None:
+            self._manager.shutdown()
+
+    def ready(self) -> bool:
+        """Whether tasks can be accepted now (a broken pool is replaced on the spot)."""
+        with self._lock:
+            if self._closed or self._pool is None:
+                return False
+            return self._ensure_pool().active
+
+    def in_flight(self) -> int:
+        """Tasks queued or running."""
+        return len(self._tasks)
+
+    def task_pid(self, task_id: str) -> int | None:
+        """The pid of the worker running a task submitted with ``on_start``/``on_progress``, once known."""
+        return self._pids.get(task_id)
+
+    # tasks
+
+    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
+               task_id: str | None = None, on_start: OnStart | None = None,
+               on_progress: OnProgress | None = None) -> Task:
+        """Queue ``fn(payload)`` (``fn(payload, progress=cb)`` with ``on_progress``) with a hard ``timeout``.
+
+        ``fn`` and ``payload`` must be picklable; ``fn`` importable by the workers.
+        ``on_start(pid)`` and ``on_progress(fraction)`` run in a parent thread.
+        """
+        task = Task(task_id or uuid.uuid4().hex)
+        report = on_start is not None or on_progress is not None
+        with self._lock:
+            if self._closed or self._pool is None:
+                raise RuntimeError("the executor is not running")
+            if len(self._tasks) >= self.capacity:
+                raise QueueFull(self.capacity)
+            self._tasks[task.id] = task
+            if report:
+                self._listeners[task.id] = (on_start, on_progress)
+            try:
+                self._schedule(task, (fn, payload, task.id, report), timeout, retry=True)
+            except BaseException:
+                self._tasks.pop(task.id, None)
+                self._listeners.pop(task.id, None)
+                raise
+        task.future.add_done_callback(lambda f: task.inner.cancel() if f.cancelled() and task.inner else None)
+        return task
+
+    def _schedule(self, task: Task, args: tuple, timeout: float | None, retry: bool) -> None:
+        """Hand the task to the current pool (the caller holds the lock)."""
+        try:
+            inner = self._ensure_pool().schedule(_invoke, args=args, timeout=timeout)
+        except RuntimeError:  # the pool broke since the check: replace it once
+            inner = self._ensure_pool().schedule(_invoke, args=args, timeout=timeout)
+        task.inner = inner
+        inner.add_done_callback(lambda f: self._done(task, f, args, timeout, retry))
+
+    def _done(self, task: Task, inner: Future, args: tuple, timeout: float | None, retry: bool) -> None:
+        """Pool thread: map the backend's outcome onto the task's future."""
+        error = None if inner.cancelled() else inner.exception()
+        if isinstance(error, BrokenProcessPool) and retry and not task.started and not task.future.done():
+            # pebble gives up on the whole pool when a worker dies while no task runs;
+            # the tasks it dropped never started, so they go to a fresh pool once.
+            with self._lock:
+                if not self._closed:
+                    log.warning("process pool broken; retrying task %s on a new pool", task.id)
+                    self._schedule(task, args, timeout, retry=False)
+                    return
+        with self._lock:
+            self._tasks.pop(task.id, None)
+            self._listeners.pop(task.id, None)
+            self._pids.pop(task.id, None)
+        outer = task.future
+        if outer.done():
+            return
+        if inner.cancelled() or (self._closed and isinstance(error, BrokenProcessPool)):
+            outer.cancel()   # cancelled, or dropped by a shutdown
+        elif error is None:
+            outer.set_result(inner.result())
+        elif isinstance(error, TimeoutError):
+            outer.set_exception(TaskTimeout(timeout or 0.0))
+        elif isinstance(error, ProcessExpired):
+            outer.set_exception(WorkerDied(error.exitcode))
+        else:
+            outer.set_exception(error)
+
+    def _ensure_pool(self) -> ProcessPool:
+        """The running pool, replacing one that pebble marked broken (the caller holds the lock)."""
+        pool = self._pool
+        if pool is not None and pool.active:
+            return pool
+        if pool is not None:
+            log.warning("process pool broken (a worker died while idle); starting a new one")
+            threading.Thread(target=_stop_pool, args=(pool,), daemon=True).start()
+        self._pool = ProcessPool(max_workers=self.workers, initializer=_worker_init,
+                                 initargs=(self._events, self._initializer), context=self._ctx)
+        return self._pool
+
+    def _relay_events(self) -> None:
+        """Parent thread: deliver the workers' start/progress events to the listeners."""
+        while True:
+            try:
+                event = self._events.get()
+            except (EOFError, OSError):
+                return
+            if event is None:
+                return
+            task_id, kind, value = event
+            with self._lock:
+                listener = self._listeners.get(task_id)
+                task = self._tasks.get(task_id)
+                if kind == _START and task is not None:
+                    task.started = True
+                    self._pids[task_id] = value
+            if listener is None:
+                continue
+            on_start, on_progress = listener
+            try:
+                if kind == _START and on_start is not None:
+                    on_start(value)
+                elif kind == _PROGRESS and on_progress is not None:
+                    on_progress(value)
+            except Exception:
+                log.exception("task listener failed")
+
+
+def _stop_pool(pool: ProcessPool) -> None:
+    pool.stop()
+    pool.join()

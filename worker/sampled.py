@@ -1,0 +1,317 @@
+"""FTBU for any disturbance by sampling: smoothed optimization on common draws, exact binomial certificate.
+
+Stack the interval rows ``lo <= C_k x_k <= hi`` of every step into Q rows.  With
+``e_{k+1} = A_k e_k + F_k w_k`` (e_0 = 0, the full noise *including its mean*),
+``x_k = Phi_k x0 + Psi_k U + e_k`` where Phi_k, Psi_k are the noise-free maps
+(no constant term).  So the row values are ``Y = Cx0 x0 + CU U + C e``: the
+noise part ``C e`` (S x Q) is drawn once per problem and reused for every U and
+x0 (common random numbers, cached per problem key in the process).
+
+Per initial state:
+
+1. x0 outside the safe set: r = 0 for every plan (status ``infeasible``).
+2. Warm start: Boole's chance-constrained inputs for the moment-matched Gaussian
+   (skipped when the covariance is infinite: Student t with dof <= 2).
+3. Maximize the log of the mean of a smoothed indicator, prod_i sigmoid(margin_i / h_i)
+   over both sides of each row, with bandwidth h_i shrinking over ``_BANDWIDTHS``
+   times the row's noise standard deviation (L-BFGS-B / SLSQP via
+   :func:`worker.inputs.maximize`), then a pattern search on the *unsmoothed*
+   empirical count (the true objective on these draws is piecewise constant).
+4. Certify on fresh, independent trajectories: k hits of n give the exact one-sided
+   Clopper-Pearson bound ``beta.ppf(1 - confidence, k, n - k + 1)``.  n is sized so
+   the normal-approximation margin z sqrt(p (1-p) / n) meets ``options.tolerance``
+   at the optimizer's estimate p (and n >= log(1/alpha) / tolerance, the count an
+   all-hit sample needs), clipped to [_MIN_CERT, _MAX_CERT] and to the time left.
+
+``Samples`` disturbances: the rows are shuffled (seeded by ``options.seed``, never
+by the data) and split; the optimizer resamples trajectories from the first
+``1 - _HOLDOUT`` share, and the certificate uses the held-out rows grouped into
+floor(held_out / N) trajectories of N distinct rows (no replacement, no bootstrap),
+``bound_source="clopper_pearson_holdout"``.  A given plan is certified on all rows.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import expit, logsumexp
+from scipy.stats import beta, norm
+
+from .chance import maximize_boole
+from .disturbances import Samples
+from .inputs import interior_point, make_feasible, maximize
+from .montecarlo import monte_carlo
+from .precompute import cached_precompute
+from .problem import Gaussian, Options, Problem, QueryResult, System
+from .sets import intervals_of, stack_intervals
+
+__all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
+
+OPT_SAMPLES = 20_000         # common-random-number trajectories for the optimizer
+_MIN_CERT, _MAX_CERT = 2_000, 4_000_000
+_CHUNK = 1 << 15             # certification trajectories per batch
+_HOLDOUT = 0.75              # share of Samples rows kept for the certificate
+_BANDWIDTHS = (0.3, 0.1, 0.03)
+_POLISH_HALVINGS = 6
+_OPT_STREAM, _CERT_STREAM = 10, 11
+_CACHE_SIZE = 4
+
+
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """The stacked constraint rows of the tube as affine maps of (x0, U) plus noise."""
+
+    Cx0: np.ndarray     # (Q, n)
+    CU: np.ndarray      # (Q, N m), U flattened row-major
+    lo: np.ndarray      # (Q,)
+    hi: np.ndarray      # (Q,)
+    C: tuple[np.ndarray, ...]   # per step, the rows acting on x_{k+1}
+
+
+def _rows(problem: Problem) -> _Rows:
+    n, m, N = problem.n, problem.m, problem.horizon
+    Phi, Psi = np.eye(n), np.zeros((n, N * m))
+    parts, Cx0, CU = [], [], []
+    for k in range(N):
+        Phi = problem.As[k] @ Phi
+        Psi = problem.As[k] @ Psi
+        Psi[:, k * m:(k + 1) * m] += problem.Bs[k]
+        iv = intervals_of(problem.tube[k])
+        parts.append(iv)
+        Cx0.append(iv.C @ Phi)
+        CU.append(iv.C @ Psi)
+    iv = stack_intervals(parts)
+    return _Rows(np.vstack(Cx0), np.vstack(CU), iv.lo, iv.hi, tuple(p.C for p in parts))
+
+
+def _noise_rows(problem: Problem, rows: _Rows, W: np.ndarray) -> np.ndarray:
+    """Row values ``C e`` (S, Q) of the noise part for disturbance draws W (S, N, p)."""
+    e = np.zeros((W.shape[0], problem.n))
+    out = []
+    for k in range(problem.horizon):
+        e = e @ problem.As[k].T + W[:, k] @ problem.Fs[k].T
+        out.append(e @ rows.C[k].T)
+    return np.hstack(out)
+
+
+def hit_count(rows: _Rows, noise: np.ndarray, x0: np.ndarray, U: np.ndarray) -> int:
+    """Trajectories (rows of ``noise``) that stay in the tube under the plan U."""
+    y = noise + (rows.Cx0 @ x0 + rows.CU @ U.ravel())
+    return int(np.count_nonzero(np.all((y >= rows.lo) & (y <= rows.hi), axis=1)))
+
+
+def clopper_pearson_lower(k: int, n: int, confidence: float) -> float:
+    """Exact one-sided lower confidence bound on a binomial proportion from k successes in n trials."""
+    if k <= 0:
+        return 0.0
+    return float(beta.ppf(1.0 - confidence, k, n - k + 1))
+
+
+@dataclass(frozen=True, eq=False)
+class _Draws:
+    rows: _Rows
+    noise: np.ndarray             # (OPT_SAMPLES, Q) optimizer trajectories
+    held_out: np.ndarray | None   # Samples only: held-out rows, shuffled
+    seconds_per_sample: float
+
+
+_cache: OrderedDict[tuple, _Draws] = OrderedDict()
+_lock = threading.Lock()
+
+
+def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
+    """Optimizer trajectories (and, for Samples, the held-out rows), cached per (problem, seed)."""
+    key = (problem.key(), options.seed)
+    with _lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key], True
+    t0 = time.perf_counter()
+    d = problem.system.disturbance
+    N, p = problem.horizon, problem.p
+    rows = _rows(problem)
+    rng = np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM]))
+    held = None
+    if isinstance(d, Samples):
+        data = d.samples[rng.permutation(d.count)]
+        n_opt = d.count - int(np.floor(_HOLDOUT * d.count))
+        if (d.count - n_opt) // N < 1:
+            raise ValueError(f"disturbance.samples: {d.count} rows leave no held-out trajectory of {N} draws")
+        held = data[n_opt:]
+        W = data[:n_opt][rng.integers(0, n_opt, OPT_SAMPLES * N)].reshape(OPT_SAMPLES, N, p)
+    else:
+        W = d.sample(rng, OPT_SAMPLES * N).reshape(OPT_SAMPLES, N, p)
+    noise = _noise_rows(problem, rows, W)
+    out = _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
+    with _lock:
+        _cache[key] = out
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    return out, False
+
+
+def _moment_gaussian(problem: Problem) -> Problem | None:
+    """The same problem with a Gaussian of the disturbance's mean and covariance (None if infinite)."""
+    d = problem.system.disturbance
+    try:
+        g = Gaussian(d.mean_vector(), d.covariance())
+    except ValueError:
+        return None
+    return Problem(System(problem.As, problem.Bs, g, F=problem.Fs), problem.horizon, problem.input_set,
+                   problem.tube, problem.initial_set)
+
+
+def _smoothed(draws: _Draws, x0: np.ndarray, h: np.ndarray) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
+    """log mean_s prod_i sigmoid((y_si - lo_i)/h_i) sigmoid((hi_i - y_si)/h_i) and its gradient in U."""
+    rows, noise = draws.rows, draws.noise
+    base = noise + rows.Cx0 @ x0
+
+    def fun(U: np.ndarray) -> tuple[float, np.ndarray]:
+        y = base + rows.CU @ U.ravel()
+        a = (y - rows.lo) / h
+        b = (rows.hi - y) / h
+        g = -(np.logaddexp(0.0, -a) + np.logaddexp(0.0, -b)).sum(axis=1)
+        total = logsumexp(g)
+        weights = np.exp(g - total)
+        dy = (expit(-a) - expit(-b)) / h
+        return float(total - np.log(g.size)), (weights @ dy) @ rows.CU
+    return fun
+
+
+def _polish(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, deadline: float) -> tuple[np.ndarray, bool]:
+    """Pattern search on the empirical hit count: +-step per coordinate, halving the step when stuck."""
+    box = problem.input_set.bounding_box()
+    width = np.where(np.isfinite(box.upper - box.lower), box.upper - box.lower, 1.0)
+    step = np.tile(0.05 * np.maximum(width, 1e-12), problem.horizon)
+    best = hit_count(draws.rows, draws.noise, x0, U)
+    flat = U.ravel().copy()
+    halvings = 0
+    while halvings < _POLISH_HALVINGS:
+        improved = False
+        for i in range(flat.size):
+            for sign in (1.0, -1.0):
+                if time.perf_counter() > deadline:
+                    return flat.reshape(U.shape), True
+                trial = flat.copy()
+                trial[i] += sign * step[i]
+                trial = make_feasible(problem, trial.reshape(U.shape)).ravel()
+                c = hit_count(draws.rows, draws.noise, x0, trial.reshape(U.shape))
+                if c > best:
+                    best, flat, improved = c, trial, True
+                    break
+        if not improved:
+            step = 0.5 * step
+            halvings += 1
+    return flat.reshape(U.shape), False
+
+
+def _optimize(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options,
+              deadline: float) -> tuple[np.ndarray, int, bool]:
+    """(U, iterations, timed_out): warm start, shrinking-bandwidth smoothed ascent, polish."""
+    U = np.tile(interior_point(problem), (problem.horizon, 1))
+    iterations = 0
+    gp = _moment_gaussian(problem)
+    if gp is not None:
+        out, _ = maximize_boole(gp, cached_precompute(gp)[0], x0, deadline, options.max_iterations)
+        U, iterations = out.U, out.iterations
+        if out.timed_out:
+            return U, iterations, True
+    sd = draws.noise.std(axis=0)
+    floor = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(draws.rows.lo), draws.rows.lo, 0.0)))
+    for frac in _BANDWIDTHS:
+        out = maximize(problem, _smoothed(draws, x0, np.maximum(frac * sd, floor)), U, options.max_iterations,
+                       deadline)
+        U, iterations = out.U, iterations + max(out.iterations, 0)
+        if out.timed_out:
+            return U, iterations, True
+    U, timed_out = _polish(problem, draws, x0, U, deadline)
+    return U, iterations, timed_out
+
+
+def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, options: Options, deadline: float,
+             p_hat: float, all_rows: bool, index: int) -> tuple[int, int, bool]:
+    """(hits, trajectories, timed_out) on trajectories independent of the optimizer's."""
+    d = problem.system.disturbance
+    N, p = problem.horizon, problem.p
+    if isinstance(d, Samples):
+        data = d.samples if all_rows else draws.held_out
+        n = data.shape[0] // N
+        W = data[:n * N].reshape(n, N, p)
+        return hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U), n, False
+    alpha = 1.0 - options.confidence
+    z = float(norm.ppf(options.confidence))
+    tol = options.tolerance
+    need = max(z * z * p_hat * (1.0 - p_hat) / tol**2, np.log(1.0 / alpha) / tol)
+    need = int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
+    budget = max(deadline - time.perf_counter(), 0.0) / max(2.0 * draws.seconds_per_sample, 1e-9)
+    n = int(min(need, max(_MIN_CERT, budget)))
+    rng = np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, index]))
+    hits = 0
+    for start in range(0, n, _CHUNK):
+        size = min(_CHUNK, n - start)
+        W = d.sample(rng, size * N).reshape(size, N, p)
+        hits += hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U)
+    return hits, n, n < need
+
+
+def _one(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, given: np.ndarray | None,
+         deadline: float, index: int) -> QueryResult:
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        U = given if given is not None else make_feasible(problem, np.tile(interior_point(problem),
+                                                                           (problem.horizon, 1)))
+        return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
+                           input_sequence=U.tolist(), bound_source="exact", samples=0, iterations=0,
+                           message="x0 is outside the safe set: the probability is 0 for every input")
+    holdout = isinstance(problem.system.disturbance, Samples)
+    if given is not None:
+        U, iterations, timed_out = given, 0, False
+    else:
+        opt_deadline = time.perf_counter() + 0.7 * max(deadline - time.perf_counter(), 0.0)
+        U, iterations, timed_out = _optimize(problem, draws, x0, options, opt_deadline)
+    p_hat = hit_count(draws.rows, draws.noise, x0, U) / draws.noise.shape[0]
+    hits, n, cert_timed_out = _certify(problem, draws, x0, U, options, deadline, p_hat, given is not None, index)
+    est = hits / n
+    status = "time_limit" if (timed_out or cert_timed_out) else ("checked" if given is not None else "optimal")
+    message = None
+    if holdout:
+        message = (f"certified on {n} trajectories of {problem.horizon} distinct " +
+                   ("rows (all samples: the plan was given)" if given is not None else
+                    "held-out rows; the optimizer saw the other rows only"))
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=clopper_pearson_lower(hits, n, options.confidence),
+                       estimate=est, std_error=float(np.sqrt(est * (1.0 - est) / n)), input_sequence=U.tolist(),
+                       bound_source="clopper_pearson_holdout" if holdout else "clopper_pearson", chance_bound=None,
+                       samples=n, iterations=iterations, message=message)
+
+
+def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Options,
+                  given: np.ndarray | None = None,
+                  progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
+    """FTBU by sampling for a batch of initial states sharing one set of optimizer draws.
+
+    Same signature and return as :func:`worker.ftbu.solve_open_loop`; works for every
+    disturbance type (the Gaussian one included, for comparison with its exact estimator).
+    """
+    if method == "chance":
+        raise ValueError("method: 'chance' needs a Gaussian disturbance")
+    start = time.perf_counter()
+    draws, hit = _draws(problem, options)
+    pre_s = 0.0 if hit else time.perf_counter() - start
+    end = start + options.time_limit_s
+    results = []
+    for i, x0 in enumerate(x0s):
+        now = time.perf_counter()
+        deadline = now + max(end - now, 0.0) / (len(x0s) - i)
+        res = _one(problem, draws, x0, options, given, deadline, i)
+        if options.mc_samples > 0 and res.input_sequence is not None:
+            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
+            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+        res.solve_s = time.perf_counter() - now
+        results.append(res)
+        if progress is not None:
+            progress((i + 1) / len(x0s))
+    return results, hit, pre_s
