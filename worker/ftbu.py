@@ -31,8 +31,10 @@ from .problem import Gaussian, Options, Problem, QueryResult
 
 __all__ = ["solve_open_loop", "certify"]
 
-_OPT_STREAM, _PILOT_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3
+_OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
+_MAX_RATE = 0.75       # assumed QMC error decay M^-rate is clamped to [0.5, this]: pilot rates are noisy
+_SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
 
 
 def _pow2(x: float) -> int:
@@ -76,21 +78,28 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
             deadline: float, floor: float = 0.0) -> tuple[Estimate, float, bool]:
     """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
 
-    A pilot set sizes the final one; the final set alone gives the bound.  When
-    the pilot shows that no sample size can beat ``floor`` (an exact bound
-    already in hand) by more than the tolerance, the pilot is returned with a
+    Two pilot sets (sizes m and 4m) measure how fast the standard error falls
+    (QMC beats 1/sqrt(M), by how much depends on the integrand; the measured
+    rate is clamped) and size the final set; the final set alone gives the bound, so the sizing never biases
+    it.  When the pilots show that no sample size can beat ``floor`` (an exact
+    bound already in hand) by the tolerance, the pilot is returned with a
     sampled bound of 0 and the caller keeps ``floor``.
     """
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
+    small = estimate(pre, x0, U, points.get(_PILOT_STREAM, m0))
+    if small.std_error == 0.0:
+        return small, max(0.0, small.value), False
     t0 = time.perf_counter()
-    pilot = estimate(pre, x0, U, points.get(_PILOT_STREAM, m0))
+    pilot = estimate(pre, x0, U, points.get(_PILOT2_STREAM, 4 * m0))
     per_point = (time.perf_counter() - t0) / pilot.samples
-    if pilot.std_error == 0.0:
-        return pilot, max(0.0, pilot.value), False
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, False
-    need = m0 * (tq * pilot.std_error / options.tolerance) ** 2
+    if pilot.std_error == 0.0:
+        rate = 1.0
+    else:
+        rate = float(np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
+    need = 4 * m0 * (tq * pilot.std_error / (_SIZE_SAFETY * options.tolerance)) ** (1.0 / rate)
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
     size = min(_pow2(need), _pow2(options.max_points), max(m0, _pow2(budget) // 2))
     timed_out = size < min(_pow2(need), _pow2(options.max_points))
@@ -141,7 +150,8 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
 
         remaining = deadline - time.perf_counter()
         opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining
-        out = maximize(problem, objective, U_c, options.max_iterations, opt_deadline)
+        # log p changes below tolerance/10 (relative) are far inside the certification margin
+        out = maximize(problem, objective, U_c, options.max_iterations, opt_deadline, ftol=0.1 * options.tolerance)
         U, timed_out = out.U, out.timed_out
         iterations += max(out.iterations, 0)
         converged = converged and out.converged
