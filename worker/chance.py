@@ -21,52 +21,44 @@ __all__ = ["boole_bound", "maximize_boole"]
 _SMOOTH_STD = 1e-9   # stand-in for a zero std while optimizing (the bound itself uses the exact indicator)
 
 
-def _margins(pre: Precomputed, x0: np.ndarray, U: np.ndarray):
-    """Per step: (standardized lower margin, upper margin, d mean/dU rows, std)."""
-    Uf = U.ravel()
-    for k, st in enumerate(pre.steps):
-        mean = pre.mean_x0[k] @ x0 + pre.mean_U[k] @ Uf + pre.mean_c[k]
-        C = st.intervals.C
-        cm = C @ mean
-        s = pre.row_std[k]
-        yield k, cm, st.intervals.lo, st.intervals.hi, s, C @ pre.mean_U[k]
+def _margins(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Mean of every stacked row's constrained quantity c_i^T x_k."""
+    r = pre.rows
+    return r.x0_map @ x0 + r.U_map @ U.ravel() + r.const
 
 
 def boole_bound(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> float:
     """``max(0, 1 - sum of marginal violation probabilities)``, exact for zero-variance rows."""
-    total = 0.0
-    for _, cm, lo, hi, s, _ in _margins(pre, x0, U):
-        det = s == 0.0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z_lo = np.where(det, 0.0, (lo - cm) / np.where(det, 1.0, s))
-            z_hi = np.where(det, 0.0, (cm - hi) / np.where(det, 1.0, s))
-        v = np.where(det, ((cm < lo) | (cm > hi)).astype(float), ndtr(z_lo) + ndtr(z_hi))
-        total += float(v.sum())
-    return max(0.0, 1.0 - total)
+    r = pre.rows
+    cm = _margins(pre, x0, U)
+    det = r.std == 0.0
+    s = np.where(det, 1.0, r.std)
+    with np.errstate(invalid="ignore"):
+        v = np.where(det, ((cm < r.lo) | (cm > r.hi)).astype(float), ndtr((r.lo - cm) / s) + ndtr((cm - r.hi) / s))
+    return max(0.0, 1.0 - float(v.sum()))
 
 
 def _objective(pre: Precomputed, x0: np.ndarray, U: np.ndarray, log_product: bool) -> tuple[float, np.ndarray]:
     """Smooth surrogate: sum log Phi(margins) (log_product) or minus Boole's violation sum."""
-    value = 0.0
-    grad = np.zeros(U.size)
-    for _, cm, lo, hi, s, dm in _margins(pre, x0, U):
-        s = np.maximum(s, _SMOOTH_STD)
-        a = (cm - lo) / s      # margin to the lower side (inf when unbounded)
-        b = (hi - cm) / s
-        if log_product:
-            la, lb = log_ndtr(a), log_ndtr(b)
-            value += float(la.sum() + lb.sum())
-            # d/dcm log Phi(a) = phi(a)/Phi(a)/s ; d/dcm log Phi(b) = -phi(b)/Phi(b)/s
-            ra = np.where(np.isfinite(a), np.exp(-0.5 * a * a - la) / np.sqrt(2 * np.pi), 0.0)
-            rb = np.where(np.isfinite(b), np.exp(-0.5 * b * b - lb) / np.sqrt(2 * np.pi), 0.0)
-            dcm = (ra - rb) / s
-        else:
-            value -= float(ndtr(-a).sum() + ndtr(-b).sum())
-            fa = np.where(np.isfinite(a), np.exp(-0.5 * a * a) / np.sqrt(2 * np.pi), 0.0)
-            fb = np.where(np.isfinite(b), np.exp(-0.5 * b * b) / np.sqrt(2 * np.pi), 0.0)
-            dcm = (fa - fb) / s
-        grad += dcm @ dm
-    return value, grad
+    r = pre.rows
+    cm = _margins(pre, x0, U)
+    s = np.maximum(r.std, _SMOOTH_STD)
+    a = (cm - r.lo) / s      # margin to the lower side (inf when unbounded)
+    b = (r.hi - cm) / s
+    fin_a, fin_b = np.isfinite(a), np.isfinite(b)
+    a0, b0 = np.where(fin_a, a, 0.0), np.where(fin_b, b, 0.0)
+    if log_product:
+        la, lb = log_ndtr(a), log_ndtr(b)
+        value = float(la.sum() + lb.sum())
+        # d/dcm log Phi(a) = phi(a)/Phi(a)/s ; d/dcm log Phi(b) = -phi(b)/Phi(b)/s (ratios in log space)
+        ra = np.where(fin_a, np.exp(-0.5 * a0 * a0 - np.where(fin_a, la, 0.0)), 0.0)
+        rb = np.where(fin_b, np.exp(-0.5 * b0 * b0 - np.where(fin_b, lb, 0.0)), 0.0)
+        dcm = (ra - rb) / (np.sqrt(2 * np.pi) * s)
+    else:
+        value = -float(ndtr(-a).sum() + ndtr(-b).sum())
+        dcm = (np.where(fin_a, np.exp(-0.5 * a0 * a0), 0.0) - np.where(fin_b, np.exp(-0.5 * b0 * b0), 0.0)) / (
+            np.sqrt(2 * np.pi) * s)
+    return value, dcm @ r.U_map
 
 
 def maximize_boole(problem: Problem, pre: Precomputed, x0: np.ndarray, deadline: float,

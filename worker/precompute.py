@@ -24,7 +24,7 @@ import numpy as np
 from .problem import Problem
 from .sets import Intervals, intervals_of
 
-__all__ = ["Step", "Precomputed", "precompute", "cached_precompute", "CACHE_SIZE"]
+__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "CACHE_SIZE"]
 
 CACHE_SIZE = 16
 _ZERO_TOL = 1e-10  # |T_ij| below this times the row norm counts as zero
@@ -65,8 +65,20 @@ class Precomputed:
     mean_x0: np.ndarray       # (N, n, n): d x_k / d x0
     mean_U: np.ndarray        # (N, n, N*m): d x_k / d U (U flattened row-major)
     mean_c: np.ndarray        # (N, n): constant part of E[x_k]
-    row_std: tuple[np.ndarray, ...]   # per step: std of each interval row of x_k
+    rows: StackedRows         # every interval row of every step, for Boole's bound
     seconds: float
+
+
+@dataclass(frozen=True)
+class StackedRows:
+    """All interval rows ``lo <= c^T x_k <= hi``: mean ``x0_map x0 + U_map U + const``, std ``std``."""
+
+    x0_map: np.ndarray   # (R, n)
+    U_map: np.ndarray    # (R, N*m)
+    const: np.ndarray    # (R,)
+    lo: np.ndarray
+    hi: np.ndarray
+    std: np.ndarray
 
 
 def _step(A: np.ndarray, B: np.ndarray, F: np.ndarray, mu: np.ndarray, L: np.ndarray,
@@ -107,7 +119,7 @@ def precompute(problem: Problem) -> Precomputed:
     mean_x0 = np.empty((N, n, n))
     mean_U = np.zeros((N, n, N * m))
     mean_c = np.empty((N, n))
-    row_std = []
+    parts: list[tuple[np.ndarray, ...]] = []
     Phi, Psi, c, S = np.eye(n), np.zeros((n, N * m)), np.zeros(n), np.zeros((n, n))
     for k, st in enumerate(steps):
         Phi = st.A @ Phi
@@ -117,10 +129,13 @@ def precompute(problem: Problem) -> Precomputed:
         S = st.A @ S @ st.A.T + st.GQ @ st.GQ.T
         mean_x0[k], mean_U[k], mean_c[k] = Phi, Psi, c
         C = st.intervals.C
-        row_std.append(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0)))
+        parts.append((C @ Phi, C @ Psi, C @ c, st.intervals.lo, st.intervals.hi,
+                      np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0))))
+    rows = StackedRows(*(np.concatenate(col) if col[0].ndim == 1 else np.vstack(col) for col in zip(*parts,
+                                                                                                     strict=True)))
     return Precomputed(key=problem.key(), n=n, m=m, N=N, steps=steps,
                        dim=sum(st.r for st in steps), mean_x0=mean_x0, mean_U=mean_U, mean_c=mean_c,
-                       row_std=tuple(row_std), seconds=time.perf_counter() - t0)
+                       rows=rows, seconds=time.perf_counter() - t0)
 
 
 _cache: OrderedDict[str, Precomputed] = OrderedDict()
