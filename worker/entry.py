@@ -3,7 +3,7 @@
 The payload is a validated request as plain data (nested lists and numbers,
 ``None`` for an unbounded side of a box), shaped like the HTTP request body::
 
-    {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"}},
+    {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
      "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
      "input_sequence"?, "method", "options": {<worker.problem.Options fields>}}
 
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .problem import Gaussian, Options, Problem, System
+from .problem import Options, Problem, System, disturbance_from_spec
 from .sets import Box, ConvexSet, Polytope
 from .solve import solve
 
@@ -61,10 +61,7 @@ def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
 def build(payload: Mapping[str, Any]) -> Query:
     """The payload as worker dataclasses; ``ValueError`` (naming the field) when inconsistent."""
     sys_spec = payload["system"]
-    dist = sys_spec["disturbance"]
-    if dist.get("type", "gaussian") != "gaussian":
-        raise ValueError(f"system.disturbance.type: {dist['type']!r} is not supported by this engine")
-    disturbance = Gaussian(np.asarray(dist["mean"], dtype=float), np.asarray(dist["cov"], dtype=float))
+    disturbance = disturbance_from_spec(sys_spec["disturbance"])
     F = sys_spec.get("F")
     system = System(np.asarray(sys_spec["A"], dtype=float), np.asarray(sys_spec["B"], dtype=float),
                     disturbance, None if F is None else np.asarray(F, dtype=float))

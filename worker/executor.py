@@ -19,11 +19,11 @@ already queued or running.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import multiprocessing
 import os
 import threading
-import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
@@ -184,6 +184,7 @@ class PoolExecutor:
         self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
         self._pids: dict[str, int] = {}
         self._closed = False
+        self._ids = itertools.count(1)
 
     # lifecycle
 
@@ -249,12 +250,14 @@ class PoolExecutor:
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
                task_id: str | None = None, on_start: OnStart | None = None,
                on_progress: OnProgress | None = None) -> Task:
-        """Queue ``fn(payload)`` (``fn(payload, progress=cb)`` with ``on_progress``) with a hard ``timeout``.
+        """Queue ``fn(payload)`` with a hard ``timeout`` (seconds from the start of its run).
 
-        ``fn`` and ``payload`` must be picklable; ``fn`` importable by the workers.
-        ``on_start(pid)`` and ``on_progress(fraction)`` run in a parent thread.
+        With ``on_start`` or ``on_progress`` the call is ``fn(payload, progress=cb)``, and
+        ``on_start(pid)`` / ``on_progress(fraction)`` run in a parent thread; events still in
+        flight when the task finishes are dropped.  ``fn`` and ``payload`` must be picklable
+        and ``fn`` importable by the workers.
         """
-        task = Task(task_id or uuid.uuid4().hex)
+        task = Task(task_id or f"task-{next(self._ids)}")
         report = on_start is not None or on_progress is not None
         with self._lock:
             if self._closed or self._pool is None:

@@ -1,0 +1,36 @@
+"""``python -m service``: serve the API with uvicorn (flags override ``REACHAVOID_*`` variables)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import uvicorn
+from pydantic import ValidationError
+
+from .app import create_app
+from .logs import configure_logging
+from .settings import Settings
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m service", description="Reach-avoid verification service. "
+                                     "Every flag can also be set as REACHAVOID_<FLAG> in the environment.")
+    parser.add_argument("--host", help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="TCP port (default 8000)")
+    parser.add_argument("--workers", type=int, help="worker processes (default: the number of CPUs)")
+    parser.add_argument("--data-dir", help="directory of the SQLite job store (default ./data)")
+    parser.add_argument("--token", help="require this bearer token on /v1/* and /underapprox (default: off)")
+    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="default info")
+    args = parser.parse_args(argv)
+    try:
+        settings = Settings(**{k: v for k, v in vars(args).items() if v is not None})
+    except ValidationError as exc:
+        parser.error("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()))
+    configure_logging(settings.log_level, settings.log_format)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
+                access_log=False, log_level=settings.log_level, server_header=False)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,87 @@
+"""The application factory: ``create_app(settings) -> FastAPI``, with the pool and job store in its lifespan."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib.metadata import version
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from starlette.concurrency import run_in_threadpool
+
+from worker import entry
+from worker.executor import Executor, PoolExecutor
+
+from .compute import Compute
+from .errors import install_handlers
+from .jobs import JobManager, JobStore
+from .metrics import Metrics
+from .middleware import RequestContext
+from .routes import health, jobs, systems, underapprox
+from .settings import Settings
+from .systems import SystemStore
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("reachavoid.app")
+
+DESCRIPTION = """Certified lower bounds on terminal-time stochastic reach-avoid probabilities
+for discrete-time linear systems with Gaussian disturbances (FTBU), Boole's analytic bound, and
+grid dynamic programming, for motion planners and verification pipelines.
+
+Errors share one shape (`code`, `message`, `request_id`, and `detail` naming each field for 422).
+Every response carries `X-Request-ID`. Limits (sizes, horizon, batch, DP grid, body size) are
+server settings; see the README's configuration table."""
+
+
+def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:
+    """The service.  ``executor`` defaults to a :class:`PoolExecutor` built from ``settings``."""
+    settings = settings or Settings()
+    if executor is None:
+        executor = PoolExecutor(settings.workers, settings.queue_size, settings.mp_context,
+                                initializer=entry.initialize, preload=entry.ENGINE_MODULES)
+    pool = executor
+    metrics = Metrics(pool.in_flight, lambda: pool.capacity)
+    compute = Compute(settings, pool, metrics)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = JobStore(settings.jobs_path)
+        compute.systems = SystemStore(settings.jobs_path)
+        stale = store.interrupt_unfinished("the service restarted before the job finished")
+        if stale:
+            log.warning("marked %d jobs of a previous run interrupted", stale)
+        await run_in_threadpool(pool.start)
+        manager = JobManager(store, compute)
+        app.state.jobs = manager
+        log.info("ready", extra={"workers": pool.workers, "capacity": pool.capacity,
+                                 "data_dir": str(settings.data_dir)})
+        try:
+            yield
+        finally:
+            manager.begin_shutdown()
+            await run_in_threadpool(pool.shutdown, settings.shutdown_grace_s)
+            manager.finish_shutdown()
+            store.close()
+            compute.systems.close()
+            app.state.jobs = None
+
+    app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
+                  description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.compute = compute
+    app.state.metrics = metrics
+    app.state.jobs = None
+    install_handlers(app)
+    for module in (underapprox, jobs, systems, health):
+        app.include_router(module.router)
+    token = settings.token.get_secret_value() if settings.token else None
+    app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Authorization", "Content-Type", "X-Request-ID"],
+                           expose_headers=["X-Request-ID", "Location", "Retry-After"])
+    return app

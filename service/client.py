@@ -1,0 +1,251 @@
+"""A Python client for planners: :class:`Client` (sync) and :class:`AsyncClient`, with typed results.
+
+    from service.client import Client
+
+    with Client("http://127.0.0.1:8000") as client:
+        answer = client.underapprox(request)          # an UnderapproxResponse
+        print(answer.results[0].lower_bound)
+
+A request is an :class:`~service.models.UnderapproxRequest` or a plain mapping
+of the same shape (numpy arrays are accepted anywhere a list is).  Errors::
+
+    ServiceError                 any non-2xx answer: status, code, message, request_id, detail
+     +-- InvalidRequestError     422, detail names each field at fault
+     +-- UnauthorizedError       401
+     +-- NotFoundError           404 (a job or registered system)
+     +-- OverloadedError         503, retry_after seconds (retried automatically with retries=k)
+     +-- ComputeError            500 / 504: the computation failed or ran out of time
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import httpx
+from pydantic import BaseModel
+
+from .models import (
+    Health,
+    Job,
+    JobCreated,
+    Ready,
+    RegisteredSystem,
+    SystemSpec,
+    UnderapproxRequest,
+    UnderapproxResponse,
+)
+
+__all__ = ["AsyncClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError", "OverloadedError",
+           "ServiceError", "UnauthorizedError"]
+
+Request = UnderapproxRequest | Mapping[str, Any]
+_FINAL = {"succeeded", "failed", "cancelled", "interrupted"}
+
+
+class ServiceError(Exception):
+    """A non-2xx answer from the service."""
+
+    def __init__(self, status: int, code: str, message: str, request_id: str | None = None,
+                 detail: list[dict[str, Any]] | None = None, retry_after: float | None = None) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status = status
+        self.code = code
+        self.message = message
+        self.request_id = request_id
+        self.detail = detail or []
+        self.retry_after = retry_after
+
+
+class InvalidRequestError(ServiceError):
+    """422: the request is invalid; ``detail`` holds one ``{"field", "msg", ...}`` per problem."""
+
+
+class UnauthorizedError(ServiceError):
+    """401: missing or wrong bearer token."""
+
+
+class NotFoundError(ServiceError):
+    """404: no such job."""
+
+
+class OverloadedError(ServiceError):
+    """503: the queue is full; ``retry_after`` seconds."""
+
+
+class ComputeError(ServiceError):
+    """500 or 504: the computation failed, its worker died, or it ran out of time."""
+
+
+_BY_STATUS = {401: UnauthorizedError, 404: NotFoundError, 422: InvalidRequestError, 503: OverloadedError,
+              500: ComputeError, 504: ComputeError}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json", exclude_none=True)
+    if isinstance(value, Mapping):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return _jsonable(value.tolist())
+    return value
+
+
+def _raise_for(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        body = response.json()
+    except ValueError:
+        body = {}
+    if not isinstance(body, dict):
+        body = {}
+    retry = response.headers.get("Retry-After")
+    cls = _BY_STATUS.get(response.status_code, ServiceError)
+    raise cls(response.status_code, body.get("code", "error"), body.get("message", response.text[:200]),
+              body.get("request_id") or response.headers.get("X-Request-ID"), body.get("detail"),
+              float(retry) if retry and retry.replace(".", "", 1).isdigit() else None)
+
+
+def _headers(token: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+class Client:
+    """Synchronous client.  ``retries``: how often to retry a 503 after its ``Retry-After``."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
+                 timeout: float = 120.0, retries: int = 0, transport: httpx.BaseTransport | None = None) -> None:
+        self.retries = retries
+        self._http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout, transport=transport)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _call(self, method: str, path: str, body: Any = None) -> Any:
+        attempt = 0
+        while True:
+            response = self._http.request(method, path, json=None if body is None else _jsonable(body))
+            try:
+                _raise_for(response)
+                return response.json()
+            except OverloadedError as exc:
+                if attempt >= self.retries:
+                    raise
+                attempt += 1
+                time.sleep(exc.retry_after or 1.0)
+
+    def underapprox(self, request: Request) -> UnderapproxResponse:
+        """Solve now (``POST /v1/underapprox``)."""
+        return UnderapproxResponse.model_validate(self._call("POST", "/v1/underapprox", request))
+
+    def submit_job(self, request: Request) -> JobCreated:
+        """Queue a job (``POST /v1/jobs``)."""
+        return JobCreated.model_validate(self._call("POST", "/v1/jobs", request))
+
+    def get_job(self, job_id: str) -> Job:
+        return Job.model_validate(self._call("GET", f"/v1/jobs/{job_id}"))
+
+    def cancel_job(self, job_id: str) -> Job:
+        return Job.model_validate(self._call("DELETE", f"/v1/jobs/{job_id}"))
+
+    def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
+        """Poll until the job has finished (any final status); ``TimeoutError`` after ``timeout`` seconds."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            job = self.get_job(job_id)
+            if job.status in _FINAL:
+                return job
+            if end is not None and time.monotonic() > end:
+                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+            time.sleep(poll_s)
+
+    def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
+        """Store a system once (``POST /v1/systems``); pass ``.id`` as a request's ``system`` afterwards."""
+        return RegisteredSystem.model_validate(self._call("POST", "/v1/systems", system))
+
+    def get_system(self, system_id: str) -> RegisteredSystem:
+        return RegisteredSystem.model_validate(self._call("GET", f"/v1/systems/{system_id}"))
+
+    def health(self) -> Health:
+        return Health.model_validate(self._call("GET", "/healthz"))
+
+    def ready(self) -> Ready:
+        return Ready.model_validate(self._call("GET", "/readyz"))
+
+
+class AsyncClient:
+    """Asynchronous client (the same methods as :class:`Client`, awaitable)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
+                 timeout: float = 120.0, retries: int = 0,
+                 transport: httpx.AsyncBaseTransport | None = None, limits: httpx.Limits | None = None) -> None:
+        self.retries = retries
+        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(token), timeout=timeout,
+                                       transport=transport, limits=limits or httpx.Limits())
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _call(self, method: str, path: str, body: Any = None) -> Any:
+        attempt = 0
+        while True:
+            response = await self._http.request(method, path, json=None if body is None else _jsonable(body))
+            try:
+                _raise_for(response)
+                return response.json()
+            except OverloadedError as exc:
+                if attempt >= self.retries:
+                    raise
+                attempt += 1
+                await asyncio.sleep(exc.retry_after or 1.0)
+
+    async def underapprox(self, request: Request) -> UnderapproxResponse:
+        return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
+
+    async def submit_job(self, request: Request) -> JobCreated:
+        return JobCreated.model_validate(await self._call("POST", "/v1/jobs", request))
+
+    async def get_job(self, job_id: str) -> Job:
+        return Job.model_validate(await self._call("GET", f"/v1/jobs/{job_id}"))
+
+    async def cancel_job(self, job_id: str) -> Job:
+        return Job.model_validate(await self._call("DELETE", f"/v1/jobs/{job_id}"))
+
+    async def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            job = await self.get_job(job_id)
+            if job.status in _FINAL:
+                return job
+            if end is not None and time.monotonic() > end:
+                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+            await asyncio.sleep(poll_s)
+
+    async def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
+        return RegisteredSystem.model_validate(await self._call("POST", "/v1/systems", system))
+
+    async def get_system(self, system_id: str) -> RegisteredSystem:
+        return RegisteredSystem.model_validate(await self._call("GET", f"/v1/systems/{system_id}"))
+
+    async def health(self) -> Health:
+        return Health.model_validate(await self._call("GET", "/healthz"))
+
+    async def ready(self) -> Ready:
+        return Ready.model_validate(await self._call("GET", "/readyz"))

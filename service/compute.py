@@ -1,0 +1,100 @@
+"""Between the routes and the executor: validate, submit, and turn outcomes into responses or errors."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from concurrent.futures import CancelledError
+from typing import Any
+
+from worker import entry
+from worker.executor import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+
+from .errors import ApiError
+from .metrics import Metrics
+from .models import UnderapproxRequest
+from .settings import Settings
+from .systems import SystemStore
+from .validation import InvalidRequest, prepare
+
+__all__ = ["Compute"]
+
+log = logging.getLogger("reachavoid.compute")
+
+
+class Compute:
+    """The service's use of an :class:`~worker.executor.Executor` (shared by the sync route and jobs)."""
+
+    def __init__(self, settings: Settings, executor: Executor, metrics: Metrics) -> None:
+        self.settings = settings
+        self.executor = executor
+        self.metrics = metrics
+        self.systems: SystemStore | None = None     # set by the app's lifespan
+
+    def prepare(self, req: UnderapproxRequest) -> dict[str, Any]:
+        """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
+        if isinstance(req.system, str):
+            spec = self.systems.get(req.system) if self.systems is not None else None
+            if spec is None:
+                raise InvalidRequest([{"loc": ("system",), "type": "not_found",
+                                       "msg": f"system: no registered system {req.system!r} (POST /v1/systems)"}])
+            req = req.model_copy(update={"system": spec})
+        return prepare(req, self.settings)
+
+    def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
+               on_progress: OnProgress | None = None) -> tuple[Task, float]:
+        """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
+        timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
+        try:
+            task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
+                                        on_start=on_start, on_progress=on_progress)
+        except QueueFull as exc:
+            raise ApiError(503, "queue_full", f"{exc}; retry later",
+                           headers={"Retry-After": str(self.settings.retry_after_s)}) from None
+        except RuntimeError:
+            raise ApiError(503, "unavailable", "the service is shutting down",
+                           headers={"Retry-After": str(self.settings.retry_after_s)}) from None
+        return task, time.time()
+
+    def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
+        """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
+        response = raw["response"]
+        timing = response["timing"]
+        now = time.time()
+        timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
+        timing["total_s"] = max(0.0, now - submitted_at)
+        self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
+                                    timing["queue_s"], response["cache"]["hit"])
+        return response
+
+    def failure(self, exc: BaseException) -> ApiError | InvalidRequest:
+        """The error for a computation that did not return (the worker's ValueError is a 422)."""
+        if isinstance(exc, ValueError):
+            return InvalidRequest.from_message(str(exc))
+        if isinstance(exc, TaskTimeout):
+            self.metrics.failures.labels("timeout").inc()
+            return ApiError(504, "timeout", f"no result: {exc}")
+        if isinstance(exc, WorkerDied):
+            self.metrics.failures.labels("worker_died").inc()
+            return ApiError(500, "worker_died", str(exc))
+        if isinstance(exc, CancelledError):
+            return ApiError(503, "cancelled", "the computation was cancelled (the service is shutting down)")
+        self.metrics.failures.labels("error").inc()
+        log.error("computation failed: %r\n%s", exc, getattr(exc, "traceback", ""))
+        return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
+                        "has details")
+
+    async def run(self, payload: dict[str, Any]) -> dict[str, Any]:
+        """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`."""
+        task, submitted = self.submit(payload)
+        try:
+            raw = await asyncio.wrap_future(task.future)
+        except asyncio.CancelledError:
+            current = asyncio.current_task()
+            if task.future.cancelled() and current is not None and not current.cancelling():
+                raise self.failure(CancelledError()) from None
+            raise
+        except Exception as exc:
+            raise self.failure(exc) from None
+        return self.finish(raw, submitted)

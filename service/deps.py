@@ -1,0 +1,41 @@
+"""Dependencies of the routes, as ``Annotated`` aliases."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPBearer
+
+from .compute import Compute
+from .jobs import JobManager
+from .metrics import Metrics
+from .systems import SystemStore
+
+__all__ = ["ComputeDep", "JobsDep", "MetricsDep", "SystemsDep", "bearer"]
+
+bearer = HTTPBearer(auto_error=False, description="Required when the service runs with a token "
+                    "(`--token` / `REACHAVOID_TOKEN`); off by default.")
+"""Declares bearer auth in the OpenAPI document; the check itself is in :mod:`service.middleware`."""
+
+
+async def _compute(request: Request) -> Compute:
+    return request.app.state.compute
+
+
+async def _jobs(request: Request) -> JobManager:
+    return request.app.state.jobs
+
+
+async def _metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+async def _systems(request: Request) -> SystemStore:
+    return request.app.state.compute.systems
+
+
+ComputeDep = Annotated[Compute, Depends(_compute)]
+JobsDep = Annotated[JobManager, Depends(_jobs)]
+MetricsDep = Annotated[Metrics, Depends(_metrics)]
+SystemsDep = Annotated[SystemStore, Depends(_systems)]

@@ -1,0 +1,190 @@
+"""Jobs: long computations run in the background, persisted in SQLite (``<data-dir>/jobs.sqlite3``).
+
+A job is written (and committed with ``synchronous=FULL``) before its 202 is sent,
+so an accepted job is never lost.  Statuses::
+
+    queued -> running -> succeeded | failed
+    queued | running  -> cancelled      (DELETE /v1/jobs/{id})
+    queued | running  -> interrupted    (the service stopped before it finished;
+                                         set at shutdown, or at the next start after a crash)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sqlite3
+import threading
+import time
+import uuid
+from concurrent.futures import Future
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from worker.executor import Task
+
+from .compute import Compute
+from .db import open_db
+from .errors import ApiError
+from .logs import request_id
+
+__all__ = ["JobManager", "JobStore"]
+
+log = logging.getLogger("reachavoid.jobs")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id          TEXT PRIMARY KEY,
+    status      TEXT NOT NULL,
+    progress    REAL NOT NULL DEFAULT 0,
+    method      TEXT NOT NULL,
+    request_id  TEXT,
+    created_at  REAL NOT NULL,
+    started_at  REAL,
+    finished_at REAL,
+    result      TEXT,
+    error       TEXT
+)
+"""
+_UNFINISHED = "('queued', 'running')"
+
+
+def _iso(t: float | None) -> str | None:
+    return None if t is None else datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds")
+
+
+class JobStore:
+    """The SQLite table of jobs; safe to use from several threads."""
+
+    def __init__(self, path: Path) -> None:
+        self._lock = threading.Lock()
+        self._db = open_db(path)
+        self._db.execute(_SCHEMA)
+
+    def _exec(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
+        with self._lock:
+            return self._db.execute(sql, args)
+
+    def create(self, job_id: str, method: str, rid: str | None) -> None:
+        self._exec("INSERT INTO jobs (id, status, method, request_id, created_at) VALUES (?, 'queued', ?, ?, ?)",
+                   (job_id, method, rid, time.time()))
+
+    def delete(self, job_id: str) -> None:
+        self._exec("DELETE FROM jobs WHERE id = ?", (job_id,))
+
+    def start(self, job_id: str) -> None:
+        self._exec("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ? AND status = 'queued'",
+                   (time.time(), job_id))
+
+    def progress(self, job_id: str, fraction: float) -> None:
+        self._exec("UPDATE jobs SET progress = ? WHERE id = ? AND status = 'running'", (fraction, job_id))
+
+    def finish(self, job_id: str, status: str, result: dict | None = None, error: dict | None = None,
+               started_at: float | None = None) -> bool:
+        """Record the outcome of an unfinished job; False if it had already finished."""
+        cur = self._exec(
+            f"UPDATE jobs SET status = ?, finished_at = ?, result = ?, error = ?, "
+            f"started_at = COALESCE(started_at, ?), "
+            f"progress = CASE WHEN ? = 'succeeded' THEN 1 ELSE progress END "
+            f"WHERE id = ? AND status IN {_UNFINISHED}",
+            (status, time.time(), None if result is None else json.dumps(result),
+             None if error is None else json.dumps(error), started_at, status, job_id))
+        return cur.rowcount > 0
+
+    def interrupt_unfinished(self, message: str) -> int:
+        """Mark every queued or running job interrupted; how many there were."""
+        cur = self._exec(f"UPDATE jobs SET status = 'interrupted', finished_at = ?, error = ? "
+                         f"WHERE status IN {_UNFINISHED}",
+                         (time.time(), json.dumps({"code": "interrupted", "message": message})))
+        return cur.rowcount
+
+    def get(self, job_id: str) -> dict[str, Any] | None:
+        """The job as the API shows it, or None."""
+        row = self._exec("SELECT id, status, progress, method, created_at, started_at, finished_at, result, error "
+                         "FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            return None
+        jid, status, progress, method, created, started, finished, result, error = row
+        return {"id": jid, "status": status, "progress": progress, "method": method, "created_at": _iso(created),
+                "started_at": _iso(started), "finished_at": _iso(finished),
+                "result": None if result is None else json.loads(result),
+                "error": None if error is None else json.loads(error)}
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+
+class JobManager:
+    """Submits jobs through :class:`~service.compute.Compute` and records their life in a :class:`JobStore`."""
+
+    def __init__(self, store: JobStore, compute: Compute) -> None:
+        self.store = store
+        self.compute = compute
+        self._tasks: dict[str, Task] = {}
+        self._closing = False
+
+    def submit(self, payload: dict[str, Any]) -> str:
+        """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full (nothing stored)."""
+        job_id = uuid.uuid4().hex
+        self.store.create(job_id, payload["method"], request_id.get())
+        try:
+            task, submitted = self.compute.submit(
+                payload, task_id=job_id, on_start=lambda pid: self.store.start(job_id),
+                on_progress=lambda f: self.store.progress(job_id, f))
+        except ApiError:
+            self.store.delete(job_id)
+            raise
+        self._tasks[job_id] = task
+        task.future.add_done_callback(lambda f: self._finished(job_id, f, submitted))
+        return job_id
+
+    def _finished(self, job_id: str, future: Future, submitted: float) -> None:
+        self._tasks.pop(job_id, None)
+        try:
+            if future.cancelled():
+                if self._closing:
+                    status, error = "interrupted", {"code": "interrupted",
+                                                    "message": "the service stopped before the job finished"}
+                else:
+                    status, error = "cancelled", {"code": "cancelled", "message": "cancelled by request"}
+                done = self.store.finish(job_id, status, error=error)
+            elif future.exception() is None:
+                status = "succeeded"
+                raw = future.result()   # its start event may still be on its way: take the worker's clock
+                done = self.store.finish(job_id, status, result=self.compute.finish(raw, submitted),
+                                         started_at=raw["worker"]["started_at"])
+            else:
+                err = self.compute.failure(future.exception())
+                status = "failed"
+                code = err.code if isinstance(err, ApiError) else "validation_error"
+                done = self.store.finish(job_id, status, error={"code": code, "message": str(err)})
+            if done:
+                self.compute.metrics.jobs.labels(status).inc()
+        except Exception:
+            log.exception("could not record the outcome of job %s", job_id)
+
+    def get(self, job_id: str) -> dict[str, Any] | None:
+        return self.store.get(job_id)
+
+    def cancel(self, job_id: str) -> dict[str, Any] | None:
+        """Cancel a queued or running job (a running one has its worker killed); the job, or None."""
+        task = self._tasks.get(job_id)
+        if task is not None:
+            task.cancel()
+        return self.store.get(job_id)
+
+    def task_pid(self, job_id: str) -> int | None:
+        """The worker pid running a job, once it started (for operators and tests)."""
+        pid = getattr(self.compute.executor, "task_pid", None)
+        return pid(job_id) if pid is not None else None
+
+    def begin_shutdown(self) -> None:
+        """From now on a cancelled job is recorded as interrupted, not cancelled."""
+        self._closing = True
+
+    def finish_shutdown(self) -> None:
+        n = self.store.interrupt_unfinished("the service stopped before the job finished")
+        if n:
+            log.warning("marked %d unfinished jobs interrupted", n)

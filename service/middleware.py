@@ -1,0 +1,109 @@
+"""The outermost layer of every request (pure ASGI, cheap): request id, bearer auth, the body
+size limit, metrics, the access log, and the catch-all that turns an unexpected exception into a
+bare 500."""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import time
+
+from starlette.exceptions import HTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .errors import error_response
+from .logs import new_request_id, request_id
+from .metrics import Metrics
+
+__all__ = ["BodyTooLarge", "RequestContext", "is_protected"]
+
+log = logging.getLogger("reachavoid.http")
+
+_QUIET = ("/healthz", "/readyz", "/metrics")
+_REJECTED = {401: "unauthorized", 413: "too_large", 422: "invalid", 503: "overloaded"}
+
+
+class BodyTooLarge(HTTPException):
+    """Raised while the body is read (FastAPI passes HTTPExceptions on to the 413 handler)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"the request body is over the limit of {limit} bytes (max_body_bytes)")
+
+
+def _content_length(headers: dict[bytes, bytes]) -> int:
+    value = headers.get(b"content-length", b"")
+    return int(value) if value.isdigit() else 0
+
+
+def is_protected(path: str) -> bool:
+    """Paths that need the bearer token when one is configured (the computing and job endpoints)."""
+    return path.startswith("/v1/") or path == "/underapprox"
+
+
+class RequestContext:
+    """Request id (``X-Request-ID``: the client's if sane, else generated) on the response and in logs."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, token: str | None, max_body_bytes: int) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.expected = f"Bearer {token}".encode() if token else None
+        self.max_body = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope["headers"])
+        rid = new_request_id(headers.get(b"x-request-id", b"").decode("latin-1"))
+        ctx = request_id.set(rid)
+        t0 = time.perf_counter()
+        state = {"status": 500, "started": False}
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                state["status"] = message["status"]
+                state["started"] = True
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
+            await send(message)
+
+        received = 0
+
+        async def receive_limited() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_body:
+                    raise BodyTooLarge(self.max_body)
+            return message
+
+        path = scope["path"]
+        try:
+            if self.expected is not None and is_protected(path) and not secrets.compare_digest(
+                    headers.get(b"authorization", b""), self.expected):
+                response = error_response(401, "unauthorized", "a valid bearer token is required "
+                                          "(Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
+                await response(scope, receive, send_with_id)
+            elif _content_length(headers) > self.max_body:
+                await error_response(413, "payload_too_large", BodyTooLarge(self.max_body).detail
+                                     )(scope, receive, send_with_id)
+            else:
+                await self.app(scope, receive_limited, send_with_id)
+        except Exception:
+            log.exception("unhandled error")
+            if not state["started"]:
+                response = error_response(500, "internal_error",
+                                          f"internal error; the server log has details under request id {rid}")
+                await response(scope, receive, send_with_id)
+        finally:
+            elapsed = time.perf_counter() - t0
+            status = int(state["status"])
+            route = scope.get("route")
+            label = getattr(route, "path", "unmatched")
+            self.metrics.request_seconds.labels(scope["method"], label, str(status)).observe(elapsed)
+            if status in _REJECTED and path != "/readyz":
+                self.metrics.rejections.labels(_REJECTED[status]).inc()
+            log.log(logging.DEBUG if path in _QUIET else logging.INFO, "%s %s %d", scope["method"], path, status,
+                    extra={"method": scope["method"], "path": path, "status": status,
+                           "duration_ms": round(elapsed * 1000, 3)})
+            request_id.reset(ctx)

@@ -1,0 +1,373 @@
+"""Request and response bodies (pydantic v2); the OpenAPI document is generated from these.
+
+Numbers are strict floats (``true`` is not a number, ``"1.5"`` is not either) that
+must be finite, and lax integers (``10`` and ``10.0`` are integers; booleans and
+strings are not).  Structural checks live here; checks that relate fields to each
+other (shapes against n, m, p and the horizon) and the server's limits are in
+:mod:`service.validation`.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Strict,
+    StrictBool,
+    Tag,
+)
+from pydantic_core import PydanticCustomError
+
+from worker.problem import Options as _EngineOptions
+
+__all__ = [
+    "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
+    "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
+    "UniformDisturbance",
+    "Job", "JobCreated", "JobError", "JobStatus", "Options", "PolytopeSet", "QueryResult", "Ready",
+    "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
+]
+
+
+def _integer(value: Any) -> Any:
+    if isinstance(value, bool | str):
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return value
+
+
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Bound = Finite | None
+Vector = Annotated[list[Finite], Field(min_length=1)]
+Matrix = Annotated[list[Vector], Field(min_length=1)]
+PositiveSpacing = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
+
+
+def _matrix_or_list(value: Any) -> str:
+    if isinstance(value, list) and value and isinstance(value[0], list) and value[0] \
+            and isinstance(value[0][0], list):
+        return "per_step"
+    return "matrix"
+
+
+def _point_or_batch(value: Any) -> str:
+    return "batch" if isinstance(value, list) and value and isinstance(value[0], list) else "point"
+
+
+def _set_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "polytope" if "H" in value or "g" in value else "box"
+    return "polytope" if hasattr(value, "H") else "box"   # a model instance, when serializing
+
+
+def _spacing_kind(value: Any) -> str:
+    return "per_axis" if isinstance(value, list) else "one"
+
+
+MatrixOrList = Annotated[
+    Annotated[Matrix, Tag("matrix")] | Annotated[Annotated[list[Matrix], Field(min_length=1)], Tag("per_step")],
+    Discriminator(_matrix_or_list),
+    Field(description="A matrix (time-invariant) or a list of `horizon` matrices (time-varying), row-major."),
+]
+Spacing = Annotated[
+    Annotated[PositiveSpacing, Tag("one")]
+    | Annotated[Annotated[list[PositiveSpacing], Field(min_length=1)], Tag("per_axis")],
+    Discriminator(_spacing_kind),
+]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class BoxSet(_Model):
+    """The box `lower <= x <= upper`; `null` on a side means unbounded there (JSON has no infinity)."""
+
+    lower: Annotated[list[Bound], Field(min_length=1)]
+    upper: Annotated[list[Bound], Field(min_length=1)]
+
+
+class PolytopeSet(_Model):
+    """The polytope `H x <= g` (may be unbounded, e.g. a slab; must not be empty)."""
+
+    H: Matrix
+    g: Vector
+
+
+ConvexSet = Annotated[
+    Annotated[BoxSet, Tag("box")] | Annotated[PolytopeSet, Tag("polytope")],
+    Discriminator(_set_kind),
+]
+
+
+class GaussianDisturbance(_Model):
+    """`w ~ N(mean, cov)`: `cov` symmetric positive semidefinite (singular allowed), checked to a
+    relative eigenvalue tolerance of 1e-9 (`worker.problem.PSD_TOL`)."""
+
+    type: Literal["gaussian"]
+    mean: Vector
+    cov: Matrix
+
+
+class StudentTDisturbance(_Model):
+    """Multivariate t with location `mean`, PSD `scale` matrix and `dof` degrees of freedom."""
+
+    type: Literal["student_t"]
+    mean: Vector
+    scale: Matrix
+    dof: Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
+
+
+class LaplaceDisturbance(_Model):
+    """Independent coordinates `w_i ~ Laplace(mean_i, scale_i)`, `scale_i > 0`."""
+
+    type: Literal["laplace"]
+    mean: Vector
+    scale: Vector
+
+
+class UniformDisturbance(_Model):
+    """Uniform on the box `lower <= w <= upper`."""
+
+    type: Literal["uniform"]
+    lower: Vector
+    upper: Vector
+
+
+class GaussianMixtureDisturbance(_Model):
+    """`sum_k weights_k N(means_k, covs_k)`; weights >= 0 summing to 1."""
+
+    type: Literal["gaussian_mixture"]
+    weights: Vector
+    means: Matrix
+    covs: Annotated[list[Matrix], Field(min_length=1)]
+
+
+class SamplesDisturbance(_Model):
+    """The empirical distribution of i.i.d. draws, one row of p numbers each (at least 200 rows)."""
+
+    type: Literal["samples"]
+    samples: Matrix
+
+
+Disturbance = Annotated[
+    GaussianDisturbance | StudentTDisturbance | LaplaceDisturbance | UniformDisturbance
+    | GaussianMixtureDisturbance | SamplesDisturbance,
+    Field(discriminator="type"),
+]
+DISTURBANCE_TYPES = ("gaussian", "student_t", "laplace", "uniform", "gaussian_mixture", "samples")
+"""The `type` tags of :data:`Disturbance` (the exact Genz estimator is Gaussian-only; the others are sampled)."""
+
+
+class SystemSpec(_Model):
+    """`x_{k+1} = A_k x_k + B_k u_k + F_k w_k` with `w_k` i.i.d."""
+
+    A: MatrixOrList
+    B: MatrixOrList
+    F: MatrixOrList | None = Field(None, description="n x p (or a list of them); omitted means the identity.")
+    disturbance: Disturbance
+
+
+_ENGINE = _EngineOptions()
+
+
+def _engine_default(name: str, description: str) -> Any:
+    return Field(getattr(_ENGINE, name), description=description)
+
+
+class Options(_Model):
+    """Solver options (ignored by methods they do not apply to); the defaults are the engine's."""
+
+    confidence: Annotated[float, Strict(), Field(ge=0.5, le=0.999999, allow_inf_nan=False)] = _engine_default(
+        "confidence", "Confidence of the certified lower bound.")
+    time_limit_s: Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)] = _engine_default(
+        "time_limit_s", "Time budget; past it the best certified bound so far is returned with status "
+        "`time_limit`. At most the server's max_time_limit_s (default 600).")
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = _engine_default(
+        "seed", "Seed of the randomized quasi-Monte Carlo point sets.")
+    tolerance: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = _engine_default(
+        "tolerance", "Target certified margin (t-quantile times the standard error).")
+    randomizations: Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer)] = _engine_default(
+        "randomizations", "Independent RQMC randomizations.")
+    optimizer_points: Annotated[int, Field(ge=1, le=2**20), BeforeValidator(_integer)] = _engine_default(
+        "optimizer_points", "Points per randomization while optimizing.")
+    min_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
+        "min_points", "Points per randomization to start certifying.")
+    max_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
+        "max_points", "Cap on points per randomization when certifying.")
+    max_iterations: Annotated[int, Field(ge=1, le=100_000), BeforeValidator(_integer)] = _engine_default(
+        "max_iterations", "Optimizer iterations per initial state.")
+    mc_samples: Annotated[int, Field(ge=0), BeforeValidator(_integer)] = _engine_default(
+        "mc_samples", "> 0: also report a plain Monte Carlo check with this many samples (at most the "
+        "server's max_mc_samples, default 10,000,000).")
+    grid_spacing: Spacing = _engine_default("grid_spacing", "DP only: state grid spacing, one value or one per axis.")
+    input_spacing: Spacing = _engine_default("input_spacing", "DP only: input grid spacing, one value or one per "
+                                             "input.")
+    disturbance_sigmas: Annotated[float, Strict(), Field(gt=0, le=20, allow_inf_nan=False)] = _engine_default(
+        "disturbance_sigmas", "DP only: disturbance kernel truncation in standard deviations.")
+    return_value_function: StrictBool = _engine_default("return_value_function", "DP only: include the value "
+                                                        "function on the grid in `grid`.")
+
+
+def _system_kind(value: Any) -> str:
+    return "ref" if isinstance(value, str) else "spec"
+
+
+SystemId = Annotated[str, Field(pattern=r"^sys_[0-9a-f]{24}$", description="The id of a system registered "
+                                "with `POST /v1/systems`.")]
+
+
+class RegisteredSystem(BaseModel):
+    """A system stored by `POST /v1/systems`; requests may give its `id` as `system`."""
+
+    id: str
+    system: SystemSpec
+
+
+class UnderapproxRequest(_Model):
+    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+
+    system: Annotated[
+        Annotated[SystemSpec, Tag("spec")] | Annotated[SystemId, Tag("ref")],
+        Discriminator(_system_kind),
+        Field(description="The system, or the id of one registered with `POST /v1/systems`."),
+    ]
+    horizon: Annotated[int, Field(ge=1), BeforeValidator(_integer)] = Field(
+        description="N, the number of steps (at most the server's max_horizon, default 1000).")
+    input_set: ConvexSet
+    safe_set: ConvexSet | None = Field(None, description="S: x_1..x_{N-1} (and x0) must lie in it. "
+                                       "Give safe_set and target_set, or tube.")
+    target_set: ConvexSet | None = Field(None, description="T: x_N must lie in it.")
+    tube: Annotated[list[ConvexSet], Field(min_length=1)] | None = Field(
+        None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
+    x0: Annotated[
+        Annotated[Vector, Tag("point")] | Annotated[Annotated[list[Vector], Field(min_length=1)], Tag("batch")],
+        Discriminator(_point_or_batch),
+        Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
+    ]
+    input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
+                                          "of optimizing (methods ftbu and chance).")
+    method: Literal["ftbu", "chance", "dp"] = Field(
+        "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
+        "`dp`: grid dynamic programming (n <= 4, bounded sets).")
+    options: Options = Field(default_factory=Options)
+
+
+UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
+                        "ref"})
+"""Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
+strips them, and a disturbance type tag right after ``disturbance``."""
+
+
+# --- responses ----------------------------------------------------------------------------------
+
+
+class QueryResult(BaseModel):
+    """The answer for one initial state (fields that do not apply to the method are null)."""
+
+    x0: list[float]
+    lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
+                                      "requested confidence for the returned input_sequence.")
+    estimate: float | None = Field(None, description="The point estimate behind the bound.")
+    std_error: float | None = None
+    input_sequence: list[list[float]] | None = Field(None, description="N rows of m inputs.")
+    status: str = Field(description="`optimal`, `time_limit`, `infeasible`, `checked`, ...")
+    message: str | None = None
+    bound_source: str | None = Field(None, description="`sampled` (RQMC certificate) or `boole` (analytic).")
+    chance_bound: float | None = Field(None, description="Boole's analytic lower bound.")
+    samples: int | None = None
+    iterations: int | None = None
+    mc_estimate: float | None = None
+    mc_std_error: float | None = None
+    value: float | None = Field(None, description="DP only: the grid approximation of V*(x0), not a bound.")
+    first_input: list[float] | None = Field(None, description="DP only: the DP policy at x0.")
+    solve_s: float = 0.0
+
+
+class Timing(BaseModel):
+    """Seconds: waiting for a worker, shared precomputation, solving, and the whole request."""
+
+    queue_s: float
+    precompute_s: float
+    solve_s: float
+    total_s: float
+
+
+class Cache(BaseModel):
+    """Whether the per-system precomputation was already in the worker's cache."""
+
+    hit: bool
+    key: str
+
+
+class UnderapproxResponse(BaseModel):
+    method: str
+    results: list[QueryResult]
+    timing: Timing
+    cache: Cache
+    grid: dict[str, Any] | None = Field(None, description="DP only: the grid actually used.")
+
+
+class JobStatus(StrEnum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+    interrupted = "interrupted"
+
+
+class JobError(BaseModel):
+    code: str
+    message: str
+
+
+class JobCreated(BaseModel):
+    id: str
+    status: JobStatus
+
+
+class Job(BaseModel):
+    """A job; `result` once it succeeded, `error` once it failed, was cancelled or interrupted."""
+
+    id: str
+    status: JobStatus
+    progress: float = Field(description="Fraction of the initial states done, 0..1.")
+    method: str
+    created_at: str
+    started_at: str | None = None
+    finished_at: str | None = None
+    result: UnderapproxResponse | None = None
+    error: JobError | None = None
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    field: str = Field(description="The field as a path, e.g. `system.A[0][1]`.")
+    msg: str
+    type: str
+
+
+class ErrorResponse(BaseModel):
+    """Every error response: a code, a message, the request id, and per-field details for 422."""
+
+    code: str
+    message: str
+    request_id: str | None = None
+    detail: list[ErrorItem] | None = None
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Ready(BaseModel):
+    status: str
+    workers: int
+    in_flight: int
+    capacity: int

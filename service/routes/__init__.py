@@ -1,0 +1,5 @@
+"""The routes, one module per resource."""
+
+from . import health, jobs, systems, underapprox
+
+__all__ = ["health", "jobs", "systems", "underapprox"]

@@ -1,0 +1,47 @@
+"""``/v1/jobs``: submit long computations, poll them, cancel them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, Response
+
+from ..deps import ComputeDep, JobsDep, bearer
+from ..errors import ERROR_RESPONSES, ApiError
+from ..models import ErrorResponse, Job, JobCreated, UnderapproxRequest
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(bearer)])
+
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id."}}
+
+
+def _found(job: dict[str, Any] | None, job_id: str) -> dict[str, Any]:
+    if job is None:
+        raise ApiError(404, "not_found", f"no job with id {job_id!r}")
+    return job
+
+
+@router.post("", status_code=202, response_model=JobCreated, responses=ERROR_RESPONSES, operation_id="create_job",
+             summary="Submit a job",
+             description="The same body as `POST /v1/underapprox`; answers at once with the job id "
+                         "(and its URL in `Location`). Poll `GET /v1/jobs/{id}` for the result.")
+async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDep, response: Response
+                     ) -> dict[str, Any]:
+    job_id = jobs.submit(compute.prepare(body))
+    response.headers["Location"] = f"/v1/jobs/{job_id}"
+    return {"id": job_id, "status": "queued"}
+
+
+@router.get("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="get_job", summary="Get a job",
+            description="Status, progress (fraction of the initial states done), and the result or the error.")
+async def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
+    return _found(jobs.get(job_id), job_id)
+
+
+@router.delete("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="cancel_job",
+               summary="Cancel a job",
+               description="Cancels a queued or running job (a running one has its worker process stopped) "
+                           "and returns it; a finished job is returned unchanged.")
+async def cancel_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
+    return _found(jobs.cancel(job_id), job_id)

@@ -1,0 +1,37 @@
+"""``POST /v1/underapprox`` (and its alias ``POST /underapprox``): compute now, answer in the response."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends
+
+from ..deps import ComputeDep, bearer
+from ..errors import ERROR_RESPONSES
+from ..models import ErrorResponse, UnderapproxRequest, UnderapproxResponse
+
+router = APIRouter(tags=["underapprox"], dependencies=[Depends(bearer)])
+
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    500: {"model": ErrorResponse, "description": "The worker process died or the computation failed."},
+    504: {"model": ErrorResponse, "description": "No result within the time limit plus the grace period."},
+}
+
+_DESCRIPTION = """Certified lower bounds on the reach-avoid probability for one initial state or a batch.
+
+A deadline (`options.time_limit_s`) that passes returns the best certified bound found so far with
+status `time_limit`; a computation still running `timeout_grace_s` after it is stopped (504)."""
+
+
+@router.post("/v1/underapprox", response_model=UnderapproxResponse, responses=_RESPONSES,
+             operation_id="underapprox", summary="Solve now", description=_DESCRIPTION)
+async def underapprox(body: UnderapproxRequest, compute: ComputeDep) -> dict[str, Any]:
+    return await compute.run(compute.prepare(body))
+
+
+@router.post("/underapprox", response_model=UnderapproxResponse, responses=_RESPONSES,
+             operation_id="underapprox_alias", summary="Solve now (alias)",
+             description="The same as `POST /v1/underapprox`, under the path planners were given.")
+async def underapprox_alias(body: UnderapproxRequest, compute: ComputeDep) -> dict[str, Any]:
+    return await compute.run(compute.prepare(body))

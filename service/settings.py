@@ -1,0 +1,71 @@
+"""All service settings in one place: command-line flags and ``REACHAVOID_*`` environment variables.
+
+Every field is settable from the environment as ``REACHAVOID_<NAME>`` (for
+example ``REACHAVOID_WORKERS=4``); ``python -m service`` flags override them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings"]
+
+
+class Settings(BaseSettings):
+    """Service configuration (see the README's configuration table)."""
+
+    model_config = SettingsConfigDict(env_prefix="REACHAVOID_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="Address to listen on.")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port.")
+    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1,
+                         description="Worker processes in the pool (default: the number of CPUs).")
+    data_dir: Path = Field(Path("./data"), description="Directory of the SQLite job store `jobs.sqlite3`.")
+    token: SecretStr | None = Field(None, description="Bearer token required on /v1/* and /underapprox; "
+                                    "unset (the default) turns authentication off.")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Comma-separated origins allowed by CORS; empty (the default) "
+        "turns CORS off.")
+    mp_context: Literal["forkserver", "spawn"] = Field("forkserver", description="Worker start method.")
+    queue_size: int = Field(128, ge=0, description="Tasks that may wait for a worker beyond the ones running; "
+                            "past that requests get 503 with Retry-After.")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503.")
+    timeout_grace_s: float = Field(10.0, ge=0, description="A computation running this long past its "
+                                   "time_limit_s is killed (its worker replaced); a synchronous request "
+                                   "then gets 504.")
+    shutdown_grace_s: float = Field(5.0, ge=0, description="On shutdown, running work gets this long to "
+                                    "finish; jobs still unfinished are marked interrupted.")
+    max_body_bytes: int = Field(4 * 2**20, ge=1024, description="Largest request body in bytes (413 above).")
+    max_dim: int = Field(100, ge=1, description="Largest state, input or disturbance dimension (n, m, p).")
+    max_horizon: int = Field(1000, ge=1, description="Largest horizon N.")
+    max_dim_horizon: int = Field(10_000, ge=1, description="Largest n * N (the integration dimension).")
+    max_batch: int = Field(1024, ge=1, description="Most initial states in one request.")
+    max_time_limit_s: float = Field(600.0, gt=0, description="Largest options.time_limit_s.")
+    max_mc_samples: int = Field(10_000_000, ge=0, description="Largest options.mc_samples.")
+    max_dp_cells: int = Field(4_000_000, ge=1, description="Largest DP state grid (cells over the bounding "
+                              "box of the tube, before the engine's padding).")
+    max_dp_inputs: int = Field(10_000, ge=1, description="Largest DP input grid (points over the input "
+                               "set's bounding box).")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+    log_format: Literal["json", "text"] = Field("json", description="`json` (one object per line) or `text`.")
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    @field_validator("token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, value: object) -> object:
+        return None if value == "" else value
+
+    @property
+    def jobs_path(self) -> Path:
+        return self.data_dir / "jobs.sqlite3"

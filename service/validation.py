@@ -1,0 +1,346 @@
+"""Checks that relate request fields to each other, and the server's limits.
+
+:func:`prepare` turns a structurally valid :class:`UnderapproxRequest` into the
+plain payload sent to a worker, or raises :class:`InvalidRequest` with one entry
+per problem found, each naming its field.  Three passes:
+
+1. shapes against n (from A), m (from B), p (from F or n) and the horizon, and
+   the configured limits (no worker code involved);
+2. building the worker's dataclasses (:func:`worker.entry.build`), whose
+   constructors check what needs arithmetic: a symmetric PSD covariance;
+3. on the built objects: non-empty sets (an LP for a polytope), the given
+   input_sequence inside the input set, and the DP grid sizes.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+from worker.entry import Query, build
+from worker.problem import disturbance_from_spec
+from worker.sets import Box, Polytope
+
+from .models import BoxSet, PolytopeSet, SystemSpec, UnderapproxRequest
+from .settings import Settings
+
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare"]
+
+Loc = tuple[str | int, ...]
+
+
+def field_path(loc: Loc) -> str:
+    """``("system", "A", 0, 1)`` -> ``"system.A[0][1]"``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+class InvalidRequest(Exception):
+    """The request is invalid; ``errors`` are ``{"loc", "msg", "type"}`` dicts (loc without "body")."""
+
+    def __init__(self, errors: list[dict[str, Any]]) -> None:
+        super().__init__("; ".join(e["msg"] for e in errors))
+        self.errors = errors
+
+    @classmethod
+    def from_message(cls, message: str) -> InvalidRequest:
+        """From a worker ``ValueError`` whose message starts with the field, e.g. ``"system.B: ..."``."""
+        return cls([{"loc": _loc_of(message), "msg": message, "type": "value_error"}])
+
+
+_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\.\w+|\[\d+\])*): ")
+_ROOTS = {"disturbance": ("system", "disturbance")}
+
+
+def _loc_of(message: str) -> Loc:
+    m = _FIELD.match(message)
+    if not m:
+        return ()
+    loc: list[str | int] = []
+    for name, index in re.findall(r"(\w+)|\[(\d+)\]", m.group(1)):
+        loc.append(int(index) if index else name)
+    if loc and isinstance(loc[0], str) and loc[0] in _ROOTS:
+        loc[:1] = _ROOTS[loc[0]]
+    return tuple(loc)
+
+
+class _Errors:
+    def __init__(self) -> None:
+        self.items: list[dict[str, Any]] = []
+
+    def add(self, loc: Loc, msg: str, kind: str = "value_error") -> None:
+        self.items.append({"loc": loc, "msg": f"{field_path(loc)}: {msg}", "type": kind})
+
+    def limit(self, loc: Loc, msg: str) -> None:
+        self.add(loc, msg, "limit_exceeded")
+
+
+def _is_per_step(value: list) -> bool:
+    return isinstance(value[0][0], list)
+
+
+def _shape(e: _Errors, loc: Loc, value: list, horizon: int | None, rows: int | None) -> tuple[int, int] | None:
+    """Rows and columns of a matrix or of every matrix of a time-varying list (all equal).
+
+    ``horizon=None`` (a system registered on its own) leaves the list's length unchecked.
+    """
+    mats = [(loc + (k,), M) for k, M in enumerate(value)] if _is_per_step(value) else [(loc, value)]
+    if _is_per_step(value) and horizon is not None and len(value) != horizon:
+        e.add(loc, f"a time-varying list needs {horizon} matrices (the horizon), got {len(value)}")
+        return None
+    shape: tuple[int, int] | None = None
+    for mloc, M in mats:
+        cols = len(M[0])
+        for i, row in enumerate(M):
+            if len(row) != cols:
+                e.add(mloc + (i,), f"expected {cols} entries like row 0, got {len(row)}")
+                return None
+        if rows is not None and len(M) != rows:
+            e.add(mloc, f"expected {rows} rows (n = {rows}), got {len(M)}")
+            return None
+        if shape is not None and (len(M), cols) != shape:
+            e.add(mloc, f"expected {shape[0]} x {shape[1]} like the first matrix, got {len(M)} x {cols}")
+            return None
+        shape = (len(M), cols)
+    return shape
+
+
+def _check_set(e: _Errors, loc: Loc, s: BoxSet | PolytopeSet, dim: int, what: str) -> None:
+    if isinstance(s, BoxSet):
+        if len(s.lower) != dim:
+            e.add(loc + ("lower",), f"expected {dim} bounds ({what}), got {len(s.lower)}")
+        if len(s.upper) != dim:
+            e.add(loc + ("upper",), f"expected {dim} bounds ({what}), got {len(s.upper)}")
+        for i, (lo, hi) in enumerate(zip(s.lower, s.upper, strict=False)):
+            if lo is not None and hi is not None and lo > hi:
+                e.add(loc, f"the box is empty: lower[{i}] = {lo:g} > upper[{i}] = {hi:g}")
+                break
+        return
+    for i, row in enumerate(s.H):
+        if len(row) != dim:
+            e.add(loc + ("H", i), f"expected {dim} columns ({what}), got {len(row)}")
+            return
+    if len(s.g) != len(s.H):
+        e.add(loc + ("g",), f"expected {len(s.H)} entries (the rows of H), got {len(s.g)}")
+
+
+def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
+    e = _Errors()
+    N = req.horizon
+    if N > lim.max_horizon:
+        e.limit(("horizon",), f"at most {lim.max_horizon} steps (server limit max_horizon), got {N}")
+        return e.items
+    dims = _check_system(e, req.system, N, lim)
+    if dims is None:
+        return e.items
+    n, m = dims
+    if n * N > lim.max_dim_horizon:
+        e.limit(("horizon",), f"n * horizon = {n} * {N} = {n * N} is over the server limit "
+                f"max_dim_horizon = {lim.max_dim_horizon}")
+    if m is not None:
+        _check_set(e, ("input_set",), req.input_set, m, f"m = {m}")
+    if req.tube is not None:
+        if req.safe_set is not None or req.target_set is not None:
+            e.add(("tube",), "give either safe_set and target_set, or tube, not both")
+        if len(req.tube) != N:
+            e.add(("tube",), f"expected {N} sets (one per step, the horizon), got {len(req.tube)}")
+        for k, s in enumerate(req.tube):
+            _check_set(e, ("tube", k), s, n, f"n = {n}")
+    else:
+        for name in ("safe_set", "target_set"):
+            s = getattr(req, name)
+            if s is None:
+                e.add((name,), "required (or give tube instead of safe_set and target_set)", "missing")
+            else:
+                _check_set(e, (name,), s, n, f"n = {n}")
+    x0s = req.x0 if isinstance(req.x0[0], list) else [req.x0]
+    if len(x0s) > lim.max_batch:
+        e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
+    for i, x in enumerate(x0s):
+        if len(x) != n:
+            e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
+            break
+    if req.method == "chance" and req.system.disturbance.type != "gaussian":
+        e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
+              f"{req.system.disturbance.type!r}; use ftbu")
+    if req.input_sequence is not None:
+        if req.method == "dp":
+            e.add(("input_sequence",), "only for methods ftbu and chance (dp computes a policy)")
+        elif len(req.input_sequence) != N:
+            e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
+        elif m is not None:
+            for k, row in enumerate(req.input_sequence):
+                if len(row) != m:
+                    e.add(("input_sequence", k), f"expected {m} inputs (m), got {len(row)}")
+                    break
+    _check_options(e, req, lim, n, m)
+    return e.items
+
+
+def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) -> tuple[int, int | None] | None:
+    """Shapes of A, B, F and the disturbance against each other; ``(n, m)``, or None if A is unusable."""
+    shape_a = _shape(e, ("system", "A"), sysm.A, N, None)
+    if shape_a is None:
+        return None
+    n = shape_a[0]
+    if shape_a[1] != n:
+        e.add(("system", "A"), f"must be square, got {shape_a[0]} x {shape_a[1]}")
+        return None
+    if n > lim.max_dim:
+        e.limit(("system", "A"), f"state dimension {n} is over the server limit max_dim = {lim.max_dim}")
+    shape_b = _shape(e, ("system", "B"), sysm.B, N, n)
+    m = shape_b[1] if shape_b else None
+    if m is not None and m > lim.max_dim:
+        e.limit(("system", "B"), f"input dimension {m} is over the server limit max_dim = {lim.max_dim}")
+    p: int | None = n
+    if sysm.F is not None:
+        shape_f = _shape(e, ("system", "F"), sysm.F, N, n)
+        p = shape_f[1] if shape_f else None
+        if p is not None and p > lim.max_dim:
+            e.limit(("system", "F"), f"disturbance dimension {p} is over the server limit max_dim = {lim.max_dim}")
+    if p is not None:
+        _check_disturbance(e, sysm.disturbance, p, "the columns of F" if sysm.F is not None else "n, F omitted")
+    return n, m
+
+
+def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
+    """Every vector of the disturbance has p entries and every matrix is p x p."""
+    loc = ("system", "disturbance")
+
+    def vector(name: str, v: list, where: Loc = ()) -> None:
+        if len(v) != p:
+            e.add(loc + (name, *where), f"expected {p} entries ({src}), got {len(v)}")
+
+    def square(name: str, M: list, where: Loc = ()) -> None:
+        if len(M) != p or any(len(r) != p for r in M):
+            e.add(loc + (name, *where), f"expected a {p} x {p} matrix ({src})")
+
+    match dist.type:
+        case "gaussian":
+            vector("mean", dist.mean)
+            square("cov", dist.cov)
+        case "student_t":
+            vector("mean", dist.mean)
+            square("scale", dist.scale)
+        case "laplace":
+            vector("mean", dist.mean)
+            vector("scale", dist.scale)
+        case "uniform":
+            vector("lower", dist.lower)
+            vector("upper", dist.upper)
+        case "gaussian_mixture":
+            k = len(dist.weights)
+            if len(dist.means) != k or len(dist.covs) != k:
+                e.add(loc + ("weights",), f"means and covs need one entry per weight ({k}), got "
+                      f"{len(dist.means)} and {len(dist.covs)}")
+            for i, mean in enumerate(dist.means):
+                vector("means", mean, (i,))
+            for i, cov in enumerate(dist.covs):
+                square("covs", cov, (i,))
+        case "samples":
+            for i, row in enumerate(dist.samples):
+                if len(row) != p:
+                    e.add(loc + ("samples", i), f"expected {p} entries ({src}), got {len(row)}")
+                    break
+
+
+def check_system(sysm: SystemSpec, limits: Settings) -> None:
+    """A system on its own (to register it): shapes, limits and a PSD covariance; :class:`InvalidRequest`."""
+    e = _Errors()
+    _check_system(e, sysm, None, limits)
+    if e.items:
+        raise InvalidRequest(e.items)
+    try:
+        disturbance_from_spec(sysm.disturbance.model_dump())
+    except ValueError as exc:
+        raise InvalidRequest.from_message(str(exc)) from None
+
+
+def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
+    o = req.options
+    if o.time_limit_s > lim.max_time_limit_s:
+        e.limit(("options", "time_limit_s"), f"at most {lim.max_time_limit_s:g} s (server limit "
+                f"max_time_limit_s), got {o.time_limit_s:g}")
+    if o.mc_samples > lim.max_mc_samples:
+        e.limit(("options", "mc_samples"), f"at most {lim.max_mc_samples} (server limit max_mc_samples), "
+                f"got {o.mc_samples}")
+    if o.min_points > o.max_points:
+        e.add(("options", "min_points"), f"must not exceed max_points = {o.max_points}")
+    for name, dim in (("grid_spacing", n), ("input_spacing", m)):
+        value = getattr(o, name)
+        if isinstance(value, list) and dim is not None and len(value) != dim:
+            e.add(("options", name), f"expected one spacing or a list of {dim}, got {len(value)}")
+
+
+def _grid_points(lo: list[float], hi: list[float], spacing: float | list[float]) -> float:
+    h = spacing if isinstance(spacing, list) else [spacing] * len(lo)
+    return math.prod(math.floor((b - a) / s) + 1 for a, b, s in zip(lo, hi, h, strict=True))
+
+
+def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
+    e = _Errors()
+    p = q.problem
+    named = [("input_set",), *([("tube", k) for k in range(len(p.tube))] if req.tube is not None
+                              else [("safe_set",), ("target_set",)])]
+    sets = [p.input_set, *(p.tube if req.tube is not None else (p.initial_set, p.tube[-1]))]
+    empty: dict[bytes, bool] = {}
+    for loc, s in zip(named, sets, strict=True):
+        if isinstance(s, Polytope):
+            if s.key() not in empty:
+                empty[s.key()] = s.is_empty()
+            if empty[s.key()]:
+                e.add(loc, "the polytope H x <= g is empty")
+    if e.items:
+        return e.items
+    if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
+        e.add(("input_sequence",), "a row lies outside the input set")
+    if req.method == "dp":
+        _check_dp(e, sets[1:], named[1:], p.input_set, req, lim)
+    return e.items
+
+
+def _check_dp(e: _Errors, sets: list, named: list[Loc], input_set: Box | Polytope,
+              req: UnderapproxRequest, lim: Settings) -> None:
+    boxes = []
+    bounding: dict[bytes, Box] = {}
+    for loc, s in zip(named, sets, strict=True):
+        if s.key() not in bounding:
+            bounding[s.key()] = s.bounding_box()
+        box = bounding[s.key()]
+        if not (all(map(math.isfinite, box.lower)) and all(map(math.isfinite, box.upper))):
+            e.add(loc, "method dp needs bounded sets")
+            return
+        boxes.append(box)
+    lo = [min(b.lower[i] for b in boxes) for i in range(boxes[0].dim)]
+    hi = [max(b.upper[i] for b in boxes) for i in range(boxes[0].dim)]
+    cells = _grid_points(lo, hi, req.options.grid_spacing)
+    if cells > lim.max_dp_cells:
+        e.limit(("options", "grid_spacing"), f"the DP grid would have {cells:,.0f} cells, over the server limit "
+                f"max_dp_cells = {lim.max_dp_cells:,}; use a coarser spacing")
+    ubox = input_set.bounding_box()
+    if not (all(map(math.isfinite, ubox.lower)) and all(map(math.isfinite, ubox.upper))):
+        e.add(("input_set",), "method dp needs a bounded input set")
+        return
+    inputs = _grid_points(list(ubox.lower), list(ubox.upper), req.options.input_spacing)
+    if inputs > lim.max_dp_inputs:
+        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,.0f} points, over the "
+                f"server limit max_dp_inputs = {lim.max_dp_inputs:,}; use a coarser spacing")
+
+
+def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault."""
+    errors = _check_shapes(req, limits)
+    if errors:
+        raise InvalidRequest(errors)
+    payload = req.model_dump(mode="python")
+    try:
+        query = build(payload)
+    except ValueError as exc:
+        raise InvalidRequest.from_message(str(exc)) from None
+    errors = _check_built(query, req, limits)
+    if errors:
+        raise InvalidRequest(errors)
+    return payload

@@ -1,0 +1,194 @@
+"""Helpers for the service tests: request bodies, an in-process executor, live servers."""
+
+from __future__ import annotations
+
+import copy
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import uvicorn
+
+from service.app import create_app
+from service.settings import Settings
+from tests.cases import chain
+from worker.executor import QueueFull, Task
+
+ROOT = Path(__file__).resolve().parents[1]
+
+DI = {
+    "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]],
+               "disturbance": {"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]}},
+    "horizon": 10,
+    "input_set": {"lower": [-1.0], "upper": [1.0]},
+    "safe_set": {"lower": [-1.0, -1.0], "upper": [1.0, 1.0]},
+    "target_set": {"lower": [-0.5, -0.5], "upper": [0.5, 0.5]},
+    "x0": [0.1, 0.9],
+}
+"""The double integrator of DESIGN section 6."""
+
+def di_request(method: str = "chance", **options: Any) -> dict[str, Any]:
+    body = copy.deepcopy(DI)
+    body["method"] = method
+    if options:
+        body["options"] = options
+    return body
+
+
+N40 = 40
+X40 = [-8.5, 8.0] * (N40 // 2)
+"""DESIGN section 6, n = 40: the alternating initial state (W* ~ 0.999)."""
+
+
+def timed_request(seconds: float, x0: list | None = None) -> dict[str, Any]:
+    """An FTBU request on the n = 40 chain that keeps certifying until its time limit, ``seconds``."""
+    A, B = chain(N40)
+    return {
+        "system": {"A": A.tolist(), "B": B.tolist(),
+                   "disturbance": {"type": "gaussian", "mean": [0.0] * N40, "cov": (0.01 * np.eye(N40)).tolist()}},
+        "horizon": 10,
+        "input_set": {"lower": [-1.0], "upper": [1.0]},
+        "safe_set": {"lower": [-10.0] * N40, "upper": [10.0] * N40},
+        "target_set": {"lower": [-8.0] * N40, "upper": [8.0] * N40},
+        "x0": X40 if x0 is None else x0,
+        "method": "ftbu",
+        "options": {"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20},
+    }
+
+
+class InlineExecutor:
+    """An :class:`~worker.executor.Executor` that runs ``outcome(fn, payload)`` at submit time, in-process.
+
+    The default outcome is the real computation; a test passes another to produce a
+    given exception (raised from ``submit`` for :class:`QueueFull`, else on the future).
+    """
+
+    workers = 1
+    capacity = 4
+
+    def __init__(self, outcome: Callable[[Callable, Any], Any] | None = None) -> None:
+        self.outcome = outcome or (lambda fn, payload: fn(payload))
+        self.submitted: list[tuple[Any, float | None]] = []
+        self.running = False
+
+    def start(self) -> None:
+        self.running = True
+
+    def shutdown(self, grace_s: float = 0.0) -> None:
+        self.running = False
+
+    def ready(self) -> bool:
+        return self.running
+
+    def in_flight(self) -> int:
+        return 0
+
+    def submit(self, fn: Callable, payload: Any, *, timeout: float | None = None, task_id: str | None = None,
+               on_start: Callable | None = None, on_progress: Callable | None = None) -> Task:
+        task = Task(task_id or "inline")
+        self.submitted.append((payload, timeout))
+        try:
+            result = self.outcome(fn, payload)
+        except QueueFull:
+            raise
+        except BaseException as exc:  # delivered like a worker's exception
+            task.future.set_exception(exc)
+        else:
+            task.future.set_result(result)
+        return task
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """The app under uvicorn in a thread on a loopback port, with a real process pool."""
+
+    def __init__(self, data_dir: Path, **settings: Any) -> None:
+        settings.setdefault("workers", 2)
+        self.settings = Settings(host="127.0.0.1", port=free_port(), data_dir=data_dir, **settings)
+        self.app = create_app(self.settings)
+        self.url = f"http://127.0.0.1:{self.settings.port}"
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.settings.port, log_config=None,
+                                access_log=False, log_level="warning", lifespan="on")
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        end = time.monotonic() + 60
+        while not self.server.started:
+            if time.monotonic() > end or not self.thread.is_alive():
+                raise RuntimeError("the server did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=60)
+
+    @property
+    def jobs(self) -> Any:
+        return self.app.state.jobs
+
+
+class ServerProcess:
+    """``python -m service`` in its own process group (so a crash can be simulated with SIGKILL)."""
+
+    def __init__(self, data_dir: Path, *args: str, env: dict[str, str] | None = None) -> None:
+        self.env = {**os.environ, **(env or {})}
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.cmd = [sys.executable, "-m", "service", "--port", str(self.port), "--data-dir", str(data_dir), *args]
+        self.log = data_dir / f"server-{self.port}.log"
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> ServerProcess:
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(self.cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT,
+                                         start_new_session=True)
+        end = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > end:
+                raise RuntimeError(f"server did not start:\n{self.log.read_text()}")
+            time.sleep(0.1)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.terminate()
+
+    def crash(self) -> None:
+        """SIGKILL the server and everything it started (its process group)."""
+        assert self.proc is not None
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=30)
+
+    def terminate(self) -> int:
+        """SIGTERM: a graceful shutdown; the exit code."""
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=60)
+        finally:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

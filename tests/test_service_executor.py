@@ -1,0 +1,111 @@
+"""The process-pool executor on its own: results, hard timeouts, dying workers, a broken pool
+healing itself, the bounded queue, and cancellation.  Stdlib functions stand in for real work."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from concurrent.futures import CancelledError
+
+import pytest
+
+from service.models import UnderapproxRequest
+from tests.service_support import X40, timed_request
+from worker import entry
+from worker.executor import PoolExecutor, QueueFull, Task, TaskTimeout, WorkerDied, ping
+
+
+@pytest.fixture(scope="module")
+def executor() -> Iterator[PoolExecutor]:
+    ex = PoolExecutor(workers=2, queue_size=2)
+    ex.start()
+    yield ex
+    ex.shutdown()
+
+
+def _wait_running(task: Task, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not (task.inner is not None and task.inner.running()):
+        assert time.monotonic() < end, "the task never started"
+        time.sleep(0.01)
+
+
+def test_runs_functions_in_other_processes(executor: PoolExecutor) -> None:
+    assert executor.submit(abs, -3).future.result(timeout=10) == 3
+    pids = {executor.submit(ping, None).future.result(timeout=10) for _ in range(4)}
+    assert os.getpid() not in pids
+    assert executor.ready() and executor.capacity == 4
+
+
+def test_hard_timeout_stops_the_worker(executor: PoolExecutor) -> None:
+    t0 = time.monotonic()
+    task = executor.submit(time.sleep, 30, timeout=0.5)
+    with pytest.raises(TaskTimeout, match="longer than 0.5 s"):
+        task.future.result(timeout=10)
+    assert time.monotonic() - t0 < 5
+    assert executor.submit(abs, -1).future.result(timeout=30) == 1
+
+
+def test_a_dying_worker_fails_only_its_task(executor: PoolExecutor) -> None:
+    slow = executor.submit(time.sleep, 1.0)
+    with pytest.raises(WorkerDied, match="exited with code 3") as info:
+        executor.submit(os._exit, 3).future.result(timeout=10)
+    assert info.value.exitcode == 3
+    assert slow.future.result(timeout=10) is None            # the other worker's task is unaffected
+    assert executor.submit(abs, -2).future.result(timeout=30) == 2
+
+
+def test_a_worker_killed_while_idle_does_not_break_the_pool(executor: PoolExecutor) -> None:
+    pid = executor.submit(ping, None).future.result(timeout=10)
+    os.kill(pid, signal.SIGKILL)
+    time.sleep(0.5)   # pebble notices and gives up on the whole pool; the executor replaces it
+    assert executor.ready()
+    results = [executor.submit(abs, -k).future.result(timeout=60) for k in range(1, 4)]
+    assert results == [1, 2, 3]
+    assert pid not in {executor.submit(ping, None).future.result(timeout=10) for _ in range(4)}
+
+
+def test_bounded_queue_and_cancellation(executor: PoolExecutor) -> None:
+    tasks = [executor.submit(time.sleep, 30) for _ in range(executor.capacity)]
+    assert executor.in_flight() == executor.capacity
+    with pytest.raises(QueueFull):
+        executor.submit(abs, -1)
+    _wait_running(tasks[0])
+    t0 = time.monotonic()
+    for task in tasks:
+        assert task.cancel()
+        with pytest.raises(CancelledError):
+            task.future.result(timeout=1)
+    assert executor.in_flight() == 0
+    assert executor.submit(abs, -5).future.result(timeout=30) == 5    # cancelled workers were replaced
+    assert time.monotonic() - t0 < 20
+
+
+def test_progress_and_start_are_relayed(executor: PoolExecutor) -> None:
+    payload = UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump()
+    seen: list[tuple[str, float]] = []
+    task = executor.submit(entry.run, payload, on_start=lambda pid: seen.append(("start", pid)),
+                           on_progress=lambda f: seen.append(("progress", f)))
+    out = task.future.result(timeout=60)
+    assert len(out["response"]["results"]) == 2
+    # events travel apart from the result: the last one may arrive after it and is then dropped
+    assert seen[0] == ("start", out["worker"]["pid"])
+    assert ("progress", 0.5) in seen
+    assert all(kind == "progress" and f in (0.5, 1.0) for kind, f in seen[1:])
+    assert executor.task_pid(task.id) is None       # forgotten once the task is done
+
+
+def test_shutdown_cancels_what_is_left() -> None:
+    ex = PoolExecutor(workers=1, queue_size=1, context="spawn")
+    ex.start()
+    running = ex.submit(time.sleep, 30)
+    queued = ex.submit(time.sleep, 30)
+    t0 = time.monotonic()
+    ex.shutdown(grace_s=0.2)
+    assert time.monotonic() - t0 < 15
+    assert running.future.cancelled() and queued.future.cancelled()
+    assert not ex.ready()
+    with pytest.raises(RuntimeError):
+        ex.submit(abs, -1)

@@ -1,0 +1,305 @@
+"""Compiled Genz recursion (numba): weights and forward-mode gradients in one fused loop.
+
+The numpy formulation of the recursion is dominated by interpreter overhead
+(a few dozen array operations per whitened coordinate); fused into one scalar
+loop per sample it runs several times faster, and the forward-mode gradient
+(which the optimizer calls on small point sets) becomes almost free.  The
+per-problem data is packed once into padded arrays (:func:`packed`).  The kernel is
+single-threaded on purpose: the service runs one worker process per core.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .precompute import Precomputed
+
+__all__ = ["Packed", "packed", "run"]
+
+_SQRT2 = math.sqrt(2.0)
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+_CHUNK = 64
+
+
+@dataclass(frozen=True)
+class Packed:
+    A: np.ndarray        # (N, n, n)
+    B: np.ndarray        # (N, n, m)
+    c: np.ndarray        # (N, n)
+    GQ: np.ndarray       # (N, n, rmax)
+    C: np.ndarray        # (N, qmax, n)
+    lo: np.ndarray       # (N, qmax)
+    hi: np.ndarray       # (N, qmax)
+    T: np.ndarray        # (N, qmax, rmax) whitened constraint rows
+    ptr: np.ndarray      # (N, rmax + 1) row pointers per variable into order
+    order: np.ndarray    # (N, qmax) row indices grouped by variable
+    fixed: np.ndarray    # (N, qmax) row indices of deterministic rows
+    nfixed: np.ndarray   # (N,)
+    q: np.ndarray        # (N,)
+    r: np.ndarray        # (N,)
+
+
+def _pack(pre: Precomputed) -> Packed:
+    N, n, m = pre.N, pre.n, pre.m
+    qmax = max(1, max(st.intervals.C.shape[0] for st in pre.steps))
+    rmax = max(1, max(st.r for st in pre.steps))
+    GQ = np.zeros((N, n, rmax))
+    C = np.zeros((N, qmax, n))
+    lo = np.zeros((N, qmax))
+    hi = np.zeros((N, qmax))
+    T = np.zeros((N, qmax, rmax))
+    ptr = np.zeros((N, rmax + 1), dtype=np.int64)
+    order = np.zeros((N, qmax), dtype=np.int64)
+    fixed = np.zeros((N, qmax), dtype=np.int64)
+    nfixed = np.zeros(N, dtype=np.int64)
+    q = np.zeros(N, dtype=np.int64)
+    r = np.zeros(N, dtype=np.int64)
+    for k, st in enumerate(pre.steps):
+        qk = st.intervals.C.shape[0]
+        q[k], r[k] = qk, st.r
+        GQ[k, :, :st.r] = st.GQ
+        C[k, :qk] = st.intervals.C
+        lo[k, :qk], hi[k, :qk] = st.intervals.lo, st.intervals.hi
+        pos = 0
+        by_j = {v.j: v for v in st.variables}
+        for j in range(st.r):
+            ptr[k, j] = pos
+            v = by_j.get(j)
+            if v is not None:
+                for t, i in enumerate(v.rows):
+                    order[k, pos] = i
+                    T[k, i, :j] = v.prev[t]
+                    T[k, i, j] = v.pivot[t]
+                    pos += 1
+        ptr[k, st.r:] = pos
+        nfixed[k] = st.fixed_rows.size
+        fixed[k, :st.fixed_rows.size] = st.fixed_rows
+    return Packed(np.stack([st.A for st in pre.steps]), np.stack([st.B for st in pre.steps]).reshape(N, n, m),
+                  np.stack([st.c for st in pre.steps]), GQ, C, lo, hi, T, ptr, order, fixed, nfixed, q, r)
+
+
+_cache: OrderedDict[str, Packed] = OrderedDict()
+_lock = threading.Lock()
+
+
+def packed(pre: Precomputed) -> Packed:
+    """The packed kernel data for ``pre``, cached per problem in this process."""
+    with _lock:
+        if pre.key in _cache:
+            _cache.move_to_end(pre.key)
+            return _cache[pre.key]
+    pk = _pack(pre)
+    with _lock:
+        _cache[pre.key] = pk
+        while len(_cache) > 16:
+            _cache.popitem(last=False)
+    return pk
+
+
+@numba.njit(cache=True)
+def _ndtr(x: float) -> float:
+    return 0.5 * math.erfc(-x / _SQRT2)
+
+
+@numba.njit(cache=True)
+def _ndtri(p: float) -> float:
+    """Inverse normal CDF: Acklam's rational approximation refined by one Halley step."""
+    if p <= 0.0:
+        return -math.inf
+    if p >= 1.0:
+        return math.inf
+    if p < 0.02425 or p > 0.97575:
+        t = math.sqrt(-2.0 * math.log(p if p < 0.5 else 1.0 - p))
+        x = (((((-7.784894002430293e-03 * t - 3.223964580411365e-01) * t - 2.400758277161838e+00) * t
+               - 2.549732539343734e+00) * t + 4.374664141464968e+00) * t + 2.938163982698783e+00) / \
+            ((((7.784695709041462e-03 * t + 3.224671290700398e-01) * t + 2.445134137142996e+00) * t
+              + 3.754408661907416e+00) * t + 1.0)
+        if p >= 0.5:
+            x = -x
+    else:
+        q = p - 0.5
+        t = q * q
+        x = (((((-3.969683028665376e+01 * t + 2.209460984245205e+02) * t - 2.759285104469687e+02) * t
+               + 1.383577518672690e+02) * t - 3.066479806614716e+01) * t + 2.506628277459239e+00) * q / \
+            (((((-5.447609879822406e+01 * t + 1.615858368580409e+02) * t - 1.556989798598866e+02) * t
+               + 6.680131188771972e+01) * t - 1.328068155288572e+01) * t + 1.0)
+    if p < 0.5:
+        e = 0.5 * math.erfc(-x / _SQRT2) - p
+    else:
+        e = (1.0 - p) - 0.5 * math.erfc(x / _SQRT2)
+        e = -e
+    u = e * _SQRT2PI * math.exp(0.5 * x * x)
+    return x - u / (1.0 + 0.5 * x * u)
+
+
+@numba.njit(cache=True)
+def _pdf(x: float) -> float:
+    if math.isinf(x):
+        return 0.0
+    return math.exp(-0.5 * x * x) / _SQRT2PI
+
+
+@numba.njit(cache=True)
+def _run(x0, U, pts, grad, A, B, c, GQ, C, lo, hi, T, ptr, order, fixed, nfixed, q, r):
+    M = pts.shape[0]
+    N, n, _ = A.shape
+    m = B.shape[2]
+    qmax = C.shape[1]
+    rmax = GQ.shape[2]
+    P = N * m if grad else 0
+    w_out = np.zeros(M)
+    g_out = np.zeros((M, P))
+    nchunks = (M + _CHUNK - 1) // _CHUNK
+    for ch in range(nchunks):
+        x = np.empty(n)
+        mean = np.empty(n)
+        beta = np.empty(qmax)
+        z = np.empty(rmax)
+        dx = np.empty((P, n))
+        dmean = np.empty((P, n))
+        dbeta = np.empty((P, qmax))
+        dz = np.empty((P, rmax))
+        dlogw = np.empty(P)
+        da = np.empty(P)
+        db = np.empty(P)
+        for s in range(ch * _CHUNK, min(M, (ch + 1) * _CHUNK)):
+            for i in range(n):
+                x[i] = x0[i]
+            for p in range(P):
+                dlogw[p] = 0.0
+                for i in range(n):
+                    dx[p, i] = 0.0
+            logw = 0.0
+            alive = True
+            col = 0
+            for k in range(N):
+                pact = (k + 1) * m if grad else 0
+                for i in range(n):
+                    acc = c[k, i]
+                    for h in range(n):
+                        acc += A[k, i, h] * x[h]
+                    for h in range(m):
+                        acc += B[k, i, h] * U[k, h]
+                    mean[i] = acc
+                for p in range(pact):
+                    for i in range(n):
+                        acc = 0.0
+                        for h in range(n):
+                            acc += A[k, i, h] * dx[p, h]
+                        dmean[p, i] = acc
+                if grad:
+                    for h in range(m):
+                        for i in range(n):
+                            dmean[k * m + h, i] += B[k, i, h]
+                for i in range(q[k]):
+                    acc = 0.0
+                    for h in range(n):
+                        acc += C[k, i, h] * mean[h]
+                    beta[i] = acc
+                    for p in range(pact):
+                        acc = 0.0
+                        for h in range(n):
+                            acc += C[k, i, h] * dmean[p, h]
+                        dbeta[p, i] = acc
+                for t in range(nfixed[k]):
+                    i = fixed[k, t]
+                    if beta[i] < lo[k, i] or beta[i] > hi[k, i]:
+                        alive = False
+                if not alive:
+                    break
+                for j in range(r[k]):
+                    u = pts[s, col + j]
+                    if ptr[k, j] == ptr[k, j + 1]:          # unconstrained coordinate
+                        z[j] = _ndtri(u)
+                        for p in range(pact):
+                            dz[p, j] = 0.0
+                        continue
+                    a = -math.inf
+                    b = math.inf
+                    ia = -1
+                    ib = -1
+                    for t in range(ptr[k, j], ptr[k, j + 1]):
+                        i = order[k, t]
+                        acc = beta[i]
+                        for h in range(j):
+                            acc += T[k, i, h] * z[h]
+                        piv = T[k, i, j]
+                        e_lo = (lo[k, i] - acc) / piv
+                        e_hi = (hi[k, i] - acc) / piv
+                        if piv < 0.0:
+                            e_lo, e_hi = e_hi, e_lo
+                        if e_lo > a:
+                            a = e_lo
+                            ia = i
+                        if e_hi < b:
+                            b = e_hi
+                            ib = i
+                    if not a < b:
+                        alive = False
+                        break
+                    if a > 0.0:       # both ends in the upper tail: mirror for precision
+                        pa = _ndtr(-b)
+                        mass = _ndtr(-a) - pa
+                        zz = -_ndtri(pa + (1.0 - u) * mass)
+                    else:
+                        pa = _ndtr(a)
+                        mass = _ndtr(b) - pa
+                        zz = _ndtri(pa + u * mass)
+                    if not mass > 0.0:
+                        alive = False
+                        break
+                    zz = min(max(zz, a), b)
+                    logw += math.log(mass)
+                    z[j] = zz
+                    if pact:
+                        fa = _pdf(a)
+                        fb = _pdf(b)
+                        fz = _pdf(zz)
+                        for p in range(pact):
+                            da[p] = 0.0
+                            db[p] = 0.0
+                            if ia >= 0:
+                                acc = dbeta[p, ia]
+                                for h in range(j):
+                                    acc += T[k, ia, h] * dz[p, h]
+                                da[p] = -acc / T[k, ia, j]
+                            if ib >= 0:
+                                acc = dbeta[p, ib]
+                                for h in range(j):
+                                    acc += T[k, ib, h] * dz[p, h]
+                                db[p] = -acc / T[k, ib, j]
+                            dlogw[p] += (fb * db[p] - fa * da[p]) / mass
+                            dz[p, j] = (fa * (1.0 - u) * da[p] + fb * u * db[p]) / fz if fz > 0.0 else 0.0
+                if not alive:
+                    break
+                col += r[k]
+                for i in range(n):
+                    acc = mean[i]
+                    for h in range(r[k]):
+                        acc += GQ[k, i, h] * z[h]
+                    x[i] = acc
+                    for p in range(pact):
+                        acc = dmean[p, i]
+                        for h in range(r[k]):
+                            acc += GQ[k, i, h] * dz[p, h]
+                        dx[p, i] = acc
+            if alive:
+                w_out[s] = math.exp(logw)
+                for p in range(P):
+                    g_out[s, p] = dlogw[p]
+    return w_out, g_out
+
+
+def run(pk: Packed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,
+        gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Weights (M,) and, with ``gradient``, d log w / dU flattened, shape (N*m, M)."""
+    w, g = _run(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(U, dtype=float),
+                np.ascontiguousarray(points), gradient, pk.A, pk.B, pk.c, pk.GQ, pk.C, pk.lo, pk.hi, pk.T,
+                pk.ptr, pk.order, pk.fixed, pk.nfixed, pk.q, pk.r)
+    return w, (g.T if gradient else None)
