@@ -88,7 +88,7 @@ def double_integrator(args) -> None:
     print("== Double integrator (Ts = 0.1, N = 10), W* ~ 0.434 ==")
     problem = chain_problem(2, 1.0, 0.5)
     solve(problem, X1, "chance")                      # warm the cache, as a service would be
-    for tol in (1e-3, 3e-3):
+    for tol in (1e-3, 4e-3):
         for name, x0 in (("x1", X1), ("x2", X2)):
             r, t = timed(partial(ours, problem, x0, 0, tolerance=tol), args.repeats)
             row(f"FTBU {name} tol={tol:g}", r, t, check(problem, x0, r))
@@ -126,12 +126,17 @@ def table1(args) -> None:
 
 
 def moderate(args) -> None:
-    print("== Moderate probabilities, S = [-1.5,1.5]^n, x0 = 0 ==")
+    print("== Moderate probabilities, S = [-1.5,1.5]^n, x0 = 0, tolerance 0.005 ==")
     for n, t in ((10, 0.6), (20, 0.8), (40, 0.8)):
         problem = chain_problem(n, 1.5, t)
-        solve(problem, np.zeros(n), "chance")
-        r, tm = timed(partial(ours, problem, np.zeros(n), 0), max(1, args.repeats // 3))
-        row(f"n={n} T=[-{t},{t}]^n", r, tm, f"Boole {r.chance_bound:.4f}  " + check(problem, np.zeros(n), r))
+        x0 = np.zeros(n)
+        solve(problem, x0, "chance")
+        r, tm = timed(partial(ours, problem, x0, 0, tolerance=5e-3), max(1, args.repeats // 3))
+        c = solve(problem, x0, "chance").results[0]
+        best = max(monte_carlo(problem, x0, np.asarray(q.input_sequence), 200_000, seed=99).probability
+                   for q in (r, c))
+        row(f"n={n} T=[-{t},{t}]^n", r, tm, f"Boole {r.chance_bound:.4f}  best plan by MC {best:.4f} "
+            f"(gap {best - r.lower_bound:.4f})  " + check(problem, x0, r))
 
 
 def figure1(args) -> None:
