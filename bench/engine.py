@@ -29,7 +29,7 @@ from worker import Options, Problem, solve  # noqa: E402
 from worker.montecarlo import monte_carlo  # noqa: E402
 from worker.precompute import precompute  # noqa: E402
 
-OUT = Path(__file__).resolve().parent / "out"
+OUT = Path(__file__).resolve().parent / "figures"
 
 
 def timed(fn, repeats: int):

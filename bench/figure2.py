@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.cases import double_integrator  # noqa: E402
 from worker import Options, solve  # noqa: E402
 
-OUT = Path(__file__).resolve().parent / "out"
+OUT = Path(__file__).resolve().parent / "figures"
 
 
 def _ftbu(tolerance: float, x0s: np.ndarray):

@@ -1,0 +1,123 @@
+"""Schema-driven fuzzing of the service with schemathesis 4, in process (ASGI), against the committed
+``openapi/openapi.json``: every response must match the document and none may be a 5xx.
+
+The app runs with a real process pool and tight limits (small dimensions, horizon, batch and time
+limit) so that every generated request that passes validation finishes in seconds.  ``tests/test_fuzz.py``
+runs a few hundred cases; this script runs a longer campaign and prints the figures.
+
+Usage: python -m bench.fuzz [--examples 200] [--max-seconds 600] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import hypothesis
+import schemathesis
+from fastapi import FastAPI
+from hypothesis import HealthCheck, Phase
+from schemathesis.specs.openapi.checks import positive_data_acceptance
+from starlette.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+__all__ = ["AUTH", "EXCLUDED_CHECKS", "LIMITS", "SCHEMA_PATH", "fuzz_app", "load_schema", "running"]
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHEMA_PATH = ROOT / "openapi" / "openapi.json"
+
+LIMITS: dict[str, Any] = {
+    "workers": 2, "queue_size": 16, "max_dim": 4, "max_horizon": 12, "max_dim_horizon": 40, "max_batch": 3,
+    "max_time_limit_s": 1.0, "max_mc_samples": 20_000, "max_dp_cells": 20_000, "max_dp_inputs": 50,
+    "timeout_grace_s": 3.0, "shutdown_grace_s": 0.5, "log_level": "error", "token": "fuzz-token",
+}
+"""Server limits that keep every accepted generated request short (and a token: the document declares one)."""
+
+AUTH = {"Authorization": "Bearer fuzz-token"}
+
+EXCLUDED_CHECKS = [positive_data_acceptance]
+"""A schema-valid body may still be a 422: shapes across fields (A is n x n, x0 has n entries), PSD
+covariances and registered system ids are checked by the service, not expressible in JSON Schema."""
+
+
+def fuzz_app(data_dir: Path) -> FastAPI:
+    """The service with :data:`LIMITS` and its job store in ``data_dir``."""
+    return create_app(Settings(data_dir=data_dir, **LIMITS))
+
+
+def load_schema(app: FastAPI) -> Any:
+    """The committed OpenAPI document, its calls sent to ``app`` in process."""
+    schema = schemathesis.openapi.from_path(str(SCHEMA_PATH))
+    schema.app = app
+    return schema
+
+
+@contextmanager
+def running(app: FastAPI) -> Iterator[None]:
+    """Run the app's lifespan (pool and job store) around the block."""
+    with TestClient(app):
+        yield
+
+
+def campaign(examples: int, max_seconds: float, seed: int) -> dict[str, Any]:
+    """Fuzz every operation with up to ``examples`` cases each; counts by status and the failures."""
+    statuses: collections.Counter[int] = collections.Counter()
+    failures: list[str] = []
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory() as tmp:
+        app = fuzz_app(Path(tmp))
+        schema = load_schema(app)
+        with running(app):
+            for result in schema.get_all_operations():
+                operation = result.ok()
+                left = max_seconds - (time.monotonic() - t0)
+                if left <= 0:
+                    break
+
+                @hypothesis.given(case=operation.as_strategy())
+                @hypothesis.settings(max_examples=examples, deadline=None, database=None, derandomize=False,
+                                     phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+                @hypothesis.seed(seed)
+                def check(case: Any) -> None:
+                    if time.monotonic() - t0 > max_seconds:
+                        return
+                    try:
+                        response = case.call_and_validate(headers=AUTH, excluded_checks=EXCLUDED_CHECKS)
+                    except (Exception, BaseExceptionGroup) as exc:  # a failed check: record it and keep fuzzing
+                        failures.append(f"{operation.label}: {type(exc).__name__}: {str(exc)[:300]}")
+                        statuses[getattr(getattr(exc, "response", None), "status_code", 0)] += 1
+                    else:
+                        statuses[response.status_code] += 1
+
+                check()
+    return {"cases": sum(statuses.values()), "statuses": dict(sorted(statuses.items())),
+            "server_errors": sum(n for s, n in statuses.items() if s >= 500), "failures": failures,
+            "seconds": time.monotonic() - t0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--examples", type=int, default=200, help="cases per operation (default 200)")
+    parser.add_argument("--max-seconds", type=float, default=600.0, help="stop after this long (default 600)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    out = campaign(args.examples, args.max_seconds, args.seed)
+    print(f"# fuzz: schemathesis {schemathesis.__version__ if hasattr(schemathesis, '__version__') else ''} "
+          f"examples/operation={args.examples} seed={args.seed}")
+    print(f"cases {out['cases']}  statuses {out['statuses']}  5xx {out['server_errors']}  "
+          f"failed checks {len(out['failures'])}  time {out['seconds']:.0f} s")
+    for line in out["failures"][:20]:
+        print("  " + line)
+    return 1 if out["failures"] or out["server_errors"] else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
