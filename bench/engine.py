@@ -6,7 +6,7 @@ Baseline (run in the same process): the stacked box probability by
 ``scipy.stats.multivariate_normal.cdf`` (fixed seed) maximized by
 ``scipy.optimize.minimize`` (SLSQP, bounds, finite differences) on -log p.
 Every certified bound printed here is checked against plain Monte Carlo of the
-returned inputs.  Writes ``bench/out/figure1.png`` (time per query against n).
+returned inputs.  Writes ``bench/figures/figure1.png`` (time per query against n).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ service's pool would run them; one BLAS thread each) and one DP solve (many x0
 reuse it).  Prints the fraction of points with V* > 0.01 whose
 relative gap (V* - W*)/V* is below 30% (the paper: 77.57% with pattern search),
 and the number of points where W* > V* + tolerance (must be 0 against a
-converged DP).  Writes heatmaps to bench/out/figure2.png.
+converged DP).  Writes heatmaps to bench/figures/figure2.png.
 """
 
 from __future__ import annotations
