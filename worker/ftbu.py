@@ -22,10 +22,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .batch import run_batch
 from .chance import boole_bound, maximize_boole
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
-from .montecarlo import monte_carlo
 from .precompute import Precomputed, cached_precompute
 from .problem import Gaussian, Options, Problem, QueryResult
 
@@ -188,18 +188,7 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds
     points = _Points(pre.dim, options)
-    end = start + options.time_limit_s
-    results = []
-    for i, x0 in enumerate(x0s):
-        now = time.perf_counter()
-        deadline = now + max(end - now, 0.0) / (len(x0s) - i)
-        t0 = time.perf_counter()
-        res = _one(problem, pre, x0, method, options, given, points, deadline)
-        if options.mc_samples > 0 and res.input_sequence is not None:
-            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
-            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
-        res.solve_s = time.perf_counter() - t0
-        results.append(res)
-        if progress is not None:
-            progress((i + 1) / len(x0s))
+    results = run_batch(problem, x0s, options, start,
+                        lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),
+                        progress)
     return results, hit, pre_s

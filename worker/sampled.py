@@ -42,10 +42,10 @@ import numpy as np
 from scipy.special import expit, logsumexp
 from scipy.stats import beta, norm
 
+from .batch import run_batch
 from .chance import maximize_boole
 from .disturbances import Samples
 from .inputs import interior_point, make_feasible, maximize
-from .montecarlo import monte_carlo
 from .precompute import cached_precompute
 from .problem import Gaussian, Options, Problem, QueryResult, System
 from .sets import intervals_of, stack_intervals
@@ -301,17 +301,6 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
     start = time.perf_counter()
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start
-    end = start + options.time_limit_s
-    results = []
-    for i, x0 in enumerate(x0s):
-        now = time.perf_counter()
-        deadline = now + max(end - now, 0.0) / (len(x0s) - i)
-        res = _one(problem, draws, x0, options, given, deadline, i)
-        if options.mc_samples > 0 and res.input_sequence is not None:
-            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
-            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
-        res.solve_s = time.perf_counter() - now
-        results.append(res)
-        if progress is not None:
-            progress((i + 1) / len(x0s))
+    results = run_batch(problem, x0s, options, start,
+                        lambda i, x0, deadline: _one(problem, draws, x0, options, given, deadline, i), progress)
     return results, hit, pre_s

@@ -1,0 +1,33 @@
+"""The batch loop shared by the open-loop methods: one time budget, the optional MC check, progress."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .montecarlo import monte_carlo
+from .problem import Options, Problem, QueryResult
+
+__all__ = ["run_batch"]
+
+SolveOne = Callable[[int, np.ndarray, float], QueryResult]   # (index, x0, deadline) -> result
+
+
+def run_batch(problem: Problem, x0s: np.ndarray, options: Options, start: float, solve_one: SolveOne,
+              progress: Callable[[float], None] | None) -> list[QueryResult]:
+    """Solve every x0 in turn, each with an equal share of what is left of ``options.time_limit_s``."""
+    end = start + options.time_limit_s
+    results = []
+    for i, x0 in enumerate(x0s):
+        now = time.perf_counter()
+        res = solve_one(i, x0, now + max(end - now, 0.0) / (len(x0s) - i))
+        if options.mc_samples > 0 and res.input_sequence is not None:
+            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
+            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+        res.solve_s = time.perf_counter() - now
+        results.append(res)
+        if progress is not None:
+            progress((i + 1) / len(x0s))
+    return results
