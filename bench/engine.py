@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
-from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -28,6 +27,7 @@ from tests.cases import X1, X2, chain_problem  # noqa: E402
 from worker import Options, Problem, solve  # noqa: E402
 from worker.montecarlo import monte_carlo  # noqa: E402
 from worker.precompute import precompute  # noqa: E402
+from worker.threads import limit_blas_threads  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures"
 
@@ -174,7 +174,7 @@ def figure1(args) -> None:
 
 
 def main() -> None:
-    threadpool_limits(1)      # as in the service's worker processes
+    limit_blas_threads()      # as in the service's worker processes
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--skip-baseline", action="store_true")

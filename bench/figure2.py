@@ -20,12 +20,12 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.cases import double_integrator  # noqa: E402
 from worker import Options, solve  # noqa: E402
+from worker.threads import limit_blas_threads  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures"
 
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--processes", type=int, default=2, help="worker processes sharing the FTBU batch")
     ap.add_argument("--gap-tolerance", type=float, default=0.005, help="allowed W* - V* (DP discretization)")
     args = ap.parse_args()
-    threadpool_limits(1)
+    limit_blas_threads()
     problem = double_integrator()
     axis = np.round(np.arange(-1.0, 1.0 + 1e-9, 0.05), 10)
     xx, yy = np.meshgrid(axis, axis, indexing="ij")
@@ -52,8 +52,7 @@ def main() -> None:
     t_dp = time.perf_counter() - t0
     t0 = time.perf_counter()
     halves = np.array_split(x0s, args.processes)
-    with ProcessPoolExecutor(args.processes, mp_context=get_context("spawn"), initializer=threadpool_limits,
-                             initargs=(1,)) as pool:
+    with ProcessPoolExecutor(args.processes, mp_context=get_context("spawn"), initializer=limit_blas_threads) as pool:
         parts = list(pool.map(_ftbu, [args.tolerance] * len(halves), halves))
     t_ftbu = time.perf_counter() - t0
     ftbu_results = [r for part in parts for r in part]

@@ -1,5 +1,5 @@
 """Test-session setup: one BLAS thread, as in the service's worker processes (2-core machines)."""
 
-from threadpoolctl import threadpool_limits
+from worker.threads import limit_blas_threads
 
-threadpool_limits(1)
+_LIMITS = limit_blas_threads()

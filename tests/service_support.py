@@ -46,6 +46,7 @@ def di_request(method: str = "chance", **options: Any) -> dict[str, Any]:
 
 N40 = 40
 X40 = [-8.5, 8.0] * (N40 // 2)
+X40_SLOW = [2.5] * N40    # W* ~ 0.9836 with a nonzero standard error: certification can always use more points
 """DESIGN section 6, n = 40: the alternating initial state (W* ~ 0.999)."""
 
 
@@ -59,7 +60,7 @@ def timed_request(seconds: float, x0: list | None = None) -> dict[str, Any]:
         "input_set": {"lower": [-1.0], "upper": [1.0]},
         "safe_set": {"lower": [-10.0] * N40, "upper": [10.0] * N40},
         "target_set": {"lower": [-8.0] * N40, "upper": [8.0] * N40},
-        "x0": X40 if x0 is None else x0,
+        "x0": X40_SLOW if x0 is None else x0,
         "method": "ftbu",
         "options": {"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20},
     }

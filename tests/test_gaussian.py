@@ -8,21 +8,32 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
+from tests.cases import X1, double_integrator
 from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
+from worker.dense import estimate_dense, prioritized
 from worker.gaussian import estimate, genz, point_set
 from worker.precompute import precompute
 
+ORDERS = ["time", "prioritized"]
 
-def _estimate(problem: Problem, x0, U, per: int = 1024, seed: int = 11, randomizations: int = 8):
+
+def _estimate(problem: Problem, x0, U, per: int = 1024, seed: int = 11, randomizations: int = 8,
+              order: str = "time"):
+    """The time-ordered recursion, or the prioritized one where it applies (else the time-ordered)."""
     pre = precompute(problem)
-    return estimate(pre, np.asarray(x0, float), np.asarray(U, float), point_set(pre.dim, per, randomizations, seed))
+    x0, U = np.asarray(x0, float), np.asarray(U, float)
+    factor = prioritized(pre, x0, U) if order == "prioritized" else None
+    if factor is None:
+        return estimate(pre, x0, U, point_set(pre.dim, per, randomizations, seed))
+    return estimate_dense(factor, point_set(factor[0].shape[0], per, randomizations, seed))
 
 
-def test_one_step_closed_form():
+@pytest.mark.parametrize("order", ORDERS)
+def test_one_step_closed_form(order):
     system = System([[0.9]], [[0.5]], Gaussian([0.1], [[0.04]]))
     problem = Problem(system, 1, Box([-1], [1]), (Box([-0.2], [0.3]),))
-    e = _estimate(problem, [0.2], [[-0.4]])
+    e = _estimate(problem, [0.2], [[-0.4]], order=order)
     mean = 0.9 * 0.2 - 0.2 + 0.1
     truth = norm.cdf(0.3, mean, 0.2) - norm.cdf(-0.2, mean, 0.2)
     assert e.std_error < 1e-12   # one step, one variable: the weight is the exact mass
@@ -31,20 +42,21 @@ def test_one_step_closed_form():
 
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(a=st.floats(0.5, 1.2), b=st.floats(0.2, 1.0), x0=st.floats(-0.5, 0.5),
-       std=st.floats(0.1, 0.5), seed=st.integers(0, 10_000))
-def test_one_dimensional_tube_against_quadrature(a, b, x0, std, seed):
+       std=st.floats(0.1, 0.5), seed=st.integers(0, 10_000), order=st.sampled_from(ORDERS))
+def test_one_dimensional_tube_against_quadrature(a, b, x0, std, seed, order):
     rng = np.random.default_rng(seed)
     N = 4
     us = rng.uniform(-0.3, 0.3, N)
     sets = [(-1.0 - rng.uniform(0, 0.5), 1.0 + rng.uniform(0, 0.5)) for _ in range(N)]
     system = System([[a]], [[b]], Gaussian([0.0], [[std ** 2]]))
     problem = Problem(system, N, Box([-1], [1]), tuple(Box([lo], [hi]) for lo, hi in sets))
-    e = _estimate(problem, [x0], us[:, None])
+    e = _estimate(problem, [x0], us[:, None], order=order)
     truth = tube_probability_1d(a, b, x0, list(us), 0.0, std, sets)
     assert abs(e.value - truth) <= 4 * e.std_error + 2e-4
 
 
-def test_independent_coordinates_factorize():
+@pytest.mark.parametrize("order", ORDERS)
+def test_independent_coordinates_factorize(order):
     """Diagonal dynamics, diagonal covariance, box sets: r is the product of 1-D probabilities."""
     a, b, std = np.array([0.95, 1.05, 0.8]), np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.15, 0.3])
     N = 5
@@ -54,7 +66,7 @@ def test_independent_coordinates_factorize():
     lo, hi = np.array([-1.0, -0.8, -1.2]), np.array([1.1, 0.9, 1.0])
     system = System(np.diag(a), b[:, None], Gaussian(np.zeros(3), np.diag(std ** 2)))
     problem = Problem(system, N, Box([-1], [1]), (Box(lo, hi),) * N)
-    e = _estimate(problem, x0, U)
+    e = _estimate(problem, x0, U, order=order)
     truth = np.prod([tube_probability_1d(a[i], b[i], x0[i], list(U[:, 0]), 0.0, std[i], [(lo[i], hi[i])] * N)
                      for i in range(3)])
     assert abs(e.value - truth) <= 4 * e.std_error + 2e-4
@@ -90,12 +102,12 @@ def _random_problem(seed: int, ltv: bool, polytope: bool, f_shape: bool, singula
 
 @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), ltv=st.booleans(), polytope=st.booleans(), f_shape=st.booleans(),
-       singular=st.booleans())
-def test_estimator_against_brute_monte_carlo(seed, ltv, polytope, f_shape, singular):
+       singular=st.booleans(), order=st.sampled_from(ORDERS))
+def test_estimator_against_brute_monte_carlo(seed, ltv, polytope, f_shape, singular, order):
     problem, x0, U = _random_problem(seed, ltv, polytope, f_shape, singular)
     # 16 randomizations: the standard error over 8 is itself noisy (Student t with 7 dof has heavy
     # tails), and this comparison runs on many random systems
-    e = _estimate(problem, x0, U, per=256, seed=seed, randomizations=16)
+    e = _estimate(problem, x0, U, per=256, seed=seed, randomizations=16, order=order)
     p, se = brute_monte_carlo(problem, x0, U, 200_000, seed + 1)
     assert abs(e.value - p) <= 5 * np.hypot(e.std_error, se) + 1e-4
 
@@ -141,3 +153,21 @@ def test_gradient_matches_finite_differences():
 def test_invalid_covariance_is_rejected(bad):
     with pytest.raises(ValueError, match="disturbance.cov"):
         Gaussian(np.zeros(2), bad)
+
+
+def test_prioritized_applies_exactly_when_the_row_covariance_is_regular():
+    """Boxes with full-rank noise: prioritized; more rows than noise dimensions: time order."""
+    box, x0, U = _random_problem(1, True, False, False, False)
+    assert prioritized(precompute(box), x0, U) is not None
+    poly, x0, U = _random_problem(1, True, True, False, False)     # 5 rows per step, 3 noise dimensions
+    assert prioritized(precompute(poly), x0, U) is None
+
+
+def test_prioritized_has_far_lower_variance_on_the_double_integrator():
+    """The reason certification uses it (measured: ~50x lower standard error at 4096 points)."""
+    problem = double_integrator()
+    U = np.r_[-np.ones(9), 0.76][:, None]
+    t = _estimate(problem, X1, U, per=512, order="time")
+    p = _estimate(problem, X1, U, per=512, order="prioritized")
+    assert p.std_error < t.std_error / 10
+    assert abs(p.value - t.value) <= 4 * np.hypot(p.std_error, t.std_error)

@@ -98,9 +98,11 @@ def test_repeated_system_hits_the_cache_and_is_faster(client: Client) -> None:
 
 
 def test_job_lifecycle_with_progress(server: LiveServer, client: Client) -> None:
-    x0s = [X40, X40[::-1], [2.5] * N40, [0.0] * N40]
+    # the request certifies until its time limit (shared by the initial states), so the batch
+    # outlasts many polls whatever the engine's speed
+    x0s = [X40, X40[::-1], [2.5] * N40, [0.0] * N40] * 2
     with httpx.Client(base_url=server.url) as http:
-        response = http.post("/v1/jobs", json=timed_request(2.0, x0=x0s))
+        response = http.post("/v1/jobs", json=timed_request(4.0, x0=x0s))
     assert response.status_code == 202
     job_id = response.json()["id"]
     assert response.json()["status"] == "queued"
@@ -108,7 +110,7 @@ def test_job_lifecycle_with_progress(server: LiveServer, client: Client) -> None
     seen = set()
     while (job := client.get_job(job_id)).status in ("queued", "running"):
         seen.add(job.progress)
-        time.sleep(0.05)
+        time.sleep(0.01)
     assert job.status == "succeeded", job
     assert job.progress == 1.0 and job.error is None
     assert any(0 < p < 1 for p in seen), seen
@@ -150,7 +152,7 @@ def test_time_limit_returns_the_best_bound_so_far(client: Client) -> None:
     elapsed = time.monotonic() - t0
     (res,) = answer.results
     assert res.status == "time_limit"
-    assert 0.99 < res.lower_bound <= 1.0    # certified so far (the true W* ~ 0.9992)
+    assert 0.98 < res.lower_bound <= 0.9836 + 0.0003   # certified so far (DESIGN: W* ~ 0.98359 +- 0.00013)
     assert elapsed < 1.0 + 5.0              # answered by the engine, well before the hard timeout
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from .batch import run_batch
 from .chance import boole_bound, maximize_boole
+from .dense import estimate_dense, prioritized
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
@@ -35,6 +36,7 @@ _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
 _MAX_RATE = 0.75       # assumed QMC error decay M^-rate is clamped to [0.5, this]: pilot rates are noisy
 _SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
+_ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
 
 
 def _pow2(x: float) -> int:
@@ -53,19 +55,18 @@ class _Points:
     _bytes = 0
     MAX_BYTES = 512 << 20
 
-    def __init__(self, dim: int, options: Options) -> None:
-        self.dim = dim
+    def __init__(self, options: Options) -> None:
         self.options = options
 
-    def get(self, stream: int, per_randomization: int) -> PointSet:
+    def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
         o = self.options
-        key = (self.dim, o.seed, o.randomizations, stream, per_randomization)
+        key = (dim, o.seed, o.randomizations, stream, per_randomization)
         cache = _Points._cache
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
         seed = np.random.SeedSequence([o.seed, stream, per_randomization])
-        ps = point_set(self.dim, per_randomization, o.randomizations, seed)
+        ps = point_set(dim, per_randomization, o.randomizations, seed)
         cache[key] = ps
         _Points._bytes += ps.points.nbytes
         while _Points._bytes > _Points.MAX_BYTES and len(cache) > 1:
@@ -74,37 +75,60 @@ class _Points:
         return ps
 
 
+def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
+               points: _Points) -> tuple[Callable[[int, int], Estimate], int]:
+    """``(stream, points per randomization) -> Estimate`` for the plan: the prioritized estimator
+    (far lower variance) when the stacked rows allow it, else the time-ordered recursion.
+    Also the number of truncated-normal factors in each weight (for the rounding allowance)."""
+    factor = prioritized(pre, x0, U)
+    if factor is None:
+        return (lambda stream, size: estimate(pre, x0, U, points.get(pre.dim, stream, size))), pre.dim
+    rows = factor[0].shape[0]
+    return (lambda stream, size: estimate_dense(factor, points.get(rows, stream, size))), rows
+
+
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
             deadline: float, floor: float = 0.0) -> tuple[Estimate, float, bool]:
     """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
 
-    Two pilot sets (sizes m and 4m) measure how fast the standard error falls
-    (QMC beats 1/sqrt(M), by how much depends on the integrand; the measured
-    rate is clamped) and size the final set; the final set alone gives the bound, so the sizing never biases
-    it.  When the pilots show that no sample size can beat ``floor`` (an exact
-    bound already in hand) by the tolerance, the pilot is returned with a
-    sampled bound of 0 and the caller keeps ``floor``.
+    Pilot sets size the final set; the final set alone gives the bound, so the
+    sizing never biases it.  A small pilot (m points per randomization) that
+    already meets the tolerance at the slowest plausible rate (1/sqrt(M)) sends
+    straight to a final set of m; otherwise a second pilot of 4m measures how
+    fast the standard error falls (QMC beats 1/sqrt(M) by an integrand-dependent
+    amount; the measured rate is clamped).  When the pilots show that no sample
+    size can beat ``floor`` (an exact bound already in hand) by the tolerance,
+    the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
     """
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
-    small = estimate(pre, x0, U, points.get(_PILOT_STREAM, m0))
-    if small.std_error == 0.0:
-        return small, max(0.0, small.value), False
+    target = _SIZE_SAFETY * options.tolerance
+    est, factors = _estimator(pre, x0, U, points)
+    # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
+    # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
+    rounding = factors * _ROUNDING
     t0 = time.perf_counter()
-    pilot = estimate(pre, x0, U, points.get(_PILOT2_STREAM, 4 * m0))
+    pilot = est(_PILOT_STREAM, m0)
     per_point = (time.perf_counter() - t0) / pilot.samples
+    if pilot.std_error == 0.0:
+        return pilot, max(0.0, pilot.value - rounding), False
+    if tq * pilot.std_error <= target:
+        need = 1.0
+    else:
+        small = pilot
+        pilot = est(_PILOT2_STREAM, 4 * m0)
+        rate = 1.0 if pilot.std_error == 0.0 else float(
+            np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
+        need = 4 * m0 * (tq * pilot.std_error / target) ** (1.0 / rate)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, False
-    if pilot.std_error == 0.0:
-        rate = 1.0
-    else:
-        rate = float(np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
-    need = 4 * m0 * (tq * pilot.std_error / (_SIZE_SAFETY * options.tolerance)) ** (1.0 / rate)
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
-    size = min(_pow2(need), _pow2(options.max_points), max(m0, _pow2(budget) // 2))
-    timed_out = size < min(_pow2(need), _pow2(options.max_points))
-    final = estimate(pre, x0, U, points.get(_FINAL_STREAM, size))
-    return final, max(0.0, final.value - tq * final.std_error), timed_out
+    # never below the small pilot's size: the t margin assumes roughly normal randomization means
+    want = max(m0, min(_pow2(need), _pow2(options.max_points)))
+    size = min(want, max(m0, _pow2(budget) // 2))
+    timed_out = size < want
+    final = est(_FINAL_STREAM, size)
+    return final, max(0.0, final.value - tq * final.std_error - rounding), timed_out
 
 
 def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
@@ -139,7 +163,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
 
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
-        ps = points.get(_OPT_STREAM, _pow2(options.optimizer_points))
+        ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
 
         def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
             w, dlogw = genz(pre, x0, Ux, ps.points, gradient=True)
@@ -164,7 +188,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         # Boole's exact bound at the warm start beats the sampled certificate of the optimum
         # (near-certain events, where Boole is tight): return the warm start with its bound.
         U, lower, source = U_c, chance, "boole"
-        est = estimate(pre, x0, U, points.get(_REPORT_STREAM, max(est.samples // options.randomizations, 1)))
+        est = _estimator(pre, x0, U, points)[0](_REPORT_STREAM, max(est.samples // options.randomizations, 1))
         message = "Boole's analytic bound at the chance-constrained inputs exceeds the sampled certificate"
     status = "time_limit" if timed_out else ("checked" if given is not None else
                                              ("optimal" if converged else "iteration_limit"))
@@ -187,7 +211,7 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds
-    points = _Points(pre.dim, options)
+    points = _Points(options)
     results = run_batch(problem, x0s, options, start,
                         lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),
                         progress)

@@ -219,7 +219,7 @@ class Options:
     seed: int = 0
     tolerance: float = 1e-3          # target certified margin (t * std_error)
     randomizations: int = 8          # independent RQMC randomizations
-    optimizer_points: int = 64       # points per randomization while optimizing
+    optimizer_points: int = 32       # points per randomization while optimizing
     min_points: int = 64             # points per randomization to start certifying
     max_points: int = 1 << 14        # cap on points per randomization when certifying
     max_iterations: int = 200
