@@ -126,12 +126,12 @@ def table1(args) -> None:
 
 
 def moderate(args) -> None:
-    print("== Moderate probabilities, S = [-1.5,1.5]^n, x0 = 0, tolerance 0.005 ==")
+    print("== Moderate probabilities, S = [-1.5,1.5]^n, x0 = 0 (default tolerance 1e-3) ==")
     for n, t in ((10, 0.6), (20, 0.8), (40, 0.8)):
         problem = chain_problem(n, 1.5, t)
         x0 = np.zeros(n)
         solve(problem, x0, "chance")
-        r, tm = timed(partial(ours, problem, x0, 0, tolerance=5e-3), max(1, args.repeats // 3))
+        r, tm = timed(partial(ours, problem, x0, 0), max(1, args.repeats // 3))
         c = solve(problem, x0, "chance").results[0]
         best = max(monte_carlo(problem, x0, np.asarray(q.input_sequence), 200_000, seed=99).probability
                    for q in (r, c))

@@ -23,13 +23,15 @@ import hypothesis
 import schemathesis
 from fastapi import FastAPI
 from hypothesis import HealthCheck, Phase
+from schemathesis.core.failures import Failure, FailureGroup
+from schemathesis.openapi.checks import AllowHeaderMismatch, UndefinedStatusCode
+from schemathesis.python.asgi import shutdown_lifespans
 from schemathesis.specs.openapi.checks import positive_data_acceptance
-from starlette.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
 
-__all__ = ["AUTH", "EXCLUDED_CHECKS", "LIMITS", "SCHEMA_PATH", "fuzz_app", "load_schema", "running"]
+__all__ = ["AUTH", "EXCLUDED_CHECKS", "LIMITS", "SCHEMA_PATH", "fuzz_app", "load_schema", "running", "validate"]
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_PATH = ROOT / "openapi" / "openapi.json"
@@ -48,6 +50,35 @@ EXCLUDED_CHECKS = [positive_data_acceptance]
 covariances and registered system ids are checked by the service, not expressible in JSON Schema."""
 
 
+def known_deviation(failure: Failure) -> bool:
+    """Documented gaps left to the service's owners (see the README's Reliability section).
+
+    - a body that is not UTF-8 gets FastAPI's 400 "There was an error parsing the body", not in the document;
+    - Starlette's 405 lists in ``Allow`` only the methods of the first route matching the path.
+    """
+    return ((isinstance(failure, UndefinedStatusCode) and failure.status_code == 400)
+            or isinstance(failure, AllowHeaderMismatch))
+
+
+def validate(case: Any) -> tuple[Any, list[str]]:
+    """Send ``case`` and run the checks; the response and the known deviations seen.
+
+    Raises :class:`FailureGroup` with every other failed check.
+    """
+    try:
+        return case.call_and_validate(headers=AUTH, excluded_checks=EXCLUDED_CHECKS), []
+    except FailureGroup as group:
+        known = [f for f in group.exceptions if known_deviation(f)]
+        rest = [f for f in group.exceptions if not known_deviation(f)]
+        if rest:
+            raise FailureGroup(rest, str(group)) from None
+        return None, [f"{case.operation.label}: {f.title}" for f in known]
+    except Failure as failure:
+        if known_deviation(failure):
+            return None, [f"{case.operation.label}: {failure.title}"]
+        raise
+
+
 def fuzz_app(data_dir: Path) -> FastAPI:
     """The service with :data:`LIMITS` and its job store in ``data_dir``."""
     return create_app(Settings(data_dir=data_dir, **LIMITS))
@@ -61,21 +92,27 @@ def load_schema(app: FastAPI) -> Any:
 
 
 @contextmanager
-def running(app: FastAPI) -> Iterator[None]:
-    """Run the app's lifespan (pool and job store) around the block."""
-    with TestClient(app):
+def running() -> Iterator[None]:
+    """Stop the apps' lifespans (pool and job store) after the block.
+
+    Schemathesis starts an app's lifespan on its first call and keeps it for the process.
+    """
+    try:
         yield
+    finally:
+        shutdown_lifespans()
 
 
 def campaign(examples: int, max_seconds: float, seed: int) -> dict[str, Any]:
     """Fuzz every operation with up to ``examples`` cases each; counts by status and the failures."""
     statuses: collections.Counter[int] = collections.Counter()
     failures: list[str] = []
+    deviations: collections.Counter[str] = collections.Counter()
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         app = fuzz_app(Path(tmp))
         schema = load_schema(app)
-        with running(app):
+        with running():
             for result in schema.get_all_operations():
                 operation = result.ok()
                 left = max_seconds - (time.monotonic() - t0)
@@ -90,17 +127,19 @@ def campaign(examples: int, max_seconds: float, seed: int) -> dict[str, Any]:
                     if time.monotonic() - t0 > max_seconds:
                         return
                     try:
-                        response = case.call_and_validate(headers=AUTH, excluded_checks=EXCLUDED_CHECKS)
-                    except (Exception, BaseExceptionGroup) as exc:  # a failed check: record it and keep fuzzing
-                        failures.append(f"{operation.label}: {type(exc).__name__}: {str(exc)[:300]}")
-                        statuses[getattr(getattr(exc, "response", None), "status_code", 0)] += 1
-                    else:
+                        response, known = validate(case)
+                    except (Exception, BaseExceptionGroup) as exc:  # a failed check: record it, keep fuzzing
+                        failures.append(f"{case.operation.label}: {type(exc).__name__}: {str(exc)[:300]}")
+                        statuses[0] += 1
+                        return
+                    deviations.update(known)
+                    if response is not None:
                         statuses[response.status_code] += 1
 
                 check()
-    return {"cases": sum(statuses.values()), "statuses": dict(sorted(statuses.items())),
+    return {"cases": sum(statuses.values()) + sum(deviations.values()), "statuses": dict(sorted(statuses.items())),
             "server_errors": sum(n for s, n in statuses.items() if s >= 500), "failures": failures,
-            "seconds": time.monotonic() - t0}
+            "deviations": dict(deviations), "seconds": time.monotonic() - t0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
           f"examples/operation={args.examples} seed={args.seed}")
     print(f"cases {out['cases']}  statuses {out['statuses']}  5xx {out['server_errors']}  "
           f"failed checks {len(out['failures'])}  time {out['seconds']:.0f} s")
+    for what, n in out["deviations"].items():
+        print(f"  known deviation x{n}: {what}")
     for line in out["failures"][:20]:
         print("  " + line)
     return 1 if out["failures"] or out["server_errors"] else 0

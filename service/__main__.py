@@ -19,6 +19,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port (default 8000)")
     parser.add_argument("--workers", type=int, help="worker processes (default: the number of CPUs)")
+    parser.add_argument("--scheduler", help="run on the Dask cluster of this scheduler, e.g. tcp://host:8786 "
+                        "(default: a local process pool)")
     parser.add_argument("--data-dir", help="directory of the SQLite job store (default ./data)")
     parser.add_argument("--token", help="require this bearer token on /v1/* and /underapprox (default: off)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="default info")

@@ -37,9 +37,14 @@ server settings; see the README's configuration table."""
 
 
 def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:
-    """The service.  ``executor`` defaults to a :class:`PoolExecutor` built from ``settings``."""
+    """The service.  ``executor`` defaults to a :class:`PoolExecutor` built from ``settings``
+    (a :class:`~worker.dask_executor.DaskExecutor` when ``settings.scheduler`` is set)."""
     settings = settings or Settings()
-    if executor is None:
+    if executor is None and settings.scheduler:
+        from worker.dask_executor import DaskExecutor
+
+        executor = DaskExecutor(settings.scheduler, settings.queue_size)
+    elif executor is None:
         executor = PoolExecutor(settings.workers, settings.queue_size, settings.mp_context,
                                 initializer=entry.initialize, preload=entry.ENGINE_MODULES)
     pool = executor

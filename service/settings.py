@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS; empty (the default) "
         "turns CORS off.")
+    scheduler: str | None = Field(None, description="Address of a Dask scheduler (e.g. `tcp://10.0.0.5:8786`): "
+                                  "run computations on that cluster instead of the local process pool "
+                                  "(needs the `dask` extra); unset (the default) uses the local pool.")
     mp_context: Literal["forkserver", "spawn"] = Field("forkserver", description="Worker start method.")
     queue_size: int = Field(128, ge=0, description="Tasks that may wait for a worker beyond the ones running; "
                             "past that requests get 503 with Retry-After.")
@@ -61,9 +64,9 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
-    @field_validator("token", mode="before")
+    @field_validator("token", "scheduler", mode="before")
     @classmethod
-    def _empty_token_is_none(cls, value: object) -> object:
+    def _empty_is_none(cls, value: object) -> object:
         return None if value == "" else value
 
     @property

@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from .gaussian import Estimate, PointSet
-from .kernel import _ndtr, _ndtri, _pdf
+from .kernel import FAST, _ndtr, _ndtri, _pdf
 from .precompute import Precomputed
 
 __all__ = ["MAX_ROWS", "row_covariance", "prioritized", "weights", "estimate_dense"]
@@ -78,7 +78,7 @@ def row_covariance(pre: Precomputed) -> np.ndarray | None:
     return cov
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FAST)
 def _factor(cov, lo, hi):
     """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, ok); ok False if singular."""
     n = cov.shape[0]
@@ -169,7 +169,7 @@ def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray):
     return (L, lo, hi) if ok else None
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FAST)
 def _weights(L, lo, hi, pts):
     M = pts.shape[0]
     n = L.shape[0]

@@ -2,8 +2,9 @@
 
 The service only sees :class:`Executor`: ``submit(fn, payload, timeout=...)``
 returns a :class:`Task` whose ``future`` is a :class:`concurrent.futures.Future`.
-:class:`PoolExecutor` is the local backend (a pebble ``ProcessPool``); a
-distributed backend implements the same protocol.
+:class:`PoolExecutor` is the local backend (a pebble ``ProcessPool``);
+:class:`worker.dask_executor.DaskExecutor` implements the same protocol on a
+``dask.distributed`` cluster.
 
 A task's future ends in one of::
 
@@ -31,6 +32,8 @@ from typing import Any, Protocol
 
 from pebble import ProcessExpired, ProcessPool
 
+from .threads import limit_blas_threads
+
 __all__ = ["Executor", "PoolExecutor", "QueueFull", "Task", "TaskTimeout", "WorkerDied", "ping"]
 
 log = logging.getLogger("reachavoid.executor")
@@ -48,10 +51,12 @@ class QueueFull(Exception):
 
 
 class TaskTimeout(Exception):
-    """The task ran past its hard timeout and its worker was stopped."""
+    """The task ran past its hard timeout; its worker was stopped (``stopped``) or the task abandoned."""
 
-    def __init__(self, timeout: float) -> None:
-        super().__init__(f"the computation ran longer than {timeout:g} s and its worker process was stopped")
+    def __init__(self, timeout: float, stopped: bool = True) -> None:
+        how = ("its worker process was stopped" if stopped
+               else "it was abandoned (its Dask worker finishes it in the background)")
+        super().__init__(f"the computation ran longer than {timeout:g} s and {how}")
         self.timeout = timeout
 
 
@@ -109,9 +114,7 @@ _START, _PROGRESS = "start", "progress"
 def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
     """Runs once in every worker process: one BLAS thread, the event queue, the user initializer."""
     global _EVENTS, _LIMITS
-    from threadpoolctl import threadpool_limits
-
-    _LIMITS = threadpool_limits(limits=1)
+    _LIMITS = limit_blas_threads()
     _EVENTS = events
     if initializer is not None:
         initializer()
@@ -189,7 +192,10 @@ class PoolExecutor:
     # lifecycle
 
     def start(self) -> None:
-        """Start the event relay and the pool, and wait until a worker answers."""
+        """Start the event relay and the pool, and wait until a worker answers (again after a shutdown)."""
+        with self._lock:
+            self._closed = False
+            self._pool = None
         if self._preload and self._ctx.get_start_method() == "forkserver":
             self._ctx.set_forkserver_preload(self._preload)
         self._manager = self._ctx.Manager()

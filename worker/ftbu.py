@@ -36,6 +36,7 @@ _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
 _MAX_RATE = 0.75       # assumed QMC error decay M^-rate is clamped to [0.5, this]: pilot rates are noisy
 _SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
+_MEASURE_RATE_ABOVE = 8   # a second pilot (4x the first) pays off only for finals above 8x the first
 _ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
 
 
@@ -92,10 +93,10 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
 
     Pilot sets size the final set; the final set alone gives the bound, so the
-    sizing never biases it.  A small pilot (m points per randomization) that
-    already meets the tolerance at the slowest plausible rate (1/sqrt(M)) sends
-    straight to a final set of m; otherwise a second pilot of 4m measures how
-    fast the standard error falls (QMC beats 1/sqrt(M) by an integrand-dependent
+    sizing never biases it.  A small pilot (m points per randomization) sizes
+    the final set at the slowest plausible rate (1/sqrt(M)); when that asks for
+    more than 8m, a second pilot of 4m first measures how fast the standard
+    error really falls (QMC beats 1/sqrt(M) by an integrand-dependent
     amount; the measured rate is clamped).  When the pilots show that no sample
     size can beat ``floor`` (an exact bound already in hand) by the tolerance,
     the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
@@ -112,9 +113,8 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     per_point = (time.perf_counter() - t0) / pilot.samples
     if pilot.std_error == 0.0:
         return pilot, max(0.0, pilot.value - rounding), False
-    if tq * pilot.std_error <= target:
-        need = 1.0
-    else:
+    need = m0 * (tq * pilot.std_error / target) ** 2       # at the slowest plausible rate
+    if need > _MEASURE_RATE_ABOVE * m0:                    # worth measuring the actual rate
         small = pilot
         pilot = est(_PILOT2_STREAM, 4 * m0)
         rate = 1.0 if pilot.std_error == 0.0 else float(

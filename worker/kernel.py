@@ -25,6 +25,9 @@ __all__ = ["Packed", "packed", "run"]
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _CHUNK = 64
+FAST = {"reassoc", "contract", "nsz", "arcp"}
+"""numba fast-math flags that let loops vectorize; *not* the no-NaN/no-inf ones, since infinite
+interval ends are meaningful here (measured 2x on the gradient kernel, 2.3x on the dense one)."""
 
 
 @dataclass(frozen=True)
@@ -145,7 +148,7 @@ def _pdf(x: float) -> float:
     return math.exp(-0.5 * x * x) / _SQRT2PI
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FAST)
 def _run(x0, U, pts, grad, A, B, c, GQ, C, lo, hi, T, ptr, order, fixed, nfixed, q, r):
     M = pts.shape[0]
     N, n, _ = A.shape

@@ -1,0 +1,179 @@
+"""The Dask backend against a real ``LocalCluster`` (2 worker processes, 1 thread each): the executor
+contract shared with the local pool (parametrized over both), a Dask worker killed mid-task, and the
+service end to end over HTTP on the cluster."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import CancelledError
+from pathlib import Path
+
+import dask
+import httpx
+import pytest
+from distributed import LocalCluster
+
+from service.client import Client
+from service.models import UnderapproxRequest
+from tests.service_support import X40, LiveServer, di_request, timed_request
+from worker import entry
+from worker.dask_executor import DaskExecutor
+from worker.executor import Executor, PoolExecutor, QueueFull, TaskTimeout, WorkerDied, ping
+
+
+def nap(seconds: float, progress: Callable[[float], None] | None = None) -> int:
+    """Sleep in two halves (reporting 0.5 and 1.0 when asked); the worker's pid."""
+    for step in (0.5, 1.0):
+        time.sleep(seconds / 2)
+        if progress is not None:
+            progress(step)
+    return os.getpid()
+
+
+def die(code: int) -> None:
+    os._exit(code)
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[LocalCluster]:
+    # one retry after a lost worker, then KilledWorker (the default allows 3)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def dask_executor(cluster: LocalCluster) -> Iterator[DaskExecutor]:
+    ex = DaskExecutor(cluster.scheduler_address, queue_size=2)
+    ex.start()
+    yield ex
+    ex.shutdown()
+
+
+@pytest.fixture(scope="module")
+def pool_executor() -> Iterator[PoolExecutor]:
+    ex = PoolExecutor(workers=2, queue_size=2)
+    ex.start()
+    yield ex
+    ex.shutdown()
+
+
+@pytest.fixture(params=["pool", "dask"])
+def executor(request: pytest.FixtureRequest) -> Executor:
+    return request.getfixturevalue(f"{request.param}_executor")
+
+
+def _wait(pids: list, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not pids:
+        assert time.monotonic() < end, "the task never started"
+        time.sleep(0.01)
+
+
+# --- the contract, on both backends ----------------------------------------------------------
+
+
+def test_runs_functions_in_other_processes(executor: Executor) -> None:
+    assert executor.submit(abs, -3).future.result(timeout=30) == 3
+    pids = {executor.submit(ping, None).future.result(timeout=30) for _ in range(4)}
+    assert os.getpid() not in pids
+    assert executor.ready() and executor.workers == 2 and executor.capacity == 4
+
+
+def test_timeout_fails_the_task_promptly(executor: Executor) -> None:
+    t0 = time.monotonic()
+    task = executor.submit(nap, 3.0, timeout=0.5)
+    with pytest.raises(TaskTimeout, match="longer than 0.5 s"):
+        task.future.result(timeout=10)
+    assert time.monotonic() - t0 < 2.5
+    assert executor.in_flight() == 0
+    assert executor.submit(abs, -1).future.result(timeout=30) == 1
+
+
+def test_bounded_queue_and_cancellation(executor: Executor) -> None:
+    pids: list[int] = []
+    tasks = [executor.submit(nap, 2.0, on_start=pids.append) for _ in range(executor.capacity)]
+    assert executor.in_flight() == executor.capacity
+    with pytest.raises(QueueFull):
+        executor.submit(abs, -1)
+    _wait(pids)
+    for task in tasks:
+        assert task.cancel()
+        with pytest.raises(CancelledError):
+            task.future.result(timeout=1)
+    assert executor.in_flight() == 0
+    assert executor.submit(abs, -5).future.result(timeout=30) == 5
+
+
+def test_progress_and_start_are_relayed(executor: Executor) -> None:
+    payload = UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump()
+    seen: list[tuple[str, float]] = []
+    task = executor.submit(entry.run, payload, on_start=lambda pid: seen.append(("start", pid)),
+                           on_progress=lambda f: seen.append(("progress", f)))
+    out = task.future.result(timeout=60)
+    assert len(out["response"]["results"]) == 2
+    assert seen[0] == ("start", out["worker"]["pid"])
+    time.sleep(0.2)
+    assert ("progress", 0.5) in seen
+    assert all(kind == "progress" and f in (0.5, 1.0) for kind, f in seen[1:])
+
+
+def test_exceptions_from_fn_come_back(executor: Executor) -> None:
+    with pytest.raises(ValueError, match="invalid literal"):
+        executor.submit(int, "x").future.result(timeout=30)
+
+
+# --- Dask only -------------------------------------------------------------------------------
+
+
+def test_a_worker_killed_mid_task_is_retried_and_others_complete(dask_executor: DaskExecutor) -> None:
+    pids: list[int] = []
+    victim = dask_executor.submit(nap, 4.0, timeout=30, on_start=pids.append)
+    _wait(pids)
+    first = pids[0]
+    other = dask_executor.submit(nap, 0.5)
+    os.kill(first, signal.SIGKILL)
+    assert victim.future.result(timeout=60) != first          # the scheduler ran it again elsewhere
+    assert len(pids) == 2 and pids[1] != first
+    assert other.future.result(timeout=60) != first
+    assert dask_executor.in_flight() == 0
+    _until_workers(dask_executor, 2)
+
+
+def test_a_task_that_keeps_killing_workers_fails_with_worker_died(dask_executor: DaskExecutor) -> None:
+    fine = dask_executor.submit(nap, 0.2)
+    with pytest.raises(WorkerDied, match="died"):
+        dask_executor.submit(die, 3).future.result(timeout=60)
+    assert isinstance(fine.future.result(timeout=60), int)
+    _until_workers(dask_executor, 2)
+    assert dask_executor.submit(abs, -2).future.result(timeout=30) == 2
+
+
+def _until_workers(ex: DaskExecutor, n: int, timeout: float = 30.0) -> None:
+    """Wait for the nannies to bring the cluster back to ``n`` workers."""
+    assert ex._client is not None
+    ex._client.wait_for_workers(n, timeout=timeout)
+
+
+def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> None:
+    with LiveServer(tmp_path, scheduler=cluster.scheduler_address, queue_size=4) as server, \
+            Client(server.url, timeout=60) as client:
+        with httpx.Client(base_url=server.url) as http:
+            assert http.get("/readyz").json() == {"status": "ready", "workers": 2, "in_flight": 0,
+                                                  "capacity": 6}
+            answer = http.post("/v1/underapprox", json=di_request("ftbu", tolerance=5e-3))
+        assert answer.status_code == 200, answer.text
+        res = answer.json()["results"][0]
+        assert 0.40 < res["lower_bound"] <= res["estimate"] < 0.44       # DESIGN section 6: W* ~ 0.434
+        job_id = client.submit_job(timed_request(1.0, x0=[X40, X40[::-1]])).id
+        seen = set()
+        while (job := client.get_job(job_id)).status in ("queued", "running"):
+            seen.add(job.progress)
+            time.sleep(0.05)
+        assert job.status == "succeeded" and job.progress == 1.0
+        assert all(0.9 < r.lower_bound <= 1.0 for r in job.result.results)
+        assert server.jobs.task_pid(job_id) is None

@@ -1,0 +1,288 @@
+"""The :class:`~worker.executor.Executor` protocol on a ``dask.distributed`` cluster.
+
+:class:`DaskExecutor` connects a :class:`distributed.Client` to a running
+scheduler (``dask scheduler`` + ``dask worker``s, or a ``LocalCluster``) and
+maps Dask's outcomes onto the local pool's::
+
+    result          what ``fn`` returned
+    TaskTimeout     it ran longer than its timeout (enforced here, by a timer; see below)
+    WorkerDied      its worker was lost more often than the scheduler allows (``KilledWorker``)
+    CancelledError  it was cancelled
+    any other       raised by ``fn`` itself
+
+Differences from the local pool, all due to Dask:
+
+- Dask cannot stop a running task.  On a timeout or a cancel the task's future
+  is released and the caller gets its answer at once, but the Dask worker
+  thread stays busy until ``fn`` returns.
+- A worker lost mid-task makes the scheduler run the task again elsewhere (up
+  to ``distributed.scheduler.allowed-failures`` times, default 3); only then
+  does the task fail with :class:`WorkerDied`.  The timeout restarts with each run.
+- Start and progress events travel as Dask events (``Worker.log_event`` ->
+  ``Client.subscribe_topic``), best effort like the pool's.
+
+The engine's caches are module-level, so each Dask worker process keeps its own.
+Needs the ``dask`` extra (``pip install .[dask]``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import threading
+import uuid
+from collections.abc import Callable
+from concurrent.futures import CancelledError, wait
+from typing import Any
+
+from distributed import Client, KilledWorker, get_worker
+
+from .executor import OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from .threads import limit_blas_threads
+
+__all__ = ["DaskExecutor"]
+
+log = logging.getLogger("reachavoid.executor")
+
+_TOPIC = "reachavoid-task"
+_LIMITS: Any = None      # keeps the worker process's threadpoolctl limits alive
+
+
+# --- the worker side -------------------------------------------------------------------------
+
+
+def _event(task_id: str, kind: str, value: Any) -> None:
+    try:
+        get_worker().log_event(_TOPIC, {"task": task_id, "kind": kind, "value": value})
+    except Exception:  # progress is best effort: never fail a computation over it
+        log.debug("task event lost", exc_info=True)
+
+
+class _Reporter:
+    """The progress callback handed to ``fn`` on the Dask worker; throttled to 1% steps."""
+
+    def __init__(self, task_id: str) -> None:
+        self.task_id = task_id
+        self.last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        if fraction >= 1.0 or fraction - self.last >= 0.01:
+            self.last = fraction
+            _event(self.task_id, "progress", fraction)
+
+
+def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) -> Any:
+    """Runs on a Dask worker: one BLAS thread, a start event, then ``fn``."""
+    global _LIMITS
+    if _LIMITS is None:
+        _LIMITS = limit_blas_threads()
+    _event(task_id, "start", os.getpid())
+    if not report:
+        return fn(payload)
+    return fn(payload, progress=_Reporter(task_id))
+
+
+# --- the service side ------------------------------------------------------------------------
+
+
+class DaskExecutor:
+    """Tasks on a Dask cluster at ``address``, with a bounded queue and service-side timeouts.
+
+    ``workers`` is the cluster's total thread count when ``start()`` connects (one
+    task per thread); ``capacity = workers + queue_size``.  ``start()`` waits up to
+    ``connect_timeout`` seconds for the scheduler and at least one worker.
+    """
+
+    def __init__(self, address: str, queue_size: int = 128, connect_timeout: float = 30.0) -> None:
+        self.address = address
+        self.queue_size = max(0, queue_size)
+        self.connect_timeout = connect_timeout
+        self.workers = 0
+        self.capacity = self.queue_size
+        self._client: Client | None = None
+        self._lock = threading.Lock()
+        self._tasks: dict[str, Task] = {}
+        self._inner: dict[str, Any] = {}
+        self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
+        self._timeouts: dict[str, float] = {}
+        self._timers: dict[str, threading.Timer] = {}
+        self._pids: dict[str, int] = {}
+        self._closed = False
+        self._ids = itertools.count(1)
+
+    # lifecycle
+
+    def start(self) -> None:
+        """Connect, wait for a worker, and subscribe to the task events (again after a shutdown)."""
+        client = Client(self.address, timeout=self.connect_timeout, set_as_default=False)
+        try:
+            client.wait_for_workers(1, timeout=self.connect_timeout)
+            self.workers = max(1, sum(client.nthreads().values()))
+        except BaseException:
+            client.close()
+            raise
+        self.capacity = self.workers + self.queue_size
+        client.subscribe_topic(_TOPIC, self._on_event)
+        with self._lock:
+            self._client = client
+            self._closed = False
+
+    def shutdown(self, grace_s: float = 0.0) -> None:
+        """Stop accepting tasks, wait up to ``grace_s`` for running ones, cancel the rest, disconnect."""
+        with self._lock:
+            self._closed = True
+            pending = [t.future for t in self._tasks.values()]
+        if pending and grace_s > 0:
+            wait(pending, timeout=grace_s)
+        with self._lock:
+            leftover = list(self._tasks.values())
+        for task in leftover:
+            task.future.cancel()
+        if self._client is not None:
+            try:
+                self._client.unsubscribe_topic(_TOPIC)
+            except Exception:
+                log.debug("could not unsubscribe", exc_info=True)
+            self._client.close()
+
+    def ready(self) -> bool:
+        """Connected to the scheduler, and at least one worker is there."""
+        client = self._client
+        if self._closed or client is None or client.status != "running":
+            return False
+        return bool(client.scheduler_info(n_workers=1).get("workers"))
+
+    def in_flight(self) -> int:
+        """Tasks submitted and not finished."""
+        return len(self._tasks)
+
+    def task_pid(self, task_id: str) -> int | None:
+        """The pid of the Dask worker process running a task, once its start event arrived."""
+        return self._pids.get(task_id)
+
+    # tasks
+
+    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
+               task_id: str | None = None, on_start: OnStart | None = None,
+               on_progress: OnProgress | None = None) -> Task:
+        """Run ``fn(payload)`` (or ``fn(payload, progress=cb)`` with listeners) on the cluster.
+
+        ``timeout`` counts from the start of each run on a worker.
+        """
+        task = Task(task_id or f"task-{next(self._ids)}")
+        report = on_start is not None or on_progress is not None
+        with self._lock:
+            if self._closed or self._client is None:
+                raise RuntimeError("the executor is not running")
+            if len(self._tasks) >= self.capacity:
+                raise QueueFull(self.capacity)
+            self._tasks[task.id] = task
+            if report:
+                self._listeners[task.id] = (on_start, on_progress)
+            if timeout is not None:
+                self._timeouts[task.id] = timeout
+            try:
+                inner = self._client.submit(_invoke, fn, payload, task.id, report, pure=False,
+                                            key=f"{task.id}-{uuid.uuid4().hex[:8]}")
+            except BaseException:
+                self._forget(task.id)
+                raise
+            task.inner = inner
+            self._inner[task.id] = inner
+        inner.add_done_callback(lambda f: self._done(task, f))
+        task.future.add_done_callback(lambda f: self._release(task) if f.cancelled() else None)
+        return task
+
+    def _forget(self, task_id: str) -> None:
+        """Drop the task's bookkeeping (the caller holds the lock)."""
+        self._tasks.pop(task_id, None)
+        self._inner.pop(task_id, None)
+        self._listeners.pop(task_id, None)
+        self._timeouts.pop(task_id, None)
+        self._pids.pop(task_id, None)
+        timer = self._timers.pop(task_id, None)
+        if timer is not None:
+            timer.cancel()
+
+    def _release(self, task: Task) -> None:
+        """The task's future was cancelled or timed out: release it on the cluster."""
+        with self._lock:
+            inner = self._inner.get(task.id)
+            self._forget(task.id)
+        if inner is not None:
+            try:
+                inner.cancel()
+            except Exception:
+                log.debug("could not cancel %s", task.id, exc_info=True)
+
+    def _done(self, task: Task, inner: Any) -> None:
+        """Client thread: map Dask's outcome onto the task's future."""
+        with self._lock:
+            if self._inner.get(task.id) is not inner:
+                return
+            self._forget(task.id)
+        outer = task.future
+        if outer.done():
+            return
+        status = inner.status
+        if status == "cancelled":
+            outer.cancel()
+            return
+        try:
+            if status == "finished":
+                outer.set_result(inner.result())
+                return
+            error = inner.exception()
+        except CancelledError:
+            outer.cancel()
+            return
+        except Exception as exc:  # the result could not be fetched (the connection broke)
+            error = exc
+        if isinstance(error, KilledWorker):
+            outer.set_exception(WorkerDied(None))
+        else:
+            outer.set_exception(error)
+
+    def _expire(self, task: Task, timeout: float) -> None:
+        """Timer thread: the run outlived its timeout."""
+        if task.future.done():
+            return
+        try:
+            task.future.set_exception(TaskTimeout(timeout, stopped=False))
+        except Exception:   # finished meanwhile
+            return
+        self._release(task)
+
+    def _on_event(self, event: tuple[float, dict]) -> None:
+        """Client event loop: a worker's start or progress event."""
+        msg = event[1]
+        task_id, kind, value = msg["task"], msg["kind"], msg["value"]
+        with self._lock:
+            task = self._tasks.get(task_id)
+            if task is None:
+                return
+            listener = self._listeners.get(task_id)
+            if kind == "start":
+                task.started = True
+                self._pids[task_id] = value
+                timeout = self._timeouts.get(task_id)
+                if timeout is not None:
+                    old = self._timers.pop(task_id, None)
+                    if old is not None:
+                        old.cancel()
+                    timer = threading.Timer(timeout, self._expire, args=(task, timeout))
+                    timer.daemon = True
+                    self._timers[task_id] = timer
+                    timer.start()
+        if listener is None:
+            return
+        on_start, on_progress = listener
+        try:
+            if kind == "start" and on_start is not None:
+                on_start(value)
+            elif kind == "progress" and on_progress is not None:
+                on_progress(value)
+        except Exception:
+            log.exception("task listener failed")
