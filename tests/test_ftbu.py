@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -102,3 +103,19 @@ def test_monte_carlo_check_option():
     r = solve(double_integrator(), X1, "chance", Options(mc_samples=20_000)).results[0]
     assert r.mc_estimate is not None and r.mc_std_error > 0
     assert r.lower_bound <= r.mc_estimate + 4 * r.mc_std_error
+
+
+def test_overflowing_dynamics_are_refused_not_answered_with_nan():
+    system = System(1e200 * np.eye(2), np.eye(2), Gaussian(np.zeros(2), np.eye(2)))
+    problem = Problem.reach_avoid(system, 3, Box([-1, -1], [1, 1]), Box([-2, -2], [2, 2]), Box([-1, -1], [1, 1]))
+    with pytest.raises(ValueError, match="overflow"):
+        solve(problem, [0.0, 0.0], "ftbu")
+
+
+def test_boole_bound_never_rounds_up_to_one_under_noise():
+    """Far-away constraints: every violation probability underflows, yet r < 1 under Gaussian noise."""
+    system = System(np.eye(2), np.eye(2), Gaussian(np.zeros(2), 1e-6 * np.eye(2)))
+    problem = Problem.reach_avoid(system, 2, Box([-1, -1], [1, 1]), Box([-50, -50], [50, 50]),
+                                  Box([-40, -40], [40, 40]))
+    r = solve(problem, [0.0, 0.0], "chance").results[0]
+    assert r.lower_bound < 1.0 and r.lower_bound > 1.0 - 1e-12

@@ -35,7 +35,11 @@ def boole_bound(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> float:
     s = np.where(det, 1.0, r.std)
     with np.errstate(invalid="ignore"):
         v = np.where(det, ((cm < r.lo) | (cm > r.hi)).astype(float), ndtr((r.lo - cm) / s) + ndtr((cm - r.hi) / s))
-    return max(0.0, 1.0 - float(v.sum()))
+    total = float(v.sum())
+    if total == 0.0:
+        return 1.0 if not np.any(r.std > 0.0) else float(np.nextafter(1.0, 0.0))
+    # round down: 1 - total is not exact in floating point, and a bound must not round up
+    return max(0.0, float(np.nextafter(1.0 - total * (1.0 + 1e-12), 0.0)))
 
 
 def _objective(pre: Precomputed, x0: np.ndarray, U: np.ndarray, log_product: bool) -> tuple[float, np.ndarray]:

@@ -170,7 +170,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
             total = w.sum()
             if total <= 0.0:
                 return -1e300, np.zeros(Ux.size)
-            return float(np.log(total / w.size)), (dlogw @ w) / total
+            # a sample whose mass underflowed can carry an infinite d log w with a zero weight
+            used = (w > 0.0) & np.isfinite(dlogw).all(axis=0)
+            return float(np.log(total / w.size)), (dlogw[:, used] @ w[used]) / total
 
         remaining = deadline - time.perf_counter()
         opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining

@@ -121,16 +121,20 @@ def precompute(problem: Problem) -> Precomputed:
     mean_c = np.empty((N, n))
     parts: list[tuple[np.ndarray, ...]] = []
     Phi, Psi, c, S = np.eye(n), np.zeros((n, N * m)), np.zeros(n), np.zeros((n, n))
-    for k, st in enumerate(steps):
-        Phi = st.A @ Phi
-        Psi = st.A @ Psi
-        Psi[:, k * m:(k + 1) * m] += st.B
-        c = st.A @ c + st.c
-        S = st.A @ S @ st.A.T + st.GQ @ st.GQ.T
-        mean_x0[k], mean_U[k], mean_c[k] = Phi, Psi, c
-        C = st.intervals.C
-        parts.append((C @ Phi, C @ Psi, C @ c, st.intervals.lo, st.intervals.hi,
-                      np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0))))
+    with np.errstate(over="ignore", invalid="ignore"):     # an overflow is reported just below
+        for k, st in enumerate(steps):
+            Phi = st.A @ Phi
+            Psi = st.A @ Psi
+            Psi[:, k * m:(k + 1) * m] += st.B
+            c = st.A @ c + st.c
+            S = st.A @ S @ st.A.T + st.GQ @ st.GQ.T
+            mean_x0[k], mean_U[k], mean_c[k] = Phi, Psi, c
+            C = st.intervals.C
+            parts.append((C @ Phi, C @ Psi, C @ c, st.intervals.lo, st.intervals.hi,
+                          np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0))))
+    if not all(np.isfinite(a).all() for a in (mean_x0, mean_U, mean_c, S) + tuple(p[5] for p in parts)):
+        raise ValueError("system: the dynamics overflow double precision over the horizon "
+                         "(state means or covariances reach inf/NaN); rescale the state or shorten the horizon")
     rows = StackedRows(*(np.concatenate(col) if col[0].ndim == 1 else np.vstack(col) for col in zip(*parts,
                                                                                                      strict=True)))
     return Precomputed(key=problem.key(), n=n, m=m, N=N, steps=steps,
