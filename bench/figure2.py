@@ -36,7 +36,7 @@ def _ftbu(tolerance: float, x0s: np.ndarray):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--tolerance", type=float, default=0.01, help="FTBU certified-margin target")
+    ap.add_argument("--tolerance", type=float, default=1e-3, help="FTBU certified-margin target")
     ap.add_argument("--dp-spacing", type=float, default=0.005)
     ap.add_argument("--processes", type=int, default=2, help="worker processes sharing the FTBU batch")
     ap.add_argument("--gap-tolerance", type=float, default=0.005, help="allowed W* - V* (DP discretization)")
