@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -197,11 +198,29 @@ def test_a_valid_request_reaches_the_executor_as_plain_data(tmp_path: Path) -> N
     assert json.loads(json.dumps(payload)) == payload   # plain JSON-able data only
 
 
-def test_non_gaussian_disturbances_are_served(client: TestClient) -> None:
+_DRAWS = np.round(0.1 * np.random.default_rng(7).standard_normal((2000, 2)), 4).tolist()   # 150 held out
+
+
+@pytest.mark.parametrize("disturbance,source", [
+    ({"type": "laplace", "mean": [0.0, 0.0], "scale": [0.07, 0.07]}, "clopper_pearson"),
+    ({"type": "student_t", "mean": [0.0, 0.0], "scale": [[0.006, 0.0], [0.0, 0.006]], "dof": 5}, "clopper_pearson"),
+    ({"type": "uniform", "lower": [-0.17, -0.17], "upper": [0.17, 0.17]}, "clopper_pearson"),
+    ({"type": "gaussian_mixture", "weights": [0.5, 0.5], "means": [[0.05, 0.05], [-0.05, -0.05]],
+      "covs": [[[0.0075, -0.0025], [-0.0025, 0.0075]]] * 2}, "clopper_pearson"),
+    ({"type": "samples", "samples": _DRAWS}, "clopper_pearson_holdout"),
+])
+def test_non_gaussian_disturbances_are_served(client: TestClient, disturbance: dict, source: str) -> None:
+    """Every disturbance type of DESIGN section 5, at about the reference covariance 0.01 I (W* ~ 0.43)."""
     body = di_request("ftbu", tolerance=0.02)
-    body["system"]["disturbance"] = {"type": "laplace", "mean": [0.0, 0.0], "scale": [0.07, 0.07]}
+    body["system"]["disturbance"] = disturbance
     response = client.post("/v1/underapprox", json=body)
     assert response.status_code == 200, response.text
     (res,) = response.json()["results"]
-    assert res["bound_source"] == "clopper_pearson"
-    assert 0.3 < res["lower_bound"] < 0.5
+    assert res["bound_source"] == source and res["chance_bound"] is None
+    assert 0.25 < res["lower_bound"] < 0.5
+    body["method"] = "dp"
+    body["options"] = {"grid_spacing": 0.05, "input_spacing": 0.25}
+    response = client.post("/v1/underapprox", json=body)
+    assert response.status_code == 200, response.text
+    (dp,) = response.json()["results"]
+    assert dp["value"] >= res["lower_bound"] - 0.02          # FTBU <= DP, up to the coarse grid
