@@ -213,6 +213,9 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds
+    with np.errstate(over="ignore", invalid="ignore"):
+        if not np.isfinite(x0s @ pre.rows.x0_map.T).all():
+            raise ValueError("x0: propagating these initial states overflows double precision; rescale the state")
     points = _Points(options)
     results = run_batch(problem, x0s, options, start,
                         lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),

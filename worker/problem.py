@@ -38,7 +38,8 @@ class Gaussian:
         if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
             raise ValueError(f"disturbance.cov: not positive semidefinite (min eigenvalue {eig.min():.3g})")
         object.__setattr__(self, "mean", mean)
-        object.__setattr__(self, "cov", 0.5 * (cov + cov.T))
+        sym = 0.5 * cov + 0.5 * cov.T          # halves first: no overflow for entries near the float limit
+        object.__setattr__(self, "cov", sym)
 
     @property
     def dim(self) -> int:
