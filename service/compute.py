@@ -10,6 +10,7 @@ from typing import Any
 
 from worker import entry
 from worker.executor import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.problem import TimeLimitExceeded
 
 from .errors import ApiError
 from .metrics import Metrics
@@ -72,7 +73,7 @@ class Compute:
         """The error for a computation that did not return (the worker's ValueError is a 422)."""
         if isinstance(exc, ValueError):
             return InvalidRequest.from_message(str(exc))
-        if isinstance(exc, TaskTimeout):
+        if isinstance(exc, TaskTimeout | TimeLimitExceeded):
             self.metrics.failures.labels("timeout").inc()
             return ApiError(504, "timeout", f"no result: {exc}")
         if isinstance(exc, WorkerDied):

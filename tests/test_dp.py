@@ -19,6 +19,7 @@ from scipy.stats import multivariate_normal
 from tests.cases import X1, X2, chain, chain_problem, double_integrator
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.dp import clear_cache, dp_policy, solve_dp
+from worker.problem import TimeLimitExceeded
 
 CONVERGED = 0.479          # DESIGN section 6: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
 U21 = np.linspace(-1.0, 1.0, 21)   # the input grid input_spacing=0.1 must produce on [-1, 1]
@@ -247,3 +248,9 @@ def test_value_function_slice_in_three_dimensions() -> None:
     assert np.array(vf["values"]).shape == (grid["counts"][0], grid["counts"][1])
     assert vf["fixed"] == {"dims": [2], "values": [-0.3]}
     assert 0.0 < results[0].value <= 1.0
+
+
+def test_time_limit_stops_the_dp_with_a_clear_error():
+    """DP has no anytime answer: past time_limit_s it stops instead of running on."""
+    with pytest.raises(TimeLimitExceeded, match="time_limit_s"):
+        solve(double_integrator(), X1, "dp", Options(grid_spacing=0.0025, time_limit_s=0.05))

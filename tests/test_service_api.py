@@ -24,7 +24,7 @@ from service.settings import Settings
 from tests.service_support import InlineExecutor, di_request
 from worker import entry
 from worker.executor import QueueFull, TaskTimeout, WorkerDied
-from worker.problem import Options
+from worker.problem import Options, TimeLimitExceeded
 
 
 def _app(tmp_path: Path, outcome: Any = None, **settings: Any) -> TestClient:
@@ -101,6 +101,7 @@ def test_api_options_match_the_engine_options() -> None:
 
 @pytest.mark.parametrize("exc,status,code", [
     (TaskTimeout(3.0), 504, "timeout"),
+    (TimeLimitExceeded("the DP did not finish within time_limit_s = 1 s"), 504, "timeout"),
     (WorkerDied(-9), 500, "worker_died"),
     (RuntimeError("boom: secret internals"), 500, "compute_error"),
     (ValueError("options.grid_spacing: the grid is too large (10 GB)"), 422, "validation_error"),

@@ -46,7 +46,7 @@ from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
 from .disturbances import Laplace, Uniform
-from .problem import Disturbance, Gaussian, Options, Problem, QueryResult
+from .problem import Disturbance, Gaussian, Options, Problem, QueryResult, TimeLimitExceeded
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
 __all__ = ["MAX_STATE_DIM", "DPPolicy", "clear_cache", "dp_policy", "solve_dp"]
@@ -382,7 +382,11 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
     blurred: list[np.ndarray | None] = [None] * N
     V = _coverage(problem.tube[N - 1], grid)
     weight_key, weight = None, None
+    deadline = t0 + options.time_limit_s
     for k in range(N - 1, -1, -1):
+        if time.perf_counter() > deadline:
+            raise TimeLimitExceeded(f"the DP did not finish within time_limit_s = {options.time_limit_s:g} s "
+                                    f"({N - 1 - k} of {N} steps done); use a coarser grid or a longer limit")
         Vb = step_kernels[k].blur(V)
         if keep_all or k == 0:
             blurred[k] = Vb

@@ -18,7 +18,11 @@ from .disturbances import PSD_TOL, GaussianMixture, Laplace, Samples, StudentT, 
 from .sets import Box, ConvexSet, Polytope
 
 __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
-           "SolveResult", "Timing", "PSD_TOL"]
+           "SolveResult", "Timing", "PSD_TOL", "TimeLimitExceeded"]
+
+class TimeLimitExceeded(Exception):
+    """``options.time_limit_s`` passed before a method had any answer to give (DP has no anytime result)."""
+
 
 @dataclass(frozen=True, eq=False)
 class Gaussian:
