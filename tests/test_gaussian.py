@@ -11,7 +11,7 @@ from scipy.stats import norm
 from tests.cases import X1, double_integrator
 from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
-from worker.dense import estimate_dense, prioritized
+from worker.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
 from worker.gaussian import estimate, genz, point_set
 from worker.precompute import precompute
 
@@ -26,7 +26,7 @@ def _estimate(problem: Problem, x0, U, per: int = 1024, seed: int = 11, randomiz
     factor = prioritized(pre, x0, U) if order == "prioritized" else None
     if factor is None:
         return estimate(pre, x0, U, point_set(pre.dim, per, randomizations, seed))
-    return estimate_dense(factor, point_set(factor[0].shape[0], per, randomizations, seed))
+    return estimate_dense(factor, point_set(factor.rows, per, randomizations, seed))
 
 
 @pytest.mark.parametrize("order", ORDERS)
@@ -171,3 +171,25 @@ def test_prioritized_has_far_lower_variance_on_the_double_integrator():
     p = _estimate(problem, X1, U, per=512, order="prioritized")
     assert p.std_error < t.std_error / 10
     assert abs(p.value - t.value) <= 4 * np.hypot(p.std_error, t.std_error)
+
+
+def test_prioritized_gradient_matches_finite_differences_in_a_fixed_ordering():
+    """The optimizer's surrogate: the ordering chosen at one plan, evaluated and differentiated at another."""
+    problem = double_integrator()
+    pre = precompute(problem)
+    U0 = np.r_[-np.ones(9), 0.76][:, None]
+    factor = prioritized(pre, X1, U0)
+    pts = point_set(factor.rows, 16, 4, 3).points
+    U1 = U0 + 0.05
+
+    def logp(V):
+        lo, hi, _ = shifted(pre, factor, V)
+        return np.log(weights(Factor(factor.L, lo, hi, factor.perm, factor.scale, V.ravel()), pts).mean())
+
+    w, dlogw = weights_grad(pre, factor, U1, pts)
+    grad = (dlogw @ w) / w.sum()
+    h = 1e-6
+    fd = np.array([(logp(U1 + h * e.reshape(U1.shape)) - logp(U1 - h * e.reshape(U1.shape))) / (2 * h)
+                   for e in np.eye(U1.size)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-7)
+    assert abs(logp(U0) - np.log(weights(factor, pts).mean())) < 1e-12   # same bounds at the factor's own plan

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -30,7 +31,8 @@ from .gaussian import Estimate, PointSet
 from .kernel import FAST, _ndtr, _ndtri, _pdf
 from .precompute import Precomputed
 
-__all__ = ["MAX_ROWS", "row_covariance", "prioritized", "weights", "estimate_dense"]
+__all__ = ["MAX_ROWS", "Factor", "row_covariance", "prioritized", "shifted", "weights", "weights_grad",
+           "estimate_dense"]
 
 MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
 _SINGULAR_TOL = 1e-10
@@ -80,17 +82,24 @@ def row_covariance(pre: Precomputed) -> np.ndarray | None:
 
 @numba.njit(cache=True, fastmath=FAST)
 def _factor(cov, lo, hi):
-    """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, ok); ok False if singular."""
+    """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, perm, scale, ok).
+
+    Row k of the result is original row ``perm[k]``, its bounds are the original
+    ones times ``scale[k]``; ``ok`` is False for a singular covariance.
+    """
     n = cov.shape[0]
     c = cov.copy()
     a = lo.copy()
     b = hi.copy()
+    perm = np.arange(n)
+    scale = np.ones(n)
     for i in range(n):
         d = math.sqrt(max(cov[i, i], 0.0))
         if d == 0.0:
-            return c, a, b, False
+            return c, a, b, perm, scale, False
         a[i] /= d
         b[i] /= d
+        scale[i] = 1.0 / d
     for i in range(n):
         di = math.sqrt(cov[i, i])
         for j in range(n):
@@ -113,7 +122,7 @@ def _factor(cov, lo, hi):
                 best_mass = mass
                 best = i
         if best < 0:
-            return c, a, b, False
+            return c, a, b, perm, scale, False
         if best != k:          # swap variables k and best: whole rows and columns of the working matrix
             for j in range(n):
                 t = c[k, j]
@@ -129,6 +138,12 @@ def _factor(cov, lo, hi):
             t = b[k]
             b[k] = b[best]
             b[best] = t
+            t = scale[k]
+            scale[k] = scale[best]
+            scale[best] = t
+            ti = perm[k]
+            perm[k] = perm[best]
+            perm[best] = ti
         ck = math.sqrt(c[k, k])
         s = 0.0
         for j in range(k):
@@ -155,18 +170,47 @@ def _factor(cov, lo, hi):
             c[k, j] = 0.0
         a[k] /= ck
         b[k] /= ck
-    return c, a, b, True
+        scale[k] /= ck
+    return c, a, b, perm, scale, True
 
 
-def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray):
-    """(L, lo, hi) of the prioritized factorization for the plan, or None (use time order)."""
+@dataclass(frozen=True)
+class Factor:
+    """A prioritized factorization for one plan: ``lo <= L y <= hi`` row by row, y ~ N(0, I).
+
+    Row k is stacked row ``perm[k]`` scaled by ``scale[k]``; only the bounds depend
+    on the plan, so the same factor (same ordering) serves nearby plans too.
+    """
+
+    L: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    perm: np.ndarray
+    scale: np.ndarray
+    U: np.ndarray          # the plan the bounds are for (N*m, flattened)
+
+    @property
+    def rows(self) -> int:
+        return self.L.shape[0]
+
+
+def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Factor | None:
+    """The prioritized factorization for the plan, or None (use the time-ordered estimator)."""
     cov = row_covariance(pre)
     if cov is None:
         return None
     r = pre.rows
-    mean = r.x0_map @ np.asarray(x0, float) + r.U_map @ np.asarray(U, float).ravel() + r.const
-    L, lo, hi, ok = _factor(cov, r.lo - mean, r.hi - mean)
-    return (L, lo, hi) if ok else None
+    Uf = np.asarray(U, float).ravel()
+    mean = r.x0_map @ np.asarray(x0, float) + r.U_map @ Uf + r.const
+    L, lo, hi, perm, scale, ok = _factor(cov, r.lo - mean, r.hi - mean)
+    return Factor(L, lo, hi, perm, scale, Uf.copy()) if ok else None
+
+
+def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bounds of ``factor``'s ordering for another plan ``U``, and their derivative (R x N*m)."""
+    G = -factor.scale[:, None] * pre.rows.U_map[factor.perm]
+    d = G @ (np.asarray(U, float).ravel() - factor.U)
+    return factor.lo + d, factor.hi + d, G
 
 
 @numba.njit(cache=True, fastmath=FAST)
@@ -201,12 +245,74 @@ def _weights(L, lo, hi, pts):
     return out
 
 
-def weights(factor, points: np.ndarray) -> np.ndarray:
-    L, lo, hi = factor
-    return _weights(L, lo, hi, np.ascontiguousarray(points))
+@numba.njit(cache=True, fastmath=FAST)
+def _weights_grad(L, lo, hi, G, pts):
+    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU."""
+    M = pts.shape[0]
+    n = L.shape[0]
+    P = G.shape[1]
+    out = np.zeros(M)
+    grad = np.zeros((M, P))
+    y = np.empty(n)
+    dy = np.empty((n, P))
+    dacc = np.empty(P)
+    dlogw = np.empty(P)
+    for s in range(M):
+        w = 1.0
+        for p in range(P):
+            dlogw[p] = 0.0
+        for k in range(n):
+            acc = 0.0
+            for p in range(P):
+                dacc[p] = 0.0
+            for j in range(k):
+                acc += L[k, j] * y[j]
+                for p in range(P):
+                    dacc[p] += L[k, j] * dy[j, p]
+            a = lo[k] - acc
+            b = hi[k] - acc
+            u = pts[s, k]
+            if a > 0.0:
+                pa = _ndtr(-b)
+                mass = _ndtr(-a) - pa
+                z = -_ndtri(pa + (1.0 - u) * mass)
+            else:
+                pa = _ndtr(a)
+                mass = _ndtr(b) - pa
+                z = _ndtri(pa + u * mass)
+            if not mass > 0.0:
+                w = 0.0
+                break
+            w *= mass
+            z = min(max(z, a), b)
+            y[k] = z
+            fa = _pdf(a)
+            fb = _pdf(b)
+            fz = _pdf(z)
+            for p in range(P):
+                d = G[k, p] - dacc[p]            # d a / dU = d b / dU
+                dlogw[p] += (fb - fa) * d / mass
+                dy[k, p] = (fa * (1.0 - u) + fb * u) * d / fz if fz > 0.0 else 0.0
+        out[s] = w
+        if w > 0.0:
+            for p in range(P):
+                grad[s, p] = dlogw[p]
+    return out, grad
 
 
-def estimate_dense(factor, ps: PointSet) -> Estimate:
+def weights(factor: Factor, points: np.ndarray) -> np.ndarray:
+    return _weights(factor.L, factor.lo, factor.hi, np.ascontiguousarray(points))
+
+
+def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
+                 points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (M,) and d log w / dU (N*m, M) at plan ``U`` in ``factor``'s fixed ordering."""
+    lo, hi, G = shifted(pre, factor, U)
+    w, g = _weights_grad(factor.L, lo, hi, np.ascontiguousarray(G), np.ascontiguousarray(points))
+    return w, g.T
+
+
+def estimate_dense(factor: Factor, ps: PointSet) -> Estimate:
     """RQMC estimate and standard error over the randomizations for a prioritized factor."""
     w = weights(factor, ps.points)
     means = w.reshape(ps.randomizations, -1).mean(axis=1)

@@ -24,7 +24,7 @@ import numpy as np
 
 from .batch import run_batch
 from .chance import boole_bound, maximize_boole
-from .dense import estimate_dense, prioritized
+from .dense import estimate_dense, prioritized, weights_grad
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
@@ -38,6 +38,7 @@ _MAX_RATE = 0.75       # assumed QMC error decay M^-rate is clamped to [0.5, thi
 _SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
 _MEASURE_RATE_ABOVE = 8   # a second pilot (4x the first) pays off only for finals above 8x the first
 _ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
+_DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
 
 
 def _pow2(x: float) -> int:
@@ -84,8 +85,7 @@ def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
     factor = prioritized(pre, x0, U)
     if factor is None:
         return (lambda stream, size: estimate(pre, x0, U, points.get(pre.dim, stream, size))), pre.dim
-    rows = factor[0].shape[0]
-    return (lambda stream, size: estimate_dense(factor, points.get(rows, stream, size))), rows
+    return (lambda stream, size: estimate_dense(factor, points.get(factor.rows, stream, size))), factor.rows
 
 
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
@@ -163,10 +163,23 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
 
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
-        ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
+        # the surrogate: the prioritized recursion in the ordering chosen at the warm start
+        # (a fixed ordering keeps it smooth in U; its variance is far lower, so fewer points do),
+        # else the time-ordered one
+        factor = prioritized(pre, x0, U_c)
+        if factor is not None:
+            ps = points.get(factor.rows, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
+
+            def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return weights_grad(pre, factor, Ux, ps.points)
+        else:
+            ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
+
+            def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return genz(pre, x0, Ux, ps.points, gradient=True)
 
         def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
-            w, dlogw = genz(pre, x0, Ux, ps.points, gradient=True)
+            w, dlogw = weights_and_grad(Ux)
             total = w.sum()
             if total <= 0.0:
                 return -1e300, np.zeros(Ux.size)
