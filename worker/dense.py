@@ -20,8 +20,6 @@ estimator, which handles it exactly.
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numba
@@ -38,46 +36,27 @@ MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs mor
 _SINGULAR_TOL = 1e-10
 
 
-_cache: OrderedDict[str, np.ndarray | None] = OrderedDict()
-_lock = threading.Lock()
 
 
 def _build_covariance(pre: Precomputed) -> np.ndarray | None:
     R = pre.rows.lo.size
     if R == 0 or R > MAX_ROWS:
         return None
-    n = pre.n
-    # noise part of x_{k+1}: sum_j Phi(k+1 <- j+1) G_j z_j; stack its square roots per step
-    blocks: list[np.ndarray] = []
-    roots = np.zeros((0, n, 0))
-    rows = []
-    for st in pre.steps:
-        G = st.GQ                                    # n x r (any square root of the step noise works)
-        roots = [st.A @ P for P in roots] + [G]
-        S = np.hstack(roots)                         # n x (k+1) r: x_{k+1} = mean + S z_{0..k}
-        rows.append(st.intervals.C @ S)
-        blocks.append(S)
-    D = sum(st.r for st in pre.steps)
-    L = np.zeros((R, D))
+    # x_{k+1} = mean + sum_{j<=k} A_k...A_{j+1} G_j z_j: the rows of step k see C_k times these blocks
+    L = np.zeros((R, pre.dim))
+    roots: list[np.ndarray] = []
     start = 0
-    for part in rows:
+    for st in pre.steps:
+        roots = [st.A @ P for P in roots] + [st.GQ]       # GQ is as good a square root as G
+        part = st.intervals.C @ np.hstack(roots)
         L[start:start + part.shape[0], :part.shape[1]] = part
         start += part.shape[0]
     return L @ L.T
 
 
 def row_covariance(pre: Precomputed) -> np.ndarray | None:
-    """Covariance of the stacked rows (cached per problem), or None when there are too many rows."""
-    with _lock:
-        if pre.key in _cache:
-            _cache.move_to_end(pre.key)
-            return _cache[pre.key]
-    cov = _build_covariance(pre)
-    with _lock:
-        _cache[pre.key] = cov
-        while len(_cache) > 8:
-            _cache.popitem(last=False)
-    return cov
+    """Covariance of the stacked rows (built once per precomputation), or None when there are too many rows."""
+    return pre.derived("dense.row_covariance", lambda: _build_covariance(pre))
 
 
 @numba.njit(cache=True, fastmath=FAST)

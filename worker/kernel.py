@@ -11,8 +11,6 @@ single-threaded on purpose: the service runs one worker process per core.
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numba
@@ -87,22 +85,9 @@ def _pack(pre: Precomputed) -> Packed:
                   np.stack([st.c for st in pre.steps]), GQ, C, lo, hi, T, ptr, order, fixed, nfixed, q, r)
 
 
-_cache: OrderedDict[str, Packed] = OrderedDict()
-_lock = threading.Lock()
-
-
 def packed(pre: Precomputed) -> Packed:
-    """The packed kernel data for ``pre``, cached per problem in this process."""
-    with _lock:
-        if pre.key in _cache:
-            _cache.move_to_end(pre.key)
-            return _cache[pre.key]
-    pk = _pack(pre)
-    with _lock:
-        _cache[pre.key] = pk
-        while len(_cache) > 16:
-            _cache.popitem(last=False)
-    return pk
+    """The packed kernel data for ``pre``, built once per precomputation."""
+    return pre.derived("kernel.packed", lambda: _pack(pre))
 
 
 @numba.njit(cache=True)

@@ -17,7 +17,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -67,6 +69,14 @@ class Precomputed:
     mean_c: np.ndarray        # (N, n): constant part of E[x_k]
     rows: StackedRows         # every interval row of every step, for Boole's bound
     seconds: float
+    _derived: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def derived(self, name: str, build: Callable[[], Any]) -> Any:
+        """Data derived from this precomputation by another module (the kernels' packed arrays, the
+        row covariance), built on first use and kept as long as this object is cached."""
+        if name not in self._derived:
+            self._derived[name] = build()       # a rare concurrent double build is harmless
+        return self._derived[name]
 
 
 @dataclass(frozen=True)
