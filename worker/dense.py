@@ -193,40 +193,8 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights(L, lo, hi, pts):
-    M = pts.shape[0]
-    n = L.shape[0]
-    out = np.zeros(M)
-    y = np.empty(n)
-    for s in range(M):
-        w = 1.0
-        for k in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += L[k, j] * y[j]
-            a = lo[k] - acc
-            b = hi[k] - acc
-            u = pts[s, k]
-            if a > 0.0:
-                pa = _ndtr(-b)
-                mass = _ndtr(-a) - pa
-                z = -_ndtri(pa + (1.0 - u) * mass)
-            else:
-                pa = _ndtr(a)
-                mass = _ndtr(b) - pa
-                z = _ndtri(pa + u * mass)
-            if not mass > 0.0:
-                w = 0.0
-                break
-            w *= mass
-            y[k] = min(max(z, a), b)
-        out[s] = w
-    return out
-
-
-@numba.njit(cache=True, fastmath=FAST)
 def _weights_grad(L, lo, hi, G, pts):
-    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU."""
+    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns)."""
     M = pts.shape[0]
     n = L.shape[0]
     P = G.shape[1]
@@ -265,6 +233,8 @@ def _weights_grad(L, lo, hi, G, pts):
             w *= mass
             z = min(max(z, a), b)
             y[k] = z
+            if P == 0:
+                continue
             fa = _pdf(a)
             fb = _pdf(b)
             fz = _pdf(z)
@@ -280,7 +250,9 @@ def _weights_grad(L, lo, hi, G, pts):
 
 
 def weights(factor: Factor, points: np.ndarray) -> np.ndarray:
-    return _weights(factor.L, factor.lo, factor.hi, np.ascontiguousarray(points))
+    """Weights (M,) at the factor's own plan."""
+    no_gradient = np.zeros((factor.rows, 0))
+    return _weights_grad(factor.L, factor.lo, factor.hi, no_gradient, np.ascontiguousarray(points))[0]
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
