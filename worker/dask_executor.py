@@ -38,7 +38,7 @@ from typing import Any
 
 from distributed import Client, KilledWorker, get_worker
 
-from .executor import OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from .executor import OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied
 from .threads import limit_blas_threads
 
 __all__ = ["DaskExecutor"]
@@ -59,20 +59,6 @@ def _event(task_id: str, kind: str, value: Any) -> None:
         log.debug("task event lost", exc_info=True)
 
 
-class _Reporter:
-    """The progress callback handed to ``fn`` on the Dask worker; throttled to 1% steps."""
-
-    def __init__(self, task_id: str) -> None:
-        self.task_id = task_id
-        self.last = 0.0
-
-    def __call__(self, fraction: float) -> None:
-        fraction = min(max(float(fraction), 0.0), 1.0)
-        if fraction >= 1.0 or fraction - self.last >= 0.01:
-            self.last = fraction
-            _event(self.task_id, "progress", fraction)
-
-
 def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) -> Any:
     """Runs on a Dask worker: one BLAS thread, a start event, then ``fn``."""
     global _LIMITS
@@ -81,7 +67,7 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
     _event(task_id, "start", os.getpid())
     if not report:
         return fn(payload)
-    return fn(payload, progress=_Reporter(task_id))
+    return fn(payload, progress=Reporter(task_id, _event))
 
 
 # --- the service side ------------------------------------------------------------------------

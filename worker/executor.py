@@ -34,7 +34,7 @@ from pebble import ProcessExpired, ProcessPool
 
 from .threads import limit_blas_threads
 
-__all__ = ["Executor", "PoolExecutor", "QueueFull", "Task", "TaskTimeout", "WorkerDied", "ping"]
+__all__ = ["Executor", "PoolExecutor", "QueueFull", "Reporter", "Task", "TaskTimeout", "WorkerDied", "ping"]
 
 log = logging.getLogger("reachavoid.executor")
 
@@ -120,23 +120,27 @@ def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
         initializer()
 
 
-class _Reporter:
-    """The progress callback handed to ``fn`` in the worker; throttled to 1% steps."""
+SendEvent = Callable[[str, str, Any], None]     # (task_id, kind, value): how a worker reports
 
-    def __init__(self, task_id: str) -> None:
+
+class Reporter:
+    """The progress callback handed to ``fn`` in a worker (any backend); throttled to 1% steps."""
+
+    def __init__(self, task_id: str, send: SendEvent) -> None:
         self.task_id = task_id
+        self.send = send
         self.last = 0.0
 
     def __call__(self, fraction: float) -> None:
         fraction = min(max(float(fraction), 0.0), 1.0)
         if fraction >= 1.0 or fraction - self.last >= 0.01:
             self.last = fraction
-            _send((self.task_id, _PROGRESS, fraction))
+            self.send(self.task_id, _PROGRESS, fraction)
 
 
-def _send(event: tuple) -> None:
+def _send(task_id: str, kind: str, value: Any) -> None:
     try:
-        _EVENTS.put(event)
+        _EVENTS.put((task_id, kind, value))
     except Exception:  # progress is best effort: never fail a computation over it
         log.debug("progress event lost", exc_info=True)
 
@@ -145,8 +149,8 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
     """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting."""
     if not report:
         return fn(payload)
-    _send((task_id, _START, os.getpid()))
-    return fn(payload, progress=_Reporter(task_id))
+    _send(task_id, _START, os.getpid())
+    return fn(payload, progress=Reporter(task_id, _send))
 
 
 def ping(_payload: Any = None) -> int:
