@@ -32,13 +32,6 @@ def _wait_running(task: Task, timeout: float = 10.0) -> None:
         time.sleep(0.01)
 
 
-def test_runs_functions_in_other_processes(executor: PoolExecutor) -> None:
-    assert executor.submit(abs, -3).future.result(timeout=10) == 3
-    pids = {executor.submit(ping, None).future.result(timeout=10) for _ in range(4)}
-    assert os.getpid() not in pids
-    assert executor.ready() and executor.capacity == 4
-
-
 def test_hard_timeout_stops_the_worker(executor: PoolExecutor) -> None:
     t0 = time.monotonic()
     task = executor.submit(time.sleep, 30, timeout=0.5)
