@@ -37,21 +37,14 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-QUERY: dict[str, Any] = {
-    "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]],
-               "disturbance": {"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]}},
-    "horizon": 10,
-    "input_set": {"lower": [-1.0], "upper": [1.0]},
-    "safe_set": {"lower": [-1.0, -1.0], "upper": [1.0, 1.0]},
-    "target_set": {"lower": [-0.5, -0.5], "upper": [0.5, 0.5]},
-    "x0": [0.1, 0.9],
-}
+from tests.service_support import DI  # noqa: E402  (the double integrator of DESIGN section 6)
 
 
 def query(method: str, fresh: int | None = None) -> dict[str, Any]:
     """The query; ``fresh=k`` perturbs the covariance so the system is new to every cache."""
-    body = copy.deepcopy(QUERY)
+    body = copy.deepcopy(DI)
     body["method"] = method
     if fresh is not None:
         var = 0.01 * (1.0 + 1e-9 * (fresh + 1))
