@@ -6,12 +6,14 @@ Per initial state:
 2. Boole's bound and its maximizer U_c (method ``chance`` stops here).
 3. Maximize log r(x0, U) on a fixed RQMC point set (smooth, log-concave, exact
    gradients), warm-started at U_c; skipped when Boole's bound is already
-   within the tolerance of 1.
-4. Certify the final U on independent point sets: a pilot sizes the final set,
-   the final set alone gives ``estimate``, ``std_error`` and
-   ``lower_bound = max(0, estimate - t_{R-1, conf} * std_error)``.  Boole's
-   bound is exact, so the larger of the two certificates (and of Boole's bound
-   at U_c with U_c returned) is still a valid bound at the same confidence.
+   within the tolerance of 1.  The surrogate is the prioritized recursion of
+   :mod:`worker.dense` in the ordering chosen at U_c, else the time-ordered one.
+4. Certify the final U on independent point sets (prioritized estimator where
+   it applies): pilots size the final set, the final set alone gives
+   ``estimate``, ``std_error`` and ``lower_bound = max(0, estimate - t_{R-1,
+   conf} * std_error - rounding)``.  Boole's bound is exact, so the larger of
+   the two certificates (and of Boole's bound at U_c with U_c returned) is
+   still a valid bound at the same confidence.
 """
 
 from __future__ import annotations

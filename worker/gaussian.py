@@ -9,7 +9,8 @@ r(x0, U); independent randomizations give its standard error.
 
 With a fixed point set the weight is a smooth function of U, and
 :func:`genz` also returns the exact gradient of log(mean weight) by forward
-differentiation through the recursion, which the optimizer uses.
+differentiation through the recursion: the optimizer's surrogate where the
+prioritized estimator of :mod:`worker.dense` does not apply.
 """
 
 from __future__ import annotations
