@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.cases import X1, X2, chain_problem  # noqa: E402
 from worker import Options, Problem, solve  # noqa: E402
-from worker.montecarlo import monte_carlo  # noqa: E402
-from worker.precompute import precompute  # noqa: E402
-from worker.threads import limit_blas_threads  # noqa: E402
+from worker.engine.montecarlo import monte_carlo  # noqa: E402
+from worker.engine.precompute import precompute  # noqa: E402
+from worker.execution.threads import limit_blas_threads  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures"
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.cases import double_integrator  # noqa: E402
 from worker import Options, solve  # noqa: E402
-from worker.threads import limit_blas_threads  # noqa: E402
+from worker.execution.threads import limit_blas_threads  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures"
 

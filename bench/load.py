@@ -7,7 +7,7 @@ of DESIGN section 6 (S = [-1,1]^2, T = [-0.5,0.5]^2, x0 = [0.1, 0.9]):
 - throughput and p50/p95/p99 latency at concurrency 1, 8 and 64 (a repeated system:
   cache hits once each worker has seen it), counting errors and 503s separately;
 - cache hit against miss (a fresh system per request: a slightly different covariance);
-- the HTTP p50 against a direct in-process ``worker.solve`` p50 (same query, cache hit):
+- the HTTP p50 against a direct in-process ``worker.engine.solve`` p50 (same query, cache hit):
   their difference is the service overhead (validation, queueing, IPC, JSON).
 
 Usage: python bench/load.py [--method ftbu|chance] [--workers 2] [--requests 400] [--max-seconds 60]

@@ -12,7 +12,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
 from worker import entry
-from worker.executor import Executor, PoolExecutor
+from worker.execution import Executor, PoolExecutor
 
 from .compute import Compute
 from .errors import install_handlers
@@ -38,10 +38,10 @@ server settings; see the README's configuration table."""
 
 def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:
     """The service.  ``executor`` defaults to a :class:`PoolExecutor` built from ``settings``
-    (a :class:`~worker.dask_executor.DaskExecutor` when ``settings.scheduler`` is set)."""
+    (a :class:`~worker.execution.dask_cluster.DaskExecutor` when ``settings.scheduler`` is set)."""
     settings = settings or Settings()
     if executor is None and settings.scheduler:
-        from worker.dask_executor import DaskExecutor
+        from worker.execution.dask_cluster import DaskExecutor
 
         executor = DaskExecutor(settings.scheduler, settings.queue_size)
     elif executor is None:

@@ -9,8 +9,8 @@ from concurrent.futures import CancelledError
 from typing import Any
 
 from worker import entry
-from worker.executor import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
-from worker.problem import TimeLimitExceeded
+from worker.engine.problem import TimeLimitExceeded
+from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
 from .errors import ApiError
 from .metrics import Metrics
@@ -25,7 +25,7 @@ log = logging.getLogger("reachavoid.compute")
 
 
 class Compute:
-    """The service's use of an :class:`~worker.executor.Executor` (shared by the sync route and jobs)."""
+    """The service's use of an :class:`~worker.execution.pool.Executor` (shared by the sync route and jobs)."""
 
     def __init__(self, settings: Settings, executor: Executor, metrics: Metrics) -> None:
         self.settings = settings

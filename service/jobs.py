@@ -22,7 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from worker.executor import Task
+from worker.execution import Task
 
 from .compute import Compute
 from .db import open_db

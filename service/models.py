@@ -24,7 +24,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from worker.problem import Options as _EngineOptions
+from worker.engine.problem import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
@@ -107,7 +107,7 @@ ConvexSet = Annotated[
 
 class GaussianDisturbance(_Model):
     """`w ~ N(mean, cov)`: `cov` symmetric positive semidefinite (singular allowed), checked to a
-    relative eigenvalue tolerance of 1e-9 (`worker.problem.PSD_TOL`)."""
+    relative eigenvalue tolerance of 1e-9 (`worker.engine.problem.PSD_TOL`)."""
 
     type: Literal["gaussian"]
     mean: Vector

@@ -18,9 +18,9 @@ import math
 import re
 from typing import Any
 
+from worker.engine.problem import disturbance_from_spec
+from worker.engine.sets import Box, Polytope
 from worker.entry import Query, build
-from worker.problem import disturbance_from_spec
-from worker.sets import Box, Polytope
 
 from .models import BoxSet, PolytopeSet, SystemSpec, UnderapproxRequest
 from .settings import Settings

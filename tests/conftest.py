@@ -1,5 +1,5 @@
 """Test-session setup: one BLAS thread, as in the service's worker processes (2-core machines)."""
 
-from worker.threads import limit_blas_threads
+from worker.execution.threads import limit_blas_threads
 
 _LIMITS = limit_blas_threads()

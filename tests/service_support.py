@@ -21,7 +21,7 @@ import uvicorn
 from service.app import create_app
 from service.settings import Settings
 from tests.cases import chain
-from worker.executor import QueueFull, Task
+from worker.execution import QueueFull, Task
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def timed_request(seconds: float, x0: list | None = None) -> dict[str, Any]:
 
 
 class InlineExecutor:
-    """An :class:`~worker.executor.Executor` that runs ``outcome(fn, payload)`` at submit time, in-process.
+    """An :class:`~worker.execution.pool.Executor` that runs ``outcome(fn, payload)`` at submit time, in-process.
 
     The default outcome is the real computation; a test passes another to produce a
     given exception (raised from ``submit`` for :class:`QueueFull`, else on the future).

@@ -20,8 +20,8 @@ from service.client import Client
 from service.models import UnderapproxRequest
 from tests.service_support import X40, LiveServer, di_request, timed_request
 from worker import entry
-from worker.dask_executor import DaskExecutor
-from worker.executor import Executor, PoolExecutor, QueueFull, TaskTimeout, WorkerDied, ping
+from worker.execution import Executor, PoolExecutor, QueueFull, TaskTimeout, WorkerDied, ping
+from worker.execution.dask_cluster import DaskExecutor
 
 
 def nap(seconds: float, progress: Callable[[float], None] | None = None) -> int:

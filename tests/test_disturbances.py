@@ -26,9 +26,9 @@ from worker import (
     Uniform,
     solve,
 )
-from worker.ftbu import solve_open_loop
-from worker.problem import disturbance_from_spec
-from worker.sampled import clopper_pearson_lower, solve_sampled
+from worker.engine.ftbu import solve_open_loop
+from worker.engine.problem import disturbance_from_spec
+from worker.engine.sampled import clopper_pearson_lower, solve_sampled
 
 RNG_DATA = np.random.default_rng(12345)
 SAMPLE_DATA = RNG_DATA.normal(0.0, 0.1, (4000, 2))   # Samples: iid N(0, 0.01 I) rows

@@ -18,8 +18,8 @@ from scipy.stats import multivariate_normal
 
 from tests.cases import X1, X2, chain, chain_problem, double_integrator
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
-from worker.dp import clear_cache, dp_policy, solve_dp
-from worker.problem import TimeLimitExceeded
+from worker.engine.dp import clear_cache, dp_policy, solve_dp
+from worker.engine.problem import TimeLimitExceeded
 
 CONVERGED = 0.479          # DESIGN section 6: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
 U21 = np.linspace(-1.0, 1.0, 21)   # the input grid input_spacing=0.1 must produce on [-1, 1]

@@ -11,9 +11,9 @@ from scipy.stats import norm
 from tests.cases import X1, double_integrator
 from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
-from worker.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
-from worker.gaussian import estimate, genz, point_set
-from worker.precompute import precompute
+from worker.engine.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
+from worker.engine.gaussian import estimate, genz, point_set
+from worker.engine.precompute import precompute
 
 ORDERS = ["time", "prioritized"]
 

@@ -27,8 +27,8 @@ from scipy.stats import norm
 from service.app import create_app
 from service.settings import Settings
 from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_request, timed_request
+from worker.engine.montecarlo import monte_carlo
 from worker.entry import build
-from worker.montecarlo import monte_carlo
 
 
 @pytest.fixture(scope="module")

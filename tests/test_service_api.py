@@ -23,8 +23,8 @@ from service.models import Options as OptionsModel
 from service.settings import Settings
 from tests.service_support import InlineExecutor, di_request
 from worker import entry
-from worker.executor import QueueFull, TaskTimeout, WorkerDied
-from worker.problem import Options, TimeLimitExceeded
+from worker.engine.problem import Options, TimeLimitExceeded
+from worker.execution import QueueFull, TaskTimeout, WorkerDied
 
 
 def _app(tmp_path: Path, outcome: Any = None, **settings: Any) -> TestClient:

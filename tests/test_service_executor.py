@@ -14,7 +14,7 @@ import pytest
 from service.models import UnderapproxRequest
 from tests.service_support import X40, timed_request
 from worker import entry
-from worker.executor import PoolExecutor, QueueFull, Task, TaskTimeout, WorkerDied, ping
+from worker.execution import PoolExecutor, QueueFull, Task, TaskTimeout, WorkerDied, ping
 
 
 @pytest.fixture(scope="module")

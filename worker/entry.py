@@ -5,7 +5,7 @@ The payload is a validated request as plain data (nested lists and numbers,
 
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
      "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
-     "input_sequence"?, "method", "options": {<worker.problem.Options fields>}}
+     "input_sequence"?, "method", "options": {<worker.engine.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
 ``ValueError`` naming the field); :func:`run` solves it through the front door
@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from .problem import Options, Problem, System, disturbance_from_spec
-from .sets import Box, ConvexSet, Polytope
-from .solve import solve
+from .engine.problem import Options, Problem, System, disturbance_from_spec
+from .engine.sets import Box, ConvexSet, Polytope
+from .engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.ftbu", "worker.dp")
+ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 

@@ -1,4 +1,4 @@
-"""The :class:`~worker.executor.Executor` protocol on a ``dask.distributed`` cluster.
+"""The :class:`~worker.execution.base.Executor` protocol on a ``dask.distributed`` cluster.
 
 :class:`DaskExecutor` connects a :class:`distributed.Client` to a running
 scheduler (``dask scheduler`` + ``dask worker``s, or a ``LocalCluster``) and
@@ -38,7 +38,7 @@ from typing import Any
 
 from distributed import Client, KilledWorker, get_worker
 
-from .executor import OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied
+from .base import OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied
 from .threads import limit_blas_threads
 
 __all__ = ["DaskExecutor"]

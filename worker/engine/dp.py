@@ -19,7 +19,7 @@ The grid covers the bounding box of the tube padded by the kernel radius
 (``disturbance_sigmas`` standard deviations of F_k w per coordinate): a mean
 that leaves the sets still has mass inside them, so V_k > 0 just outside.
 
-Non-Gaussian disturbances (:mod:`worker.disturbances`) supply their own kernel
+Non-Gaussian disturbances (:mod:`worker.engine.disturbances`) supply their own kernel
 of F_k (w - mean): exact per-axis CDF differences for Laplace and Uniform with a
 diagonal F_k (separable), otherwise a histogram of 2^20 fixed-seed Monte Carlo
 draws of F_k w (all rows for ``Samples``), truncated at the type's

@@ -1,21 +1,7 @@
-"""Run worker functions off the request path: a process pool behind a small interface.
+"""The local backend: a pebble process pool with a bounded queue, hard timeouts, crash recovery.
 
-The service only sees :class:`Executor`: ``submit(fn, payload, timeout=...)``
-returns a :class:`Task` whose ``future`` is a :class:`concurrent.futures.Future`.
-:class:`PoolExecutor` is the local backend (a pebble ``ProcessPool``);
-:class:`worker.dask_executor.DaskExecutor` implements the same protocol on a
-``dask.distributed`` cluster.
-
-A task's future ends in one of::
-
-    result               what ``fn`` returned (plain data)
-    TaskTimeout          it outlived its timeout; its worker was killed and replaced
-    WorkerDied           the worker process died under it (signal, os._exit, OOM kill)
-    CancelledError       it was cancelled (a running task's worker is killed and replaced)
-    any other exception  raised by ``fn`` itself (pickled back from the worker)
-
-``submit`` itself raises :class:`QueueFull` when ``capacity`` tasks are
-already queued or running.
+Implements :class:`worker.execution.base.Executor`; the outcomes a task's
+future can end in are listed there.
 """
 
 from __future__ import annotations
@@ -28,87 +14,21 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Protocol
+from typing import Any
 
 from pebble import ProcessExpired, ProcessPool
 
+from .base import PROGRESS, START, OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied, ping
 from .threads import limit_blas_threads
 
-__all__ = ["Executor", "PoolExecutor", "QueueFull", "Reporter", "Task", "TaskTimeout", "WorkerDied", "ping"]
+__all__ = ["PoolExecutor"]
 
 log = logging.getLogger("reachavoid.executor")
-
-OnStart = Callable[[int], None]
-OnProgress = Callable[[float], None]
-
-
-class QueueFull(Exception):
-    """The bounded queue is full; try again later."""
-
-    def __init__(self, capacity: int) -> None:
-        super().__init__(f"the queue is full ({capacity} tasks queued or running)")
-        self.capacity = capacity
-
-
-class TaskTimeout(Exception):
-    """The task ran past its hard timeout; its worker was stopped (``stopped``) or the task abandoned."""
-
-    def __init__(self, timeout: float, stopped: bool = True) -> None:
-        how = ("its worker process was stopped" if stopped
-               else "it was abandoned (its Dask worker finishes it in the background)")
-        super().__init__(f"the computation ran longer than {timeout:g} s and {how}")
-        self.timeout = timeout
-
-
-class WorkerDied(Exception):
-    """The worker process running the task terminated abnormally."""
-
-    def __init__(self, exitcode: int | None) -> None:
-        how = (f"killed by signal {-exitcode}" if exitcode is not None and exitcode < 0
-               else f"exited with code {exitcode}")
-        super().__init__(f"the worker process running this computation died ({how}); "
-                         "it has been replaced, other work is unaffected")
-        self.exitcode = exitcode
-
-
-class Task:
-    """A submitted task: ``id``, a ``future`` for its outcome, and ``cancel()``."""
-
-    def __init__(self, task_id: str) -> None:
-        self.id = task_id
-        self.future: Future = Future()
-        self.inner: Future | None = None
-        self.started = False
-
-    def cancel(self) -> bool:
-        """Cancel the task (a running one has its worker killed); False if already finished."""
-        return self.future.cancel()
-
-
-class Executor(Protocol):
-    """What the service needs from an execution backend."""
-
-    workers: int
-    capacity: int
-
-    def start(self) -> None: ...
-
-    def shutdown(self, grace_s: float = 0.0) -> None: ...
-
-    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
-               task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> Task: ...
-
-    def in_flight(self) -> int: ...
-
-    def ready(self) -> bool: ...
-
 
 # --- the worker side -------------------------------------------------------------------------
 
 _EVENTS: Any = None      # a Manager queue proxy: (task_id, kind, value) events to the parent
 _LIMITS: Any = None      # keeps the threadpoolctl limits alive
-_START, _PROGRESS = "start", "progress"
 
 
 def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
@@ -118,24 +38,6 @@ def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
     _EVENTS = events
     if initializer is not None:
         initializer()
-
-
-SendEvent = Callable[[str, str, Any], None]     # (task_id, kind, value): how a worker reports
-
-
-class Reporter:
-    """The progress callback handed to ``fn`` in a worker (any backend); throttled to 1% steps."""
-
-    def __init__(self, task_id: str, send: SendEvent) -> None:
-        self.task_id = task_id
-        self.send = send
-        self.last = 0.0
-
-    def __call__(self, fraction: float) -> None:
-        fraction = min(max(float(fraction), 0.0), 1.0)
-        if fraction >= 1.0 or fraction - self.last >= 0.01:
-            self.last = fraction
-            self.send(self.task_id, _PROGRESS, fraction)
 
 
 def _send(task_id: str, kind: str, value: Any) -> None:
@@ -149,13 +51,8 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
     """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting."""
     if not report:
         return fn(payload)
-    _send(task_id, _START, os.getpid())
+    _send(task_id, START, os.getpid())
     return fn(payload, progress=Reporter(task_id, _send))
-
-
-def ping(_payload: Any = None) -> int:
-    """The worker's pid (used to wait for the pool to come up)."""
-    return os.getpid()
 
 
 # --- the parent side -------------------------------------------------------------------------
@@ -349,16 +246,16 @@ class PoolExecutor:
             with self._lock:
                 listener = self._listeners.get(task_id)
                 task = self._tasks.get(task_id)
-                if kind == _START and task is not None:
+                if kind == START and task is not None:
                     task.started = True
                     self._pids[task_id] = value
             if listener is None:
                 continue
             on_start, on_progress = listener
             try:
-                if kind == _START and on_start is not None:
+                if kind == START and on_start is not None:
                     on_start(value)
-                elif kind == _PROGRESS and on_progress is not None:
+                elif kind == PROGRESS and on_progress is not None:
                     on_progress(value)
             except Exception:
                 log.exception("task listener failed")

@@ -7,7 +7,7 @@ Per initial state:
 3. Maximize log r(x0, U) on a fixed RQMC point set (smooth, log-concave, exact
    gradients), warm-started at U_c; skipped when Boole's bound is already
    within the tolerance of 1.  The surrogate is the prioritized recursion of
-   :mod:`worker.dense` in the ordering chosen at U_c, else the time-ordered one.
+   :mod:`worker.engine.dense` in the ordering chosen at U_c, else the time-ordered one.
 4. Certify the final U on independent point sets (prioritized estimator where
    it applies): pilots size the final set, the final set alone gives
    ``estimate``, ``std_error`` and ``lower_bound = max(0, estimate - t_{R-1,
@@ -220,7 +220,7 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
                     progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU or chance for a batch of initial states sharing one precomputation and point sets.
 
-    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.sampled.solve_sampled`).
+    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.sampled.solve_sampled`).
     """
     if not isinstance(problem.system.disturbance, Gaussian):
         from .sampled import solve_sampled

@@ -329,7 +329,7 @@ class Samples:
     """The empirical distribution of ``samples`` (S x p, one row per iid draw, S >= MIN_SAMPLES).
 
     ``sample`` resamples rows with replacement; the sampled FTBU instead certifies
-    on held-out rows (see :mod:`worker.sampled`).
+    on held-out rows (see :mod:`worker.engine.sampled`).
     """
 
     samples: np.ndarray

@@ -8,7 +8,7 @@ prioritization) puts the tight constraints (usually the target at step N)
 first, where they are integrated exactly, instead of last as in time order.
 Measured on the reference cases this cuts the standard error by 20-700x at the
 same number of points, which is why certification uses it; the optimizer keeps
-the time-ordered recursion (:mod:`worker.kernel`), whose exact gradients need
+the time-ordered recursion (:mod:`worker.engine.kernel`), whose exact gradients need
 a fixed ordering.
 
 The ordering depends on (x0, U), so the permuted Cholesky factor is rebuilt

@@ -15,7 +15,7 @@ Per initial state:
 3. Maximize the log of the mean of a smoothed indicator, prod_i sigmoid(margin_i / h_i)
    over both sides of each row, with bandwidth h_i shrinking over ``_BANDWIDTHS``
    times the row's noise standard deviation (L-BFGS-B / SLSQP via
-   :func:`worker.inputs.maximize`), then a pattern search on the *unsmoothed*
+   :func:`worker.engine.inputs.maximize`), then a pattern search on the *unsmoothed*
    empirical count (the true objective on these draws is piecewise constant).
 4. Certify on fresh, independent trajectories: k hits of n give the exact one-sided
    Clopper-Pearson bound ``beta.ppf(1 - confidence, k, n - k + 1)``.  n is sized so
@@ -293,7 +293,7 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
                   progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU by sampling for a batch of initial states sharing one set of optimizer draws.
 
-    Same signature and return as :func:`worker.ftbu.solve_open_loop`; works for every
+    Same signature and return as :func:`worker.engine.ftbu.solve_open_loop`; works for every
     disturbance type (the Gaussian one included, for comparison with its exact estimator).
     """
     if method == "chance":

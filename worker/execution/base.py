@@ -1,0 +1,122 @@
+"""What every execution backend shares: the Executor protocol, tasks, their outcomes, progress.
+
+The service only sees :class:`Executor`: ``submit(fn, payload, timeout=...)``
+returns a :class:`Task` whose ``future`` is a :class:`concurrent.futures.Future`.
+Backends: :class:`worker.execution.pool.PoolExecutor` (a local pebble process
+pool, the default) and :class:`worker.execution.dask_cluster.DaskExecutor`.
+
+A task's future ends in one of::
+
+    result               what ``fn`` returned (plain data)
+    TaskTimeout          it outlived its timeout; its worker was killed and replaced
+    WorkerDied           the worker process died under it (signal, os._exit, OOM kill)
+    CancelledError       it was cancelled (a running task's worker is killed and replaced)
+    any other exception  raised by ``fn`` itself (pickled back from the worker)
+
+``submit`` itself raises :class:`QueueFull` when ``capacity`` tasks are
+already queued or running.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import Future
+from typing import Any, Protocol
+
+__all__ = ["PROGRESS", "START", "Executor", "OnProgress", "OnStart", "QueueFull", "Reporter", "SendEvent", "Task",
+           "TaskTimeout", "WorkerDied", "ping"]
+
+START, PROGRESS = "start", "progress"     # the kinds of event a worker sends about a task
+
+OnStart = Callable[[int], None]
+OnProgress = Callable[[float], None]
+
+
+class QueueFull(Exception):
+    """The bounded queue is full; try again later."""
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(f"the queue is full ({capacity} tasks queued or running)")
+        self.capacity = capacity
+
+
+class TaskTimeout(Exception):
+    """The task ran past its hard timeout; its worker was stopped (``stopped``) or the task abandoned."""
+
+    def __init__(self, timeout: float, stopped: bool = True) -> None:
+        how = ("its worker process was stopped" if stopped
+               else "it was abandoned (its Dask worker finishes it in the background)")
+        super().__init__(f"the computation ran longer than {timeout:g} s and {how}")
+        self.timeout = timeout
+
+
+class WorkerDied(Exception):
+    """The worker process running the task terminated abnormally."""
+
+    def __init__(self, exitcode: int | None) -> None:
+        how = (f"killed by signal {-exitcode}" if exitcode is not None and exitcode < 0
+               else f"exited with code {exitcode}")
+        super().__init__(f"the worker process running this computation died ({how}); "
+                         "it has been replaced, other work is unaffected")
+        self.exitcode = exitcode
+
+
+class Task:
+    """A submitted task: ``id``, a ``future`` for its outcome, and ``cancel()``."""
+
+    def __init__(self, task_id: str) -> None:
+        self.id = task_id
+        self.future: Future = Future()
+        self.inner: Future | None = None
+        self.started = False
+
+    def cancel(self) -> bool:
+        """Cancel the task (a running one has its worker killed); False if already finished."""
+        return self.future.cancel()
+
+
+class Executor(Protocol):
+    """What the service needs from an execution backend."""
+
+    workers: int
+    capacity: int
+
+    def start(self) -> None: ...
+
+    def shutdown(self, grace_s: float = 0.0) -> None: ...
+
+    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
+               task_id: str | None = None, on_start: OnStart | None = None,
+               on_progress: OnProgress | None = None) -> Task: ...
+
+    def in_flight(self) -> int: ...
+
+    def ready(self) -> bool: ...
+
+    def task_pid(self, task_id: str) -> int | None:
+        """The pid of the process running a task submitted with a listener, once known (None if not)."""
+        ...
+
+
+SendEvent = Callable[[str, str, Any], None]     # (task_id, kind, value): how a worker reports
+
+
+class Reporter:
+    """The progress callback handed to ``fn`` in a worker (any backend); throttled to 1% steps."""
+
+    def __init__(self, task_id: str, send: SendEvent) -> None:
+        self.task_id = task_id
+        self.send = send
+        self.last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        if fraction >= 1.0 or fraction - self.last >= 0.01:
+            self.last = fraction
+            self.send(self.task_id, PROGRESS, fraction)
+
+
+def ping(_payload: Any = None) -> int:
+    """The worker's pid (used to wait for the pool to come up)."""
+    return os.getpid()
