@@ -51,9 +51,16 @@ class Settings(BaseSettings):
     max_time_limit_s: float = Field(600.0, gt=0, description="Largest options.time_limit_s.")
     max_mc_samples: int = Field(10_000_000, ge=0, description="Largest options.mc_samples.")
     max_dp_cells: int = Field(4_000_000, ge=1, description="Largest DP state grid (cells over the bounding "
-                              "box of the tube, before the engine's padding).")
+                              "box of the tube, padded by the disturbance kernel as the engine builds it).")
     max_dp_inputs: int = Field(10_000, ge=1, description="Largest DP input grid (points over the input "
                                "set's bounding box).")
+    worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
+                                  "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
+                                  "is refused with 422, and the worker's cache is bounded by it.")
+    max_result_mb: float = Field(32.0, gt=0, description="Largest response in MB (results of a batch, a DP "
+                                 "value function); larger requests are refused with 422.")
+    max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "
+                                    "request (emptiness and DP bounding boxes of its polytopes).")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
     log_format: Literal["json", "text"] = Field("json", description="`json` (one object per line) or `text`.")
 

@@ -8,8 +8,10 @@ per problem found, each naming its field.  Three passes:
    the configured limits (no worker code involved);
 2. building the worker's dataclasses (:func:`worker.entry.build`), whose
    constructors check what needs arithmetic: a symmetric PSD covariance;
-3. on the built objects: non-empty sets (an LP for a polytope), the given
-   input_sequence inside the input set, and the DP grid sizes.
+3. on the built objects: non-empty sets (an LP for a polytope, at most
+   ``max_validation_lps`` of them), the given input_sequence inside the input set,
+   the DP grid sizes, the worker memory the computation needs
+   (:mod:`worker.engine.sizes`, against ``worker_memory_mb``) and the response size.
 """
 
 from __future__ import annotations
@@ -18,8 +20,13 @@ import math
 import re
 from typing import Any
 
+import numpy as np
+
+from worker.engine.dp import plan
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import disturbance_from_spec
-from worker.engine.sets import Box, Polytope
+from worker.engine.sets import Polytope
+from worker.engine.sizes import needs, result_bytes
 from worker.entry import Query, build
 
 from .models import BoxSet, PolytopeSet, SystemSpec, UnderapproxRequest
@@ -275,59 +282,80 @@ def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m
             e.add(("options", name), f"expected one spacing or a list of {dim}, got {len(value)}")
 
 
-def _grid_points(lo: list[float], hi: list[float], spacing: float | list[float]) -> float:
-    h = spacing if isinstance(spacing, list) else [spacing] * len(lo)
-    return math.prod(math.floor((b - a) / s) + 1 for a, b, s in zip(lo, hi, h, strict=True))
-
-
 def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
     e = _Errors()
     p = q.problem
     named = [("input_set",), *([("tube", k) for k in range(len(p.tube))] if req.tube is not None
                               else [("safe_set",), ("target_set",)])]
     sets = [p.input_set, *(p.tube if req.tube is not None else (p.initial_set, p.tube[-1]))]
-    empty: dict[bytes, bool] = {}
-    for loc, s in zip(named, sets, strict=True):
-        if isinstance(s, Polytope):
-            if s.key() not in empty:
-                empty[s.key()] = s.is_empty()
-            if empty[s.key()]:
-                e.add(loc, "the polytope H x <= g is empty")
+    polytopes = {s.key(): (loc, s) for loc, s in zip(named, sets, strict=True) if isinstance(s, Polytope)}
+    lps = len(polytopes) * (1 + (4 * p.n if req.method == "dp" else 0))   # emptiness; DP bounding boxes
+    if lps > lim.max_validation_lps:
+        e.limit(named[1][:1], f"{len(polytopes)} distinct polytopes need {lps} linear programs to check, over "
+                f"the server limit max_validation_lps = {lim.max_validation_lps}; use boxes or fewer distinct sets")
+        return e.items
+    for loc, s in polytopes.values():
+        if s.is_empty():
+            e.add(loc, "the polytope H x <= g is empty")
     if e.items:
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
     if req.method == "dp":
-        _check_dp(e, sets[1:], named[1:], p.input_set, req, lim)
+        for loc, s in zip(named, sets, strict=True):
+            box = s.bounding_box()
+            if not (np.isfinite(box.lower).all() and np.isfinite(box.upper).all()):
+                e.add(loc, "method dp needs bounded sets")
+                return e.items
+        _check_dp(e, p, q.options, lim)
+    if not e.items:
+        _check_sizes(e, q, lim)
     return e.items
 
 
-def _check_dp(e: _Errors, sets: list, named: list[Loc], input_set: Box | Polytope,
-              req: UnderapproxRequest, lim: Settings) -> None:
-    boxes = []
-    bounding: dict[bytes, Box] = {}
-    for loc, s in zip(named, sets, strict=True):
-        if s.key() not in bounding:
-            bounding[s.key()] = s.bounding_box()
-        box = bounding[s.key()]
-        if not (all(map(math.isfinite, box.lower)) and all(map(math.isfinite, box.upper))):
-            e.add(loc, "method dp needs bounded sets")
-            return
-        boxes.append(box)
-    lo = [min(b.lower[i] for b in boxes) for i in range(boxes[0].dim)]
-    hi = [max(b.upper[i] for b in boxes) for i in range(boxes[0].dim)]
-    cells = _grid_points(lo, hi, req.options.grid_spacing)
-    if cells > lim.max_dp_cells:
-        e.limit(("options", "grid_spacing"), f"the DP grid would have {cells:,.0f} cells, over the server limit "
-                f"max_dp_cells = {lim.max_dp_cells:,}; use a coarser spacing")
-    ubox = input_set.bounding_box()
-    if not (all(map(math.isfinite, ubox.lower)) and all(map(math.isfinite, ubox.upper))):
-        e.add(("input_set",), "method dp needs a bounded input set")
+def _loc(dotted: str) -> Loc:
+    return tuple(dotted.split("."))
+
+
+def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
+    """The DP's grids as the engine will build them (:func:`worker.engine.dp.plan`) against the limits."""
+    try:
+        pl = plan(problem, options)
+    except InvalidProblem as exc:
+        e.add(_loc(exc.loc), exc.msg)
         return
-    inputs = _grid_points(list(ubox.lower), list(ubox.upper), req.options.input_spacing)
+    except ValueError as exc:   # engine messages that start with the field
+        e.items.append({"loc": _loc_of(str(exc)), "msg": str(exc), "type": "value_error"})
+        return
+    if pl.grid.cells > lim.max_dp_cells:
+        e.limit(("options", "grid_spacing"), f"the DP grid would have {pl.grid.cells:,} cells (padded by the "
+                f"disturbance kernel), over the server limit max_dp_cells = {lim.max_dp_cells:,}; "
+                "use a coarser spacing")
+    inputs = math.prod(pl.ucounts)
     if inputs > lim.max_dp_inputs:
-        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,.0f} points, over the "
+        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,} points, over the "
                 f"server limit max_dp_inputs = {lim.max_dp_inputs:,}; use a coarser spacing")
+
+
+def _mb(n: float) -> str:
+    return f"{n / 2**20:,.1f} MB"
+
+
+def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
+    """The memory a worker would need and the size of the answer, against the budget and the limit."""
+    batch = q.x0.shape[0]
+    memory = needs(q.problem, q.method, q.options, batch)
+    total = sum(nd.bytes for nd in memory)
+    if total > lim.worker_memory_mb * 2**20:
+        parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
+        e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
+                f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
+    answer = result_bytes(q.problem, q.method, q.options, batch)
+    size = sum(nd.bytes for nd in answer)
+    if size > lim.max_result_mb * 2**20:
+        big = max(answer, key=lambda nd: nd.bytes)
+        e.limit(_loc(big.loc), f"the response would be about {_mb(size)}, over the server limit max_result_mb = "
+                f"{lim.max_result_mb:g} ({big.what}: {_mb(big.bytes)})")
 
 
 def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
@@ -336,6 +364,7 @@ def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
     if errors:
         raise InvalidRequest(errors)
     payload = req.model_dump(mode="python")
+    payload["options"]["memory_mb"] = limits.worker_memory_mb
     try:
         query = build(payload)
     except ValueError as exc:

@@ -203,7 +203,7 @@ def test_errors_name_the_problem() -> None:
     with pytest.raises(ValueError, match=r"dp needs bounded sets; tube\[0\] is unbounded in x_2"):
         solve_dp(unbounded, X1[None], Options(), None)
     with pytest.raises(ValueError, match="grid_spacing") as info:
-        solve_dp(di, X1[None], Options(grid_spacing=0.001, dp_memory_mb=1.0), None)
+        solve_dp(di, X1[None], Options(grid_spacing=0.001, memory_mb=1.0), None)
     cells = int(re.search(r"(\d+) cells", str(info.value)).group(1))
     mb = float(re.search(r"about ([\d.]+) MB", str(info.value)).group(1))
     assert cells >= 2001**2                      # at least S = [-1, 1]^2 at spacing 0.001

@@ -25,8 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from .engine.cache import CACHE
 from .engine.problem import Options, Problem, System, disturbance_from_spec
 from .engine.sets import Box, ConvexSet, Polytope
+from .engine.sizes import needs
 from .engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_set", "initialize", "plain", "run"]
@@ -106,6 +108,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     """
     started = time.time()
     q = build(payload)
+    _reserve_memory(q)
     res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
     response = {
         "method": res.method,
@@ -115,6 +118,14 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
         "grid": res.grid,
     }
     return {"response": plain(response), "worker": {"pid": os.getpid(), "started_at": started}}
+
+
+def _reserve_memory(q: Query) -> None:
+    """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
+    evict ahead of this solve's estimated working set (:mod:`worker.engine.sizes`)."""
+    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
+    CACHE.configure(int(q.options.memory_mb * 2**20))
+    CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
 
 def initialize() -> None:

@@ -17,14 +17,24 @@ SolveOne = Callable[[int, np.ndarray, float], QueryResult]   # (index, x0, deadl
 
 def run_batch(problem: Problem, x0s: np.ndarray, options: Options, start: float, solve_one: SolveOne,
               progress: Callable[[float], None] | None) -> list[QueryResult]:
-    """Solve every x0 in turn, each with an equal share of what is left of ``options.time_limit_s``."""
+    """Solve every x0 in turn, each with an equal share of what is left of ``options.time_limit_s``.
+
+    An anytime answer: once the time limit has passed, the initial states not yet
+    started get status ``time_limit`` and no bound; the finished ones are kept.
+    """
     end = start + options.time_limit_s
     results = []
     for i, x0 in enumerate(x0s):
         now = time.perf_counter()
-        res = solve_one(i, x0, now + max(end - now, 0.0) / (len(x0s) - i))
+        if now >= end:
+            results.append(QueryResult(x0=x0.tolist(), status="time_limit", message=(
+                f"the time limit was reached after {i} of {len(x0s)} initial states; this one was not started")))
+            continue
+        deadline = now + (end - now) / (len(x0s) - i)
+        res = solve_one(i, x0, deadline)
         if options.mc_samples > 0 and res.input_sequence is not None:
-            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7)
+            mc = monte_carlo(problem, x0, np.asarray(res.input_sequence), options.mc_samples, seed=options.seed + 7,
+                             deadline=max(deadline, time.perf_counter()))
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
         res.solve_s = time.perf_counter() - now
         results.append(res)

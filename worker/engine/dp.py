@@ -25,7 +25,7 @@ diagonal F_k (separable), otherwise a histogram of 2^20 fixed-seed Monte Carlo
 draws of F_k w (all rows for ``Samples``), truncated at the type's
 ``kernel_extent`` (its support, or the tail mass of the Gaussian truncation).
 
-Solved problems are kept in a small LRU keyed by (problem, grid options) so a
+Solved problems are kept in the worker's byte-bounded cache keyed by (problem, grid options) so a
 batch of x0, or a repeated query, reuses one DP solve.  The value at x0 is
 max_u E[V_1(A_0 x0 + B_0 u + F_0 w)] evaluated at the exact x0 (no
 interpolation of V_0): a grid approximation of V*(x0), not a certified bound.
@@ -34,9 +34,7 @@ interpolation of V_0): a grid approximation of V*(x0), not a certified bound.
 from __future__ import annotations
 
 import itertools
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -45,14 +43,16 @@ from scipy import ndimage
 from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
+from .cache import CACHE
 from .disturbances import Laplace, Uniform
+from .errors import InvalidProblem
 from .problem import Disturbance, Gaussian, Options, Problem, QueryResult, TimeLimitExceeded
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
-__all__ = ["MAX_STATE_DIM", "DPPolicy", "clear_cache", "dp_policy", "solve_dp"]
+__all__ = ["MAX_STATE_DIM", "DPPolicy", "Plan", "clear_cache", "dp_policy", "grid_counts", "plan", "solve_dp"]
 
 MAX_STATE_DIM = 4
-_CACHE_ENTRIES = 4
+_MAX_AXIS_POINTS = 2.0**40   # grid points per axis beyond which a count is refused outright
 _KERNEL_NODES = 1 << 20      # quadrature nodes for a non-diagonal disturbance kernel
 _CHUNK_POINTS = 1 << 20      # interpolation points per map_coordinates call
 _GRID_ARRAYS = 8             # full-grid float64 equivalents alive during a step (with FFT temporaries)
@@ -100,10 +100,6 @@ class _Solution:
         return sum(b.nbytes for b in self.blurred if b is not None)
 
 
-_cache: OrderedDict[tuple, _Solution] = OrderedDict()
-_cache_lock = threading.Lock()
-
-
 # --------------------------------------------------------------------------- options and validation
 
 def _spacings(value: float | list[float], d: int, name: str) -> np.ndarray:
@@ -140,11 +136,6 @@ def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
     if bad.any():
         raise ValueError(f"dp needs bounded sets; input_set is unbounded in u_{int(np.argmax(bad)) + 1}")
     return lo, hi, ubox
-
-
-def _input_counts(box: Box, spacing: np.ndarray) -> list[int]:
-    """Grid inputs per axis: the fewest equal steps of at most ``spacing`` from bound to bound."""
-    return [int(np.ceil((b - a) / s - 1e-9)) + 1 for a, b, s in zip(box.lower, box.upper, spacing, strict=True)]
 
 
 def _input_grid(input_set: ConvexSet, box: Box, counts: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -349,32 +340,77 @@ def _memory_mb(cells: int, stored: int, kernel_cells: int, inputs: int, m: int) 
     return (cells * arrays + kernel_cells + inputs * m) * 8 / 2**20
 
 
-def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progress | None) -> _Solution:
-    """Validate, size the grid (refusing one over ``options.dp_memory_mb``) and run the recursion."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The DP's grids and memory, known before anything is built (validation and the engine share it)."""
+
+    grid: _Grid
+    ubox: Box
+    ucounts: list[int]
+    radii: dict[bytes, np.ndarray]
+    general: list[bytes]
+    nbytes: int            # estimated peak of the solve
+    stored_bytes: int      # what the cache keeps of it (the blurred grids)
+
+
+def grid_counts(lower: np.ndarray, upper: np.ndarray, spacing: np.ndarray, loc: str) -> list[int]:
+    """Grid points per axis: the fewest equal steps of at most ``spacing`` from bound to bound.
+
+    The one count of grid points used by validation and by the solve; a count past
+    2^40 on any axis (a spacing far below the width, or an infinite width) is an
+    :class:`InvalidProblem` naming ``loc``.
+    """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        steps = (np.asarray(upper, dtype=float) - np.asarray(lower, dtype=float)) / spacing
+    if not (np.isfinite(steps).all() and (steps < _MAX_AXIS_POINTS).all()):
+        raise InvalidProblem(loc, f"the grid would have more than {_MAX_AXIS_POINTS:.0e} points on an axis; "
+                             "use a coarser spacing or smaller sets")
+    return [int(np.ceil(v - 1e-9)) + 1 for v in steps]
+
+
+def plan(problem: Problem, options: Options, keep_all: bool = False) -> Plan:
+    """Validate the DP options and size its grids; :class:`InvalidProblem` for unbounded sets or bad spacings."""
     n, N = problem.n, problem.horizon
     lo, hi, ubox = _bounds(problem)
     h = _spacings(options.grid_spacing, n, "grid_spacing")
     hu = _spacings(options.input_spacing, problem.m, "input_spacing")
     sigmas = float(options.disturbance_sigmas)
     if not (np.isfinite(sigmas) and sigmas > 0):
-        raise ValueError("disturbance_sigmas: must be positive and finite")
-    ucounts = _input_counts(ubox, hu)
+        raise InvalidProblem("options.disturbance_sigmas", "must be positive and finite")
+    ucounts = grid_counts(ubox.lower, ubox.upper, hu, "options.input_spacing")
     dist = problem.system.disturbance
     Fs = {F.tobytes(): F for F in problem.Fs}
-    radii = {key: _disturbance_radius(dist, F, h, sigmas) for key, F in Fs.items()}
+    inner = grid_counts(lo, hi, h, "options.grid_spacing")
+    with np.errstate(over="ignore", invalid="ignore"):
+        radii = {key: _disturbance_radius(dist, F, h, sigmas) for key, F in Fs.items()}
+    if any(((r < 0) | (r > _MAX_AXIS_POINTS)).any() for r in radii.values()):
+        raise InvalidProblem("options.grid_spacing", "the disturbance kernel would span more than "
+                             f"{_MAX_AXIS_POINTS:.0e} cells on an axis; use a coarser spacing")
     general = [key for key, F in Fs.items() if not _is_separable(dist, F)]
     pad = np.max(list(radii.values()), axis=0) + 1
-    inner = np.ceil((hi - lo) / h - 1e-9).astype(int)
-    counts = tuple(int(c) for c in inner + 1 + 2 * pad)
+    counts = tuple(int(c) + 2 * int(p) for c, p in zip(inner, pad, strict=True))
     grid = _Grid(lo - pad * h, h, counts)
     kernel_cells = max((int(np.prod(2 * radii[key] + 1)) for key in general), default=0)
     ucells = int(np.prod(ucounts, dtype=np.int64))
-    mb = _memory_mb(grid.cells, N if keep_all else 1, kernel_cells, ucells, problem.m)
-    if mb > options.dp_memory_mb:
-        raise ValueError(f"dp_memory_mb: a grid of {grid.cells} cells ({' x '.join(map(str, counts))}) with "
-                         f"{ucells} inputs needs about {mb:.0f} MB, over the cap of {options.dp_memory_mb:g} MB; "
-                         "use a coarser grid_spacing or input_spacing")
+    stored = N if keep_all else 1
+    nbytes = int(_memory_mb(float(np.prod(counts, dtype=float)), stored, kernel_cells, ucells, problem.m) * 2**20)
+    return Plan(grid, ubox, ucounts, radii, general, nbytes, int(np.prod(counts, dtype=float)) * stored * 8)
+
+
+def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progress | None) -> _Solution:
+    """Size the grid (refusing one over ``options.memory_mb``) and run the recursion."""
+    t0 = time.perf_counter()
+    N = problem.horizon
+    pl = plan(problem, options, keep_all)
+    grid, ubox, ucounts, radii, general = pl.grid, pl.ubox, pl.ucounts, pl.radii, pl.general
+    counts, h, sigmas = grid.counts, grid.spacing, float(options.disturbance_sigmas)
+    dist = problem.system.disturbance
+    Fs = {F.tobytes(): F for F in problem.Fs}
+    mb = pl.nbytes / 2**20
+    if mb > options.memory_mb:
+        raise InvalidProblem("options.grid_spacing", f"a grid of {grid.cells} cells ({' x '.join(map(str, counts))}) "
+                             f"with {int(np.prod(ucounts))} inputs needs about {mb:.0f} MB, over the worker's "
+                             f"memory budget of {options.memory_mb:g} MB; use a coarser grid_spacing or input_spacing")
     inputs, used_hu = _input_grid(problem.input_set, ubox, ucounts)
     kernels = {key: _disturbance_kernel(dist, F, h, sigmas, radii[key]) for key, F in Fs.items()}
     step_kernels = [kernels[F.tobytes()] for F in problem.Fs]
@@ -424,20 +460,13 @@ def _cache_key(problem: Problem, options: Options) -> tuple:
 
 def _cached(problem: Problem, options: Options, keep_all: bool,
             progress: Progress | None) -> tuple[_Solution, bool]:
-    """The LRU lookup: at most ``_CACHE_ENTRIES`` solutions and at most ``dp_memory_mb`` of kept grids."""
-    key = _cache_key(problem, options)
-    with _cache_lock:
-        sol = _cache.get(key)
-        if sol is not None and (sol.complete or not keep_all):
-            _cache.move_to_end(key)
-            return sol, True
+    """The solution from the worker's cache (:mod:`worker.engine.cache`), else solved and kept if it fits."""
+    key = ("dp", *_cache_key(problem, options))
+    sol = CACHE.get(key)
+    if sol is not None and (sol.complete or not keep_all):
+        return sol, True
     sol = _solve(problem, options, keep_all, progress)
-    with _cache_lock:
-        _cache[key] = sol
-        _cache.move_to_end(key)
-        budget = options.dp_memory_mb * 2**20
-        while len(_cache) > 1 and (len(_cache) > _CACHE_ENTRIES or sum(s.nbytes for s in _cache.values()) > budget):
-            _cache.popitem(last=False)
+    CACHE.put(key, sol, sol.nbytes)
     return sol, False
 
 
@@ -445,8 +474,7 @@ def _cached(problem: Problem, options: Options, keep_all: bool,
 
 def clear_cache() -> None:
     """Forget every cached DP solution (benchmarks time cold solves with it)."""
-    with _cache_lock:
-        _cache.clear()
+    CACHE.clear("dp")
 
 
 @dataclass(frozen=True, eq=False)
@@ -526,7 +554,7 @@ def solve_dp(problem: Problem, x0s: np.ndarray, options: Options,
     ``cells``; per input axis ``input_lower``, ``input_upper``, ``input_spacing`` (as
     used: the bounds are grid inputs) and ``input_counts``; ``input_points`` (inside the
     input set); ``disturbance_sigmas``, ``kernel`` ("separable" or "general") and
-    ``memory_mb`` (the estimate checked against ``options.dp_memory_mb``).  With
+    ``memory_mb`` (the estimate checked against ``options.memory_mb``).  With
     ``options.return_value_function`` it also carries ``value_function``: ``axes`` and
     ``values`` of V_0 on the whole grid for n <= 2; for n = 3, 4 the 2-D slice over the
     first two axes through x0s[0] (``fixed`` names the other coordinates and values).

@@ -19,18 +19,19 @@ Per initial state:
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
 
 from .batch import run_batch
+from .cache import CACHE, nbytes
 from .chance import boole_bound, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
 from .problem import Gaussian, Options, Problem, QueryResult
+from .sizes import point_set_bytes
 
 __all__ = ["solve_open_loop", "certify"]
 
@@ -52,30 +53,18 @@ class _Points:
 
     Streams keep the optimizer's points independent of the certification points;
     reusing a stream across queries is harmless (each bound is valid on its own).
-    The cache is bounded in bytes.
+    They live in the worker's byte-bounded cache (:mod:`worker.engine.cache`).
     """
-
-    _cache: OrderedDict[tuple, PointSet] = OrderedDict()
-    _bytes = 0
-    MAX_BYTES = 512 << 20
 
     def __init__(self, options: Options) -> None:
         self.options = options
 
     def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
         o = self.options
-        key = (dim, o.seed, o.randomizations, stream, per_randomization)
-        cache = _Points._cache
-        if key in cache:
-            cache.move_to_end(key)
-            return cache[key]
+        key = ("points", dim, o.seed, o.randomizations, stream, per_randomization)
         seed = np.random.SeedSequence([o.seed, stream, per_randomization])
-        ps = point_set(dim, per_randomization, o.randomizations, seed)
-        cache[key] = ps
-        _Points._bytes += ps.points.nbytes
-        while _Points._bytes > _Points.MAX_BYTES and len(cache) > 1:
-            _, old = cache.popitem(last=False)
-            _Points._bytes -= old.points.nbytes
+        ps, _ = CACHE.get_or_build(key, lambda: point_set(dim, per_randomization, o.randomizations, seed),
+                                   lambda p: p.points.nbytes)
         return ps
 
 
@@ -116,7 +105,7 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     if pilot.std_error == 0.0:
         return pilot, max(0.0, pilot.value - rounding), False
     need = m0 * (tq * pilot.std_error / target) ** 2       # at the slowest plausible rate
-    if need > _MEASURE_RATE_ABOVE * m0:                    # worth measuring the actual rate
+    if need > _MEASURE_RATE_ABOVE * m0 and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline:
         small = pilot
         pilot = est(_PILOT2_STREAM, 4 * m0)
         rate = 1.0 if pilot.std_error == 0.0 else float(
@@ -129,6 +118,9 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     want = max(m0, min(_pow2(need), _pow2(options.max_points)))
     size = min(want, max(m0, _pow2(budget) // 2))
     timed_out = size < want
+    # and within the worker's memory budget (what the precomputation and its derived data leave)
+    room = options.memory_mb * 2**20 - nbytes(pre)
+    size = max(m0, min(size, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2))
     final = est(_FINAL_STREAM, size)
     return final, max(0.0, final.value - tq * final.std_error - rounding), timed_out
 
@@ -137,6 +129,15 @@ def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
     return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
                        input_sequence=U.tolist(), bound_source="exact", chance_bound=0.0, samples=0,
                        iterations=0, message="x0 is outside the safe set: the probability is 0 for every input")
+
+
+def _boole_result(x0: np.ndarray, U: np.ndarray, bound: float, chance: float, iterations: int, status: str,
+                  before_sampling: bool) -> QueryResult:
+    """The answer certified by Boole's exact bound alone (method chance, or no time left to sample)."""
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=bound, estimate=bound, std_error=0.0,
+                       input_sequence=U.tolist(), bound_source="boole", chance_bound=chance, samples=0,
+                       iterations=iterations, message="time limit reached before sampling: Boole's analytic "
+                       "bound is returned" if before_sampling else None)
 
 
 def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, options: Options,
@@ -155,13 +156,8 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         out, chance = maximize_boole(problem, pre, x0, deadline, options.max_iterations)
         U_c, iterations, converged, timed_out = out.U, out.iterations, out.converged, out.timed_out
     if method == "chance" or timed_out:
-        res = QueryResult(x0=x0.tolist(), status="time_limit" if timed_out else ("checked" if given is not None
-                                                                                  else "optimal"),
-                          lower_bound=chance, estimate=chance, std_error=0.0, input_sequence=U_c.tolist(),
-                          bound_source="boole", chance_bound=chance, samples=0, iterations=iterations)
-        if timed_out and method != "chance":
-            res.message = "time limit reached before sampling: Boole's analytic bound is returned"
-        return res
+        return _boole_result(x0, U_c, chance, chance, iterations, "time_limit" if timed_out else (
+            "checked" if given is not None else "optimal"), timed_out and method != "chance")
 
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
@@ -197,6 +193,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         iterations += max(out.iterations, 0)
         converged = converged and out.converged
     boole_U = boole_bound(pre, x0, U)
+    if time.perf_counter() >= deadline:     # no time left to sample: the better exact Boole bound
+        U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
+        return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
     est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
     timed_out = timed_out or cert_timed_out
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
@@ -226,7 +225,7 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
         from .sampled import solve_sampled
         return solve_sampled(problem, x0s, method, options, given, progress)
     start = time.perf_counter()
-    pre, hit = cached_precompute(problem)
+    pre, hit = cached_precompute(problem, start + options.time_limit_s)
     pre_s = 0.0 if hit else pre.seconds
     with np.errstate(over="ignore", invalid="ignore"):
         if not np.isfinite(x0s @ pre.rows.x0_map.T).all():

@@ -45,9 +45,11 @@ def point_set(dim: int, per_randomization: int, randomizations: int, seed: int |
     """Independent scrambled Sobol point sets (``per_randomization`` a power of two)."""
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
-    blocks = [qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child)).random(per_randomization)
-              for child in ss.spawn(randomizations)]
-    pts = np.clip(np.vstack(blocks), _U_EPS, 1.0 - _U_EPS)
+    pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
+    for i, child in enumerate(ss.spawn(randomizations)):
+        block = pts[i * per_randomization:(i + 1) * per_randomization]
+        block[:] = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child)).random(per_randomization)
+        np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
     return PointSet(pts, randomizations)
 
 

@@ -7,6 +7,7 @@ tests and users can check every returned bound against it.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,8 @@ import numpy as np
 from .problem import Problem
 
 __all__ = ["MonteCarlo", "monte_carlo"]
+
+_CHUNK_ENTRIES = 1 << 24   # state entries simulated per chunk (samples x horizon x n)
 
 
 @dataclass(frozen=True)
@@ -24,8 +27,12 @@ class MonteCarlo:
 
 
 def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, seed: int = 0,
-                chunk: int = 1 << 16) -> MonteCarlo:
-    """Empirical P(x_k in K_k, k = 1..N) under the open-loop inputs ``U`` (N x m)."""
+                chunk: int = 1 << 16, deadline: float | None = None) -> MonteCarlo:
+    """Empirical P(x_k in K_k, k = 1..N) under the open-loop inputs ``U`` (N x m).
+
+    Past ``deadline`` (``time.perf_counter()``) it stops after the current chunk and reports the
+    samples drawn so far (at least one chunk).
+    """
     x0 = np.asarray(x0, dtype=float)
     U = np.asarray(U, dtype=float)
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
@@ -34,7 +41,8 @@ def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, s
     hits = 0
     done = 0
     d = problem.system.disturbance
-    while done < samples:
+    chunk = max(256, min(chunk, _CHUNK_ENTRIES // (problem.horizon * problem.n)))   # a chunk stays short
+    while done < samples and (deadline is None or done == 0 or time.perf_counter() < deadline):
         size = min(chunk, samples - done)
         x = np.tile(x0, (size, 1))
         ok = np.ones(size, dtype=bool)
@@ -44,5 +52,5 @@ def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, s
             ok &= problem.tube[k].contains(x)
         hits += int(ok.sum())
         done += size
-    p = hits / samples
-    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
+    p = hits / max(done, 1)
+    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / max(done, 1))), done)

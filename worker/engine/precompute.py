@@ -1,4 +1,4 @@
-"""Per-problem precomputation and its bounded LRU cache.
+"""Per-problem precomputation, kept in the worker's byte-bounded cache (:mod:`worker.engine.cache`).
 
 Everything here depends on (system, horizon, sets) only, never on x0 or U, so
 one :class:`Precomputed` serves every query on the same problem.  For step k
@@ -14,21 +14,20 @@ one :class:`Precomputed` serves every query on the same problem.  For step k
 
 from __future__ import annotations
 
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .problem import Problem
+from .cache import CACHE
+from .problem import Problem, TimeLimitExceeded
 from .sets import Intervals, intervals_of
+from .sizes import precompute_bytes
 
-__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "CACHE_SIZE"]
+__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute"]
 
-CACHE_SIZE = 16
 _ZERO_TOL = 1e-10  # |T_ij| below this times the row norm counts as zero
 
 
@@ -118,14 +117,27 @@ def _step(A: np.ndarray, B: np.ndarray, F: np.ndarray, mu: np.ndarray, L: np.nda
                 fixed_rows=np.flatnonzero(last < 0), r=r)
 
 
-def precompute(problem: Problem) -> Precomputed:
-    """Build the per-problem matrices (O(N (n^3 + q n r)), no nN x nN factorization)."""
+def _check_time(deadline: float | None, k: int, N: int) -> None:
+    if deadline is not None and time.perf_counter() > deadline:
+        raise TimeLimitExceeded(f"the precomputation did not finish within the time limit ({k} of {N} steps "
+                                "done); allow a longer time_limit_s")
+
+
+def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
+    """Build the per-problem matrices (O(N (n^3 + q n r)), no nN x nN factorization).
+
+    Past ``deadline`` (a ``time.perf_counter()`` value) it stops between steps with
+    :class:`~worker.engine.problem.TimeLimitExceeded`.
+    """
     t0 = time.perf_counter()
     d = problem.system.disturbance
     L = d.sqrt()
     n, m, N = problem.n, problem.m, problem.horizon
-    steps = tuple(_step(problem.As[k], problem.Bs[k], problem.Fs[k], d.mean, L, intervals_of(problem.tube[k]))
-                  for k in range(N))
+    built = []
+    for k in range(N):
+        _check_time(deadline, k, 2 * N)
+        built.append(_step(problem.As[k], problem.Bs[k], problem.Fs[k], d.mean, L, intervals_of(problem.tube[k])))
+    steps = tuple(built)
     mean_x0 = np.empty((N, n, n))
     mean_U = np.zeros((N, n, N * m))
     mean_c = np.empty((N, n))
@@ -133,6 +145,7 @@ def precompute(problem: Problem) -> Precomputed:
     Phi, Psi, c, S = np.eye(n), np.zeros((n, N * m)), np.zeros(n), np.zeros((n, n))
     with np.errstate(over="ignore", invalid="ignore"):     # an overflow is reported just below
         for k, st in enumerate(steps):
+            _check_time(deadline, N + k, 2 * N)
             Phi = st.A @ Phi
             Psi = st.A @ Psi
             Psi[:, k * m:(k + 1) * m] += st.B
@@ -152,20 +165,11 @@ def precompute(problem: Problem) -> Precomputed:
                        rows=rows, seconds=time.perf_counter() - t0)
 
 
-_cache: OrderedDict[str, Precomputed] = OrderedDict()
-_lock = threading.Lock()
+def cached_precompute(problem: Problem, deadline: float | None = None) -> tuple[Precomputed, bool]:
+    """The precomputation for ``problem`` from the worker's cache, else built (by ``deadline``); (value, hit).
 
-
-def cached_precompute(problem: Problem) -> tuple[Precomputed, bool]:
-    """The precomputation for ``problem`` from this process's LRU cache; (value, hit)."""
-    key = problem.key()
-    with _lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key], True
-    pre = precompute(problem)
-    with _lock:
-        _cache[key] = pre
-        while len(_cache) > CACHE_SIZE:
-            _cache.popitem(last=False)
-    return pre, False
+    The entry is sized by :func:`worker.engine.sizes.precompute_bytes`, which counts the data
+    derived from it later (packed kernel arrays, the row covariance).
+    """
+    return CACHE.get_or_build(("precompute", problem.key()), lambda: precompute(problem, deadline),
+                              lambda _: precompute_bytes(problem))

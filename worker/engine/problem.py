@@ -232,7 +232,7 @@ class Options:
     grid_spacing: float | list[float] = 0.05   # DP only
     input_spacing: float | list[float] = 0.1   # DP only
     disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
-    dp_memory_mb: float = 2048.0     # DP only: refuse grids that need more
+    memory_mb: float = 2048.0        # working memory of one solve (point sets, DP grids): the worker's budget
     return_value_function: bool = False  # DP only
 
 

@@ -5,7 +5,7 @@ Stack the interval rows ``lo <= C_k x_k <= hi`` of every step into Q rows.  With
 ``x_k = Phi_k x0 + Psi_k U + e_k`` where Phi_k, Psi_k are the noise-free maps
 (no constant term).  So the row values are ``Y = Cx0 x0 + CU U + C e``: the
 noise part ``C e`` (S x Q) is drawn once per problem and reused for every U and
-x0 (common random numbers, cached per problem key in the process).
+x0 (common random numbers, kept in the worker's cache per problem key).
 
 Per initial state:
 
@@ -32,9 +32,7 @@ floor(held_out / N) trajectories of N distinct rows (no replacement, no bootstra
 
 from __future__ import annotations
 
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -43,6 +41,7 @@ from scipy.special import expit, logsumexp
 from scipy.stats import beta, norm
 
 from .batch import run_batch
+from .cache import CACHE
 from .chance import maximize_boole
 from .disturbances import Samples
 from .inputs import interior_point, make_feasible, maximize
@@ -59,7 +58,6 @@ _HOLDOUT = 0.75              # share of Samples rows kept for the certificate
 _BANDWIDTHS = (0.3, 0.1, 0.03)
 _POLISH_HALVINGS = 6
 _OPT_STREAM, _CERT_STREAM = 10, 11
-_CACHE_SIZE = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,17 +118,12 @@ class _Draws:
     seconds_per_sample: float
 
 
-_cache: OrderedDict[tuple, _Draws] = OrderedDict()
-_lock = threading.Lock()
-
-
 def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
     """Optimizer trajectories (and, for Samples, the held-out rows), cached per (problem, seed)."""
-    key = (problem.key(), options.seed)
-    with _lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key], True
+    return CACHE.get_or_build(("sampled", problem.key(), options.seed), lambda: _new_draws(problem, options))
+
+
+def _new_draws(problem: Problem, options: Options) -> _Draws:
     t0 = time.perf_counter()
     d = problem.system.disturbance
     N, p = problem.horizon, problem.p
@@ -147,12 +140,7 @@ def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
     else:
         W = d.sample(rng, OPT_SAMPLES * N).reshape(OPT_SAMPLES, N, p)
     noise = _noise_rows(problem, rows, W)
-    out = _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
-    with _lock:
-        _cache[key] = out
-        while len(_cache) > _CACHE_SIZE:
-            _cache.popitem(last=False)
-    return out, False
+    return _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
 
 
 def _moment_gaussian(problem: Problem) -> Problem | None:

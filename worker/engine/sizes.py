@@ -1,0 +1,145 @@
+"""What a request will ask of a worker, in bytes, estimated before anything large is built.
+
+The service checks these figures against the per-worker memory budget and the
+result-size limit and refuses (422 naming the field) what cannot fit; the
+engine uses the same formulas to cap what it builds at run time and to size its
+cache entries.  Each method registers its estimator in :data:`ESTIMATORS`
+(``@estimator("name")``); a new method adds one function here.
+
+Figures are upper estimates of the arrays that are alive at the peak (float64
+throughout), not of Python object overhead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .problem import Options, Problem
+from .sets import intervals_of
+
+__all__ = ["ESTIMATORS", "JSON_NUMBER_BYTES", "Need", "estimator", "needs", "point_set_bytes", "pow2",
+           "precompute_bytes", "result_bytes", "tube_rows"]
+
+FLOAT = 8
+JSON_NUMBER_BYTES = 24
+"""A float as JSON text, with its separator (17 significant digits, sign, exponent)."""
+_RESULT_FIXED = 600     # bytes of a result's scalar fields as JSON
+
+
+@dataclass(frozen=True)
+class Need:
+    """``bytes`` of memory (or of response) that request field ``loc`` asks for; ``what`` says for what."""
+
+    loc: str
+    what: str
+    bytes: int
+
+
+Estimator = Callable[[Problem, Options, int], list[Need]]
+ESTIMATORS: dict[str, Estimator] = {}
+
+
+def estimator(method: str) -> Callable[[Estimator], Estimator]:
+    """Register ``fn(problem, options, batch) -> [Need, ...]`` as the memory estimate of ``method``."""
+    def register(fn: Estimator) -> Estimator:
+        ESTIMATORS[method] = fn
+        return fn
+    return register
+
+
+def pow2(x: float) -> int:
+    """The smallest power of two >= x (at least 1)."""
+    p = 1
+    while p < x:
+        p <<= 1
+    return p
+
+
+def tube_rows(problem: Problem) -> list[int]:
+    """Interval rows per step of the tube (what the constraint matrices are sized by)."""
+    seen: dict[bytes, int] = {}
+    out = []
+    for s in problem.tube:
+        key = s.key()
+        if key not in seen:
+            seen[key] = intervals_of(s).C.shape[0]
+        out.append(seen[key])
+    return out
+
+
+def point_set_bytes(dim: int, per_randomization: int, randomizations: int) -> int:
+    """An RQMC point set of ``randomizations`` x ``per_randomization`` points in ``dim`` dimensions."""
+    return FLOAT * max(dim, 1) * per_randomization * randomizations
+
+
+def precompute_bytes(problem: Problem) -> int:
+    """The per-problem precomputation with its derived data (packed kernel arrays, row covariance),
+    plus the temporaries of building it (the stacked rows twice)."""
+    n, m, N, p = problem.n, problem.m, problem.horizon, problem.p
+    q = tube_rows(problem)
+    R, qmax, r = sum(q), max(q, default=0), p
+    steps = sum(n * n + n * m + n + n * r + qk * (n + r + 6) for qk in q)
+    means = N * n * (n + N * m + 1)
+    rows = R * (n + N * m + 4)
+    packed = N * (n * n + n * m + n + n * r + qmax * (n + r + 5) + r + 1)
+    covariance = R * R + R * N * r if R <= 800 else 0
+    return FLOAT * (steps + means + 2 * rows + packed + covariance)
+
+
+def needs(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
+    """The memory ``method`` asks for, largest first ([] for a method with no estimator)."""
+    fn = ESTIMATORS.get(method)
+    return sorted(fn(problem, options, batch), key=lambda nd: -nd.bytes) if fn is not None else []
+
+
+@estimator("chance")
+def _chance(problem: Problem, options: Options, batch: int) -> list[Need]:
+    return [Need("system", "the per-problem precomputation (grows with n, m and the horizon)",
+                 precompute_bytes(problem))]
+
+
+@estimator("ftbu")
+def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
+    from .problem import Gaussian
+    if not isinstance(problem.system.disturbance, Gaussian):
+        return _sampled(problem)
+    dim = problem.horizon * problem.p
+    R = options.randomizations
+    opt = pow2(options.optimizer_points)
+    gradient = FLOAT * problem.horizon * problem.m * opt * R
+    pilot = point_set_bytes(dim, 4 * pow2(options.min_points), R)
+    return [*_chance(problem, options, batch),
+            Need("options.optimizer_points", "the optimizer's point set and gradients "
+                 "(randomizations x optimizer_points x horizon x p)", point_set_bytes(dim, opt, R) + gradient),
+            Need("options.min_points", "the certification pilot point set "
+                 "(randomizations x 4 min_points x horizon x p)", pilot)]
+
+
+def _sampled(problem: Problem) -> list[Need]:
+    """Sampled FTBU: the optimizer's trajectories (draws and row values) and a certification chunk."""
+    from .sampled import _CHUNK, OPT_SAMPLES
+    Q, Np = sum(tube_rows(problem)), problem.horizon * problem.p
+    return [Need("system", "sampled trajectories (20,000 x (tube rows + horizon x p)) and the "
+                 "precomputation of the Gaussian warm start",
+                 FLOAT * (OPT_SAMPLES + _CHUNK) * (2 * Q + Np) + precompute_bytes(problem))]
+
+
+@estimator("dp")
+def _dp(problem: Problem, options: Options, batch: int) -> list[Need]:
+    from .dp import plan
+    return [Need("options.grid_spacing", "the DP grids (cells x work arrays) and its input grid",
+                 plan(problem, options).nbytes)]
+
+
+def result_bytes(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
+    """The response's size as JSON: per initial state its input sequence, and the DP value function."""
+    per = _RESULT_FIXED + JSON_NUMBER_BYTES * (problem.n + problem.horizon * problem.m)
+    out = [Need("x0", "the results (one input sequence of horizon x m numbers per initial state)", batch * per)]
+    if method == "dp" and options.return_value_function:
+        from .dp import plan
+        counts = plan(problem, options).grid.counts
+        cells = counts[0] * (counts[1] if len(counts) > 1 else 1)
+        out.append(Need("options.return_value_function", f"the value function on {cells:,} grid points",
+                        JSON_NUMBER_BYTES * (cells + sum(counts))))
+    return out
