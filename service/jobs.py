@@ -177,8 +177,7 @@ class JobManager:
 
     def task_pid(self, job_id: str) -> int | None:
         """The worker pid running a job, once it started (for operators and tests)."""
-        pid = getattr(self.compute.executor, "task_pid", None)
-        return pid(job_id) if pid is not None else None
+        return self.compute.executor.task_pid(job_id)
 
     def begin_shutdown(self) -> None:
         """From now on a cancelled job is recorded as interrupted, not cancelled."""

@@ -93,6 +93,9 @@ class InlineExecutor:
     def in_flight(self) -> int:
         return 0
 
+    def task_pid(self, task_id: str) -> int | None:
+        return None
+
     def submit(self, fn: Callable, payload: Any, *, timeout: float | None = None, task_id: str | None = None,
                on_start: Callable | None = None, on_progress: Callable | None = None) -> Task:
         task = Task(task_id or "inline")

@@ -19,13 +19,18 @@ already queued or running.
 
 from __future__ import annotations
 
+import itertools
+import logging
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any, Protocol
 
 __all__ = ["PROGRESS", "START", "Executor", "OnProgress", "OnStart", "QueueFull", "Reporter", "SendEvent", "Task",
-           "TaskTimeout", "WorkerDied", "ping"]
+           "TaskBook", "TaskTimeout", "WorkerDied", "ping"]
+
+log = logging.getLogger("reachavoid.executor")
 
 START, PROGRESS = "start", "progress"     # the kinds of event a worker sends about a task
 
@@ -97,6 +102,89 @@ class Executor(Protocol):
     def task_pid(self, task_id: str) -> int | None:
         """The pid of the process running a task submitted with a listener, once known (None if not)."""
         ...
+
+
+class TaskBook:
+    """The bookkeeping both backends share: tasks in flight, their listeners and pids, the bounded queue.
+
+    A backend subclasses it, calls :meth:`_admit` under ``self._lock`` when a task
+    is submitted, :meth:`_forget` when it ends, and :meth:`_deliver` with each
+    worker event (its listener runs outside the lock).
+    """
+
+    workers: int
+    capacity: int
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._tasks: dict[str, Task] = {}
+        self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
+        self._pids: dict[str, int] = {}
+        self._closed = False
+        self._ids = itertools.count(1)
+
+    def in_flight(self) -> int:
+        """Tasks queued or running."""
+        return len(self._tasks)
+
+    def task_pid(self, task_id: str) -> int | None:
+        """The pid of the process running a task submitted with ``on_start``/``on_progress``, once known."""
+        return self._pids.get(task_id)
+
+    def _new_task(self, task_id: str | None) -> Task:
+        return Task(task_id or f"task-{next(self._ids)}")
+
+    def _admit(self, task: Task, on_start: OnStart | None, on_progress: OnProgress | None) -> None:
+        """Register a submitted task (the caller holds the lock); ``RuntimeError`` or :class:`QueueFull`."""
+        if self._closed or not self._running():
+            raise RuntimeError("the executor is not running")
+        if len(self._tasks) >= self.capacity:
+            raise QueueFull(self.capacity)
+        self._tasks[task.id] = task
+        if on_start is not None or on_progress is not None:
+            self._listeners[task.id] = (on_start, on_progress)
+
+    def _running(self) -> bool:
+        """Whether the backend is connected/started (the caller holds the lock)."""
+        raise NotImplementedError
+
+    def _forget(self, task_id: str) -> None:
+        """Drop the task's bookkeeping (the caller holds the lock)."""
+        self._tasks.pop(task_id, None)
+        self._listeners.pop(task_id, None)
+        self._pids.pop(task_id, None)
+
+    def _cancel_all(self) -> None:
+        """Cancel every task still in flight (at the end of a shutdown)."""
+        with self._lock:
+            leftover = list(self._tasks.values())
+        for task in leftover:
+            task.future.cancel()
+
+    def _deliver(self, task_id: str, kind: str, value: Any) -> Task | None:
+        """A worker's event: record a start (pid), call the task's listener; the task, or None if unknown."""
+        with self._lock:
+            task = self._tasks.get(task_id)
+            if task is None:
+                return None
+            listener = self._listeners.get(task_id)
+            if kind == START:
+                task.started = True
+                self._pids[task_id] = value
+                self._on_start_locked(task)
+        if listener is not None:
+            on_start, on_progress = listener
+            try:
+                if kind == START and on_start is not None:
+                    on_start(value)
+                elif kind == PROGRESS and on_progress is not None:
+                    on_progress(value)
+            except Exception:
+                log.exception("task listener failed")
+        return task
+
+    def _on_start_locked(self, task: Task) -> None:
+        """Hook: the task started running on a worker (the caller holds the lock)."""
 
 
 SendEvent = Callable[[str, str, Any], None]     # (task_id, kind, value): how a worker reports

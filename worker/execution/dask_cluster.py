@@ -27,7 +27,6 @@ Needs the ``dask`` extra (``pip install .[dask]``).
 
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 import threading
@@ -38,7 +37,7 @@ from typing import Any
 
 from distributed import Client, KilledWorker, get_worker
 
-from .base import OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied
+from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied
 from .threads import limit_blas_threads
 
 __all__ = ["DaskExecutor"]
@@ -64,7 +63,7 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
     global _LIMITS
     if _LIMITS is None:
         _LIMITS = limit_blas_threads()
-    _event(task_id, "start", os.getpid())
+    _event(task_id, START, os.getpid())
     if not report:
         return fn(payload)
     return fn(payload, progress=Reporter(task_id, _event))
@@ -73,7 +72,7 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
 # --- the service side ------------------------------------------------------------------------
 
 
-class DaskExecutor:
+class DaskExecutor(TaskBook):
     """Tasks on a Dask cluster at ``address``, with a bounded queue and service-side timeouts.
 
     ``workers`` is the cluster's total thread count when ``start()`` connects (one
@@ -82,21 +81,16 @@ class DaskExecutor:
     """
 
     def __init__(self, address: str, queue_size: int = 128, connect_timeout: float = 30.0) -> None:
+        super().__init__()
         self.address = address
         self.queue_size = max(0, queue_size)
         self.connect_timeout = connect_timeout
         self.workers = 0
         self.capacity = self.queue_size
         self._client: Client | None = None
-        self._lock = threading.Lock()
-        self._tasks: dict[str, Task] = {}
         self._inner: dict[str, Any] = {}
-        self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
         self._timeouts: dict[str, float] = {}
         self._timers: dict[str, threading.Timer] = {}
-        self._pids: dict[str, int] = {}
-        self._closed = False
-        self._ids = itertools.count(1)
 
     # lifecycle
 
@@ -122,10 +116,7 @@ class DaskExecutor:
             pending = [t.future for t in self._tasks.values()]
         if pending and grace_s > 0:
             wait(pending, timeout=grace_s)
-        with self._lock:
-            leftover = list(self._tasks.values())
-        for task in leftover:
-            task.future.cancel()
+        self._cancel_all()
         if self._client is not None:
             try:
                 self._client.unsubscribe_topic(_TOPIC)
@@ -140,14 +131,6 @@ class DaskExecutor:
             return False
         return bool(client.scheduler_info(n_workers=1).get("workers"))
 
-    def in_flight(self) -> int:
-        """Tasks submitted and not finished."""
-        return len(self._tasks)
-
-    def task_pid(self, task_id: str) -> int | None:
-        """The pid of the Dask worker process running a task, once its start event arrived."""
-        return self._pids.get(task_id)
-
     # tasks
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
@@ -157,16 +140,10 @@ class DaskExecutor:
 
         ``timeout`` counts from the start of each run on a worker.
         """
-        task = Task(task_id or f"task-{next(self._ids)}")
+        task = self._new_task(task_id)
         report = on_start is not None or on_progress is not None
         with self._lock:
-            if self._closed or self._client is None:
-                raise RuntimeError("the executor is not running")
-            if len(self._tasks) >= self.capacity:
-                raise QueueFull(self.capacity)
-            self._tasks[task.id] = task
-            if report:
-                self._listeners[task.id] = (on_start, on_progress)
+            self._admit(task, on_start, on_progress)
             if timeout is not None:
                 self._timeouts[task.id] = timeout
             try:
@@ -181,13 +158,14 @@ class DaskExecutor:
         task.future.add_done_callback(lambda f: self._release(task) if f.cancelled() else None)
         return task
 
+    def _running(self) -> bool:
+        return self._client is not None
+
     def _forget(self, task_id: str) -> None:
-        """Drop the task's bookkeeping (the caller holds the lock)."""
-        self._tasks.pop(task_id, None)
+        """Drop the task's bookkeeping, its Dask future and its timer (the caller holds the lock)."""
+        super()._forget(task_id)
         self._inner.pop(task_id, None)
-        self._listeners.pop(task_id, None)
         self._timeouts.pop(task_id, None)
-        self._pids.pop(task_id, None)
         timer = self._timers.pop(task_id, None)
         if timer is not None:
             timer.cancel()
@@ -244,31 +222,17 @@ class DaskExecutor:
     def _on_event(self, event: tuple[float, dict]) -> None:
         """Client event loop: a worker's start or progress event."""
         msg = event[1]
-        task_id, kind, value = msg["task"], msg["kind"], msg["value"]
-        with self._lock:
-            task = self._tasks.get(task_id)
-            if task is None:
-                return
-            listener = self._listeners.get(task_id)
-            if kind == "start":
-                task.started = True
-                self._pids[task_id] = value
-                timeout = self._timeouts.get(task_id)
-                if timeout is not None:
-                    old = self._timers.pop(task_id, None)
-                    if old is not None:
-                        old.cancel()
-                    timer = threading.Timer(timeout, self._expire, args=(task, timeout))
-                    timer.daemon = True
-                    self._timers[task_id] = timer
-                    timer.start()
-        if listener is None:
+        self._deliver(msg["task"], msg["kind"], msg["value"])
+
+    def _on_start_locked(self, task: Task) -> None:
+        """A run started: (re)start its timeout timer (each rerun after a lost worker gets a full timeout)."""
+        timeout = self._timeouts.get(task.id)
+        if timeout is None:
             return
-        on_start, on_progress = listener
-        try:
-            if kind == "start" and on_start is not None:
-                on_start(value)
-            elif kind == "progress" and on_progress is not None:
-                on_progress(value)
-        except Exception:
-            log.exception("task listener failed")
+        old = self._timers.pop(task.id, None)
+        if old is not None:
+            old.cancel()
+        timer = threading.Timer(timeout, self._expire, args=(task, timeout))
+        timer.daemon = True
+        self._timers[task.id] = timer
+        timer.start()

@@ -6,7 +6,6 @@ future can end in are listed there.
 
 from __future__ import annotations
 
-import itertools
 import logging
 import multiprocessing
 import os
@@ -18,7 +17,7 @@ from typing import Any
 
 from pebble import ProcessExpired, ProcessPool
 
-from .base import PROGRESS, START, OnProgress, OnStart, QueueFull, Reporter, Task, TaskTimeout, WorkerDied, ping
+from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied, ping
 from .threads import limit_blas_threads
 
 __all__ = ["PoolExecutor"]
@@ -58,7 +57,7 @@ def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) ->
 # --- the parent side -------------------------------------------------------------------------
 
 
-class PoolExecutor:
+class PoolExecutor(TaskBook):
     """A pebble process pool with a bounded queue, hard timeouts, crash recovery and progress relay.
 
     ``workers`` processes (default ``os.cpu_count()``) are started by ``start()``
@@ -74,21 +73,16 @@ class PoolExecutor:
                  initializer: Callable[[], None] | None = None, preload: Sequence[str] = ()) -> None:
         if context not in ("forkserver", "spawn"):
             raise ValueError("context: must be 'forkserver' or 'spawn'")
+        super().__init__()
         self.workers = workers or os.cpu_count() or 1
         self.capacity = self.workers + max(0, queue_size)
         self._ctx = multiprocessing.get_context(context)
         self._preload = list(preload)
         self._initializer = initializer
-        self._lock = threading.Lock()
         self._pool: ProcessPool | None = None
         self._manager: Any = None
         self._events: Any = None
         self._relay: threading.Thread | None = None
-        self._tasks: dict[str, Task] = {}
-        self._listeners: dict[str, tuple[OnStart | None, OnProgress | None]] = {}
-        self._pids: dict[str, int] = {}
-        self._closed = False
-        self._ids = itertools.count(1)
 
     # lifecycle
 
@@ -123,10 +117,7 @@ class PoolExecutor:
             except TimeoutError:
                 pool.stop()
                 pool.join()
-        with self._lock:
-            leftover = list(self._tasks.values())
-        for task in leftover:
-            task.future.cancel()
+        self._cancel_all()
         if self._events is not None:
             try:
                 self._events.put(None)
@@ -144,14 +135,6 @@ class PoolExecutor:
                 return False
             return self._ensure_pool().active
 
-    def in_flight(self) -> int:
-        """Tasks queued or running."""
-        return len(self._tasks)
-
-    def task_pid(self, task_id: str) -> int | None:
-        """The pid of the worker running a task submitted with ``on_start``/``on_progress``, once known."""
-        return self._pids.get(task_id)
-
     # tasks
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
@@ -164,24 +147,20 @@ class PoolExecutor:
         flight when the task finishes are dropped.  ``fn`` and ``payload`` must be picklable
         and ``fn`` importable by the workers.
         """
-        task = Task(task_id or f"task-{next(self._ids)}")
+        task = self._new_task(task_id)
         report = on_start is not None or on_progress is not None
         with self._lock:
-            if self._closed or self._pool is None:
-                raise RuntimeError("the executor is not running")
-            if len(self._tasks) >= self.capacity:
-                raise QueueFull(self.capacity)
-            self._tasks[task.id] = task
-            if report:
-                self._listeners[task.id] = (on_start, on_progress)
+            self._admit(task, on_start, on_progress)
             try:
                 self._schedule(task, (fn, payload, task.id, report), timeout, retry=True)
             except BaseException:
-                self._tasks.pop(task.id, None)
-                self._listeners.pop(task.id, None)
+                self._forget(task.id)
                 raise
         task.future.add_done_callback(lambda f: task.inner.cancel() if f.cancelled() and task.inner else None)
         return task
+
+    def _running(self) -> bool:
+        return self._pool is not None
 
     def _schedule(self, task: Task, args: tuple, timeout: float | None, retry: bool) -> None:
         """Hand the task to the current pool (the caller holds the lock)."""
@@ -204,9 +183,7 @@ class PoolExecutor:
                     self._schedule(task, args, timeout, retry=False)
                     return
         with self._lock:
-            self._tasks.pop(task.id, None)
-            self._listeners.pop(task.id, None)
-            self._pids.pop(task.id, None)
+            self._forget(task.id)
         outer = task.future
         if outer.done():
             return
@@ -242,23 +219,7 @@ class PoolExecutor:
                 return
             if event is None:
                 return
-            task_id, kind, value = event
-            with self._lock:
-                listener = self._listeners.get(task_id)
-                task = self._tasks.get(task_id)
-                if kind == START and task is not None:
-                    task.started = True
-                    self._pids[task_id] = value
-            if listener is None:
-                continue
-            on_start, on_progress = listener
-            try:
-                if kind == START and on_start is not None:
-                    on_start(value)
-                elif kind == PROGRESS and on_progress is not None:
-                    on_progress(value)
-            except Exception:
-                log.exception("task listener failed")
+            self._deliver(*event)
 
 
 def _stop_pool(pool: ProcessPool) -> None:
