@@ -24,7 +24,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from worker.engine.problem import Options as _EngineOptions
+from worker.engine.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .disturbances import PSD_TOL, GaussianMixture, Laplace, Samples, StudentT, Uniform, _matrix
+from .options import Options
 from .sets import Box, ConvexSet, Polytope
 
 __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
@@ -213,27 +214,6 @@ class Problem:
             return bool(np.all((U >= s.lower) & (U <= s.upper)))
         assert isinstance(s, Polytope)
         return bool(np.all(U @ s.H.T <= s.g))
-
-
-@dataclass
-class Options:
-    """Solver options shared by all methods (unknown ones are ignored by a method)."""
-
-    confidence: float = 0.99
-    time_limit_s: float = 30.0
-    seed: int = 0
-    tolerance: float = 1e-3          # target certified margin (t * std_error)
-    randomizations: int = 8          # independent RQMC randomizations
-    optimizer_points: int = 32       # points per randomization while optimizing
-    min_points: int = 64             # points per randomization to start certifying
-    max_points: int = 1 << 14        # cap on points per randomization when certifying
-    max_iterations: int = 200
-    mc_samples: int = 0              # > 0: also report a plain Monte Carlo check
-    grid_spacing: float | list[float] = 0.05   # DP only
-    input_spacing: float | list[float] = 0.1   # DP only
-    disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
-    dp_memory_mb: float = 2048.0     # DP only: refuse grids that need more
-    return_value_function: bool = False  # DP only
 
 
 @dataclass
