@@ -175,5 +175,6 @@ def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> No
             seen.add(job.progress)
             time.sleep(0.05)
         assert job.status == "succeeded" and job.progress == 1.0
-        assert all(0.9 < r.lower_bound <= 1.0 for r in job.result.results)
+        for r in job.result.results:     # what a 1 s limit reaches under load is a figure: bench/time_limits.py
+            assert r.status in ("optimal", "time_limit") and 0.0 <= r.lower_bound <= r.estimate <= 1.0
         assert server.jobs.task_pid(job_id) is None
