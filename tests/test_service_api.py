@@ -350,6 +350,7 @@ def test_openapi_documents_the_contract() -> None:
 
 
 def test_readme_documents_every_setting() -> None:
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text() + (root / "docs" / "operations.md").read_text()
     for name in Settings.model_fields:
         assert f"`REACHAVOID_{name.upper()}`" in readme, name
