@@ -9,6 +9,7 @@ from concurrent.futures import CancelledError
 from typing import Any
 
 from worker import entry
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
@@ -70,9 +71,13 @@ class Compute:
         return response
 
     def failure(self, exc: BaseException) -> ApiError | InvalidRequest:
-        """The error for a computation that did not return (the worker's ValueError is a 422)."""
-        if isinstance(exc, ValueError):
-            return InvalidRequest.from_message(str(exc))
+        """The error for a computation that did not return.
+
+        Only the engine's :class:`InvalidProblem` is the client's mistake (a 422); any other
+        exception raised by the computation is a 500 ``compute_error``, logged with its traceback.
+        """
+        if isinstance(exc, InvalidProblem):
+            return InvalidRequest.from_problem(exc)
         if isinstance(exc, TaskTimeout | TimeLimitExceeded):
             self.metrics.failures.labels("timeout").inc()
             return ApiError(504, "timeout", f"no result: {exc}")
@@ -82,7 +87,8 @@ class Compute:
         if isinstance(exc, CancelledError):
             return ApiError(503, "cancelled", "the computation was cancelled (the service is shutting down)")
         self.metrics.failures.labels("error").inc()
-        log.error("computation failed: %r\n%s", exc, getattr(exc, "traceback", ""))
+        log.error("computation failed: %r%s", exc, _remote_traceback(exc),
+                  exc_info=(type(exc), exc, exc.__traceback__))
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
@@ -99,3 +105,9 @@ class Compute:
         except Exception as exc:
             raise self.failure(exc) from None
         return self.finish(raw, submitted)
+
+
+def _remote_traceback(exc: BaseException) -> str:
+    """The worker-side traceback a process pool attaches to an exception it pickled back (pebble: ``traceback``)."""
+    remote = getattr(exc, "traceback", None)
+    return f"\nworker traceback:\n{remote}" if isinstance(remote, str) and remote else ""

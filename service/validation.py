@@ -15,9 +15,9 @@ per problem found, each naming its field.  Three passes:
 from __future__ import annotations
 
 import math
-import re
 from typing import Any
 
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import disturbance_from_spec
 from worker.engine.sets import Box, Polytope
 from worker.entry import Query, build
@@ -46,25 +46,9 @@ class InvalidRequest(Exception):
         self.errors = errors
 
     @classmethod
-    def from_message(cls, message: str) -> InvalidRequest:
-        """From a worker ``ValueError`` whose message starts with the field, e.g. ``"system.B: ..."``."""
-        return cls([{"loc": _loc_of(message), "msg": message, "type": "value_error"}])
-
-
-_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\.\w+|\[\d+\])*): ")
-_ROOTS = {"disturbance": ("system", "disturbance")}
-
-
-def _loc_of(message: str) -> Loc:
-    m = _FIELD.match(message)
-    if not m:
-        return ()
-    loc: list[str | int] = []
-    for name, index in re.findall(r"(\w+)|\[(\d+)\]", m.group(1)):
-        loc.append(int(index) if index else name)
-    if loc and isinstance(loc[0], str) and loc[0] in _ROOTS:
-        loc[:1] = _ROOTS[loc[0]]
-    return tuple(loc)
+    def from_problem(cls, exc: InvalidProblem) -> InvalidRequest:
+        """From the engine's :class:`InvalidProblem` (its ``loc`` is the request field)."""
+        return cls([{"loc": exc.path, "msg": str(exc), "type": "value_error"}])
 
 
 class _Errors:
@@ -255,8 +239,8 @@ def check_system(sysm: SystemSpec, limits: Settings) -> None:
         raise InvalidRequest(e.items)
     try:
         disturbance_from_spec(sysm.disturbance.model_dump())
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
 
 
 def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
@@ -338,8 +322,8 @@ def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
     payload = req.model_dump(mode="python")
     try:
         query = build(payload)
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)

@@ -26,6 +26,7 @@ from worker import (
     Uniform,
     solve,
 )
+from worker.engine.errors import InvalidProblem
 from worker.engine.ftbu import solve_open_loop
 from worker.engine.problem import disturbance_from_spec
 from worker.engine.sampled import clopper_pearson_lower, solve_sampled
@@ -116,15 +117,16 @@ ONE_D = {
     (lambda: Samples(np.zeros((199, 2))), "disturbance.samples"),
 ])
 def test_validation_names_the_field(make, field):
-    with pytest.raises(ValueError, match=f"^{field.replace('[', '.').replace(']', '.')}:"):
+    with pytest.raises(InvalidProblem) as info:
         make()
+    assert info.value.loc == f"system.{field}"
 
 
 def test_degenerate_uniform_coordinate_and_moments():
     d = Uniform([0.0, 1.0], [2.0, 1.0])
     w = d.sample(np.random.default_rng(0), 1000)
     assert np.all(w[:, 1] == 1.0) and np.allclose(d.covariance(), np.diag([1 / 3, 0.0]))
-    with pytest.raises(ValueError, match="^disturbance.dof:"):
+    with pytest.raises(InvalidProblem, match=r"^system\.disturbance\.dof:"):
         StudentT([0.0], [[1.0]], 2).covariance()
     for d in TYPES.values():
         assert np.allclose(d.covariance(), 0.01 * np.eye(2), atol=1.5e-3)
@@ -133,7 +135,7 @@ def test_degenerate_uniform_coordinate_and_moments():
 
 def test_chance_method_needs_gaussian_and_keys_differ():
     p = _double_integrator(TYPES["laplace"])
-    with pytest.raises(ValueError, match="^method:"):
+    with pytest.raises(InvalidProblem, match="^method:"):
         solve(p, X1, "chance")
     assert p.key() != _double_integrator(Laplace([0.0, 0.0], np.full(2, np.sqrt(0.005)))).key()
 
@@ -197,7 +199,7 @@ def test_too_few_samples_for_horizon():
     d = Samples(np.zeros((200, 1)))
     problem = Problem.reach_avoid(System([[1.0]], [[1.0]], d), 160, Box([-1.0], [1.0]), Box([-1.0], [1.0]),
                                   Box([-1.0], [1.0]))
-    with pytest.raises(ValueError, match="^disturbance.samples:"):
+    with pytest.raises(InvalidProblem, match=r"^system\.disturbance\.samples:"):
         solve(problem, [0.0], "ftbu")
 
 
@@ -252,9 +254,9 @@ def test_disturbance_from_json_spec():
     ]
     for spec in specs:
         assert disturbance_from_spec(spec).dim == 1
-    with pytest.raises(ValueError, match="^disturbance.type:"):
+    with pytest.raises(InvalidProblem, match=r"^system\.disturbance\.type:"):
         disturbance_from_spec({"type": "cauchy"})
-    with pytest.raises(ValueError, match="^disturbance.dof:"):
+    with pytest.raises(InvalidProblem, match=r"^system\.disturbance\.dof:"):
         disturbance_from_spec({"type": "student_t", "mean": [0.0], "scale": [[1.0]]})
 
 

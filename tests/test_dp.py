@@ -19,6 +19,7 @@ from scipy.stats import multivariate_normal
 from tests.cases import X1, X2, chain, chain_problem, double_integrator
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.dp import clear_cache, dp_policy, solve_dp
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
 
 CONVERGED = 0.479          # DESIGN section 6: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
@@ -195,22 +196,22 @@ def test_errors_name_the_problem() -> None:
     A, B = chain(5)
     five = Problem.reach_avoid(System(A, B, Gaussian(np.zeros(5), 0.01 * np.eye(5))), 3, Box([-1.0], [1.0]),
                                Box(-np.ones(5), np.ones(5)), Box(-0.5 * np.ones(5), 0.5 * np.ones(5)))
-    with pytest.raises(ValueError, match=r"dp: state dimension 5 > 4"):
+    with pytest.raises(InvalidProblem, match=r"^method: dp: state dimension 5 > 4"):
         solve_dp(five, np.zeros((1, 5)), Options(), None)
     di = double_integrator()
     slab = Polytope([[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0])
     unbounded = Problem.reach_avoid(di.system, 3, di.input_set, slab, di.tube[-1])
-    with pytest.raises(ValueError, match=r"dp needs bounded sets; tube\[0\] is unbounded in x_2"):
+    with pytest.raises(InvalidProblem, match=r"^tube\[0\]: dp needs bounded sets; unbounded in x_2"):
         solve_dp(unbounded, X1[None], Options(), None)
-    with pytest.raises(ValueError, match="grid_spacing") as info:
+    with pytest.raises(InvalidProblem, match="^options.grid_spacing") as info:
         solve_dp(di, X1[None], Options(grid_spacing=0.001, dp_memory_mb=1.0), None)
     cells = int(re.search(r"(\d+) cells", str(info.value)).group(1))
     mb = float(re.search(r"about ([\d.]+) MB", str(info.value)).group(1))
     assert cells >= 2001**2                      # at least S = [-1, 1]^2 at spacing 0.001
     assert mb >= cells * 8 / 2**20               # at least one float64 per cell
-    with pytest.raises(ValueError, match=r"2000000001 inputs needs about"):     # refused before any allocation
+    with pytest.raises(InvalidProblem, match=r"2000000001 inputs needs about"):     # refused before any allocation
         solve_dp(di, X1[None], Options(input_spacing=1e-9), None)
-    with pytest.raises(ValueError, match="grid_spacing"):
+    with pytest.raises(InvalidProblem, match="^options.grid_spacing"):
         solve_dp(di, X1[None], Options(grid_spacing=[0.1, 0.1, 0.1]), None)
 
 

@@ -23,6 +23,7 @@ from service.models import Options as OptionsModel
 from service.settings import Settings
 from tests.service_support import InlineExecutor, di_request
 from worker import entry
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import Options, TimeLimitExceeded
 from worker.execution import QueueFull, TaskTimeout, WorkerDied
 
@@ -104,7 +105,8 @@ def test_api_options_match_the_engine_options() -> None:
     (TimeLimitExceeded("the DP did not finish within time_limit_s = 1 s"), 504, "timeout"),
     (WorkerDied(-9), 500, "worker_died"),
     (RuntimeError("boom: secret internals"), 500, "compute_error"),
-    (ValueError("options.grid_spacing: the grid is too large (10 GB)"), 422, "validation_error"),
+    (InvalidProblem("options.grid_spacing", "the grid is too large (10 GB)"), 422, "validation_error"),
+    (ValueError("options.grid_spacing: secret internals"), 500, "compute_error"),   # only InvalidProblem is a 422
 ])
 def test_worker_failures_map_to_clear_errors(tmp_path: Path, exc: BaseException, status: int, code: str) -> None:
     with _app(tmp_path, _raises(exc)) as c:

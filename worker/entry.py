@@ -8,7 +8,7 @@ The payload is a validated request as plain data (nested lists and numbers,
      "input_sequence"?, "method", "options": {<worker.engine.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
-``ValueError`` naming the field); :func:`run` solves it through the front door
+:class:`~worker.engine.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
 and returns a plain dict with no NaN or infinity anywhere.
 """
 
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .engine.errors import InvalidProblem
 from .engine.problem import Options, Problem, System, disturbance_from_spec
 from .engine.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
@@ -47,19 +48,19 @@ class Query:
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
-    """``{"lower", "upper"}`` (``None`` = unbounded side) or ``{"H", "g"}``; errors name the set."""
+    """``{"lower", "upper"}`` (``None`` = unbounded side) or ``{"H", "g"}``; errors name the set's field."""
     try:
         if "H" in spec:
             return Polytope(np.asarray(spec["H"], dtype=float), np.asarray(spec["g"], dtype=float))
         lower = [-math.inf if v is None else v for v in spec["lower"]]
         upper = [math.inf if v is None else v for v in spec["upper"]]
         return Box(np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
-    except ValueError as exc:
-        raise ValueError(f"{name}: {exc}") from None
+    except InvalidProblem as exc:
+        raise exc.within(name) from None
 
 
 def build(payload: Mapping[str, Any]) -> Query:
-    """The payload as worker dataclasses; ``ValueError`` (naming the field) when inconsistent."""
+    """The payload as worker dataclasses; :class:`InvalidProblem` (naming the field) when inconsistent."""
     sys_spec = payload["system"]
     disturbance = disturbance_from_spec(sys_spec["disturbance"])
     F = sys_spec.get("F")

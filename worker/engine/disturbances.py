@@ -21,6 +21,8 @@ import numpy as np
 from scipy.special import ndtr
 from scipy.stats import t as student_t
 
+from .errors import InvalidProblem
+
 __all__ = ["PSD_TOL", "KERNEL_DRAWS", "MIN_SAMPLES", "StudentT", "Laplace", "Uniform", "GaussianMixture",
            "Samples", "psd_sqrt"]
 
@@ -39,33 +41,33 @@ _KERNEL_SEED = 20240601      # fixed: a DP kernel is a deterministic function of
 def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.ndim != 2:
-        raise ValueError(f"{name}: expected a matrix, got an array with {a.ndim} dimensions")
+        raise InvalidProblem(name, f"expected a matrix, got an array with {a.ndim} dimensions")
     for want, got, what in zip(shape, a.shape, ("rows", "columns"), strict=True):
         if want is not None and want != got:
-            raise ValueError(f"{name}: expected {want} {what}, got {got}")
+            raise InvalidProblem(name, f"expected {want} {what}, got {got}")
     if not np.isfinite(a).all():
-        raise ValueError(f"{name}: entries must be finite")
+        raise InvalidProblem(name, "entries must be finite")
     return a
 
 
 def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     v = np.asarray(value, dtype=float)
     if v.ndim != 1 or v.size == 0:
-        raise ValueError(f"{name}: expected a non-empty list of numbers")
+        raise InvalidProblem(name, "expected a non-empty list of numbers")
     if size is not None and v.size != size:
-        raise ValueError(f"{name}: expected {size} entries, got {v.size}")
+        raise InvalidProblem(name, f"expected {size} entries, got {v.size}")
     if not np.isfinite(v).all():
-        raise ValueError(f"{name}: entries must be finite")
+        raise InvalidProblem(name, "entries must be finite")
     return v
 
 
 def _psd(name: str, value: Any, p: int) -> np.ndarray:
     a = _matrix(name, value, (p, p))
     if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
-        raise ValueError(f"{name}: must be symmetric")
+        raise InvalidProblem(name, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
     if eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
-        raise ValueError(f"{name}: not positive semidefinite (min eigenvalue {eig.min():.3g})")
+        raise InvalidProblem(name, f"not positive semidefinite (min eigenvalue {eig.min():.3g})")
     return 0.5 * (a + a.T)
 
 
@@ -94,7 +96,8 @@ def _histogram(points: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> n
     counts = np.bincount(np.ravel_multi_index(idx[inside].T, shape), minlength=int(np.prod(shape)))
     total = counts.sum()
     if total == 0:
-        raise ValueError("grid_spacing: the disturbance kernel has no mass on the grid; use a finer spacing")
+        raise InvalidProblem("options.grid_spacing",
+                             "the disturbance kernel has no mass on the grid; use a finer spacing")
     return (counts / total).reshape(shape)
 
 
@@ -135,11 +138,11 @@ class StudentT:
     dof: float
 
     def __post_init__(self) -> None:
-        mean = _vector("disturbance.mean", self.mean)
-        scale = _psd("disturbance.scale", self.scale, mean.size)
+        mean = _vector("system.disturbance.mean", self.mean)
+        scale = _psd("system.disturbance.scale", self.scale, mean.size)
         dof = float(self.dof)
         if not (np.isfinite(dof) and dof > 0):
-            raise ValueError("disturbance.dof: must be positive and finite")
+            raise InvalidProblem("system.disturbance.dof", "must be positive and finite")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "dof", dof)
@@ -161,7 +164,8 @@ class StudentT:
 
     def covariance(self) -> np.ndarray:
         if self.dof <= 2.0:
-            raise ValueError(f"disturbance.dof: the covariance is infinite for dof <= 2 (got {self.dof:g})")
+            raise InvalidProblem("system.disturbance.dof",
+                                 f"the covariance is infinite for dof <= 2 (got {self.dof:g})")
         return self.dof / (self.dof - 2.0) * self.scale
 
     def kernel_extent(self, F: np.ndarray, sigmas: float) -> np.ndarray:
@@ -181,10 +185,10 @@ class Laplace:
     scale: np.ndarray
 
     def __post_init__(self) -> None:
-        mean = _vector("disturbance.mean", self.mean)
-        scale = _vector("disturbance.scale", self.scale, mean.size)
+        mean = _vector("system.disturbance.mean", self.mean)
+        scale = _vector("system.disturbance.scale", self.scale, mean.size)
         if np.any(scale <= 0):
-            raise ValueError("disturbance.scale: entries must be positive")
+            raise InvalidProblem("system.disturbance.scale", "entries must be positive")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "scale", scale)
 
@@ -231,10 +235,10 @@ class Uniform:
     upper: np.ndarray
 
     def __post_init__(self) -> None:
-        lo = _vector("disturbance.lower", self.lower)
-        hi = _vector("disturbance.upper", self.upper, lo.size)
+        lo = _vector("system.disturbance.lower", self.lower)
+        hi = _vector("system.disturbance.upper", self.upper, lo.size)
         if np.any(lo > hi):
-            raise ValueError("disturbance.upper: must be >= lower in every coordinate")
+            raise InvalidProblem("system.disturbance.upper", "must be >= lower in every coordinate")
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
 
@@ -279,15 +283,16 @@ class GaussianMixture:
     covs: np.ndarray
 
     def __post_init__(self) -> None:
-        wts = _vector("disturbance.weights", self.weights)
+        wts = _vector("system.disturbance.weights", self.weights)
         if np.any(wts < 0) or abs(wts.sum() - 1.0) > 1e-9:
-            raise ValueError("disturbance.weights: must be >= 0 and sum to 1")
-        means = _matrix("disturbance.means", self.means, (wts.size, None))
+            raise InvalidProblem("system.disturbance.weights", "must be >= 0 and sum to 1")
+        means = _matrix("system.disturbance.means", self.means, (wts.size, None))
         covs = np.asarray(self.covs, dtype=float)
         p = means.shape[1]
         if covs.shape != (wts.size, p, p):
-            raise ValueError(f"disturbance.covs: expected {wts.size} matrices of {p} x {p}, got shape {covs.shape}")
-        covs = np.stack([_psd(f"disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
+            raise InvalidProblem("system.disturbance.covs",
+                                 f"expected {wts.size} matrices of {p} x {p}, got shape {covs.shape}")
+        covs = np.stack([_psd(f"system.disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
         object.__setattr__(self, "weights", wts)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covs", covs)
@@ -335,9 +340,10 @@ class Samples:
     samples: np.ndarray
 
     def __post_init__(self) -> None:
-        s = _matrix("disturbance.samples", self.samples, (None, None))
+        s = _matrix("system.disturbance.samples", self.samples, (None, None))
         if s.shape[0] < MIN_SAMPLES or s.shape[1] == 0:
-            raise ValueError(f"disturbance.samples: need at least {MIN_SAMPLES} rows of at least one entry, "
+            raise InvalidProblem("system.disturbance.samples",
+                                 f"need at least {MIN_SAMPLES} rows of at least one entry, "
                              f"got {s.shape[0]}")
         object.__setattr__(self, "samples", s)
 

@@ -46,6 +46,7 @@ from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
 from .disturbances import Laplace, Uniform
+from .errors import InvalidProblem
 from .problem import Disturbance, Gaussian, Options, Problem, QueryResult, TimeLimitExceeded
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
@@ -107,21 +108,22 @@ _cache_lock = threading.Lock()
 # --------------------------------------------------------------------------- options and validation
 
 def _spacings(value: float | list[float], d: int, name: str) -> np.ndarray:
+    """Per-axis spacings from one value or a list; ``name`` is the option (for the error)."""
     h = np.asarray(value, dtype=float).reshape(-1)
     if h.size == 1:
         h = np.full(d, h[0])
     if h.size != d:
-        raise ValueError(f"{name}: expected one spacing or a list of {d}, got {h.size}")
+        raise InvalidProblem(f"options.{name}", f"expected one spacing or a list of {d}, got {h.size}")
     if not (np.isfinite(h).all() and (h > 0).all()):
-        raise ValueError(f"{name}: spacings must be positive and finite")
+        raise InvalidProblem(f"options.{name}", "spacings must be positive and finite")
     return h
 
 
 def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
-    """Bounding box of the tube's union and of the input set; ValueError for an unbounded set."""
+    """Bounding box of the tube's union and of the input set; :class:`InvalidProblem` for an unbounded set."""
     n = problem.n
     if n > MAX_STATE_DIM:
-        raise ValueError(f"dp: state dimension {n} > {MAX_STATE_DIM}; grid DP is exponential in n, "
+        raise InvalidProblem("method", f"dp: state dimension {n} > {MAX_STATE_DIM}; grid DP is exponential in n, "
                          "use method ftbu or chance")
     lo = np.full(n, np.inf)
     hi = np.full(n, -np.inf)
@@ -132,13 +134,13 @@ def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
         box = seen[id(s)]
         bad = ~(np.isfinite(box.lower) & np.isfinite(box.upper))
         if bad.any():
-            raise ValueError(f"dp needs bounded sets; tube[{k}] is unbounded in x_{int(np.argmax(bad)) + 1}")
+            raise InvalidProblem(f"tube[{k}]", f"dp needs bounded sets; unbounded in x_{int(np.argmax(bad)) + 1}")
         lo = np.minimum(lo, box.lower)
         hi = np.maximum(hi, box.upper)
     ubox = problem.input_set.bounding_box()
     bad = ~(np.isfinite(ubox.lower) & np.isfinite(ubox.upper))
     if bad.any():
-        raise ValueError(f"dp needs bounded sets; input_set is unbounded in u_{int(np.argmax(bad)) + 1}")
+        raise InvalidProblem("input_set", f"dp needs bounded sets; unbounded in u_{int(np.argmax(bad)) + 1}")
     return lo, hi, ubox
 
 
@@ -155,7 +157,8 @@ def _input_grid(input_set: ConvexSet, box: Box, counts: list[int]) -> tuple[np.n
     if isinstance(input_set, Polytope):
         pts = pts[input_set.contains(pts)]
         if pts.shape[0] == 0:
-            raise ValueError("input_spacing: no input grid point lies in the input set; use a finer spacing")
+            raise InvalidProblem("options.input_spacing",
+                                 "no input grid point lies in the input set; use a finer spacing")
     return pts, used
 
 
@@ -358,7 +361,7 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
     hu = _spacings(options.input_spacing, problem.m, "input_spacing")
     sigmas = float(options.disturbance_sigmas)
     if not (np.isfinite(sigmas) and sigmas > 0):
-        raise ValueError("disturbance_sigmas: must be positive and finite")
+        raise InvalidProblem("options.disturbance_sigmas", "must be positive and finite")
     ucounts = _input_counts(ubox, hu)
     dist = problem.system.disturbance
     Fs = {F.tobytes(): F for F in problem.Fs}
@@ -372,7 +375,8 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
     ucells = int(np.prod(ucounts, dtype=np.int64))
     mb = _memory_mb(grid.cells, N if keep_all else 1, kernel_cells, ucells, problem.m)
     if mb > options.dp_memory_mb:
-        raise ValueError(f"dp_memory_mb: a grid of {grid.cells} cells ({' x '.join(map(str, counts))}) with "
+        raise InvalidProblem("options.grid_spacing",
+                             f"a grid of {grid.cells} cells ({' x '.join(map(str, counts))}) with "
                          f"{ucells} inputs needs about {mb:.0f} MB, over the cap of {options.dp_memory_mb:g} MB; "
                          "use a coarser grid_spacing or input_spacing")
     inputs, used_hu = _input_grid(problem.input_set, ubox, ucounts)

@@ -27,6 +27,7 @@ import numpy as np
 from .batch import run_batch
 from .chance import boole_bound, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
+from .errors import InvalidProblem
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
@@ -230,7 +231,7 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
     pre_s = 0.0 if hit else pre.seconds
     with np.errstate(over="ignore", invalid="ignore"):
         if not np.isfinite(x0s @ pre.rows.x0_map.T).all():
-            raise ValueError("x0: propagating these initial states overflows double precision; rescale the state")
+            raise InvalidProblem("x0", "propagating these initial states overflows double precision; rescale the state")
     points = _Points(options)
     results = run_batch(problem, x0s, options, start,
                         lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),

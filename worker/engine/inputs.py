@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog, minimize
 
+from .errors import InvalidProblem
 from .problem import Problem
 from .sets import Box, Polytope
 
@@ -63,7 +64,7 @@ def make_feasible(problem: Problem, U: np.ndarray) -> np.ndarray:
         return U
     centre = interior_point(problem)
     if not problem.input_feasible(centre[None, :]):
-        raise ValueError("input_set: could not find a strictly feasible input")
+        raise InvalidProblem("input_set", "could not find a strictly feasible input")
     lo, hi = 0.0, 1.0                        # largest step from the centre that stays feasible
     for _ in range(60):
         mid = 0.5 * (lo + hi)

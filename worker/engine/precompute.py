@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InvalidProblem
 from .problem import Problem
 from .sets import Intervals, intervals_of
 
@@ -143,7 +144,7 @@ def precompute(problem: Problem) -> Precomputed:
             parts.append((C @ Phi, C @ Psi, C @ c, st.intervals.lo, st.intervals.hi,
                           np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", C, S, C), 0.0))))
     if not all(np.isfinite(a).all() for a in (mean_x0, mean_U, mean_c, S) + tuple(p[5] for p in parts)):
-        raise ValueError("system: the dynamics overflow double precision over the horizon "
+        raise InvalidProblem("system", "the dynamics overflow double precision over the horizon "
                          "(state means or covariances reach inf/NaN); rescale the state or shorten the horizon")
     rows = StackedRows(*(np.concatenate(col) if col[0].ndim == 1 else np.vstack(col) for col in zip(*parts,
                                                                                                      strict=True)))

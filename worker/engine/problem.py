@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .disturbances import PSD_TOL, GaussianMixture, Laplace, Samples, StudentT, Uniform, _matrix
+from .errors import InvalidProblem
 from .options import Options
 from .sets import Box, ConvexSet, Polytope
 
@@ -34,14 +35,15 @@ class Gaussian:
 
     def __post_init__(self) -> None:
         mean = np.asarray(self.mean, dtype=float).reshape(-1)
-        cov = _matrix("disturbance.cov", self.cov, (mean.size, mean.size))
+        cov = _matrix("system.disturbance.cov", self.cov, (mean.size, mean.size))
         if not np.isfinite(mean).all():
-            raise ValueError("disturbance.mean: entries must be finite")
+            raise InvalidProblem("system.disturbance.mean", "entries must be finite")
         if not np.allclose(cov, cov.T, rtol=1e-10, atol=1e-12):
-            raise ValueError("disturbance.cov: must be symmetric")
+            raise InvalidProblem("system.disturbance.cov", "must be symmetric")
         eig = np.linalg.eigvalsh(cov)
         if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
-            raise ValueError(f"disturbance.cov: not positive semidefinite (min eigenvalue {eig.min():.3g})")
+            raise InvalidProblem("system.disturbance.cov",
+                                 f"not positive semidefinite (min eigenvalue {eig.min():.3g})")
         object.__setattr__(self, "mean", mean)
         sym = 0.5 * cov + 0.5 * cov.T          # halves first: no overflow for entries near the float limit
         object.__setattr__(self, "cov", sym)
@@ -86,14 +88,14 @@ _DISTURBANCES: dict[str, tuple[type, tuple[str, ...]]] = {
 
 
 def disturbance_from_spec(spec: dict[str, Any]) -> Disturbance:
-    """The disturbance of a DESIGN section 5 JSON object ``{"type": ..., <fields>}`` (ValueError naming the field)."""
+    """The disturbance of a JSON object ``{"type": ..., <fields>}`` (:class:`InvalidProblem` naming the field)."""
     kind = spec.get("type")
     if kind not in _DISTURBANCES:
-        raise ValueError(f"disturbance.type: must be one of {', '.join(_DISTURBANCES)}, got {kind!r}")
+        raise InvalidProblem("system.disturbance.type", f"must be one of {', '.join(_DISTURBANCES)}, got {kind!r}")
     cls, fields = _DISTURBANCES[kind]
     missing = [f for f in fields if f not in spec]
     if missing:
-        raise ValueError(f"disturbance.{missing[0]}: required for type {kind!r}")
+        raise InvalidProblem(f"system.disturbance.{missing[0]}", f"required for type {kind!r}")
     return cls(*(spec[f] for f in fields))
 
 
@@ -139,28 +141,28 @@ class Problem:
     def __post_init__(self) -> None:
         N = int(self.horizon)
         if N < 1:
-            raise ValueError("horizon: must be at least 1")
+            raise InvalidProblem("horizon", "must be at least 1")
         As = self._per_step("A", self.system.A, N, None, None)
         n = As.shape[1]
         if As.shape[2] != n:
-            raise ValueError(f"system.A: must be square, got {As.shape[1]} x {As.shape[2]}")
+            raise InvalidProblem("system.A", f"must be square, got {As.shape[1]} x {As.shape[2]}")
         Bs = self._per_step("B", self.system.B, N, n, None)
         p = self.system.disturbance.dim
         if self.system.F is None:
             if p != n:
-                raise ValueError(f"system.F: omitted (identity) needs a disturbance of dimension {n}, got {p}")
+                raise InvalidProblem("system.F", f"omitted (identity) needs a disturbance of dimension {n}, got {p}")
             Fs = np.broadcast_to(np.eye(n), (N, n, n)).copy()
         else:
             Fs = self._per_step("F", self.system.F, N, n, p)
         if len(self.tube) != N:
-            raise ValueError(f"tube: expected {N} sets (one per step), got {len(self.tube)}")
+            raise InvalidProblem("tube", f"expected {N} sets (one per step), got {len(self.tube)}")
         for k, s in enumerate(self.tube):
             if s.dim != n:
-                raise ValueError(f"tube[{k}]: expected a set in {n} dimensions, got {s.dim}")
+                raise InvalidProblem(f"tube[{k}]", f"expected a set in {n} dimensions, got {s.dim}")
         if self.initial_set is not None and self.initial_set.dim != n:
-            raise ValueError(f"safe_set: expected a set in {n} dimensions, got {self.initial_set.dim}")
+            raise InvalidProblem("safe_set", f"expected a set in {n} dimensions, got {self.initial_set.dim}")
         if self.input_set.dim != Bs.shape[2]:
-            raise ValueError(f"input_set: expected a set in {Bs.shape[2]} dimensions, got {self.input_set.dim}")
+            raise InvalidProblem("input_set", f"expected a set in {Bs.shape[2]} dimensions, got {self.input_set.dim}")
         object.__setattr__(self, "horizon", N)
         object.__setattr__(self, "tube", tuple(self.tube))
         object.__setattr__(self, "As", As)
@@ -174,12 +176,12 @@ class Problem:
             a = np.broadcast_to(_matrix(f"system.{name}", a, (rows, cols)), (N,) + a.shape).copy()
         elif a.ndim == 3:
             if a.shape[0] != N:
-                raise ValueError(f"system.{name}: a time-varying list needs {N} matrices (the horizon), "
+                raise InvalidProblem(f"system.{name}", f"a time-varying list needs {N} matrices (the horizon), "
                                  f"got {a.shape[0]}")
             for k in range(N):
                 _matrix(f"system.{name}[{k}]", a[k], (rows, cols))
         else:
-            raise ValueError(f"system.{name}: expected a matrix or a list of matrices")
+            raise InvalidProblem(f"system.{name}", "expected a matrix or a list of matrices")
         return a
 
     @property

@@ -45,6 +45,7 @@ from scipy.stats import beta, norm
 from .batch import run_batch
 from .chance import maximize_boole
 from .disturbances import Samples
+from .errors import InvalidProblem
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import cached_precompute
 from .problem import Gaussian, Options, Problem, QueryResult, System
@@ -141,7 +142,8 @@ def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
         data = d.samples[rng.permutation(d.count)]
         n_opt = d.count - int(np.floor(_HOLDOUT * d.count))
         if (d.count - n_opt) // N < 1:
-            raise ValueError(f"disturbance.samples: {d.count} rows leave no held-out trajectory of {N} draws")
+            raise InvalidProblem("system.disturbance.samples",
+                                 f"{d.count} rows leave no held-out trajectory of {N} draws")
         held = data[n_opt:]
         W = data[:n_opt][rng.integers(0, n_opt, OPT_SAMPLES * N)].reshape(OPT_SAMPLES, N, p)
     else:
@@ -160,7 +162,7 @@ def _moment_gaussian(problem: Problem) -> Problem | None:
     d = problem.system.disturbance
     try:
         g = Gaussian(d.mean_vector(), d.covariance())
-    except ValueError:
+    except InvalidProblem:
         return None
     return Problem(System(problem.As, problem.Bs, g, F=problem.Fs), problem.horizon, problem.input_set,
                    problem.tube, problem.initial_set)
@@ -297,7 +299,7 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
     disturbance type (the Gaussian one included, for comparison with its exact estimator).
     """
     if method == "chance":
-        raise ValueError("method: 'chance' needs a Gaussian disturbance")
+        raise InvalidProblem("method", "'chance' needs a Gaussian disturbance")
     start = time.perf_counter()
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start

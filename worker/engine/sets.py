@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
+from .errors import InvalidProblem
+
 __all__ = ["Box", "Polytope", "ConvexSet", "Intervals", "intervals_of", "stack_intervals"]
 
 _PARALLEL_TOL = 1e-12
@@ -30,9 +32,9 @@ class Box:
         lo = np.asarray(self.lower, dtype=float).reshape(-1)
         hi = np.asarray(self.upper, dtype=float).reshape(-1)
         if lo.shape != hi.shape:
-            raise ValueError("box: lower and upper must have the same length")
+            raise InvalidProblem("upper", "must have as many entries as lower")
         if np.isnan(lo).any() or np.isnan(hi).any():
-            raise ValueError("box: bounds must not be NaN")
+            raise InvalidProblem("lower" if np.isnan(lo).any() else "upper", "bounds must not be NaN")
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
 
@@ -76,9 +78,9 @@ class Polytope:
         if H.ndim == 1 and H.size == 0 and self.dim_hint is not None:
             H = H.reshape(0, self.dim_hint)
         if H.ndim != 2 or H.shape[0] != g.size:
-            raise ValueError("polytope: H must be a q x n matrix and g a vector of length q")
+            raise InvalidProblem("H", "H must be a q x n matrix and g a vector of length q")
         if not (np.isfinite(H).all() and not np.isnan(g).any()):
-            raise ValueError("polytope: H must be finite and g not NaN")
+            raise InvalidProblem("H" if not np.isfinite(H).all() else "g", "H must be finite and g not NaN")
         object.__setattr__(self, "H", H)
         object.__setattr__(self, "g", g)
 
