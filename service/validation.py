@@ -17,7 +17,6 @@ per problem found, each naming its field.  Three passes:
 from __future__ import annotations
 
 import math
-import re
 from typing import Any
 
 import numpy as np
@@ -53,25 +52,9 @@ class InvalidRequest(Exception):
         self.errors = errors
 
     @classmethod
-    def from_message(cls, message: str) -> InvalidRequest:
-        """From a worker ``ValueError`` whose message starts with the field, e.g. ``"system.B: ..."``."""
-        return cls([{"loc": _loc_of(message), "msg": message, "type": "value_error"}])
-
-
-_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\.\w+|\[\d+\])*): ")
-_ROOTS = {"disturbance": ("system", "disturbance")}
-
-
-def _loc_of(message: str) -> Loc:
-    m = _FIELD.match(message)
-    if not m:
-        return ()
-    loc: list[str | int] = []
-    for name, index in re.findall(r"(\w+)|\[(\d+)\]", m.group(1)):
-        loc.append(int(index) if index else name)
-    if loc and isinstance(loc[0], str) and loc[0] in _ROOTS:
-        loc[:1] = _ROOTS[loc[0]]
-    return tuple(loc)
+    def from_problem(cls, exc: InvalidProblem) -> InvalidRequest:
+        """From the engine's :class:`InvalidProblem` (its ``loc`` is the request field)."""
+        return cls([{"loc": exc.path, "msg": str(exc), "type": "value_error"}])
 
 
 class _Errors:
@@ -262,8 +245,8 @@ def check_system(sysm: SystemSpec, limits: Settings) -> None:
         raise InvalidRequest(e.items)
     try:
         disturbance_from_spec(sysm.disturbance.model_dump())
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
 
 
 def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
@@ -322,10 +305,7 @@ def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
     try:
         pl = plan(problem, options)
     except InvalidProblem as exc:
-        e.add(_loc(exc.loc), exc.msg)
-        return
-    except ValueError as exc:   # engine messages that start with the field
-        e.items.append({"loc": _loc_of(str(exc)), "msg": str(exc), "type": "value_error"})
+        e.items.extend(InvalidRequest.from_problem(exc).errors)
         return
     if pl.grid.cells > lim.max_dp_cells:
         e.limit(("options", "grid_spacing"), f"the DP grid would have {pl.grid.cells:,} cells (padded by the "
@@ -367,8 +347,8 @@ def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
     payload["options"]["memory_mb"] = limits.worker_memory_mb
     try:
         query = build(payload)
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)

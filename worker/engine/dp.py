@@ -103,21 +103,22 @@ class _Solution:
 # --------------------------------------------------------------------------- options and validation
 
 def _spacings(value: float | list[float], d: int, name: str) -> np.ndarray:
+    """Per-axis spacings from one value or a list; ``name`` is the option (for the error)."""
     h = np.asarray(value, dtype=float).reshape(-1)
     if h.size == 1:
         h = np.full(d, h[0])
     if h.size != d:
-        raise ValueError(f"{name}: expected one spacing or a list of {d}, got {h.size}")
+        raise InvalidProblem(f"options.{name}", f"expected one spacing or a list of {d}, got {h.size}")
     if not (np.isfinite(h).all() and (h > 0).all()):
-        raise ValueError(f"{name}: spacings must be positive and finite")
+        raise InvalidProblem(f"options.{name}", "spacings must be positive and finite")
     return h
 
 
 def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
-    """Bounding box of the tube's union and of the input set; ValueError for an unbounded set."""
+    """Bounding box of the tube's union and of the input set; :class:`InvalidProblem` for an unbounded set."""
     n = problem.n
     if n > MAX_STATE_DIM:
-        raise ValueError(f"dp: state dimension {n} > {MAX_STATE_DIM}; grid DP is exponential in n, "
+        raise InvalidProblem("method", f"dp: state dimension {n} > {MAX_STATE_DIM}; grid DP is exponential in n, "
                          "use method ftbu or chance")
     lo = np.full(n, np.inf)
     hi = np.full(n, -np.inf)
@@ -128,13 +129,13 @@ def _bounds(problem: Problem) -> tuple[np.ndarray, np.ndarray, Box]:
         box = seen[id(s)]
         bad = ~(np.isfinite(box.lower) & np.isfinite(box.upper))
         if bad.any():
-            raise ValueError(f"dp needs bounded sets; tube[{k}] is unbounded in x_{int(np.argmax(bad)) + 1}")
+            raise InvalidProblem(f"tube[{k}]", f"dp needs bounded sets; unbounded in x_{int(np.argmax(bad)) + 1}")
         lo = np.minimum(lo, box.lower)
         hi = np.maximum(hi, box.upper)
     ubox = problem.input_set.bounding_box()
     bad = ~(np.isfinite(ubox.lower) & np.isfinite(ubox.upper))
     if bad.any():
-        raise ValueError(f"dp needs bounded sets; input_set is unbounded in u_{int(np.argmax(bad)) + 1}")
+        raise InvalidProblem("input_set", f"dp needs bounded sets; unbounded in u_{int(np.argmax(bad)) + 1}")
     return lo, hi, ubox
 
 
@@ -146,7 +147,8 @@ def _input_grid(input_set: ConvexSet, box: Box, counts: list[int]) -> tuple[np.n
     if isinstance(input_set, Polytope):
         pts = pts[input_set.contains(pts)]
         if pts.shape[0] == 0:
-            raise ValueError("input_spacing: no input grid point lies in the input set; use a finer spacing")
+            raise InvalidProblem("options.input_spacing",
+                                 "no input grid point lies in the input set; use a finer spacing")
     return pts, used
 
 
