@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-import uvicorn
 from pydantic import ValidationError
 
 from .app import create_app
 from .logs import configure_logging
+from .server import Server, config
 from .settings import Settings
 
 
@@ -30,8 +30,8 @@ def main(argv: list[str] | None = None) -> None:
     except ValidationError as exc:
         parser.error("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()))
     configure_logging(settings.log_level, settings.log_format)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
-                access_log=False, log_level=settings.log_level, server_header=False)
+    app = create_app(settings)
+    Server(config(app, settings), app).run()
 
 
 if __name__ == "__main__":

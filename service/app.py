@@ -19,6 +19,7 @@ from .errors import install_handlers
 from .jobs import JobManager, JobStore
 from .metrics import Metrics
 from .middleware import RequestContext
+from .offload import Offload
 from .routes import health, jobs, systems, underapprox
 from .settings import Settings
 from .systems import SystemStore
@@ -50,6 +51,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     pool = executor
     metrics = Metrics(pool.in_flight, lambda: pool.capacity)
     compute = Compute(settings, pool, metrics)
+    offload = Offload(settings.request_threads)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -71,6 +73,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             manager.finish_shutdown()
             store.close()
             compute.systems.close()
+            offload.shutdown()
             app.state.jobs = None
 
     app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
@@ -79,11 +82,13 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.compute = compute
     app.state.metrics = metrics
     app.state.jobs = None
+    app.state.offload = offload
     install_handlers(app)
     for module in (underapprox, jobs, systems, health):
         app.include_router(module.router)
     token = settings.token.get_secret_value() if settings.token else None
-    app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes,
+                       max_headers=settings.max_headers)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "DELETE"],

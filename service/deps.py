@@ -10,9 +10,10 @@ from fastapi.security import HTTPBearer
 from .compute import Compute
 from .jobs import JobManager
 from .metrics import Metrics
+from .offload import Offload
 from .systems import SystemStore
 
-__all__ = ["ComputeDep", "JobsDep", "MetricsDep", "SystemsDep", "bearer"]
+__all__ = ["ComputeDep", "JobsDep", "MetricsDep", "OffloadDep", "SystemsDep", "bearer"]
 
 bearer = HTTPBearer(auto_error=False, description="Required when the service runs with a token "
                     "(`--token` / `REACHAVOID_TOKEN`); off by default.")
@@ -31,6 +32,10 @@ async def _metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
+async def _offload(request: Request) -> Offload:
+    return request.app.state.offload
+
+
 async def _systems(request: Request) -> SystemStore:
     return request.app.state.compute.systems
 
@@ -38,4 +43,5 @@ async def _systems(request: Request) -> SystemStore:
 ComputeDep = Annotated[Compute, Depends(_compute)]
 JobsDep = Annotated[JobManager, Depends(_jobs)]
 MetricsDep = Annotated[Metrics, Depends(_metrics)]
+OffloadDep = Annotated[Offload, Depends(_offload)]
 SystemsDep = Annotated[SystemStore, Depends(_systems)]

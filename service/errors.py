@@ -19,7 +19,10 @@ from .logs import request_id
 from .models import DISTURBANCE_TYPES, UNION_TAGS, ErrorResponse
 from .validation import InvalidRequest, field_path
 
-__all__ = ["ApiError", "ERROR_RESPONSES", "error_response", "install_handlers"]
+__all__ = ["MAX_ERRORS", "ApiError", "ERROR_RESPONSES", "error_response", "install_handlers"]
+
+MAX_ERRORS = 50
+"""A 422 lists at most this many fields (the message gives the total)."""
 
 _CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
           413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error",
@@ -56,23 +59,26 @@ def _item(loc: tuple, msg: str, kind: str) -> dict[str, Any]:
     return {"loc": ["body", *loc], "field": path, "msg": msg, "type": kind}
 
 
-def _unprocessable(items: list[dict[str, Any]]) -> JSONResponse:
-    message = "; ".join(i["msg"] for i in items[:3]) + (f" (and {len(items) - 3} more)" if len(items) > 3 else "")
-    return error_response(422, "validation_error", message, items)
+def _unprocessable(items: list[dict[str, Any]], total: int) -> JSONResponse:
+    """The 422: the first :data:`MAX_ERRORS` items in ``detail``, the total count in the message."""
+    message = "; ".join(i["msg"] for i in items[:3]) + (f" (and {total - 3} more)" if total > 3 else "")
+    return error_response(422, "validation_error", message, items[:MAX_ERRORS])
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = exc.errors()
     items = []
-    for err in exc.errors():
+    for err in errors[:MAX_ERRORS]:
         loc = tuple(err.get("loc", ()))
         if loc[:1] == ("body",):
             loc = loc[1:]
         items.append(_item(_strip_tags(loc), err.get("msg", "invalid"), err.get("type", "value_error")))
-    return _unprocessable(items)
+    return _unprocessable(items, len(errors))
 
 
 async def _invalid_request(request: Request, exc: InvalidRequest) -> JSONResponse:
-    return _unprocessable([_item(tuple(e["loc"]), e["msg"], e["type"]) for e in exc.errors])
+    return _unprocessable([_item(tuple(e["loc"]), e["msg"], e["type"]) for e in exc.errors[:MAX_ERRORS]],
+                          len(exc.errors))
 
 
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:

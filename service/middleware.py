@@ -43,8 +43,10 @@ def is_protected(path: str) -> bool:
 class RequestContext:
     """Request id (``X-Request-ID``: the client's if sane, else generated) on the response and in logs."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics, token: str | None, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, token: str | None, max_body_bytes: int,
+                 max_headers: int = 100) -> None:
         self.app = app
+        self.max_headers = max_headers
         self.metrics = metrics
         self.expected = f"Bearer {token}".encode() if token else None
         self.max_body = max_body_bytes
@@ -79,7 +81,10 @@ class RequestContext:
 
         path = scope["path"]
         try:
-            if self.expected is not None and is_protected(path) and not secrets.compare_digest(
+            if len(scope["headers"]) > self.max_headers:
+                await error_response(431, "headers_too_large", f"more than {self.max_headers} request headers "
+                                     "(max_headers)")(scope, receive, send_with_id)
+            elif self.expected is not None and is_protected(path) and not secrets.compare_digest(
                     headers.get(b"authorization", b""), self.expected):
                 response = error_response(401, "unauthorized", "a valid bearer token is required "
                                           "(Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})

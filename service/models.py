@@ -43,8 +43,9 @@ def _integer(value: Any) -> Any:
 
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Bound = Finite | None
-Vector = Annotated[list[Finite], Field(min_length=1)]
-Matrix = Annotated[list[Vector], Field(min_length=1)]
+Vector = Annotated[list[Finite], Field(min_length=1, fail_fast=True)]
+Matrix = Annotated[list[Vector], Field(min_length=1, fail_fast=True)]
+# fail_fast: a list reports its first bad entry only, so a huge malformed array costs one error, not millions
 PositiveSpacing = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
 
 
@@ -70,7 +71,8 @@ def _spacing_kind(value: Any) -> str:
 
 
 MatrixOrList = Annotated[
-    Annotated[Matrix, Tag("matrix")] | Annotated[Annotated[list[Matrix], Field(min_length=1)], Tag("per_step")],
+    Annotated[Matrix, Tag("matrix")]
+    | Annotated[Annotated[list[Matrix], Field(min_length=1, fail_fast=True)], Tag("per_step")],
     Discriminator(_matrix_or_list),
     Field(description="A matrix (time-invariant) or a list of `horizon` matrices (time-varying), row-major."),
 ]
@@ -88,8 +90,8 @@ class _Model(BaseModel):
 class BoxSet(_Model):
     """The box `lower <= x <= upper`; `null` on a side means unbounded there (JSON has no infinity)."""
 
-    lower: Annotated[list[Bound], Field(min_length=1)]
-    upper: Annotated[list[Bound], Field(min_length=1)]
+    lower: Annotated[list[Bound], Field(min_length=1, fail_fast=True)]
+    upper: Annotated[list[Bound], Field(min_length=1, fail_fast=True)]
 
 
 class PolytopeSet(_Model):
@@ -145,7 +147,7 @@ class GaussianMixtureDisturbance(_Model):
     type: Literal["gaussian_mixture"]
     weights: Vector
     means: Matrix
-    covs: Annotated[list[Matrix], Field(min_length=1)]
+    covs: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)]
 
 
 class SamplesDisturbance(_Model):
@@ -243,10 +245,11 @@ class UnderapproxRequest(_Model):
     safe_set: ConvexSet | None = Field(None, description="S: x_1..x_{N-1} (and x0) must lie in it. "
                                        "Give safe_set and target_set, or tube.")
     target_set: ConvexSet | None = Field(None, description="T: x_N must lie in it.")
-    tube: Annotated[list[ConvexSet], Field(min_length=1)] | None = Field(
+    tube: Annotated[list[ConvexSet], Field(min_length=1, fail_fast=True)] | None = Field(
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
     x0: Annotated[
-        Annotated[Vector, Tag("point")] | Annotated[Annotated[list[Vector], Field(min_length=1)], Tag("batch")],
+        Annotated[Vector, Tag("point")]
+        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
         Discriminator(_point_or_batch),
         Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
     ]

@@ -61,6 +61,15 @@ class Settings(BaseSettings):
                                  "value function); larger requests are refused with 422.")
     max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "
                                     "request (emptiness and DP bounding boxes of its polytopes).")
+    header_timeout_s: float = Field(10.0, gt=0, description="A connection must complete its request head "
+                                    "(request line and headers) within this many seconds, or it is closed.")
+    max_connections: int = Field(2048, ge=16, description="Open connections at most (lowered to fit the "
+                                 "open-file limit); past it the oldest connection still waiting for its request "
+                                 "head is closed to admit the new one.")
+    max_header_bytes: int = Field(16384, ge=1024, description="Largest request head in bytes (400 above).")
+    max_headers: int = Field(100, ge=8, description="Most request headers (431 above).")
+    request_threads: int = Field(2, ge=1, description="Threads that parse, validate and serialize request and "
+                                 "response bodies off the event loop (more requests wait for one).")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
     log_format: Literal["json", "text"] = Field("json", description="`json` (one object per line) or `text`.")
 

@@ -16,9 +16,9 @@ from typing import Any
 
 import httpx
 import numpy as np
-import uvicorn
 
 from service.app import create_app
+from service.server import Server, config
 from service.settings import Settings
 from tests.cases import chain
 from worker.execution import QueueFull, Task
@@ -125,9 +125,7 @@ class LiveServer:
         self.settings = Settings(host="127.0.0.1", port=free_port(), data_dir=data_dir, **settings)
         self.app = create_app(self.settings)
         self.url = f"http://127.0.0.1:{self.settings.port}"
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.settings.port, log_config=None,
-                                access_log=False, log_level="warning", lifespan="on")
-        self.server = uvicorn.Server(config)
+        self.server = Server(config(self.app, self.settings, log_level="warning", lifespan="on"), self.app)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> LiveServer:

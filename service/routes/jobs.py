@@ -6,11 +6,13 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Response
 
-from ..deps import ComputeDep, JobsDep, bearer
+from ..deps import ComputeDep, JobsDep, OffloadDep, bearer
 from ..errors import ERROR_RESPONSES, ApiError
+from ..jobs import JobManager
 from ..models import ErrorResponse, Job, JobCreated, UnderapproxRequest
+from ..offload import JSONBodyRoute, json_response
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(bearer)])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
 
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {
     401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id."}}
@@ -22,26 +24,31 @@ def _found(job: dict[str, Any] | None, job_id: str) -> dict[str, Any]:
     return job
 
 
+def _job_response(jobs: JobManager, job_id: str, cancel: bool) -> Response:
+    """The job as JSON (its stored result decoded and encoded again: run it off the loop)."""
+    return json_response(_found(jobs.cancel(job_id) if cancel else jobs.get(job_id), job_id))
+
+
 @router.post("", status_code=202, response_model=JobCreated, responses=ERROR_RESPONSES, operation_id="create_job",
              summary="Submit a job",
              description="The same body as `POST /v1/underapprox`; answers at once with the job id "
                          "(and its URL in `Location`). Poll `GET /v1/jobs/{id}` for the result.")
-async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDep, response: Response
-                     ) -> dict[str, Any]:
-    job_id = jobs.submit(compute.prepare(body))
+async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDep, offload: OffloadDep,
+                     response: Response) -> dict[str, Any]:
+    job_id = await offload.run(lambda: jobs.submit(compute.prepare(body)))
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return {"id": job_id, "status": "queued"}
 
 
 @router.get("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="get_job", summary="Get a job",
             description="Status, progress (fraction of the initial states done), and the result or the error.")
-async def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
-    return _found(jobs.get(job_id), job_id)
+async def get_job(job_id: str, jobs: JobsDep, offload: OffloadDep) -> Response:
+    return await offload.run(_job_response, jobs, job_id, False)
 
 
 @router.delete("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="cancel_job",
                summary="Cancel a job",
                description="Cancels a queued or running job (a running one has its worker process stopped) "
                            "and returns it; a finished job is returned unchanged.")
-async def cancel_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
-    return _found(jobs.cancel(job_id), job_id)
+async def cancel_job(job_id: str, jobs: JobsDep, offload: OffloadDep) -> Response:
+    return await offload.run(_job_response, jobs, job_id, True)

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Depends, Response
 
-from ..deps import ComputeDep, SystemsDep, bearer
+from ..deps import ComputeDep, OffloadDep, SystemsDep, bearer
 from ..errors import ERROR_RESPONSES, ApiError
 from ..models import ErrorResponse, RegisteredSystem, SystemSpec
+from ..offload import JSONBodyRoute, json_response
+from ..systems import SystemStore
 from ..validation import check_system
 
-router = APIRouter(prefix="/v1/systems", tags=["systems"], dependencies=[Depends(bearer)])
+router = APIRouter(prefix="/v1/systems", tags=["systems"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
 
 
 @router.post("", status_code=201, response_model=RegisteredSystem, responses=ERROR_RESPONSES,
@@ -19,19 +19,25 @@ router = APIRouter(prefix="/v1/systems", tags=["systems"], dependencies=[Depends
              description="Stores the system (the `system` object of a request) and returns its id, a content "
                          "hash: registering the same system again gives the same id. Requests may then give "
                          '`"system": "<id>"`.')
-async def register_system(body: SystemSpec, compute: ComputeDep, systems: SystemsDep, response: Response
-                          ) -> dict[str, Any]:
-    check_system(body, compute.settings)
-    system_id = systems.put(body)
-    response.headers["Location"] = f"/v1/systems/{system_id}"
-    return {"id": system_id, "system": body}
+async def register_system(body: SystemSpec, compute: ComputeDep, systems: SystemsDep, offload: OffloadDep
+                          ) -> Response:
+    def register() -> Response:
+        check_system(body, compute.settings)
+        system_id = systems.put(body)
+        return json_response({"id": system_id, "system": body.model_dump(mode="json")}, 201,
+                             {"Location": f"/v1/systems/{system_id}"})
+    return await offload.run(register)
 
 
 @router.get("/{system_id}", response_model=RegisteredSystem, operation_id="get_system", summary="Get a system",
             responses={401: ERROR_RESPONSES[401],
                        404: {"model": ErrorResponse, "description": "No system with this id."}})
-async def get_system(system_id: str, systems: SystemsDep) -> dict[str, Any]:
+async def get_system(system_id: str, systems: SystemsDep, offload: OffloadDep) -> Response:
+    return await offload.run(_system_response, systems, system_id)
+
+
+def _system_response(systems: SystemStore, system_id: str) -> Response:
     spec = systems.get(system_id)
     if spec is None:
         raise ApiError(404, "not_found", f"no registered system {system_id!r}")
-    return {"id": system_id, "system": spec}
+    return json_response({"id": system_id, "system": spec.model_dump(mode="json")})

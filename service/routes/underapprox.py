@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request, Response
 
-from ..deps import ComputeDep, bearer
+from ..compute import Compute
+from ..deps import ComputeDep, OffloadDep, bearer
 from ..errors import ERROR_RESPONSES
 from ..models import ErrorResponse, UnderapproxRequest, UnderapproxResponse
+from ..offload import JSONBodyRoute, Offload, json_response
 
-router = APIRouter(tags=["underapprox"], dependencies=[Depends(bearer)])
+router = APIRouter(tags=["underapprox"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
 
 _RESPONSES: dict[int | str, dict[str, Any]] = {
     **ERROR_RESPONSES,
@@ -24,14 +26,22 @@ A deadline (`options.time_limit_s`) that passes returns the best certified bound
 status `time_limit`; a computation still running `timeout_grace_s` after it is stopped (504)."""
 
 
+async def _solve_now(body: UnderapproxRequest, compute: Compute, offload: Offload, request: Request) -> Response:
+    """Validate (off the loop), compute and wait, serialize (off the loop)."""
+    payload = await offload.run(compute.prepare, body)
+    return await offload.run(json_response, await compute.run(payload))
+
+
 @router.post("/v1/underapprox", response_model=UnderapproxResponse, responses=_RESPONSES,
              operation_id="underapprox", summary="Solve now", description=_DESCRIPTION)
-async def underapprox(body: UnderapproxRequest, compute: ComputeDep) -> dict[str, Any]:
-    return await compute.run(compute.prepare(body))
+async def underapprox(body: UnderapproxRequest, compute: ComputeDep, offload: OffloadDep, request: Request
+                      ) -> Response:
+    return await _solve_now(body, compute, offload, request)
 
 
 @router.post("/underapprox", response_model=UnderapproxResponse, responses=_RESPONSES,
              operation_id="underapprox_alias", summary="Solve now (alias)",
              description="The same as `POST /v1/underapprox`, under the path planners were given.")
-async def underapprox_alias(body: UnderapproxRequest, compute: ComputeDep) -> dict[str, Any]:
-    return await compute.run(compute.prepare(body))
+async def underapprox_alias(body: UnderapproxRequest, compute: ComputeDep, offload: OffloadDep, request: Request
+                            ) -> Response:
+    return await _solve_now(body, compute, offload, request)

@@ -1,0 +1,95 @@
+"""CPU work of a request off the event loop: a small, bounded thread pool, and a route class that parses
+and validates the JSON body there.
+
+The event loop only moves bytes: JSON decoding, pydantic validation, the
+cross-field checks and their linear programs (:mod:`service.validation`),
+building 422 bodies and serializing results all run in :class:`Offload`'s
+threads, so ``/healthz`` answers while a large or malformed body is handled.
+The pool is bounded (``request_threads`` threads; excess work waits in its
+queue), so a burst of heavy bodies cannot start unbounded threads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+from collections.abc import Callable, Coroutine
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+from fastapi import Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, ValidationError
+
+__all__ = ["JSONBodyRoute", "Offload", "json_response"]
+
+T = TypeVar("T")
+
+
+class Offload:
+    """``await offload.run(fn, *args)``: ``fn(*args)`` in one of ``threads`` worker threads."""
+
+    def __init__(self, threads: int) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="request-cpu")
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, functools.partial(fn, *args))
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def json_response(content: Any, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """A JSON response rendered now (call it through :meth:`Offload.run` for large content)."""
+    return JSONResponse(content, status_code=status_code, headers=headers)
+
+
+def _is_json(request: Request) -> bool:
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    return kind == "application/json" or (kind.startswith("application/") and kind.endswith("+json"))
+
+
+def _parse(body: bytes, model: type[BaseModel]) -> BaseModel:
+    """Decode and validate ``body``; FastAPI's :class:`RequestValidationError` when invalid (the same
+    errors FastAPI would raise, so the 422 is unchanged)."""
+    try:
+        data = json.loads(body)
+    except json.JSONDecodeError as exc:
+        raise RequestValidationError([{"type": "json_invalid", "loc": ("body", exc.pos), "msg": "JSON decode error",
+                                       "input": {}, "ctx": {"error": exc.msg}}]) from None
+    except UnicodeDecodeError:
+        raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": "the body is not UTF-8",
+                                       "input": {}}]) from None
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
+                                     ) from None
+
+
+class JSONBodyRoute(APIRoute):
+    """An :class:`~fastapi.routing.APIRoute` whose JSON body is decoded and validated in the offload pool.
+
+    The validated model is handed to FastAPI as the already-decoded body (an instance of the
+    body's model passes FastAPI's own validation as is), so the OpenAPI document and the
+    endpoint's signature are unchanged.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        field = self.body_field
+        model = field.field_info.annotation if field is not None else None
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            return handler
+
+        async def parse_then_handle(request: Request) -> Response:
+            body = await request.body()
+            if body and _is_json(request):
+                offload: Offload = request.app.state.offload
+                request._json = await offload.run(_parse, body, model)
+            return await handler(request)
+
+        return parse_then_handle
