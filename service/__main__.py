@@ -22,7 +22,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scheduler", help="run on the Dask cluster of this scheduler, e.g. tcp://host:8786 "
                         "(default: a local process pool)")
     parser.add_argument("--data-dir", help="directory of the SQLite job store (default ./data)")
-    parser.add_argument("--token", help="require this bearer token on /v1/* and /underapprox (default: off)")
+    parser.add_argument("--token-file", help="require the bearer token in this file on /v1/* and /underapprox "
+                        "(default: off; or set REACHAVOID_TOKEN; a token on the command line would show in ps)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="default info")
     args = parser.parse_args(argv)
     try:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib.metadata import version
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
@@ -15,6 +16,7 @@ from worker import entry
 from worker.execution import Executor, PoolExecutor
 
 from .compute import Compute
+from .deps import bearer
 from .errors import install_handlers
 from .jobs import JobManager, JobStore
 from .metrics import Metrics
@@ -69,7 +71,10 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             yield
         finally:
             manager.begin_shutdown()
-            await run_in_threadpool(pool.shutdown, settings.shutdown_grace_s)
+            # the server already waited for open requests since the signal: running jobs get what is left
+            asked = getattr(app.state, "shutdown_asked", None)
+            spent = 0.0 if asked is None else time.monotonic() - asked
+            await run_in_threadpool(pool.shutdown, max(0.0, settings.shutdown_grace_s - spent))
             manager.finish_shutdown()
             store.close()
             compute.systems.close()
@@ -77,16 +82,18 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             app.state.jobs = None
 
     app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
-                  description=DESCRIPTION, lifespan=lifespan)
+                  description=DESCRIPTION, lifespan=lifespan, redirect_slashes=False)
     app.state.settings = settings
     app.state.compute = compute
     app.state.metrics = metrics
     app.state.jobs = None
     app.state.offload = offload
     install_handlers(app)
-    for module in (underapprox, jobs, systems, health):
-        app.include_router(module.router)
     token = settings.token.get_secret_value() if settings.token else None
+    auth = [Depends(bearer)] if token else []     # the OpenAPI declares bearer auth only when it is on
+    for module in (underapprox, jobs, systems):
+        app.include_router(module.router, dependencies=auth)
+    app.include_router(health.router)
     app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes,
                        max_headers=settings.max_headers)
     if settings.cors_origins:

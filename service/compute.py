@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
+from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
 from typing import Any
 
@@ -92,16 +94,50 @@ class Compute:
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
-    async def run(self, payload: dict[str, Any]) -> dict[str, Any]:
-        """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`."""
-        task, submitted = self.submit(payload)
+    async def run(self, payload: dict[str, Any],
+                  disconnected: Callable[[], Awaitable[Any]] | None = None) -> dict[str, Any]:
+        """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`.
+
+        The computation is cancelled (its worker stopped) when ``disconnected()`` returns (the
+        client went away), when it is still queued ``max_queue_wait_s`` after submission (503),
+        or when this coroutine is cancelled (the server stops).
+        """
+        started = threading.Event()
+        task, submitted = self.submit(payload, on_start=lambda _pid: started.set())
+        result = asyncio.ensure_future(asyncio.wrap_future(task.future))
+        watch = asyncio.ensure_future(disconnected()) if disconnected is not None else None
+        waits = {result} | ({watch} if watch is not None else set())
+        deadline = time.monotonic() + self.settings.max_queue_wait_s
         try:
-            raw = await asyncio.wrap_future(task.future)
+            while not result.done():
+                timeout = None if started.is_set() else max(deadline - time.monotonic(), 0.0)
+                done, _ = await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+                if result in done:
+                    break
+                if watch is not None and watch in done:
+                    task.cancel()
+                    self.metrics.failures.labels("client_gone").inc()
+                    raise ApiError(499, "client_closed", "the client closed the connection; the computation "
+                                   "was cancelled")
+                if not started.is_set() and time.monotonic() >= deadline:
+                    task.cancel()
+                    self.metrics.failures.labels("queue_wait").inc()
+                    raise ApiError(503, "queue_wait", f"no worker became free within max_queue_wait_s = "
+                                   f"{self.settings.max_queue_wait_s:g} s; retry later",
+                                   headers={"Retry-After": str(self.settings.retry_after_s)})
         except asyncio.CancelledError:
+            task.cancel()          # the server is stopping this request: stop its computation too
             current = asyncio.current_task()
             if task.future.cancelled() and current is not None and not current.cancelling():
                 raise self.failure(CancelledError()) from None
             raise
+        finally:
+            if watch is not None:
+                watch.cancel()
+        try:
+            raw = result.result()
+        except (CancelledError, asyncio.CancelledError):
+            raise self.failure(CancelledError()) from None
         except Exception as exc:
             raise self.failure(exc) from None
         return self.finish(raw, submitted)

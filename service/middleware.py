@@ -35,6 +35,13 @@ def _content_length(headers: dict[bytes, bytes]) -> int:
     return int(value) if value.isdigit() else 0
 
 
+def _bearer_matches(authorization: bytes, token: bytes) -> bool:
+    """``Authorization: Bearer <token>``, the scheme case-insensitive (RFC 7235), the token compared in
+    constant time."""
+    scheme, _, credentials = authorization.strip().partition(b" ")
+    return scheme.lower() == b"bearer" and secrets.compare_digest(credentials.strip(), token)
+
+
 def is_protected(path: str) -> bool:
     """Paths that need the bearer token when one is configured (the computing and job endpoints)."""
     return path.startswith("/v1/") or path == "/underapprox"
@@ -48,7 +55,7 @@ class RequestContext:
         self.app = app
         self.max_headers = max_headers
         self.metrics = metrics
-        self.expected = f"Bearer {token}".encode() if token else None
+        self.expected = token.encode() if token else None
         self.max_body = max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -79,12 +86,15 @@ class RequestContext:
                     raise BodyTooLarge(self.max_body)
             return message
 
+        if len(scope["path"]) > 1 and scope["path"].endswith("/"):
+            # one route per path, no redirect (Starlette's would build its Location from the Host header)
+            scope = {**scope, "path": scope["path"].rstrip("/") or "/"}
         path = scope["path"]
         try:
             if len(scope["headers"]) > self.max_headers:
                 await error_response(431, "headers_too_large", f"more than {self.max_headers} request headers "
                                      "(max_headers)")(scope, receive, send_with_id)
-            elif self.expected is not None and is_protected(path) and not secrets.compare_digest(
+            elif self.expected is not None and is_protected(path) and not _bearer_matches(
                     headers.get(b"authorization", b""), self.expected):
                 response = error_response(401, "unauthorized", "a valid bearer token is required "
                                           "(Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -28,6 +28,8 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("./data"), description="Directory of the SQLite job store `jobs.sqlite3`.")
     token: SecretStr | None = Field(None, description="Bearer token required on /v1/* and /underapprox; "
                                     "unset (the default) turns authentication off.")
+    token_file: Path | None = Field(None, description="A file holding the bearer token (its surrounding "
+                                    "whitespace ignored); overrides `token`.")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS; empty (the default) "
         "turns CORS off.")
@@ -37,6 +39,9 @@ class Settings(BaseSettings):
     mp_context: Literal["forkserver", "spawn"] = Field("forkserver", description="Worker start method.")
     queue_size: int = Field(128, ge=0, description="Tasks that may wait for a worker beyond the ones running; "
                             "past that requests get 503 with Retry-After.")
+    max_queue_wait_s: float = Field(60.0, gt=0, description="A synchronous request whose computation has not "
+                                    "started on a worker this long after it was queued is cancelled with 503 "
+                                    "and Retry-After (jobs wait as long as they need).")
     retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503.")
     timeout_grace_s: float = Field(10.0, ge=0, description="A computation running this long past its "
                                    "time_limit_s is killed (its worker replaced); a synchronous request "
@@ -80,10 +85,22 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
-    @field_validator("token", "scheduler", mode="before")
+    @field_validator("token", "token_file", "scheduler", mode="before")
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         return None if value == "" else value
+
+    @model_validator(mode="after")
+    def _read_token_file(self) -> Settings:
+        if self.token_file is not None:
+            try:
+                token = self.token_file.read_text().strip()
+            except OSError as exc:
+                raise ValueError(f"token_file: cannot read {self.token_file}: {exc.strerror}") from None
+            if not token:
+                raise ValueError(f"token_file: {self.token_file} is empty")
+            self.token = SecretStr(token)
+        return self
 
     @property
     def jobs_path(self) -> Path:

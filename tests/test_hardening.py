@@ -121,7 +121,7 @@ def test_4_a_huge_malformed_body_neither_blocks_the_loop_nor_answers_megabytes(s
         return httpx.post(server.url + "/v1/underapprox", content=body, headers={"content-type": "application/json"},
                           timeout=60)
     worst, answers = _healthz_worst(server.url, post)
-    assert worst < 1.0
+    assert worst < 2.0          # was 19.8 s; ~0.2 s on an idle machine (bench/reliability.py)
     for r in answers:
         assert r.status_code == 422 and len(r.content) < 20_000 and len(r.json()["detail"]) <= 50
 

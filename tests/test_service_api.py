@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import sqlite3
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -317,11 +318,17 @@ def test_command_line_flags_override_the_environment(monkeypatch: pytest.MonkeyP
     monkeypatch.setenv("REACHAVOID_WORKERS", "5")
     seen: dict[str, Any] = {}
 
-    def fake_run(app: Any, **kwargs: Any) -> None:
-        seen.update(kwargs, settings=app.state.settings)
-    monkeypatch.setattr(cli.uvicorn, "run", fake_run)
+    class FakeServer:
+        def __init__(self, config: Any, app: Any) -> None:
+            seen.update(host=config.host, port=config.port, settings=app.state.settings)
+
+        def run(self) -> None:
+            pass
+    monkeypatch.setattr(cli, "Server", FakeServer)
     monkeypatch.setattr(cli, "configure_logging", lambda *a: None)
-    cli.main(["--port", "8123", "--data-dir", str(tmp_path), "--token", "tok", "--host", "0.0.0.0"])
+    (tmp_path / "token").write_text("tok\n")
+    cli.main(["--port", "8123", "--data-dir", str(tmp_path), "--token-file", str(tmp_path / "token"),
+              "--host", "0.0.0.0"])
     s = seen["settings"]
     assert (seen["host"], seen["port"], s.workers, s.data_dir, s.token.get_secret_value()) == (
         "0.0.0.0", 8123, 5, tmp_path, "tok")
@@ -348,7 +355,9 @@ def test_openapi_documents_the_contract() -> None:
     assert (conf["minimum"], conf["maximum"]) == (0.5, 0.999999)
     assert schemas["UnderapproxRequest"]["properties"]["horizon"]["minimum"] == 1
     assert "QueryResult" in schemas and "lower_bound" in schemas["QueryResult"]["properties"]
-    assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+    assert "securitySchemes" not in doc.get("components", {})       # no token configured: no auth declared
+    secured = create_app(Settings(token="t", data_dir=Path(tempfile.mkdtemp()))).openapi()
+    assert secured["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
 
 
 def test_readme_documents_every_setting() -> None:

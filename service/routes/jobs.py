@@ -4,15 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Response
 
-from ..deps import ComputeDep, JobsDep, OffloadDep, bearer
+from ..deps import ComputeDep, JobsDep, OffloadDep
 from ..errors import ERROR_RESPONSES, ApiError
 from ..jobs import JobManager
 from ..models import ErrorResponse, Job, JobCreated, UnderapproxRequest
 from ..offload import JSONBodyRoute, json_response
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
 
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {
     401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id."}}

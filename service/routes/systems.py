@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Response
 
-from ..deps import ComputeDep, OffloadDep, SystemsDep, bearer
+from ..deps import ComputeDep, OffloadDep, SystemsDep
 from ..errors import ERROR_RESPONSES, ApiError
 from ..models import ErrorResponse, RegisteredSystem, SystemSpec
 from ..offload import JSONBodyRoute, json_response
 from ..systems import SystemStore
 from ..validation import check_system
 
-router = APIRouter(prefix="/v1/systems", tags=["systems"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
+router = APIRouter(prefix="/v1/systems", tags=["systems"], route_class=JSONBodyRoute)
 
 
 @router.post("", status_code=201, response_model=RegisteredSystem, responses=ERROR_RESPONSES,

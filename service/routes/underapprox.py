@@ -4,15 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Request, Response
 
 from ..compute import Compute
-from ..deps import ComputeDep, OffloadDep, bearer
+from ..deps import ComputeDep, OffloadDep
 from ..errors import ERROR_RESPONSES
 from ..models import ErrorResponse, UnderapproxRequest, UnderapproxResponse
 from ..offload import JSONBodyRoute, Offload, json_response
 
-router = APIRouter(tags=["underapprox"], dependencies=[Depends(bearer)], route_class=JSONBodyRoute)
+router = APIRouter(tags=["underapprox"], route_class=JSONBodyRoute)
 
 _RESPONSES: dict[int | str, dict[str, Any]] = {
     **ERROR_RESPONSES,
@@ -27,9 +27,15 @@ status `time_limit`; a computation still running `timeout_grace_s` after it is s
 
 
 async def _solve_now(body: UnderapproxRequest, compute: Compute, offload: Offload, request: Request) -> Response:
-    """Validate (off the loop), compute and wait, serialize (off the loop)."""
+    """Validate (off the loop), compute and wait (cancelled if the client leaves), serialize (off the loop)."""
     payload = await offload.run(compute.prepare, body)
-    return await offload.run(json_response, await compute.run(payload))
+    return await offload.run(json_response, await compute.run(payload, lambda: _disconnect(request)))
+
+
+async def _disconnect(request: Request) -> None:
+    """Returns when the client has closed its connection (the body is already read)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 @router.post("/v1/underapprox", response_model=UnderapproxResponse, responses=_RESPONSES,

@@ -13,11 +13,13 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.managers import SyncManager
 from typing import Any
 
 from pebble import ProcessExpired, ProcessPool
 
 from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied, ping
+from .lifeline import die_with
 from .threads import limit_blas_threads
 
 __all__ = ["PoolExecutor"]
@@ -30,9 +32,11 @@ _EVENTS: Any = None      # a Manager queue proxy: (task_id, kind, value) events 
 _LIMITS: Any = None      # keeps the threadpoolctl limits alive
 
 
-def _worker_init(events: Any, initializer: Callable[[], None] | None) -> None:
-    """Runs once in every worker process: one BLAS thread, the event queue, the user initializer."""
+def _worker_init(events: Any, initializer: Callable[[], None] | None, service_pid: int) -> None:
+    """Runs once in every worker process: exit with the service, one BLAS thread, the event queue,
+    the user initializer."""
     global _EVENTS, _LIMITS
+    die_with(service_pid)
     _LIMITS = limit_blas_threads()
     _EVENTS = events
     if initializer is not None:
@@ -93,7 +97,8 @@ class PoolExecutor(TaskBook):
             self._pool = None
         if self._preload and self._ctx.get_start_method() == "forkserver":
             self._ctx.set_forkserver_preload(self._preload)
-        self._manager = self._ctx.Manager()
+        self._manager = SyncManager(ctx=self._ctx)
+        self._manager.start(die_with, (os.getpid(),))
         self._events = self._manager.Queue()
         self._relay = threading.Thread(target=self._relay_events, name="executor-events", daemon=True)
         self._relay.start()
@@ -207,7 +212,8 @@ class PoolExecutor(TaskBook):
             log.warning("process pool broken (a worker died while idle); starting a new one")
             threading.Thread(target=_stop_pool, args=(pool,), daemon=True).start()
         self._pool = ProcessPool(max_workers=self.workers, initializer=_worker_init,
-                                 initargs=(self._events, self._initializer), context=self._ctx)
+                                 initargs=(self._events, self._initializer, os.getpid()),
+                                 context=self._ctx)
         return self._pool
 
     def _relay_events(self) -> None:
