@@ -7,6 +7,9 @@ so an accepted job is never lost.  Statuses::
     queued | running  -> cancelled      (DELETE /v1/jobs/{id})
     queued | running  -> interrupted    (the service stopped before it finished;
                                          set at shutdown, or at the next start after a crash)
+
+Finished jobs are kept ``job_retention_s`` and at most ``max_jobs`` jobs are stored (the oldest
+finished ones are deleted first; when all are unfinished a new job gets 503).
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ class JobStore:
         self._lock = threading.Lock()
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
+        self._db.execute("CREATE INDEX IF NOT EXISTS jobs_finished ON jobs (finished_at)")
 
     def _exec(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
         with self._lock:
@@ -91,6 +95,19 @@ class JobStore:
             (status, time.time(), None if result is None else json.dumps(result),
              None if error is None else json.dumps(error), started_at, status, job_id))
         return cur.rowcount > 0
+
+    def prune(self, older_than_s: float, keep: int) -> int:
+        """Delete finished jobs that finished more than ``older_than_s`` ago, and the oldest finished ones
+        beyond ``keep`` jobs in all; how many were deleted."""
+        cur = self._exec(f"DELETE FROM jobs WHERE status NOT IN {_UNFINISHED} AND finished_at < ?",
+                         (time.time() - older_than_s,))
+        deleted = cur.rowcount
+        cur = self._exec(f"DELETE FROM jobs WHERE id IN (SELECT id FROM jobs WHERE status NOT IN {_UNFINISHED} "
+                         f"ORDER BY finished_at LIMIT MAX(0, (SELECT COUNT(*) FROM jobs) - ?))", (keep,))
+        return deleted + cur.rowcount
+
+    def count(self) -> int:
+        return int(self._exec("SELECT COUNT(*) FROM jobs").fetchone()[0])
 
     def interrupt_unfinished(self, message: str) -> int:
         """Mark every queued or running job interrupted; how many there were."""
@@ -127,6 +144,11 @@ class JobManager:
 
     def submit(self, payload: dict[str, Any]) -> str:
         """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full (nothing stored)."""
+        settings = self.compute.settings
+        self.store.prune(settings.job_retention_s, settings.max_jobs - 1)
+        if self.store.count() >= settings.max_jobs:
+            raise ApiError(503, "jobs_full", f"{settings.max_jobs} unfinished jobs are stored (max_jobs); retry "
+                           "later", headers={"Retry-After": str(settings.retry_after_s)})
         job_id = uuid.uuid4().hex
         self.store.create(job_id, payload["method"], request_id.get())
         try:

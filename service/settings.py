@@ -59,6 +59,13 @@ class Settings(BaseSettings):
                               "box of the tube, padded by the disturbance kernel as the engine builds it).")
     max_dp_inputs: int = Field(10_000, ge=1, description="Largest DP input grid (points over the input "
                                "set's bounding box).")
+    job_retention_s: float = Field(7 * 86400.0, gt=0, description="Finished jobs are deleted this long after "
+                                   "they finished (default 7 days).")
+    max_jobs: int = Field(10_000, ge=1, description="Most jobs stored; past it the oldest finished jobs are "
+                          "deleted, and a new job gets 503 when all are unfinished.")
+    system_retention_s: float = Field(30 * 86400.0, gt=0, description="Registered systems are deleted this long "
+                                      "after registration (default 30 days).")
+    max_systems: int = Field(1000, ge=1, description="Most registered systems (507 past it; DELETE frees one).")
     worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
                                   "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
                                   "is refused with 422, and the worker's cache is bounded by it.")

@@ -1,7 +1,8 @@
 """Registered systems: ``POST /v1/systems`` stores a system once; requests then name it by id.
 
 Ids are content hashes (``sys_`` + 24 hex digits of the SHA-256 of the system's canonical JSON), so
-registering the same system twice gives the same id.  Kept in the service's SQLite file.
+registering the same system twice gives the same id.  Kept in the service's SQLite file for
+``system_retention_s`` after registration, at most ``max_systems`` of them; ``DELETE`` forgets one.
 """
 
 from __future__ import annotations
@@ -33,14 +34,28 @@ class SystemStore:
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
 
-    def put(self, system: SystemSpec) -> str:
-        """Store ``system`` (idempotent); its id."""
+    def put(self, system: SystemSpec, retention_s: float = float("inf"), limit: int | None = None) -> str | None:
+        """Store ``system`` (idempotent); its id, or None when ``limit`` systems are already stored.
+
+        Systems registered more than ``retention_s`` ago are deleted first.
+        """
         body = system.model_dump_json()
         system_id = "sys_" + hashlib.sha256(body.encode()).hexdigest()[:24]
         with self._lock:
+            if retention_s != float("inf"):
+                self._db.execute("DELETE FROM systems WHERE created_at < ?", (time.time() - retention_s,))
+            known = self._db.execute("SELECT 1 FROM systems WHERE id = ?", (system_id,)).fetchone()
+            if known is None and limit is not None and \
+                    self._db.execute("SELECT COUNT(*) FROM systems").fetchone()[0] >= limit:
+                return None
             self._db.execute("INSERT OR IGNORE INTO systems (id, created_at, body) VALUES (?, ?, ?)",
                              (system_id, time.time(), body))
         return system_id
+
+    def delete(self, system_id: str) -> bool:
+        """Forget a system; whether it was stored."""
+        with self._lock:
+            return self._db.execute("DELETE FROM systems WHERE id = ?", (system_id,)).rowcount > 0
 
     def get(self, system_id: str) -> SystemSpec | None:
         with self._lock:

@@ -23,7 +23,11 @@ async def register_system(body: SystemSpec, compute: ComputeDep, systems: System
                           ) -> Response:
     def register() -> Response:
         check_system(body, compute.settings)
-        system_id = systems.put(body)
+        lim = compute.settings
+        system_id = systems.put(body, lim.system_retention_s, lim.max_systems)
+        if system_id is None:
+            raise ApiError(507, "systems_full", f"{lim.max_systems} systems are registered (max_systems); "
+                           "delete some with DELETE /v1/systems/{id}")
         return json_response({"id": system_id, "system": body.model_dump(mode="json")}, 201,
                              {"Location": f"/v1/systems/{system_id}"})
     return await offload.run(register)
@@ -41,3 +45,12 @@ def _system_response(systems: SystemStore, system_id: str) -> Response:
     if spec is None:
         raise ApiError(404, "not_found", f"no registered system {system_id!r}")
     return json_response({"id": system_id, "system": spec.model_dump(mode="json")})
+
+
+@router.delete("/{system_id}", status_code=204, operation_id="delete_system", summary="Delete a system",
+               responses={401: ERROR_RESPONSES[401],
+                          404: {"model": ErrorResponse, "description": "No system with this id."}})
+async def delete_system(system_id: str, systems: SystemsDep, offload: OffloadDep) -> Response:
+    if not await offload.run(systems.delete, system_id):
+        raise ApiError(404, "not_found", f"no registered system {system_id!r}")
+    return Response(status_code=204)

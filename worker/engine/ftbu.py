@@ -45,6 +45,11 @@ _ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weigh
 _DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
 
 
+def _ratio(margin: float, target: float) -> float:
+    """margin / target, capped at 1e12 so a tiny tolerance sizes "as large as allowed", not an overflow."""
+    return min(margin / target, 1e12)
+
+
 def _pow2(x: float) -> int:
     return 1 << max(0, int(np.ceil(np.log2(max(x, 1.0)))))
 
@@ -105,13 +110,13 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     per_point = (time.perf_counter() - t0) / pilot.samples
     if pilot.std_error == 0.0:
         return pilot, max(0.0, pilot.value - rounding), False
-    need = m0 * (tq * pilot.std_error / target) ** 2       # at the slowest plausible rate
+    need = m0 * _ratio(tq * pilot.std_error, target) ** 2       # at the slowest plausible rate
     if need > _MEASURE_RATE_ABOVE * m0 and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline:
         small = pilot
         pilot = est(_PILOT2_STREAM, 4 * m0)
         rate = 1.0 if pilot.std_error == 0.0 else float(
             np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
-        need = 4 * m0 * (tq * pilot.std_error / target) ** (1.0 / rate)
+        need = 4 * m0 * _ratio(tq * pilot.std_error, target) ** (1.0 / rate)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, False
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations

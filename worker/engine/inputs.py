@@ -108,7 +108,8 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
             cons = {"type": "ineq", "fun": lambda x: g - H @ x, "jac": lambda x: -H}
             res = minimize(neg, x0, jac=True, method="SLSQP", constraints=[cons],
                            options={"maxiter": max_iter, "ftol": ftol})
-        iterations, converged = int(res.nit), bool(res.success)
+        # nit is absent when every variable is fixed (lower == upper): nothing to iterate on
+        iterations, converged = int(res.get("nit", 0)), bool(res.success)
         final = make_feasible(problem, res.x.reshape(N, m))
     except _Deadline:
         iterations, converged, timed_out = -1, False, True
