@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import signal
 import socket
 import threading
 import time
@@ -14,9 +16,10 @@ from typing import Any
 
 import httpx
 import numpy as np
+import psutil
 import pytest
 
-from tests.service_support import LiveServer, ServerProcess, di_request
+from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
 from worker.engine.cache import ByteCache
 
 MEMORY_MB = 512
@@ -25,7 +28,7 @@ MEMORY_MB = 512
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     with LiveServer(tmp_path_factory.mktemp("hardening"), workers=2, worker_memory_mb=MEMORY_MB,
-                    max_result_mb=4.0) as s:
+                    max_result_mb=4.0, queue_size=1, max_queue_wait_s=1.5, max_jobs=4, max_systems=2) as s:
         yield s
 
 
@@ -177,3 +180,152 @@ def test_5_idle_partial_connections_do_not_take_the_service_down(tmp_path: Path)
         finally:
             for c in socks:
                 c.close()
+
+
+# --- 6-7: deadlines and abandoned work -------------------------------------------------------
+
+def test_6_a_batch_past_its_time_limit_answers_what_is_done(http: httpx.Client) -> None:
+    """32 x0 with time_limit_s = 2 answered 504 at 12 s and lost every finished result; mc_samples = 1e7
+    ignored the limit."""
+    body = timed_request(2.0, x0=[[v + 0.01 * i for v in X40_SLOW] for i in range(32)])
+    body["options"] |= {"mc_samples": 10_000_000}
+    t0 = time.monotonic()
+    r = http.post("/v1/underapprox", json=body)
+    elapsed = time.monotonic() - t0
+    assert r.status_code == 200, r.text[:300]
+    results = r.json()["results"]
+    assert len(results) == 32 and elapsed < 2.0 + 4.0
+    done = [q for q in results if q["lower_bound"] is not None]
+    assert done and all(0.0 < q["lower_bound"] <= q["mc_estimate"] + 5 * q["mc_std_error"] + 1e-3 for q in done)
+    skipped = [q for q in results if q["lower_bound"] is None]
+    assert all(q["status"] == "time_limit" and "not started" in q["message"] for q in skipped)
+
+
+def _in_flight(http: httpx.Client) -> int:
+    return http.get("/readyz").json()["in_flight"]
+
+
+def _wait_for(cond: Callable[[], bool], seconds: float) -> float:
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < seconds, "condition not reached"
+        time.sleep(0.05)
+    return time.monotonic() - t0
+
+
+def test_7_a_disconnected_client_frees_its_worker(server: LiveServer, http: httpx.Client) -> None:
+    """Two abandoned time_limit_s = 600 requests held both workers for 10 minutes."""
+    with pytest.raises(httpx.ReadTimeout):
+        httpx.post(server.url + "/v1/underapprox", json=timed_request(60.0), timeout=1.5)
+    assert _wait_for(lambda: _in_flight(http) == 0, 10.0) < 10.0
+
+
+def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> None:
+    """130 abandoned requests made every new request a 503 while /readyz said ready."""
+    jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
+    try:
+        _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 20.0)
+        t0 = time.monotonic()
+        r = http.post("/v1/underapprox", json=di_request("chance"))
+        assert r.status_code == 503 and r.json()["code"] == "queue_wait" and "Retry-After" in r.headers
+        assert time.monotonic() - t0 < 1.5 + 2.0
+        third = http.post("/v1/jobs", json=timed_request(20.0)).json()["id"]
+        jobs.append(third)
+        ready = http.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["status"] == "not_ready"
+    finally:
+        for j in jobs:
+            http.delete(f"/v1/jobs/{j}")
+    _wait_for(lambda: http.get("/readyz").status_code == 200, 10.0)
+
+
+# --- 8: shutdown and crashes -----------------------------------------------------------------
+
+def test_8_sigterm_with_requests_in_flight_exits_within_the_grace(tmp_path: Path) -> None:
+    """SIGTERM with synchronous requests in flight: the process was still up 70 s later."""
+    with ServerProcess(tmp_path, "--workers", "1", env={"REACHAVOID_SHUTDOWN_GRACE_S": "2"}) as s:
+        threading.Thread(target=lambda: httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90),
+                         daemon=True).start()
+        _wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 10.0)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        s.terminate()
+        assert time.monotonic() - t0 < 2.0 + 4.0
+
+
+def test_8_workers_exit_when_the_service_is_killed(tmp_path: Path) -> None:
+    """SIGKILL of the main process left the fork server, manager and busy workers running for 610 s."""
+    with ServerProcess(tmp_path, "--workers", "2") as s:
+        assert s.proc is not None
+        job = httpx.post(s.url + "/v1/jobs", json=timed_request(60.0)).json()["id"]
+        _wait_for(lambda: httpx.get(f"{s.url}/v1/jobs/{job}").json()["status"] == "running", 20.0)
+        children = psutil.Process(s.proc.pid).children(recursive=True)
+        assert len(children) >= 3
+        os.kill(s.proc.pid, signal.SIGKILL)          # the main process only, not its group
+        s.proc.wait(10)
+        gone, alive = psutil.wait_procs(children, timeout=10)
+        assert not alive, [p.cmdline()[:3] for p in alive]
+
+
+# --- 9-10: valid input, 500 answer; one DP grid count ---------------------------------------
+
+def test_9_valid_inputs_that_answered_500(http: httpx.Client) -> None:
+    fixed = {"input_set": {"lower": [0.0], "upper": [0.0]}}
+    for method in ("ftbu", "chance"):
+        r = http.post("/v1/underapprox", json=di_request(method) | fixed)
+        assert r.status_code == 200 and r.json()["results"][0]["input_sequence"] == [[0.0]] * 10
+    r = http.post("/v1/underapprox", json=di_request("ftbu", tolerance=1e-160, time_limit_s=3.0))
+    assert r.status_code == 200 and 0.0 < r.json()["results"][0]["lower_bound"] < 1.0
+    huge = {"lower": [-1.7e308, -1.7e308], "upper": [1.7e308, 1.7e308]}
+    for body, field in [(di_request("dp", grid_spacing=1e-320), "options.grid_spacing"),
+                        (di_request("dp", input_spacing=1e-320), "options.input_spacing"),
+                        (di_request("dp") | {"safe_set": huge}, "options.grid_spacing"),
+                        (di_request("dp") | {"input_set": {"lower": [-1.7e308], "upper": [1.7e308]}},
+                         "options.input_spacing")]:
+        assert field in _fields(http.post("/v1/underapprox", json=body))
+
+
+def test_10_validation_counts_the_dp_grid_as_the_engine_builds_it(http: httpx.Client) -> None:
+    """m = 13, input box [-1, 1]^13, input_spacing 1.999 passed as 8,192 inputs and ran 1,594,323."""
+    body = di_request("dp", input_spacing=1.999)
+    body["system"]["B"] = [[0.005] * 13, [0.1] * 13]
+    body["input_set"] = {"lower": [-1.0] * 13, "upper": [1.0] * 13}
+    r = http.post("/v1/underapprox", json=body)
+    assert "options.input_spacing" in _fields(r) and f"{3 ** 13:,}" in r.json()["message"]
+
+
+# --- 11-12: retention, redirects and auth ----------------------------------------------------
+
+def test_11_jobs_and_systems_are_bounded_and_systems_can_be_deleted(http: httpx.Client) -> None:
+    ids = []
+    for i in range(5):                               # max_jobs = 4
+        ids.append(http.post("/v1/jobs", json=di_request("chance") | {"x0": [0.1, 0.9 - 0.01 * i]}).json()["id"])
+        _wait_for(lambda: http.get(f"/v1/jobs/{ids[-1]}").json()["status"] == "succeeded", 20.0)
+    assert http.get(f"/v1/jobs/{ids[0]}").status_code == 404 and http.get(f"/v1/jobs/{ids[-1]}").status_code == 200
+    systems = [copy.deepcopy(DI["system"]) for _ in range(3)]
+    for k, sysm in enumerate(systems):
+        sysm["disturbance"]["cov"][0][0] = 0.01 + 0.001 * k
+    first, second = (http.post("/v1/systems", json=sysm).json()["id"] for sysm in systems[:2])
+    assert http.post("/v1/systems", json=systems[2]).status_code == 507      # max_systems = 2
+    assert http.delete(f"/v1/systems/{first}").status_code == 204
+    assert http.get(f"/v1/systems/{first}").status_code == 404
+    assert http.post("/v1/systems", json=systems[2]).status_code == 201
+    for sid in (second, http.post("/v1/systems", json=systems[2]).json()["id"]):
+        http.delete(f"/v1/systems/{sid}")
+
+
+def test_12_no_host_built_redirects_and_auth_only_when_on(server: LiveServer, tmp_path: Path) -> None:
+    r = httpx.post(server.url + "/underapprox/", json=di_request("chance"), headers={"Host": "evil.example"})
+    assert r.status_code == 200 and "location" not in r.headers
+    assert "securitySchemes" not in httpx.get(server.url + "/openapi.json").json().get("components", {})
+    (tmp_path / "token").write_text("s3cret\n")
+    with ServerProcess(tmp_path, "--workers", "1", "--token-file", str(tmp_path / "token")) as s:
+        assert "s3cret" not in " ".join(psutil.Process(s.proc.pid).cmdline())
+        for scheme in ("Bearer", "bearer", "BEARER"):
+            ok = httpx.post(s.url + "/v1/underapprox", json=di_request("chance"),
+                            headers={"Authorization": f"{scheme} s3cret"})
+            assert ok.status_code == 200
+        assert httpx.post(s.url + "/v1/underapprox", json=di_request("chance"),
+                          headers={"Authorization": "Basic s3cret"}).status_code == 401
+        doc = httpx.get(s.url + "/openapi.json").json()
+        assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
