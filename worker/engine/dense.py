@@ -29,7 +29,7 @@ from .gaussian import Estimate, PointSet
 from .kernel import FAST, _ndtr, _ndtri, _pdf
 from .precompute import Precomputed
 
-__all__ = ["MAX_ROWS", "Factor", "row_covariance", "prioritized", "shifted", "weights", "weights_grad",
+__all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
            "estimate_dense"]
 
 MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
@@ -181,8 +181,13 @@ def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Factor | Non
     r = pre.rows
     Uf = np.asarray(U, float).ravel()
     mean = r.x0_map @ np.asarray(x0, float) + r.U_map @ Uf + r.const
-    L, lo, hi, perm, scale, ok = _factor(cov, r.lo - mean, r.hi - mean)
-    return Factor(L, lo, hi, perm, scale, Uf.copy()) if ok else None
+    return factor_rows(cov, r.lo - mean, r.hi - mean, Uf)
+
+
+def factor_rows(cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, U: np.ndarray) -> Factor | None:
+    """The prioritized factorization of ``lo <= Y <= hi``, Y ~ N(0, cov), or None when ``cov`` is singular."""
+    L, a, b, perm, scale, ok = _factor(cov, lo, hi)
+    return Factor(L, a, b, perm, scale, np.asarray(U, float).ravel().copy()) if ok else None
 
 
 def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -32,7 +32,7 @@ from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
 from .problem import Gaussian, Options, Problem, QueryResult
 
-__all__ = ["solve_open_loop", "certify"]
+__all__ = ["solve_open_loop", "certify", "certify_estimator"]
 
 _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
@@ -103,10 +103,17 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     size can beat ``floor`` (an exact bound already in hand) by the tolerance,
     the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
     """
+    est, factors = _estimator(pre, x0, U, points)
+    return certify_estimator(est, factors, options, deadline, floor)
+
+
+def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
+                      floor: float = 0.0) -> tuple[Estimate, float, bool]:
+    """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
+    multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too)."""
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
     target = _SIZE_SAFETY * options.tolerance
-    est, factors = _estimator(pre, x0, U, points)
     # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
     # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
     rounding = factors * _ROUNDING

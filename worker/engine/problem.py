@@ -255,6 +255,7 @@ class QueryResult:
     mc_std_error: float | None = None
     value: float | None = None            # DP only
     first_input: list[float] | None = None  # DP only
+    policy: dict[str, list] | None = None   # affine only: {"offsets", "feedback"}
     solve_s: float = 0.0
 
 

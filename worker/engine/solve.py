@@ -7,9 +7,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .errors import InvalidProblem
 from .problem import Options, Problem, SolveResult, Timing
 
-METHODS = ("ftbu", "chance", "dp")
+METHODS = ("ftbu", "chance", "dp", "affine")
 
 Progress = Callable[[float], None]
 
@@ -19,7 +20,8 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
     """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
 
     ``method`` is ``"ftbu"`` (certified Fourier-transform-based underapproximation),
-    ``"chance"`` (Boole's analytic bound) or ``"dp"`` (grid dynamic programming).
+    ``"chance"`` (Boole's analytic bound), ``"dp"`` (grid dynamic programming) or ``"affine"``
+    (a certified affine disturbance-feedback policy, Gaussian disturbances).
     With ``input_sequence`` (N x m) the given plan is certified instead of optimized.
     ``progress`` is called with the fraction of initial states done.
     """
@@ -42,6 +44,13 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
     if method == "dp":
         from .dp import solve_dp
         results, grid, hit, pre_s = solve_dp(problem, x0s, options, progress)
+        timing = Timing(precompute_s=pre_s)
+    elif method == "affine":
+        if input_sequence is not None:
+            raise InvalidProblem("input_sequence", "only for methods ftbu and chance (affine computes a policy)")
+        from .affine import solve_affine
+        results, hit, pre_s = solve_affine(problem, x0s, options, progress)
+        grid = None
         timing = Timing(precompute_s=pre_s)
     else:
         from .ftbu import solve_open_loop
