@@ -61,7 +61,8 @@ _HALVINGS = 5                   # pattern-search step halvings
 _MIN_CERT, _MAX_CERT = 4_000, 1 << 19
 _CHUNK = 1 << 15
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
-_JITTER, _SHRINK = 1e-3, 1e-2   # joint event: added noise and bound shrinkage, in row standard deviations
+_JITTERS = (1e-4, 1e-3)         # joint event: added noise, in row standard deviations (the larger if needed)
+_SHRINK_RATIO = 7.0             # bound shrinkage / added noise: 2 R Phi(-7) ~ 2.6e-12 R is subtracted
 _OPT_STREAM, _VAL_STREAM, _SAT_STREAM = 20, 23, 21
 _JOINT_SEED = 0x5AFF1E          # joint-event point sets: a seed apart from FTBU's own certificate points
 
@@ -448,8 +449,8 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
 
     Rows with zero variance are checked exactly.  The rest usually have a singular covariance
     (more rows than noise dimensions), so the estimator integrates Y' = Y + eps s eta (eta ~ N(0, I)
-    independent, s the row standard deviations, eps = ``_JITTER``) over the box shrunk by
-    delta s on each finite side (delta = ``_SHRINK``): whenever Y' is in the shrunk box and every
+    independent, s the row standard deviations, eps in ``_JITTERS``) over the box shrunk by
+    delta s on each finite side (delta = 7 eps): whenever Y' is in the shrunk box and every
     |eps eta_i| <= delta, Y is in the box, so P(Y in box) >= P(Y' in shrunk box) - 2 R Phi(-delta/eps),
     and the last term is subtracted from the certified value.
     """
@@ -467,18 +468,21 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
     if R > MAX_ROWS:
         return None
     mean, L, lo, hi, sd = mean[keep], L[keep], lo[keep], hi[keep], sd[keep]
-    cov = L @ L.T + np.diag((_JITTER * sd) ** 2)
-    a = lo - mean + _SHRINK * sd
-    b = hi - mean - _SHRINK * sd
-    if np.any(a >= b):
-        return 0.0, 0.0, 0.0, 0
-    factor = factor_rows(cov, a, b, np.zeros(0))
-    if factor is None:
+    for eps in _JITTERS:
+        delta = _SHRINK_RATIO * eps
+        a = lo - mean + delta * sd
+        b = hi - mean - delta * sd
+        if np.any(a >= b):
+            return 0.0, 0.0, 0.0, 0
+        factor = factor_rows(L @ L.T + np.diag((eps * sd) ** 2), a, b, np.zeros(0))
+        if factor is not None:
+            break
+    else:
         return None
     points = _Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
     est, bound, _ = certify_estimator(lambda stream, size: estimate_dense(factor, points.get(R, stream, size)),
                                       R, options, deadline)
-    slack = 2.0 * R * float(norm.sf(_SHRINK / _JITTER))
+    slack = 2.0 * R * float(norm.sf(_SHRINK_RATIO))
     return max(0.0, bound - slack), est.value, est.std_error, est.samples
 
 

@@ -1,0 +1,236 @@
+"""Method ``affine`` against independent truths: Monte Carlo of the saturated loop written here,
+the DP value, the open-loop bound, and exact quadrature of a 1-D closed loop."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from numpy.polynomial.legendre import leggauss
+from scipy.optimize import linprog
+from scipy.stats import norm
+
+from tests.cases import X1, X2, double_integrator
+from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
+from worker.engine.affine import Policy, joint_bound
+from worker.engine.errors import InvalidProblem
+from worker.engine.precompute import cached_precompute
+from worker.engine.reference import CWH_X0, cwh
+
+FAST = {"time_limit_s": 5.0, "tolerance": 0.01}
+
+
+def _policy(res) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(res.policy["offsets"], float), np.asarray(res.policy["feedback"], float)
+
+
+def _chebyshev(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    m = H.shape[1]
+    res = linprog(np.r_[np.zeros(m), -1.0], A_ub=np.hstack([H, np.linalg.norm(H, axis=1)[:, None]]), b_ub=g,
+                  bounds=[(None, None)] * m + [(0, None)], method="highs")
+    return res.x[:m]
+
+
+def _saturate(input_set, v: np.ndarray) -> np.ndarray:
+    """Clipping, or the radial pull toward the Chebyshev centre (the documented map), computed here."""
+    if isinstance(input_set, Box):
+        return np.clip(v, input_set.lower, input_set.upper)
+    c = _chebyshev(input_set.H, input_set.g)
+    t = np.max(((v - c) @ input_set.H.T) / (input_set.g - input_set.H @ c), axis=1, keepdims=True)
+    return np.where(t > 1.0, c + (v - c) / np.maximum(t, 1.0), v)
+
+
+def _inside(s, x: np.ndarray) -> np.ndarray:
+    if isinstance(s, Box):
+        return np.all((x >= s.lower) & (x <= s.upper), axis=1)
+    return np.all(x @ s.H.T <= s.g + 1e-12, axis=1)
+
+
+def _closed_loop_mc(problem: Problem, x0: np.ndarray, offsets: np.ndarray, K: np.ndarray, runs: int,
+                    seed: int) -> tuple[float, float]:
+    """Plain simulation of u_k = sat(d_k + sum_j K_kj e_j), e_j = x_{j+1} - A x_j - B u_j."""
+    rng = np.random.default_rng(seed)
+    d = problem.system.disturbance
+    vals, vecs = np.linalg.eigh(d.cov)
+    root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    N, n, m = problem.horizon, problem.n, problem.m
+    x = np.tile(x0, (runs, 1))
+    ok = np.ones(runs, bool)
+    innovations = np.zeros((runs, N * n))
+    for k in range(N):
+        v = offsets[k] + innovations @ K[k * m:(k + 1) * m].T
+        u = _saturate(problem.input_set, v)
+        assert np.all(_inside(problem.input_set, u))
+        w = d.mean + rng.standard_normal((runs, d.dim)) @ root.T
+        x_next = x @ problem.As[k].T + u @ problem.Bs[k].T + w @ problem.Fs[k].T
+        innovations[:, k * n:(k + 1) * n] = x_next - x @ problem.As[k].T - u @ problem.Bs[k].T
+        x = x_next
+        ok &= _inside(problem.tube[k], x)
+    p = ok.mean()
+    return float(p), float(np.sqrt(max(p * (1 - p), 1e-12) / runs))
+
+
+def _random_problem(seed: int, polytopes: bool, ltv: bool) -> tuple[Problem, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n, m, p, N = 2, 2, 3, 4
+    A = [np.eye(n) + 0.1 * rng.standard_normal((n, n)) for _ in range(N if ltv else 1)]
+    B = [0.3 * np.eye(n) + 0.05 * rng.standard_normal((n, m)) for _ in range(N if ltv else 1)]
+    F = 0.2 * rng.standard_normal((n, p))
+    M = rng.standard_normal((p, p))
+    cov = 0.2 * (M @ M.T + 0.2 * np.eye(p))
+    system = System(np.array(A) if ltv else A[0], np.array(B) if ltv else B[0], Gaussian(np.zeros(p), cov),
+                    F=F)
+    if polytopes:
+        ang = np.linspace(0, 2 * np.pi, 6, endpoint=False) + rng.uniform(0, 1)
+        H = np.c_[np.cos(ang), np.sin(ang)]
+        input_set = Polytope(H, 0.4 * np.ones(6))            # a hexagon: a unique Chebyshev centre
+        safe = Polytope(np.r_[H, [[1.0, 1.0]]], np.r_[1.5 * np.ones(6), 1.2])
+        target = Polytope(H, 0.6 * np.ones(6))
+    else:
+        input_set = Box(-0.4 * np.ones(m), 0.4 * np.ones(m))
+        safe, target = Box(-1.5 * np.ones(n), 1.5 * np.ones(n)), Box(-0.6 * np.ones(n), 0.6 * np.ones(n))
+    problem = Problem.reach_avoid(system, N, input_set, safe, target)
+    return problem, rng.uniform(-0.8, 0.8, n)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), polytopes=st.booleans(), ltv=st.booleans())
+def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv: bool) -> None:
+    problem, x0 = _random_problem(seed, polytopes, ltv)
+    res = solve(problem, x0, "affine", Options(**FAST)).results[0]
+    offsets, K = _policy(res)
+    N, n, m = problem.horizon, problem.n, problem.m
+    assert offsets.shape == (N, m) and K.shape == (N * m, N * n)
+    for k in range(N):
+        assert not K[k * m:(k + 1) * m, k * n:].any()           # block strictly lower triangular
+    p, se = _closed_loop_mc(problem, x0, offsets, K, 40_000, seed + 1)
+    assert res.bound_source in ("joint", "saturated_mc")
+    assert res.lower_bound <= p + 4 * se, (res.lower_bound, p, res.bound_source)
+
+
+def test_cwh_feedback_beats_open_loop_by_far() -> None:
+    problem = cwh()
+    opts = Options(time_limit_s=10.0)
+    res = solve(problem, CWH_X0, "affine", opts).results[0]
+    ftbu = solve(problem, CWH_X0, "ftbu", opts).results[0]
+    p, se = _closed_loop_mc(problem, CWH_X0, *_policy(res), 40_000, 3)
+    assert res.lower_bound >= 0.99 > ftbu.lower_bound + 0.1
+    assert res.lower_bound <= p + 4 * se
+
+
+@pytest.fixture(scope="module")
+def di_dp() -> dict[tuple[float, float], float]:
+    starts = [tuple(X1), tuple(X2), (0.5, 0.0), (-0.8, 0.3)]
+    out = solve(double_integrator(), np.array(starts), "dp", Options(grid_spacing=0.0125, input_spacing=0.1))
+    return {s: r.value for s, r in zip(starts, out.results, strict=True)}
+
+
+def test_double_integrator_between_open_loop_and_dp(di_dp: dict[tuple[float, float], float]) -> None:
+    """FTBU <= affine <= DP (+ the DP's discretization error, under 2e-3 at this spacing: test_dp)."""
+    problem = double_integrator()
+    opts = Options(time_limit_s=10.0, tolerance=0.003)
+    starts = np.array(list(di_dp))
+    aff = solve(problem, starts, "affine", opts).results
+    ol = solve(problem, starts, "ftbu", opts).results
+    for s, a, o in zip(di_dp, aff, ol, strict=True):
+        assert o.lower_bound <= a.lower_bound <= di_dp[s] + 3e-3, (s, o.lower_bound, a.lower_bound, di_dp[s])
+    assert min(aff[0].lower_bound, aff[1].lower_bound) > 0.434 + 0.02   # strictly above open loop's W*
+
+
+def test_never_below_open_loop_when_feedback_cannot_help() -> None:
+    """A one-step horizon: the only input is u_0 = d_0, so the answer is the FTBU plan itself."""
+    system = System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], Gaussian(np.zeros(2), 0.01 * np.eye(2)))
+    problem = Problem.reach_avoid(system, 1, Box([-1.0], [1.0]), Box([-1.0, -1.0], [1.0, 1.0]),
+                                  Box([-0.3, -0.3], [0.3, 0.3]))
+    opts = Options(**FAST)
+    a = solve(problem, [0.1, 0.2], "affine", opts).results[0]
+    o = solve(problem, [0.1, 0.2], "ftbu", opts).results[0]
+    assert a.lower_bound == o.lower_bound
+    assert np.allclose(_policy(a)[0], o.input_sequence) and not _policy(a)[1].any()
+
+
+# --------------------------------------------------------------------------- exact 1-D closed loop
+
+SIGMA, A_SAFE, A_TARGET, X0_1D = 0.4, 1.0, 0.25, 0.3
+NODES = 160
+
+
+def _one_d(horizon: int = 3) -> Problem:
+    system = System([[1.0]], [[1.0]], Gaussian(np.zeros(1), np.array([[SIGMA ** 2]])))
+    return Problem.reach_avoid(system, horizon, Box([-0.5], [0.5]), Box([-A_SAFE], [A_SAFE]),
+                               Box([-A_TARGET], [A_TARGET]))
+
+
+def _exact_1d(offsets: np.ndarray, K: np.ndarray, joint: bool) -> float:
+    """P(|x_1|, |x_2| <= A_SAFE, |x_3| <= A_TARGET) for x_{k+1} = x_k + u_k + w_k, N = 3, by Gauss-Legendre
+    over (x_1, x_2) with the policy in the loop (e_0, e_1 are functions of x_1, x_2) and the normal cdf
+    for x_3; ``joint`` also asks the unsaturated inputs to lie in [-0.5, 0.5]."""
+    t, wts = leggauss(NODES)
+    x1, w1 = A_SAFE * t, A_SAFE * wts
+    d0 = offsets[0, 0]
+    u0 = np.clip(d0, -0.5, 0.5)
+    if joint and abs(d0) > 0.5:
+        return 0.0
+    e0 = x1 - X0_1D - u0
+    v1 = offsets[1, 0] + K[1, 0] * e0
+    u1 = np.clip(v1, -0.5, 0.5)
+    X1g, X2g = np.meshgrid(x1, x1, indexing="ij")
+    e1 = X2g - X1g - u1[:, None]
+    v2 = offsets[2, 0] + K[2, 0] * e0[:, None] + K[2, 1] * e1
+    u2 = np.clip(v2, -0.5, 0.5)
+    m3 = X2g + u2
+    p3 = norm.cdf((A_TARGET - m3) / SIGMA) - norm.cdf((-A_TARGET - m3) / SIGMA)
+    dens = norm.pdf((x1 - X0_1D - u0) / SIGMA)[:, None] / SIGMA * norm.pdf(e1 / SIGMA) / SIGMA
+    integrand = dens * p3
+    if joint:
+        integrand = integrand * ((np.abs(v1) <= 0.5)[:, None] & (np.abs(v2) <= 0.5))
+    return float(w1 @ integrand @ w1)
+
+
+def test_exact_1d_quadrature_matches_simulation() -> None:
+    """The quadrature itself, against this file's Monte Carlo (guards the truth used below)."""
+    offsets, K = np.array([[-0.2], [0.1], [0.0]]), np.zeros((3, 3))
+    K[1, 0], K[2, 0], K[2, 1] = -0.7, -0.5, -0.9
+    p, se = _closed_loop_mc(_one_d(), np.array([X0_1D]), offsets, K, 200_000, 11)
+    assert _exact_1d(offsets, K, False) == pytest.approx(p, abs=4 * se)
+
+
+def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
+    """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
+    at most about 10% of the time (with no margin they would about half the time); feedback helps."""
+    problem = _one_d()
+    x0 = np.array([X0_1D])
+    seeds = range(24)
+    confidence = 0.9
+    exceed_sat = exceed_joint = estimate_above = 0
+    pre, _ = cached_precompute(problem)
+    gains = []
+    for seed in seeds:
+        opts = Options(confidence=confidence, seed=seed, tolerance=0.004, time_limit_s=5.0)
+        res = solve(problem, x0, "affine", opts).results[0]
+        offsets, K = _policy(res)
+        truth = _exact_1d(offsets, K, False)
+        exceed_sat += res.lower_bound > truth
+        estimate_above += res.estimate > truth
+        gains.append(res.lower_bound)
+        # the joint certificate of a gentle policy that keeps the inputs inside U most of the time
+        gentle = Policy(np.clip(offsets, -0.3, 0.3), 0.5 * K)
+        jb = joint_bound(pre, problem, x0, gentle, opts, time.perf_counter() + 5.0)
+        assert jb is not None
+        exceed_joint += jb[0] > _exact_1d(gentle.offsets, gentle.feedback, True)
+    open_loop = solve(problem, x0, "ftbu", Options(confidence=confidence)).results[0].lower_bound
+    assert min(gains) > open_loop + 0.02
+    assert exceed_sat <= 6 and exceed_joint <= 6, (exceed_sat, exceed_joint)
+    assert estimate_above >= 5          # the margin, not a biased estimate, keeps the bounds below
+
+
+def test_rejects_non_gaussian_and_input_sequences() -> None:
+    system = System([[1.0]], [[1.0]], Laplace([0.0], [0.1]))
+    problem = Problem.reach_avoid(system, 2, Box([-1.0], [1.0]), Box([-1.0], [1.0]), Box([-0.5], [0.5]))
+    with pytest.raises(InvalidProblem, match="Gaussian"):
+        solve(problem, [0.0], "affine")
+    with pytest.raises(InvalidProblem, match="input_sequence"):
+        solve(_one_d(), [0.0], "affine", input_sequence=np.zeros((3, 1)))
