@@ -39,7 +39,7 @@ from .models import (
 )
 
 __all__ = ["AsyncClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError", "OverloadedError",
-           "ServiceError", "UnauthorizedError"]
+           "ServiceError", "UnauthorizedError", "blend_plan"]
 
 Request = UnderapproxRequest | Mapping[str, Any]
 _FINAL = {"succeeded", "failed", "cancelled", "interrupted"}
@@ -249,3 +249,38 @@ class AsyncClient:
 
     async def ready(self) -> Ready:
         return Ready.model_validate(await self._call("GET", "/readyz"))
+
+
+def blend_plan(reach_set: BaseModel | Mapping[str, Any], x0: Any, tol: float = 1e-7) -> list[list[float]]:
+    """A plan for any ``x0`` of a reach set's hull: the vertices' plans blended with barycentric weights.
+
+    The weights l >= 0, sum l = 1, sum l_i v_i = x0 come from a linear program; the plan
+    sum l_i U_i lies in the input set (it is convex) and, by the joint log-concavity of the
+    probability, succeeds with probability at least the threshold from x0.  Certify it with
+    ``/v1/underapprox`` (``input_sequence``).  ``ValueError`` when x0 is not in the hull (up
+    to ``tol`` times the vertices' scale).  Needs numpy and scipy (imported here, not with the client).
+    """
+    import numpy as np
+    from scipy.optimize import linprog
+
+    body = reach_set.model_dump() if isinstance(reach_set, BaseModel) else reach_set
+    vertices = body["vertices"]
+    if not vertices:
+        raise ValueError("the reach set has no vertices")
+    V = np.array([v["x0"] for v in vertices], dtype=float)          # K x n
+    plans = np.array([v["input_sequence"] for v in vertices], dtype=float)   # K x N x m
+    x = np.asarray(x0, dtype=float).reshape(-1)
+    K, n = V.shape
+    # minimize the L1 residual |V^T l - x| over the simplex: zero exactly when x is in the hull
+    c = np.concatenate([np.zeros(K), np.ones(2 * n)])
+    A_eq = np.block([[V.T, np.eye(n), -np.eye(n)], [np.ones((1, K)), np.zeros((1, 2 * n))]])
+    b_eq = np.concatenate([x, [1.0]])
+    res = linprog(c, A_eq=A_eq, b_eq=b_eq, bounds=[(0, None)] * (K + 2 * n), method="highs")
+    scale = 1.0 + float(np.abs(V).max())
+    if res.status != 0 or res.fun > tol * scale:
+        raise ValueError(f"x0 is not in the reach set's hull (distance {res.fun:.3g} in the L1 norm)")
+    weights = np.clip(res.x[:K], 0.0, None)
+    weights /= weights.sum()
+    U = np.tensordot(weights, plans, axes=1)
+    # rounding must not leave the range the vertex plans span (each of them is feasible)
+    return np.clip(U, plans.min(axis=0), plans.max(axis=0)).tolist()

@@ -29,7 +29,7 @@ from .engine.problem import Options, Problem, System, disturbance_from_spec
 from .engine.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
 
-__all__ = ["ENGINE_MODULES", "Query", "build", "build_set", "initialize", "plain", "run"]
+__all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
 ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
@@ -60,6 +60,16 @@ def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
 
 def build(payload: Mapping[str, Any]) -> Query:
     """The payload as worker dataclasses; ``ValueError`` (naming the field) when inconsistent."""
+    problem = build_problem(payload)
+    x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
+    U = payload.get("input_sequence")
+    options = Options(**payload.get("options", {}))
+    return Query(problem, x0, payload.get("method", "ftbu"), options,
+                 None if U is None else np.asarray(U, dtype=float))
+
+
+def build_problem(payload: Mapping[str, Any]) -> Problem:
+    """The payload's system, horizon and sets as a :class:`Problem` (``ValueError`` naming the field)."""
     sys_spec = payload["system"]
     disturbance = disturbance_from_spec(sys_spec["disturbance"])
     F = sys_spec.get("F")
@@ -74,11 +84,7 @@ def build(payload: Mapping[str, Any]) -> Query:
         safe = build_set("safe_set", payload["safe_set"])
         target = build_set("target_set", payload["target_set"])
         problem = Problem.reach_avoid(system, horizon, input_set, safe, target)
-    x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
-    U = payload.get("input_sequence")
-    options = Options(**payload.get("options", {}))
-    return Query(problem, x0, payload.get("method", "ftbu"), options,
-                 None if U is None else np.asarray(U, dtype=float))
+    return problem
 
 
 def plain(value: Any) -> Any:

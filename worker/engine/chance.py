@@ -66,10 +66,13 @@ def _objective(pre: Precomputed, x0: np.ndarray, U: np.ndarray, log_product: boo
 
 
 def maximize_boole(problem: Problem, pre: Precomputed, x0: np.ndarray, deadline: float,
-                   max_iter: int = 200) -> tuple[Outcome, float]:
+                   max_iter: int = 200, start: np.ndarray | None = None) -> tuple[Outcome, float]:
     """Inputs maximizing Boole's bound: first the log-product of marginals (always informative
-    gradients, log-concave), then Boole's sum itself.  Returns (outcome, bound)."""
-    U0 = np.tile(interior_point(problem), (problem.horizon, 1))
+    gradients, log-concave), then Boole's sum itself.  Returns (outcome, bound).
+
+    ``start`` (N x m) warm-starts the ascent (e.g. the plan of a nearby initial state);
+    the default is the input set's centre."""
+    U0 = np.tile(interior_point(problem), (problem.horizon, 1)) if start is None else start
     first = maximize(problem, lambda U: _objective(pre, x0, U, True), U0, max_iter, deadline)
     if first.timed_out:
         return first, boole_bound(pre, x0, first.U)
