@@ -8,7 +8,7 @@ The payload is a validated request as plain data (nested lists and numbers,
      "input_sequence"?, "method", "options": {<worker.engine.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
-``ValueError`` naming the field); :func:`run` solves it through the front door
+:class:`~worker.engine.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
 and returns a plain dict with no NaN or infinity anywhere.
 """
 
@@ -25,8 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from .engine.cache import CACHE
+from .engine.errors import InvalidProblem
 from .engine.problem import Options, Problem, System, disturbance_from_spec
 from .engine.sets import Box, ConvexSet, Polytope
+from .engine.sizes import needs
 from .engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
@@ -47,19 +50,19 @@ class Query:
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
-    """``{"lower", "upper"}`` (``None`` = unbounded side) or ``{"H", "g"}``; errors name the set."""
+    """``{"lower", "upper"}`` (``None`` = unbounded side) or ``{"H", "g"}``; errors name the set's field."""
     try:
         if "H" in spec:
             return Polytope(np.asarray(spec["H"], dtype=float), np.asarray(spec["g"], dtype=float))
         lower = [-math.inf if v is None else v for v in spec["lower"]]
         upper = [math.inf if v is None else v for v in spec["upper"]]
         return Box(np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
-    except ValueError as exc:
-        raise ValueError(f"{name}: {exc}") from None
+    except InvalidProblem as exc:
+        raise exc.within(name) from None
 
 
 def build(payload: Mapping[str, Any]) -> Query:
-    """The payload as worker dataclasses; ``ValueError`` (naming the field) when inconsistent."""
+    """The payload as worker dataclasses; :class:`InvalidProblem` (naming the field) when inconsistent."""
     problem = build_problem(payload)
     x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
     U = payload.get("input_sequence")
@@ -69,7 +72,7 @@ def build(payload: Mapping[str, Any]) -> Query:
 
 
 def build_problem(payload: Mapping[str, Any]) -> Problem:
-    """The payload's system, horizon and sets as a :class:`Problem` (``ValueError`` naming the field)."""
+    """The payload's system, horizon and sets as a :class:`Problem` (:class:`InvalidProblem` naming the field)."""
     sys_spec = payload["system"]
     disturbance = disturbance_from_spec(sys_spec["disturbance"])
     F = sys_spec.get("F")
@@ -112,6 +115,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     """
     started = time.time()
     q = build(payload)
+    _reserve_memory(q)
     res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
     response = {
         "method": res.method,
@@ -121,6 +125,14 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
         "grid": res.grid,
     }
     return {"response": plain(response), "worker": {"pid": os.getpid(), "started_at": started}}
+
+
+def _reserve_memory(q: Query) -> None:
+    """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
+    evict ahead of this solve's estimated working set (:mod:`worker.engine.sizes`)."""
+    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
+    CACHE.configure(int(q.options.memory_mb * 2**20))
+    CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
 
 def initialize() -> None:
