@@ -38,6 +38,7 @@ from scipy.special import expit, logsumexp
 from scipy.stats import norm
 
 from .batch import run_batch
+from .cache import nbytes
 from .dense import MAX_ROWS, estimate_dense, factor_rows
 from .errors import InvalidProblem
 from .ftbu import _Points, certify_estimator, solve_open_loop
@@ -481,7 +482,7 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
         return None
     points = _Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
     est, bound, _ = certify_estimator(lambda stream, size: estimate_dense(factor, points.get(R, stream, size)),
-                                      R, options, deadline)
+                                      R, options, deadline, nbytes(pre))
     slack = 2.0 * R * float(norm.sf(_SHRINK_RATIO))
     return max(0.0, bound - slack), est.value, est.std_error, est.samples
 
