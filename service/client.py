@@ -39,7 +39,7 @@ from .models import (
 )
 
 __all__ = ["AsyncClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError", "OverloadedError",
-           "ServiceError", "UnauthorizedError", "blend_plan"]
+           "PolicyRunner", "ServiceError", "UnauthorizedError", "blend_plan"]
 
 Request = UnderapproxRequest | Mapping[str, Any]
 _FINAL = {"succeeded", "failed", "cancelled", "interrupted"}
@@ -284,3 +284,86 @@ def blend_plan(reach_set: BaseModel | Mapping[str, Any], x0: Any, tol: float = 1
     U = np.tensordot(weights, plans, axes=1)
     # rounding must not leave the range the vertex plans span (each of them is feasible)
     return np.clip(U, plans.min(axis=0), plans.max(axis=0)).tolist()
+
+
+class PolicyRunner:
+    """Applies an affine disturbance-feedback policy (``method: "affine"``) step by step::
+
+        runner = PolicyRunner.from_request(result.policy, request)
+        x = x0
+        for k in range(horizon):
+            u = runner.input(x)          # x_k as observed -> u_k, always inside the input set
+            x = plant(x, u)              # the real system moves (disturbed)
+
+    ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the innovations ``e_j = x_{j+1} - A_j x_j - B_j u_j``
+    computed from the observed states and the inputs actually applied; ``sat`` is clipping for a
+    box input set and, for a polytope, the pull toward its Chebyshev centre (the map the
+    certificate assumes).  Needs numpy (and scipy for a polytope), imported here.
+    """
+
+    def __init__(self, policy: BaseModel | Mapping[str, Any], A: Any, B: Any,
+                 input_set: BaseModel | Mapping[str, Any]) -> None:
+        import numpy as np
+
+        body = policy.model_dump() if isinstance(policy, BaseModel) else policy
+        self._d = np.asarray(body["offsets"], dtype=float)
+        self._K = np.asarray(body["feedback"], dtype=float)
+        N, m = self._d.shape
+        A_, B_ = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+        self._A = A_ if A_.ndim == 3 else np.broadcast_to(A_, (N, *A_.shape))
+        self._B = B_ if B_.ndim == 3 else np.broadcast_to(B_, (N, *B_.shape))
+        self._n = self._A.shape[1]
+        if self._K.shape != (N * m, N * self._n):
+            raise ValueError(f"policy.feedback: expected {N * m} x {N * self._n}, got {self._K.shape}")
+        s = input_set.model_dump() if isinstance(input_set, BaseModel) else input_set
+        if s.get("H") is not None:
+            from scipy.optimize import linprog
+            self._H, self._g = np.asarray(s["H"], dtype=float), np.asarray(s["g"], dtype=float)
+            norms = np.linalg.norm(self._H, axis=1)
+            res = linprog(np.r_[np.zeros(m), -1.0], A_ub=np.c_[self._H, norms], b_ub=self._g,
+                          bounds=[(None, None)] * m + [(0, 1e6)], method="highs")
+            self._centre = res.x[:m]
+        else:
+            self._lo = np.array([-np.inf if v is None else v for v in s["lower"]], dtype=float)
+            self._hi = np.array([np.inf if v is None else v for v in s["upper"]], dtype=float)
+            self._H = None
+        self._e = np.zeros(N * self._n)
+        self._k = 0
+        self._last: tuple[Any, Any] | None = None
+
+    @classmethod
+    def from_request(cls, policy: BaseModel | Mapping[str, Any], request: Request) -> PolicyRunner:
+        """The runner for a policy answered to ``request`` (whose ``system`` must be given inline)."""
+        body = request.model_dump() if isinstance(request, BaseModel) else request
+        system = body["system"]
+        if isinstance(system, str):
+            raise ValueError("system: a registered id; construct PolicyRunner(policy, A, B, input_set) instead")
+        return cls(policy, system["A"], system["B"], body["input_set"])
+
+    def _saturate(self, v: Any) -> Any:
+        import numpy as np
+        if self._H is None:
+            return np.clip(v, self._lo, self._hi)
+        c = self._centre
+        t = float(np.max(self._H @ (v - c) / (self._g - self._H @ c)))
+        if t <= 1.0:
+            return v
+        u = c + (v - c) / t * (1.0 - 1e-12)
+        return u if np.all(self._H @ u <= self._g) else c
+
+    def input(self, x: Any) -> list[float]:
+        """The input for the observed state ``x`` of the current step (then the step advances)."""
+        import numpy as np
+        x = np.asarray(x, dtype=float).reshape(-1)
+        k, n = self._k, self._n
+        m = self._d.shape[1]
+        if k >= self._d.shape[0]:
+            raise IndexError("the policy's horizon is over")
+        if self._last is not None:
+            x_prev, u_prev = self._last
+            self._e[(k - 1) * n:k * n] = x - self._A[k - 1] @ x_prev - self._B[k - 1] @ u_prev
+        v = self._d[k] + self._K[k * m:(k + 1) * m] @ self._e
+        u = self._saturate(v)
+        self._last = (x, u)
+        self._k += 1
+        return [float(a) for a in u]

@@ -30,7 +30,7 @@ __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
     "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
     "UniformDisturbance",
-    "Job", "JobCreated", "JobError", "JobStatus", "Options", "PolytopeSet", "QueryResult", "Ready",
+    "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
 ]
 
@@ -252,9 +252,10 @@ class UnderapproxRequest(_Model):
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
-    method: Literal["ftbu", "chance", "dp"] = Field(
+    method: Literal["ftbu", "chance", "dp", "affine"] = Field(
         "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
-        "`dp`: grid dynamic programming (n <= 4, bounded sets).")
+        "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
+        "disturbance-feedback policy (Gaussian disturbances).")
     options: Options = Field(default_factory=Options)
 
 
@@ -267,18 +268,28 @@ strips them, and a disturbance type tag right after ``disturbance``."""
 # --- responses ----------------------------------------------------------------------------------
 
 
+class Policy(BaseModel):
+    """`u_k = sat(offsets[k] + sum_{j<k} K_{k,j} e_j)`, `e_j = x_{j+1} - A_j x_j - B_j u_j` the observed
+    innovation, `sat` clipping to a box input set (a polytope: the pull toward its Chebyshev centre)."""
+
+    offsets: list[list[float]] = Field(description="N rows of m: d_k.")
+    feedback: list[list[float]] = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k.")
+
+
 class QueryResult(BaseModel):
     """The answer for one initial state (fields that do not apply to the method are null)."""
 
     x0: list[float]
     lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
-                                      "requested confidence for the returned input_sequence.")
+                                      "requested confidence for the returned input_sequence (affine: the policy).")
     estimate: float | None = Field(None, description="The point estimate behind the bound.")
     std_error: float | None = None
     input_sequence: list[list[float]] | None = Field(None, description="N rows of m inputs.")
     status: str = Field(description="`optimal`, `time_limit`, `infeasible`, `checked`, ...")
     message: str | None = None
-    bound_source: str | None = Field(None, description="`sampled` (RQMC certificate) or `boole` (analytic).")
+    bound_source: str | None = Field(None, description="`sampled` (RQMC certificate) or `boole` (analytic); "
+                                     "affine: `joint` (tube and unsaturated-input rows, RQMC) or `saturated_mc` "
+                                     "(Clopper-Pearson on simulated saturated trajectories).")
     chance_bound: float | None = Field(None, description="Boole's analytic lower bound.")
     samples: int | None = None
     iterations: int | None = None
@@ -286,6 +297,8 @@ class QueryResult(BaseModel):
     mc_std_error: float | None = None
     value: float | None = Field(None, description="DP only: the grid approximation of V*(x0), not a bound.")
     first_input: list[float] | None = Field(None, description="DP only: the DP policy at x0.")
+    policy: Policy | None = Field(None, description="affine only: the policy whose saturated closed loop "
+                                  "lower_bound certifies.")
     solve_s: float = 0.0
 
 

@@ -156,9 +156,12 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
     if req.method == "chance" and req.system.disturbance.type != "gaussian":
         e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
               f"{req.system.disturbance.type!r}; use ftbu")
+    if req.method == "affine" and req.system.disturbance.type != "gaussian":
+        e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
+              f"{req.system.disturbance.type!r}; use ftbu for an open-loop plan")
     if req.input_sequence is not None:
-        if req.method == "dp":
-            e.add(("input_sequence",), "only for methods ftbu and chance (dp computes a policy)")
+        if req.method in ("dp", "affine"):
+            e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
         elif len(req.input_sequence) != N:
             e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
         elif m is not None:

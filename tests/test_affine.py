@@ -234,3 +234,67 @@ def test_rejects_non_gaussian_and_input_sequences() -> None:
         solve(problem, [0.0], "affine")
     with pytest.raises(InvalidProblem, match="input_sequence"):
         solve(_one_d(), [0.0], "affine", input_sequence=np.zeros((3, 1)))
+
+
+# --------------------------------------------------------------------------- the API, live
+
+
+def _cwh_body(**options: object) -> dict:
+    problem = cwh()
+    safe, target = problem.tube[0], problem.tube[-1]
+    return {
+        "system": {"A": problem.As[0].tolist(), "B": problem.Bs[0].tolist(),
+                   "disturbance": {"type": "gaussian", "mean": [0.0] * 4,
+                                   "cov": problem.system.disturbance.cov.tolist()}},
+        "horizon": problem.horizon,
+        "input_set": {"lower": [-0.1, -0.1], "upper": [0.1, 0.1]},
+        "safe_set": {"H": safe.H.tolist(), "g": safe.g.tolist()},
+        "target_set": {"lower": target.lower.tolist(), "upper": target.upper.tolist()},
+        "x0": CWH_X0.tolist(), "method": "affine", "options": options,
+    }
+
+
+def test_api_end_to_end(tmp_path) -> None:
+    from service.client import Client, InvalidRequestError, PolicyRunner
+    from tests.service_support import LiveServer, di_request
+
+    with LiveServer(tmp_path, workers=1) as server, Client(server.url, timeout=120) as client:
+        body = _cwh_body(mc_samples=20_000, time_limit_s=20.0)
+        res = client.underapprox(body).results[0]
+        assert res.bound_source == "saturated_mc" and res.lower_bound >= 0.99
+        assert res.mc_estimate >= res.lower_bound - 4 * res.mc_std_error
+        # the client's step-by-step runner is the policy the bound is for: same inputs on the same draws
+        problem = cwh()
+        offsets, K = np.array(res.policy.offsets), np.array(res.policy.feedback)
+        assert offsets.shape == (5, 2) and K.shape == (10, 20)
+        rng = np.random.default_rng(5)
+        root = np.sqrt(np.diag(problem.system.disturbance.cov))
+        kept = 0
+        for _ in range(300):
+            runner = PolicyRunner.from_request(res.policy, body)
+            x, ok, e = CWH_X0.copy(), True, np.zeros(20)
+            for k in range(5):
+                u = np.array(runner.input(x))
+                v = offsets[k] + K[2 * k:2 * k + 2] @ e
+                assert np.allclose(u, np.clip(v, -0.1, 0.1), atol=1e-15)
+                w = root * rng.standard_normal(4)
+                x_next = problem.As[k] @ x + problem.Bs[k] @ u + w
+                e[4 * k:4 * k + 4] = w
+                x = x_next
+                ok &= bool(np.all(problem.tube[k].contains(x[None])))
+            kept += ok
+        assert kept >= 290
+        job = client.submit_job(di_request("affine", time_limit_s=10.0))
+        done = client.wait_job(job.id, timeout=120)
+        assert done.status == "succeeded" and done.result.method == "affine"
+        assert done.result.results[0].lower_bound > 0.434 + 0.02
+        laplace = _cwh_body()
+        laplace["system"]["disturbance"] = {"type": "laplace", "mean": [0.0] * 4, "scale": [0.01] * 4}
+        with pytest.raises(InvalidRequestError) as err:
+            client.underapprox(laplace)
+        assert err.value.detail[0]["field"] == "method" and "Gaussian" in err.value.detail[0]["msg"]
+        given = _cwh_body()
+        given["input_sequence"] = [[0.0, 0.0]] * 5
+        with pytest.raises(InvalidRequestError) as err:
+            client.underapprox(given)
+        assert err.value.detail[0]["field"] == "input_sequence"

@@ -53,14 +53,14 @@ __all__ = ["Policy", "saturate", "simulate", "closed_loop_monte_carlo", "lqr_gai
            "joint_bound", "solve_affine"]
 
 _OPT_SAMPLES = 2048             # common-random-number trajectories for the search
-_VAL_SAMPLES = 8192             # fresh optimizer-side trajectories deciding feedback vs open loop
+VAL_SAMPLES = 8192              # fresh optimizer-side trajectories deciding feedback vs open loop
 _ASCENT_ITERATIONS = 30         # L-BFGS iterations on the smoothed objective (measured: enough on CWH and DI)
 _RHOS = 10.0 ** np.arange(-3.0, 3.25, 0.5)   # LQR input weights tried
 _OFFSET_RANGE = 5.0             # offsets searched within the input box's centre +- this many half-widths
 _SOFT_INPUT, _SOFT_ROWS = 0.05, 0.1   # smoothing widths: input half-widths, row noise scales
 _HALVINGS = 5                   # pattern-search step halvings
 _MIN_CERT, _MAX_CERT = 4_000, 1 << 19
-_CHUNK = 1 << 15
+CHUNK = 1 << 15                 # simulated trajectories per batch
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
 _JITTERS = (1e-4, 1e-3)         # joint event: added noise, in row standard deviations (the larger if needed)
 _SHRINK_RATIO = 7.0             # bound shrinkage / added noise: 2 R Phi(-7) ~ 2.6e-12 R is subtracted
@@ -181,8 +181,8 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return 0
     hits = 0
-    for start in range(0, samples, _CHUNK):
-        E = _draw_innovations(problem, rng, min(_CHUNK, samples - start))
+    for start in range(0, samples, CHUNK):
+        E = _draw_innovations(problem, rng, min(CHUNK, samples - start))
         hits += int(simulate(problem, x0, policy, E)[0].sum())
     return hits
 
@@ -530,15 +530,15 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
     E = _draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
-                          _VAL_SAMPLES)
+                          VAL_SAMPLES)
     t0 = time.perf_counter()
     hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
-    per_sample = (time.perf_counter() - t0) / _VAL_SAMPLES
+    per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
     hit_fb, hit_joint = simulate(problem, x0, search.best, E, joint=True)
     assert hit_joint is not None
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
-    noise = 3.0 * max(float(diff.std()), 1.0 / _VAL_SAMPLES) / np.sqrt(_VAL_SAMPLES)
+    noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
     if p_sat - p_ol <= noise:
         ol.iterations = search.evaluations
         ol.message += "; no feedback gain beat it on the optimizer's draws"

@@ -116,6 +116,21 @@ def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
                  "(randomizations x 4 min_points x horizon x p)", pilot)]
 
 
+@estimator("affine")
+def _affine(problem: Problem, options: Options, batch: int) -> list[Need]:
+    """FTBU's start plus the search's trajectories, the policy and the joint event's stacked rows."""
+    from .affine import CHUNK, VAL_SAMPLES
+    N, n, m, p = problem.horizon, problem.n, problem.m, problem.p
+    R = sum(tube_rows(problem)) + N * m
+    policy = 6 * (N * m) * (N * n)                       # K, its gradient and L-BFGS copies
+    trajectories = 4 * max(VAL_SAMPLES, CHUNK) * N * (n + m + p)
+    joint = 3 * R * R + 2 * R * N * (n + p) + (N * n) ** 2 if R <= 800 else 0
+    return [*_ftbu(problem, options, batch),
+            Need("horizon", "the affine search: feedback matrix (horizon m x horizon n) and simulated "
+                 "trajectories", FLOAT * (policy + trajectories)),
+            Need("horizon", "the joint event's stacked-row covariance", FLOAT * joint)]
+
+
 def _sampled(problem: Problem) -> list[Need]:
     """Sampled FTBU: the optimizer's trajectories (draws and row values) and a certification chunk."""
     from .sampled import _CHUNK, OPT_SAMPLES
@@ -136,6 +151,10 @@ def result_bytes(problem: Problem, method: str, options: Options, batch: int) ->
     """The response's size as JSON: per initial state its input sequence, and the DP value function."""
     per = _RESULT_FIXED + JSON_NUMBER_BYTES * (problem.n + problem.horizon * problem.m)
     out = [Need("x0", "the results (one input sequence of horizon x m numbers per initial state)", batch * per)]
+    if method == "affine":
+        feedback = JSON_NUMBER_BYTES * problem.horizon ** 2 * problem.m * problem.n
+        out.append(Need("horizon", "the policies (a feedback matrix of (horizon m) x (horizon n) numbers per "
+                        "initial state)", batch * feedback))
     if method == "dp" and options.return_value_function:
         from .dp import plan
         counts = plan(problem, options).grid.counts
