@@ -24,6 +24,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from worker.engine.disturbances import DISTURBANCES
 from worker.engine.options import Options as _EngineOptions
 
 __all__ = [
@@ -107,7 +108,7 @@ ConvexSet = Annotated[
 
 class GaussianDisturbance(_Model):
     """`w ~ N(mean, cov)`: `cov` symmetric positive semidefinite (singular allowed), checked to a
-    relative eigenvalue tolerance of 1e-9 (`worker.engine.problem.PSD_TOL`)."""
+    relative eigenvalue tolerance of 1e-9 (`worker.engine.disturbances.PSD_TOL`)."""
 
     type: Literal["gaussian"]
     mean: Vector
@@ -160,8 +161,9 @@ Disturbance = Annotated[
     | GaussianMixtureDisturbance | SamplesDisturbance,
     Field(discriminator="type"),
 ]
-DISTURBANCE_TYPES = ("gaussian", "student_t", "laplace", "uniform", "gaussian_mixture", "samples")
-"""The `type` tags of :data:`Disturbance` (the exact Genz estimator is Gaussian-only; the others are sampled)."""
+DISTURBANCE_TYPES = tuple(DISTURBANCES)
+"""The `type` tags of :data:`Disturbance`, from the engine's registry (a test checks every model against
+its engine type's ``FIELDS``; the exact Genz estimator is Gaussian-only, the others are sampled)."""
 
 
 class SystemSpec(_Model):

@@ -17,8 +17,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from worker.engine.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.errors import InvalidProblem
-from worker.engine.problem import disturbance_from_spec
 from worker.engine.sets import Box, Polytope
 from worker.entry import Query, build
 
@@ -191,7 +191,7 @@ def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) ->
 
 
 def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
-    """Every vector of the disturbance has p entries and every matrix is p x p."""
+    """Every field of the disturbance has the size its ``FIELDS`` shape asks for (p entries, p x p, ...)."""
     loc = ("system", "disturbance")
 
     def vector(name: str, v: list, where: Loc = ()) -> None:
@@ -202,32 +202,27 @@ def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
         if len(M) != p or any(len(r) != p for r in M):
             e.add(loc + (name, *where), f"expected a {p} x {p} matrix ({src})")
 
-    match dist.type:
-        case "gaussian":
-            vector("mean", dist.mean)
-            square("cov", dist.cov)
-        case "student_t":
-            vector("mean", dist.mean)
-            square("scale", dist.scale)
-        case "laplace":
-            vector("mean", dist.mean)
-            vector("scale", dist.scale)
-        case "uniform":
-            vector("lower", dist.lower)
-            vector("upper", dist.upper)
-        case "gaussian_mixture":
-            k = len(dist.weights)
-            if len(dist.means) != k or len(dist.covs) != k:
-                e.add(loc + ("weights",), f"means and covs need one entry per weight ({k}), got "
-                      f"{len(dist.means)} and {len(dist.covs)}")
-            for i, mean in enumerate(dist.means):
-                vector("means", mean, (i,))
-            for i, cov in enumerate(dist.covs):
-                square("covs", cov, (i,))
-        case "samples":
-            for i, row in enumerate(dist.samples):
+    fields = DISTURBANCES[dist.type].FIELDS
+    per_component = [name for name, shape in fields.items() if shape in ("vectors", "squares")]
+    for name, shape in fields.items():
+        value = getattr(dist, name)
+        if shape == "weights" and any(len(getattr(dist, other)) != len(value) for other in per_component):
+            e.add(loc + (name,), f"{' and '.join(per_component)} need one entry per weight ({len(value)}), got "
+                  f"{' and '.join(str(len(getattr(dist, other))) for other in per_component)}")
+        elif shape == "vector":
+            vector(name, value)
+        elif shape == "square":
+            square(name, value)
+        elif shape == "vectors":
+            for i, v in enumerate(value):
+                vector(name, v, (i,))
+        elif shape == "squares":
+            for i, M in enumerate(value):
+                square(name, M, (i,))
+        elif shape == "rows":
+            for i, row in enumerate(value):
                 if len(row) != p:
-                    e.add(loc + ("samples", i), f"expected {p} entries ({src}), got {len(row)}")
+                    e.add(loc + (name, i), f"expected {p} entries ({src}), got {len(row)}")
                     break
 
 

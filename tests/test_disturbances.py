@@ -26,9 +26,9 @@ from worker import (
     Uniform,
     solve,
 )
+from worker.engine.disturbances import disturbance_from_spec
 from worker.engine.errors import InvalidProblem
 from worker.engine.ftbu import solve_open_loop
-from worker.engine.problem import disturbance_from_spec
 from worker.engine.sampled import clopper_pearson_lower, solve_sampled
 
 RNG_DATA = np.random.default_rng(12345)

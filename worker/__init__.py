@@ -11,8 +11,8 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .engine.disturbances import GaussianMixture, Laplace, Samples, StudentT, Uniform
-    from .engine.problem import Disturbance, Gaussian, Options, Problem, QueryResult, SolveResult, System, Timing
+    from .engine.disturbances import Disturbance, Gaussian, GaussianMixture, Laplace, Samples, StudentT, Uniform
+    from .engine.problem import Options, Problem, QueryResult, SolveResult, System, Timing
     from .engine.sets import Box, Polytope
     from .engine.solve import METHODS, solve
 
@@ -20,9 +20,9 @@ __all__ = ["Box", "Disturbance", "Gaussian", "GaussianMixture", "Laplace", "METH
            "Problem", "QueryResult", "Samples", "SolveResult", "StudentT", "System", "Timing", "Uniform", "solve"]
 
 _HOME = {
-    **dict.fromkeys(["GaussianMixture", "Laplace", "Samples", "StudentT", "Uniform"], "disturbances"),
-    **dict.fromkeys(["Disturbance", "Gaussian", "Options", "Problem", "QueryResult", "SolveResult", "System",
-                     "Timing"], "problem"),
+    **dict.fromkeys(["Disturbance", "Gaussian", "GaussianMixture", "Laplace", "Samples", "StudentT", "Uniform"],
+                    "disturbances"),
+    **dict.fromkeys(["Options", "Problem", "QueryResult", "SolveResult", "System", "Timing"], "problem"),
     **dict.fromkeys(["Box", "Polytope"], "sets"),
     **dict.fromkeys(["METHODS", "solve"], "solve"),
 }

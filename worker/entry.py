@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from .engine.disturbances import disturbance_from_spec
 from .engine.errors import InvalidProblem
-from .engine.problem import Options, Problem, System, disturbance_from_spec
+from .engine.problem import Options, Problem, System
 from .engine.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
 

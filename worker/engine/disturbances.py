@@ -1,8 +1,11 @@
-"""Non-Gaussian disturbance types (DESIGN section 5): plain validated dataclasses.
+"""Every disturbance type, the :class:`Disturbance` protocol they share, and the registry of their names.
 
-Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
+:data:`DISTURBANCES` maps each request ``type`` tag to its class; the service's
+models and validation derive the list of types and the shape of every field
+from it (``FIELDS``).  Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
 input), ``mean_vector()`` and ``covariance()`` (the moments; the moment-matched
-Gaussian warm-starts the sampled FTBU) and, for grid DP, ``kernel_extent`` and
+Gaussian warm-starts the sampled FTBU); every type but :class:`Gaussian` (whose DP
+kernel is Gaussian quadrature in :mod:`worker.engine.dp`) has, for grid DP, ``kernel_extent`` and
 ``grid_masses``: the cell masses of ``F (w - mean_vector())`` on grid offsets.
 Cell masses are exact CDF differences where a closed form exists (Laplace and
 Uniform coordinates mapped by a diagonal F: a separable kernel), otherwise a
@@ -15,16 +18,15 @@ Gaussian kernel is.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
 import numpy as np
-from scipy.special import ndtr
-from scipy.stats import t as student_t
 
 from .errors import InvalidProblem
 
-__all__ = ["PSD_TOL", "KERNEL_DRAWS", "MIN_SAMPLES", "StudentT", "Laplace", "Uniform", "GaussianMixture",
-           "Samples", "psd_sqrt"]
+__all__ = ["DISTURBANCES", "KERNEL_DRAWS", "MIN_SAMPLES", "PSD_TOL", "Disturbance", "FieldShape", "Gaussian",
+           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "disturbance_from_spec",
+           "psd_sqrt"]
 
 PSD_TOL = 1e-9
 """Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
@@ -62,17 +64,18 @@ def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
 
 
 def _psd(name: str, value: Any, p: int) -> np.ndarray:
+    """The one PSD check: a symmetric p x p matrix whose eigenvalues are >= ``-PSD_TOL * max|eig|``."""
     a = _matrix(name, value, (p, p))
     if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
         raise InvalidProblem(name, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
-    if eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
+    if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
         raise InvalidProblem(name, f"not positive semidefinite (min eigenvalue {eig.min():.3g})")
-    return 0.5 * (a + a.T)
+    return 0.5 * a + 0.5 * a.T          # halves first: no overflow for entries near the float limit
 
 
 def psd_sqrt(a: np.ndarray) -> np.ndarray:
-    """A p x r square root ``L L^T = a`` (r = numerical rank; singular allowed)."""
+    """The one PSD square root: p x r ``L`` with ``L L^T = a``, r = the rank at ``PSD_TOL`` (singular allowed)."""
     vals, vecs = np.linalg.eigh(a)
     top = vals.max() if vals.size else 0.0
     keep = vals > PSD_TOL * top if top > 0 else np.zeros(vals.size, bool)
@@ -81,6 +84,8 @@ def psd_sqrt(a: np.ndarray) -> np.ndarray:
 
 def _tail(sigmas: float) -> float:
     """Two-sided tail mass a Gaussian kernel drops at ``sigmas`` standard deviations."""
+    from scipy.special import ndtr  # here, not at the top: the service's models import this module
+
     return float(2.0 * ndtr(-sigmas))
 
 
@@ -125,6 +130,92 @@ def _mc_masses(sample: Any, mean: np.ndarray, F: np.ndarray, spacing: np.ndarray
     return _histogram((w - mean) @ F.T, spacing, radius)
 
 
+FieldShape = Literal["vector", "square", "positive", "weights", "vectors", "squares", "rows"]
+"""How a field's size relates to p, the disturbance dimension: ``vector`` p numbers, ``square`` a p x p
+matrix, ``positive`` one number; ``weights`` k numbers, one per mixture component, with ``vectors`` /
+``squares`` one p-vector / p x p matrix per component; ``rows`` any number of p-vectors."""
+
+
+@runtime_checkable
+class Disturbance(Protocol):
+    """What the engine needs from a disturbance type (the request's ``system.disturbance``)."""
+
+    type: ClassVar[str]                       # the request's ``type`` tag
+    FIELDS: ClassVar[dict[str, FieldShape]]   # constructor fields, in order, with their shapes
+
+    @property
+    def dim(self) -> int:
+        """p, the dimension of w."""
+        ...
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """``size`` iid draws, shape (size, p)."""
+        ...
+
+    def key(self) -> bytes:
+        """Bytes identifying the distribution (part of the precomputation's content hash)."""
+        ...
+
+    def mean_vector(self) -> np.ndarray:
+        """E[w] (the location for a Student t)."""
+        ...
+
+    def covariance(self) -> np.ndarray:
+        """Cov[w]; :class:`InvalidProblem` when it is infinite."""
+        ...
+
+
+@runtime_checkable
+class GridKernel(Disturbance, Protocol):
+    """A disturbance that supplies its own grid-DP kernel (every type but :class:`Gaussian`)."""
+
+    def kernel_extent(self, F: np.ndarray, sigmas: float) -> np.ndarray:
+        """Per state coordinate: how far the kernel of ``F (w - mean)`` reaches."""
+        ...
+
+    def grid_masses(self, F: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> list[np.ndarray] | np.ndarray:
+        """Cell masses of ``F (w - mean)`` on offsets ``|j_i| <= radius_i`` (per axis when separable)."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class Gaussian:
+    """Disturbance ``w ~ N(mean, cov)``; ``cov`` symmetric PSD, singular allowed."""
+
+    type: ClassVar[str] = "gaussian"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "cov": "square"}
+
+    mean: np.ndarray
+    cov: np.ndarray
+
+    def __post_init__(self) -> None:
+        mean = _vector("system.disturbance.mean", np.asarray(self.mean, dtype=float).reshape(-1))
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", _psd("system.disturbance.cov", self.cov, mean.size))
+
+    @property
+    def dim(self) -> int:
+        return self.mean.size
+
+    def sqrt(self) -> np.ndarray:
+        """A p x r square root ``L`` with ``L L^T = cov`` and r = numerical rank."""
+        return psd_sqrt(self.cov)
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """``size`` draws, shape (size, p)."""
+        L = self.sqrt()
+        return self.mean + rng.standard_normal((size, L.shape[1])) @ L.T
+
+    def key(self) -> bytes:
+        return b"gauss" + self.mean.tobytes() + self.cov.tobytes()
+
+    def mean_vector(self) -> np.ndarray:
+        return self.mean
+
+    def covariance(self) -> np.ndarray:
+        return self.cov
+
+
 @dataclass(frozen=True, eq=False)
 class StudentT:
     """Multivariate t: ``w = mean + L z / sqrt(chi2_dof / dof)``, ``L L^T = scale``, z ~ N(0, I).
@@ -132,6 +223,9 @@ class StudentT:
     ``mean`` is the location (the mean when dof > 1); the covariance is
     ``dof / (dof - 2) * scale`` and exists only for dof > 2.
     """
+
+    type: ClassVar[str] = "student_t"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "scale": "square", "dof": "positive"}
 
     mean: np.ndarray
     scale: np.ndarray
@@ -170,6 +264,8 @@ class StudentT:
 
     def kernel_extent(self, F: np.ndarray, sigmas: float) -> np.ndarray:
         """Per state coordinate: the marginal t quantile keeping the Gaussian's mass at ``sigmas``."""
+        from scipy.stats import t as student_t
+
         q = float(student_t.ppf(1.0 - 0.5 * _tail(sigmas), self.dof))
         return q * np.sqrt(np.clip(np.diag(F @ self.scale @ F.T), 0.0, None))
 
@@ -180,6 +276,9 @@ class StudentT:
 @dataclass(frozen=True, eq=False)
 class Laplace:
     """Independent coordinates ``w_i ~ Laplace(mean_i, scale_i)`` (density exp(-|x - mean|/scale) / 2 scale)."""
+
+    type: ClassVar[str] = "laplace"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "scale": "vector"}
 
     mean: np.ndarray
     scale: np.ndarray
@@ -231,6 +330,9 @@ class Uniform:
     ``lower_i == upper_i`` is allowed: that coordinate is the constant ``lower_i``.
     """
 
+    type: ClassVar[str] = "uniform"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"lower": "vector", "upper": "vector"}
+
     lower: np.ndarray
     upper: np.ndarray
 
@@ -277,6 +379,9 @@ class Uniform:
 @dataclass(frozen=True, eq=False)
 class GaussianMixture:
     """``w ~ sum_c weights_c N(means_c, covs_c)``; weights >= 0 summing to 1 (within 1e-9)."""
+
+    type: ClassVar[str] = "gaussian_mixture"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"weights": "weights", "means": "vectors", "covs": "squares"}
 
     weights: np.ndarray
     means: np.ndarray
@@ -337,6 +442,9 @@ class Samples:
     on held-out rows (see :mod:`worker.engine.sampled`).
     """
 
+    type: ClassVar[str] = "samples"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"samples": "rows"}
+
     samples: np.ndarray
 
     def __post_init__(self) -> None:
@@ -373,3 +481,20 @@ class Samples:
 
     def grid_masses(self, F: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> np.ndarray:
         return _histogram((self.samples - self.mean_vector()) @ F.T, spacing, radius)
+
+
+DISTURBANCES: dict[str, type[Disturbance]] = {
+    cls.type: cls for cls in (Gaussian, StudentT, Laplace, Uniform, GaussianMixture, Samples)}
+"""Every disturbance type by its request ``type`` tag: the one list the service's models and validation use."""
+
+
+def disturbance_from_spec(spec: dict[str, Any]) -> Disturbance:
+    """The disturbance of a JSON object ``{"type": ..., <fields>}`` (:class:`InvalidProblem` naming the field)."""
+    kind = spec.get("type")
+    if kind not in DISTURBANCES:
+        raise InvalidProblem("system.disturbance.type", f"must be one of {', '.join(DISTURBANCES)}, got {kind!r}")
+    cls = DISTURBANCES[kind]
+    missing = [f for f in cls.FIELDS if f not in spec]
+    if missing:
+        raise InvalidProblem(f"system.disturbance.{missing[0]}", f"required for type {kind!r}")
+    return cls(*(spec[f] for f in cls.FIELDS))

@@ -45,9 +45,9 @@ from scipy import ndimage
 from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
-from .disturbances import Laplace, Uniform
+from .disturbances import Disturbance, Gaussian, GridKernel, Laplace, Uniform, psd_sqrt
 from .errors import InvalidProblem
-from .problem import Disturbance, Gaussian, Options, Problem, QueryResult, TimeLimitExceeded
+from .problem import Options, Problem, QueryResult, TimeLimitExceeded
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
 __all__ = ["MAX_STATE_DIM", "DPPolicy", "clear_cache", "dp_policy", "solve_dp"]
@@ -201,9 +201,7 @@ def _root(cov: np.ndarray) -> np.ndarray | None:
     off = cov - np.diag(np.diag(cov))
     if np.all(np.abs(off) <= 1e-12 * np.maximum(scale, 1e-300)):
         return None
-    vals, vecs = np.linalg.eigh(cov)
-    keep = vals > 1e-12 * vals.max()
-    return vecs[:, keep] * np.sqrt(vals[keep])
+    return psd_sqrt(cov)
 
 
 def _kernel_radius(cov: np.ndarray, h: np.ndarray, sigmas: float) -> np.ndarray:
@@ -268,6 +266,7 @@ def _disturbance_radius(dist: Disturbance, F: np.ndarray, h: np.ndarray, sigmas:
     """Kernel half-widths in cells per axis (non-Gaussian: the type's ``kernel_extent``)."""
     if isinstance(dist, Gaussian):
         return _kernel_radius(F @ dist.cov @ F.T, h, sigmas)
+    assert isinstance(dist, GridKernel)
     return np.ceil(dist.kernel_extent(F, sigmas) / h - 1e-9).astype(int)
 
 
@@ -276,6 +275,7 @@ def _disturbance_kernel(dist: Disturbance, F: np.ndarray, h: np.ndarray, sigmas:
     """The kernel of F (w - mean): Gaussian quadrature as before, else the type's ``grid_masses``."""
     if isinstance(dist, Gaussian):
         return _kernel(F @ dist.cov @ F.T, h, sigmas)
+    assert isinstance(dist, GridKernel)
     masses = dist.grid_masses(F, h, radius)
     if isinstance(masses, list):
         return _Kernel(masses, None, radius)

@@ -27,11 +27,12 @@ import numpy as np
 from .batch import run_batch
 from .chance import boole_bound, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
+from .disturbances import Gaussian
 from .errors import InvalidProblem
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult
+from .problem import Options, Problem, QueryResult
 
 __all__ = ["solve_open_loop", "certify"]
 

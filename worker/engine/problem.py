@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .disturbances import PSD_TOL, GaussianMixture, Laplace, Samples, StudentT, Uniform, _matrix
+from .disturbances import PSD_TOL, Disturbance, Gaussian, _matrix, disturbance_from_spec
 from .errors import InvalidProblem
 from .options import Options
 from .sets import Box, ConvexSet, Polytope
@@ -24,79 +24,6 @@ __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Proble
 
 class TimeLimitExceeded(Exception):
     """``options.time_limit_s`` passed before a method had any answer to give (DP has no anytime result)."""
-
-
-@dataclass(frozen=True, eq=False)
-class Gaussian:
-    """Disturbance ``w ~ N(mean, cov)``; ``cov`` symmetric PSD, singular allowed."""
-
-    mean: np.ndarray
-    cov: np.ndarray
-
-    def __post_init__(self) -> None:
-        mean = np.asarray(self.mean, dtype=float).reshape(-1)
-        cov = _matrix("system.disturbance.cov", self.cov, (mean.size, mean.size))
-        if not np.isfinite(mean).all():
-            raise InvalidProblem("system.disturbance.mean", "entries must be finite")
-        if not np.allclose(cov, cov.T, rtol=1e-10, atol=1e-12):
-            raise InvalidProblem("system.disturbance.cov", "must be symmetric")
-        eig = np.linalg.eigvalsh(cov)
-        if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
-            raise InvalidProblem("system.disturbance.cov",
-                                 f"not positive semidefinite (min eigenvalue {eig.min():.3g})")
-        object.__setattr__(self, "mean", mean)
-        sym = 0.5 * cov + 0.5 * cov.T          # halves first: no overflow for entries near the float limit
-        object.__setattr__(self, "cov", sym)
-
-    @property
-    def dim(self) -> int:
-        return self.mean.size
-
-    def sqrt(self) -> np.ndarray:
-        """A p x r square root ``L`` with ``L L^T = cov`` and r = numerical rank."""
-        vals, vecs = np.linalg.eigh(self.cov)
-        top = vals.max() if vals.size else 0.0
-        keep = vals > PSD_TOL * max(top, 0.0) if top > 0 else np.zeros(vals.size, bool)
-        return vecs[:, keep] * np.sqrt(vals[keep])
-
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
-        """``size`` draws, shape (size, p)."""
-        L = self.sqrt()
-        return self.mean + rng.standard_normal((size, L.shape[1])) @ L.T
-
-    def key(self) -> bytes:
-        return b"gauss" + self.mean.tobytes() + self.cov.tobytes()
-
-    def mean_vector(self) -> np.ndarray:
-        return self.mean
-
-    def covariance(self) -> np.ndarray:
-        return self.cov
-
-
-Disturbance = Gaussian | StudentT | Laplace | Uniform | GaussianMixture | Samples
-"""Every disturbance type (DESIGN section 5); only ``Gaussian`` has the exact Genz estimator."""
-
-_DISTURBANCES: dict[str, tuple[type, tuple[str, ...]]] = {
-    "gaussian": (Gaussian, ("mean", "cov")),
-    "student_t": (StudentT, ("mean", "scale", "dof")),
-    "laplace": (Laplace, ("mean", "scale")),
-    "uniform": (Uniform, ("lower", "upper")),
-    "gaussian_mixture": (GaussianMixture, ("weights", "means", "covs")),
-    "samples": (Samples, ("samples",)),
-}
-
-
-def disturbance_from_spec(spec: dict[str, Any]) -> Disturbance:
-    """The disturbance of a JSON object ``{"type": ..., <fields>}`` (:class:`InvalidProblem` naming the field)."""
-    kind = spec.get("type")
-    if kind not in _DISTURBANCES:
-        raise InvalidProblem("system.disturbance.type", f"must be one of {', '.join(_DISTURBANCES)}, got {kind!r}")
-    cls, fields = _DISTURBANCES[kind]
-    missing = [f for f in fields if f not in spec]
-    if missing:
-        raise InvalidProblem(f"system.disturbance.{missing[0]}", f"required for type {kind!r}")
-    return cls(*(spec[f] for f in fields))
 
 
 @dataclass(frozen=True, eq=False)

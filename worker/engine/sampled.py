@@ -44,11 +44,11 @@ from scipy.stats import beta, norm
 
 from .batch import run_batch
 from .chance import maximize_boole
-from .disturbances import Samples
+from .disturbances import Gaussian, Samples
 from .errors import InvalidProblem
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult, System
+from .problem import Options, Problem, QueryResult, System
 from .sets import intervals_of, stack_intervals
 
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
