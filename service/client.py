@@ -38,8 +38,8 @@ from .models import (
     UnderapproxResponse,
 )
 
-__all__ = ["AsyncClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError", "OverloadedError",
-           "ServiceError", "UnauthorizedError"]
+__all__ = ["AsyncClient", "BaseClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError",
+           "OverloadedError", "ServiceError", "UnauthorizedError"]
 
 Request = UnderapproxRequest | Mapping[str, Any]
 _FINAL = {"succeeded", "failed", "cancelled", "interrupted"}
@@ -104,24 +104,63 @@ def _raise_for(response: httpx.Response) -> None:
         body = {}
     if not isinstance(body, dict):
         body = {}
-    retry = response.headers.get("Retry-After")
     cls = _BY_STATUS.get(response.status_code, ServiceError)
     raise cls(response.status_code, body.get("code", "error"), body.get("message", response.text[:200]),
               body.get("request_id") or response.headers.get("X-Request-ID"), body.get("detail"),
-              float(retry) if retry and retry.replace(".", "", 1).isdigit() else None)
+              _retry_seconds(response))
 
 
-def _headers(token: str | None) -> dict[str, str]:
-    return {"Authorization": f"Bearer {token}"} if token else {}
+def _retry_seconds(response: httpx.Response) -> float | None:
+    """The ``Retry-After`` header in seconds (None when absent or not a number)."""
+    retry = response.headers.get("Retry-After")
+    return float(retry) if retry and retry.replace(".", "", 1).isdigit() else None
 
 
-class Client:
+class BaseClient:
+    """What :class:`Client` and :class:`AsyncClient` share, everything but the I/O (as in httpx):
+    headers, request bodies, error decoding, the 503 retry decision and the job-polling deadline."""
+
+    def __init__(self, token: str | None, retries: int) -> None:
+        self.retries = retries
+        self._headers = {"Authorization": f"Bearer {token}"} if token else {}
+
+    @staticmethod
+    def _json(body: Any) -> Any:
+        return None if body is None else _jsonable(body)
+
+    def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
+        """Seconds to wait before retrying ``response`` (an overloaded 503 with retries left), else None."""
+        if response.status_code != 503 or attempt >= self.retries:
+            return None
+        return _retry_seconds(response) or 1.0
+
+    @staticmethod
+    def _decode(response: httpx.Response) -> Any:
+        """The JSON body of a 2xx answer; a :class:`ServiceError` subclass for any other."""
+        _raise_for(response)
+        return response.json()
+
+    @staticmethod
+    def _deadline(timeout: float | None) -> float | None:
+        return None if timeout is None else time.monotonic() + timeout
+
+    @staticmethod
+    def _finished(job: Job, deadline: float | None, timeout: float | None) -> bool:
+        """Whether polling can stop (the job is final); ``TimeoutError`` past the deadline."""
+        if job.status in _FINAL:
+            return True
+        if deadline is not None and time.monotonic() > deadline:
+            raise TimeoutError(f"job {job.id} still {job.status} after {timeout} s")
+        return False
+
+
+class Client(BaseClient):
     """Synchronous client.  ``retries``: how often to retry a 503 after its ``Retry-After``."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
                  timeout: float = 120.0, retries: int = 0, transport: httpx.BaseTransport | None = None) -> None:
-        self.retries = retries
-        self._http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout, transport=transport)
+        super().__init__(token, retries)
+        self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
         return self
@@ -135,15 +174,12 @@ class Client:
     def _call(self, method: str, path: str, body: Any = None) -> Any:
         attempt = 0
         while True:
-            response = self._http.request(method, path, json=None if body is None else _jsonable(body))
-            try:
-                _raise_for(response)
-                return response.json()
-            except OverloadedError as exc:
-                if attempt >= self.retries:
-                    raise
-                attempt += 1
-                time.sleep(exc.retry_after or 1.0)
+            response = self._http.request(method, path, json=self._json(body))
+            delay = self._retry_after(response, attempt)
+            if delay is None:
+                return self._decode(response)
+            attempt += 1
+            time.sleep(delay)
 
     def underapprox(self, request: Request) -> UnderapproxResponse:
         """Solve now (``POST /v1/underapprox``)."""
@@ -161,14 +197,10 @@ class Client:
 
     def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
         """Poll until the job has finished (any final status); ``TimeoutError`` after ``timeout`` seconds."""
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = self.get_job(job_id)
-            if job.status in _FINAL:
-                return job
-            if end is not None and time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+        deadline = self._deadline(timeout)
+        while not self._finished(job := self.get_job(job_id), deadline, timeout):
             time.sleep(poll_s)
+        return job
 
     def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
         """Store a system once (``POST /v1/systems``); pass ``.id`` as a request's ``system`` afterwards."""
@@ -184,14 +216,14 @@ class Client:
         return Ready.model_validate(self._call("GET", "/readyz"))
 
 
-class AsyncClient:
+class AsyncClient(BaseClient):
     """Asynchronous client (the same methods as :class:`Client`, awaitable)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
                  timeout: float = 120.0, retries: int = 0,
                  transport: httpx.AsyncBaseTransport | None = None, limits: httpx.Limits | None = None) -> None:
-        self.retries = retries
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(token), timeout=timeout,
+        super().__init__(token, retries)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout,
                                        transport=transport, limits=limits or httpx.Limits())
 
     async def __aenter__(self) -> AsyncClient:
@@ -206,15 +238,12 @@ class AsyncClient:
     async def _call(self, method: str, path: str, body: Any = None) -> Any:
         attempt = 0
         while True:
-            response = await self._http.request(method, path, json=None if body is None else _jsonable(body))
-            try:
-                _raise_for(response)
-                return response.json()
-            except OverloadedError as exc:
-                if attempt >= self.retries:
-                    raise
-                attempt += 1
-                await asyncio.sleep(exc.retry_after or 1.0)
+            response = await self._http.request(method, path, json=self._json(body))
+            delay = self._retry_after(response, attempt)
+            if delay is None:
+                return self._decode(response)
+            attempt += 1
+            await asyncio.sleep(delay)
 
     async def underapprox(self, request: Request) -> UnderapproxResponse:
         return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
@@ -229,14 +258,10 @@ class AsyncClient:
         return Job.model_validate(await self._call("DELETE", f"/v1/jobs/{job_id}"))
 
     async def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = await self.get_job(job_id)
-            if job.status in _FINAL:
-                return job
-            if end is not None and time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+        deadline = self._deadline(timeout)
+        while not self._finished(job := await self.get_job(job_id), deadline, timeout):
             await asyncio.sleep(poll_s)
+        return job
 
     async def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
         return RegisteredSystem.model_validate(await self._call("POST", "/v1/systems", system))
