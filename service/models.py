@@ -108,7 +108,7 @@ ConvexSet = Annotated[
 
 class GaussianDisturbance(_Model):
     """`w ~ N(mean, cov)`: `cov` symmetric positive semidefinite (singular allowed), checked to a
-    relative eigenvalue tolerance of 1e-9 (`worker.engine.disturbances.PSD_TOL`)."""
+    relative eigenvalue tolerance of 1e-9."""
 
     type: Literal["gaussian"]
     mean: Vector
