@@ -308,4 +308,5 @@ def blend_plan(reach_set: BaseModel | Mapping[str, Any], x0: Any, tol: float = 1
     weights /= weights.sum()
     U = np.tensordot(weights, plans, axes=1)
     # rounding must not leave the range the vertex plans span (each of them is feasible)
-    return np.clip(U, plans.min(axis=0), plans.max(axis=0)).tolist()
+    blended: list[list[float]] = np.clip(U, plans.min(axis=0), plans.max(axis=0)).tolist()
+    return blended

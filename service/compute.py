@@ -61,7 +61,7 @@ class Compute:
 
     def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
         """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
-        response = raw["response"]
+        response: dict[str, Any] = raw["response"]
         timing = response["timing"]
         now = time.time()
         timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)

@@ -20,19 +20,24 @@ bearer = HTTPBearer(auto_error=False, description="Required when the service run
 
 
 async def _compute(request: Request) -> Compute:
-    return request.app.state.compute
+    compute: Compute = request.app.state.compute
+    return compute
 
 
 async def _jobs(request: Request) -> JobManager:
-    return request.app.state.jobs
+    jobs: JobManager = request.app.state.jobs
+    return jobs
 
 
 async def _metrics(request: Request) -> Metrics:
-    return request.app.state.metrics
+    metrics: Metrics = request.app.state.metrics
+    return metrics
 
 
 async def _systems(request: Request) -> SystemStore:
-    return request.app.state.compute.systems
+    systems: SystemStore | None = request.app.state.compute.systems
+    assert systems is not None, "the lifespan opened the system store"
+    return systems
 
 
 ComputeDep = Annotated[Compute, Depends(_compute)]

@@ -16,8 +16,8 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .logs import request_id
-from .models import DISTURBANCE_TYPES, UNION_TAGS, ErrorResponse
-from .validation import InvalidRequest, field_path
+from .models import DISTURBANCE_TYPES, UNION_TAGS, ErrorItem, ErrorResponse
+from .validation import InvalidRequest, Loc, field_path
 
 __all__ = ["ApiError", "ERROR_RESPONSES", "error_response", "install_handlers"]
 
@@ -39,17 +39,18 @@ class ApiError(Exception):
 
 def error_response(status: int, code: str, message: str, detail: list[dict[str, Any]] | None = None,
                    headers: Mapping[str, str] | None = None) -> JSONResponse:
-    body = ErrorResponse(code=code, message=message, request_id=request_id.get(), detail=detail)
+    items = None if detail is None else [ErrorItem.model_validate(d) for d in detail]
+    body = ErrorResponse(code=code, message=message, request_id=request_id.get(), detail=items)
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status, headers=headers)
 
 
-def _strip_tags(loc: tuple) -> tuple:
+def _strip_tags(loc: Loc) -> Loc:
     """Drop the union tags pydantic inserts into a location (a disturbance's type right after it)."""
     return tuple(part for i, part in enumerate(loc) if not (
         part in UNION_TAGS or (i > 0 and loc[i - 1] == "disturbance" and part in DISTURBANCE_TYPES)))
 
 
-def _item(loc: tuple, msg: str, kind: str) -> dict[str, Any]:
+def _item(loc: Loc, msg: str, kind: str) -> dict[str, Any]:
     path = field_path(loc)
     if path and not msg.startswith(path + ":"):
         msg = f"{path}: {msg}"
@@ -61,7 +62,10 @@ def _unprocessable(items: list[dict[str, Any]]) -> JSONResponse:
     return error_response(422, "validation_error", message, items)
 
 
-async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+# Starlette types a handler's exception as ``Exception``; each handler is registered for one class.
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
     items = []
     for err in exc.errors():
         loc = tuple(err.get("loc", ()))
@@ -71,15 +75,18 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
     return _unprocessable(items)
 
 
-async def _invalid_request(request: Request, exc: InvalidRequest) -> JSONResponse:
+async def _invalid_request(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, InvalidRequest)
     return _unprocessable([_item(tuple(e["loc"]), e["msg"], e["type"]) for e in exc.errors])
 
 
-async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+async def _api_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ApiError)
     return error_response(exc.status, exc.code, exc.message, headers=exc.headers)
 
 
-async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
     code = _CODES.get(exc.status_code, "error")
     message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
     return error_response(exc.status_code, code, message, headers=getattr(exc, "headers", None))

@@ -62,7 +62,7 @@ class JobStore:
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
 
-    def _exec(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
+    def _exec(self, sql: str, args: tuple[Any, ...] = ()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
 
@@ -80,7 +80,8 @@ class JobStore:
     def progress(self, job_id: str, fraction: float) -> None:
         self._exec("UPDATE jobs SET progress = ? WHERE id = ? AND status = 'running'", (fraction, job_id))
 
-    def finish(self, job_id: str, status: str, result: dict | None = None, error: dict | None = None,
+    def finish(self, job_id: str, status: str, result: dict[str, Any] | None = None,
+               error: dict[str, Any] | None = None,
                started_at: float | None = None) -> bool:
         """Record the outcome of an unfinished job; False if it had already finished."""
         cur = self._exec(
@@ -140,7 +141,7 @@ class JobManager:
         task.future.add_done_callback(lambda f: self._finished(job_id, f, submitted))
         return job_id
 
-    def _finished(self, job_id: str, future: Future, submitted: float) -> None:
+    def _finished(self, job_id: str, future: Future[Any], submitted: float) -> None:
         self._tasks.pop(job_id, None)
         try:
             if future.cancelled():
@@ -150,13 +151,13 @@ class JobManager:
                 else:
                     status, error = "cancelled", {"code": "cancelled", "message": "cancelled by request"}
                 done = self.store.finish(job_id, status, error=error)
-            elif future.exception() is None:
+            elif (exc := future.exception()) is None:
                 status = "succeeded"
                 raw = future.result()   # its start event may still be on its way: take the worker's clock
                 done = self.store.finish(job_id, status, result=self.compute.finish(raw, submitted),
                                          started_at=raw["worker"]["started_at"])
             else:
-                err = self.compute.failure(future.exception())
+                err = self.compute.failure(exc)
                 status = "failed"
                 code = err.code if isinstance(err, ApiError) else "validation_error"
                 done = self.store.finish(job_id, status, error={"code": code, "message": str(err)})

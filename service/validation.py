@@ -68,11 +68,11 @@ class _Errors:
         self.add(loc, msg, "limit_exceeded")
 
 
-def _is_per_step(value: list) -> bool:
+def _is_per_step(value: list[Any]) -> bool:
     return isinstance(value[0][0], list)
 
 
-def _shape(e: _Errors, loc: Loc, value: list, horizon: int | None, rows: int | None) -> tuple[int, int] | None:
+def _shape(e: _Errors, loc: Loc, value: list[Any], horizon: int | None, rows: int | None) -> tuple[int, int] | None:
     """Rows and columns of a matrix or of every matrix of a time-varying list (all equal).
 
     ``horizon=None`` (a system registered on its own) leaves the list's length unchecked.
@@ -123,7 +123,9 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
     if N > lim.max_horizon:
         e.limit(("horizon",), f"at most {lim.max_horizon} steps (server limit max_horizon), got {N}")
         return e.items
-    dims = _check_system(e, req.system, N, lim)
+    system = req.system
+    assert isinstance(system, SystemSpec), "a registered system is resolved before validation"
+    dims = _check_system(e, system, N, lim)
     if dims is None:
         return e.items
     n, m = dims
@@ -153,9 +155,9 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
         if len(x) != n:
             e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
             break
-    if req.method == "chance" and req.system.disturbance.type != "gaussian":
+    if req.method == "chance" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
-              f"{req.system.disturbance.type!r}; use ftbu")
+              f"{system.disturbance.type!r}; use ftbu")
     if req.input_sequence is not None:
         if req.method == "dp":
             e.add(("input_sequence",), "only for methods ftbu and chance (dp computes a policy)")
@@ -200,11 +202,11 @@ def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
     """Every field of the disturbance has the size its ``FIELDS`` shape asks for (p entries, p x p, ...)."""
     loc = ("system", "disturbance")
 
-    def vector(name: str, v: list, where: Loc = ()) -> None:
+    def vector(name: str, v: list[float], where: Loc = ()) -> None:
         if len(v) != p:
             e.add(loc + (name, *where), f"expected {p} entries ({src}), got {len(v)}")
 
-    def square(name: str, M: list, where: Loc = ()) -> None:
+    def square(name: str, M: list[list[float]], where: Loc = ()) -> None:
         if len(M) != p or any(len(r) != p for r in M):
             e.add(loc + (name, *where), f"expected a {p} x {p} matrix ({src})")
 

@@ -143,5 +143,5 @@ def initialize() -> None:
         importlib.import_module(name)
     warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
                                                                     "cov": [[0.01]]})),
-                   1, Box([-1.0], [1.0]), (Box([-1.0], [1.0]),))
-    solve(warm, [0.0], "ftbu", Options(seed=0))
+                   1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
+    solve(warm, np.zeros(1), "ftbu", Options(seed=0))

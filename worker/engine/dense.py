@@ -60,7 +60,8 @@ def row_covariance(pre: Precomputed) -> np.ndarray | None:
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _factor(cov, lo, hi):
+def _factor(cov: np.ndarray, lo: np.ndarray,
+            hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
     """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, perm, scale, ok).
 
     Row k of the result is original row ``perm[k]``, its bounds are the original
@@ -193,7 +194,8 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights_grad(L, lo, hi, G, pts):
+def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
+                  pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns)."""
     M = pts.shape[0]
     n = L.shape[0]

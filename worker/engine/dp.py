@@ -96,6 +96,13 @@ class _Solution:
         return all(b is not None for b in self.blurred)
 
     @property
+    def first(self) -> np.ndarray:
+        """``blurred[0]``, which every solution keeps (the values at x0 need it)."""
+        b = self.blurred[0]
+        assert b is not None
+        return b
+
+    @property
     def nbytes(self) -> int:
         return sum(b.nbytes for b in self.blurred if b is not None)
 
@@ -168,6 +175,7 @@ class _Kernel:
             out = fftconvolve(V, self.full[(slice(None, None, -1),) * V.ndim], mode="same")
         else:
             out = V.copy()
+            assert self.axes is not None      # separable when there is no full kernel
             for i, w in enumerate(self.axes):
                 if w.size > 1:
                     shape = [1] * V.ndim
@@ -336,7 +344,7 @@ def _q_values(Vb: np.ndarray, grid: _Grid, A: np.ndarray, B: np.ndarray, shift: 
     return np.clip(out, 0.0, 1.0, out=out)
 
 
-def _memory_mb(cells: int, stored: int, kernel_cells: int, inputs: int, m: int) -> float:
+def _memory_mb(cells: float, stored: int, kernel_cells: int, inputs: int, m: int) -> float:
     """Estimated peak: work grids, kept blurred grids, an n-D kernel with its FFT temporaries, the inputs."""
     arrays = _GRID_ARRAYS + stored + (_FFT_ARRAYS if kernel_cells else 0)
     return (cells * arrays + kernel_cells + inputs * m) * 8 / 2**20
@@ -432,6 +440,7 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
             s = problem.tube[k - 1]
             if s.key() != weight_key:
                 weight_key, weight = s.key(), _coverage(s, grid)
+            assert weight is not None
             V = _step(Vb, weight, grid, problem.As[k], problem.Bs[k], shifts[k], inputs)
         if progress is not None:
             progress(0.9 * (N - k) / N)
@@ -531,14 +540,14 @@ def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict:
     if problem.n <= 2:
         pts = np.stack(np.meshgrid(*[g.axis(i) for i in range(problem.n)], indexing="ij"), axis=-1)
         weight = np.ones(g.counts) if init is None else init.contains(pts).astype(float)
-        V0 = _step(sol.blurred[0], weight, g, A, B, shift, sol.inputs)
+        V0 = _step(sol.first, weight, g, A, B, shift, sol.inputs)
         return {"axes": [g.axis(i).tolist() for i in range(problem.n)], "values": V0.tolist()}
     a0, a1 = g.axis(0), g.axis(1)
     pts = np.empty((a0.size, a1.size, problem.n))
     pts[..., 0], pts[..., 1] = a0[:, None], a1[None, :]
     pts[..., 2:] = x0[2:]
     flat = pts.reshape(-1, problem.n)
-    V0 = _q_values(sol.blurred[0], g, A, B, shift, sol.inputs, flat).max(axis=1)
+    V0 = _q_values(sol.first, g, A, B, shift, sol.inputs, flat).max(axis=1)
     if init is not None:
         V0 *= init.contains(flat)
     return {"axes": [a0.tolist(), a1.tolist()], "fixed": {"dims": list(range(2, problem.n)),
@@ -573,7 +582,7 @@ def solve_dp(problem: Problem, x0s: np.ndarray, options: Options,
                                        message="x0 is outside the initial (safe) set",
                                        solve_s=time.perf_counter() - t))
         else:
-            q = _q_values(sol.blurred[0], sol.grid, A, B, shift, sol.inputs, x0)[0]
+            q = _q_values(sol.first, sol.grid, A, B, shift, sol.inputs, x0)[0]
             j = int(np.argmax(q))
             results.append(QueryResult(x0=x0.tolist(), status="optimal", value=float(q[j]),
                                        first_input=sol.inputs[j].tolist(), solve_s=time.perf_counter() - t))

@@ -176,7 +176,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
             ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
 
             def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return genz(pre, x0, Ux, ps.points, gradient=True)
+                w, grad = genz(pre, x0, Ux, ps.points, gradient=True)
+                assert grad is not None
+                return w, grad
 
         def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
             w, dlogw = weights_and_grad(Ux)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linprog, minimize
@@ -83,7 +84,7 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
              ftol: float = 1e-9) -> Outcome:
     """Maximize ``fun`` (value, gradient w.r.t. U flattened) over U in U^N from ``U0``."""
     N, m = problem.horizon, problem.m
-    best = {"f": -np.inf, "x": make_feasible(problem, U0).ravel()}
+    best: dict[str, Any] = {"f": -np.inf, "x": make_feasible(problem, U0).ravel()}
     timed_out = False
 
     def neg(xf: np.ndarray) -> tuple[float, np.ndarray]:

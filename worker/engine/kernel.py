@@ -134,7 +134,10 @@ def _pdf(x: float) -> float:
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _run(x0, U, pts, grad, A, B, c, GQ, C, lo, hi, T, ptr, order, fixed, nfixed, q, r):
+def _run(x0: np.ndarray, U: np.ndarray, pts: np.ndarray, grad: bool, A: np.ndarray, B: np.ndarray, c: np.ndarray,
+         GQ: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: np.ndarray, T: np.ndarray, ptr: np.ndarray,
+         order: np.ndarray, fixed: np.ndarray, nfixed: np.ndarray, q: np.ndarray,
+         r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     M = pts.shape[0]
     N, n, _ = A.shape
     m = B.shape[2]

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .cache import CACHE
+from .disturbances import Gaussian
 from .errors import InvalidProblem
 from .problem import Problem, TimeLimitExceeded
 from .sets import Intervals, intervals_of
@@ -132,6 +133,7 @@ def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
     """
     t0 = time.perf_counter()
     d = problem.system.disturbance
+    assert isinstance(d, Gaussian), "the exact estimators are for Gaussian disturbances"
     L = d.sqrt()
     n, m, N = problem.n, problem.m, problem.horizon
     built = []

@@ -230,6 +230,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     N, p = problem.horizon, problem.p
     if isinstance(d, Samples):
         data = d.samples if all_rows else draws.held_out
+        assert data is not None       # Samples disturbances always hold rows out
         n = data.shape[0] // N
         W = data[:n * N].reshape(n, N, p)
         return hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U), n, False

@@ -72,8 +72,8 @@ class Task:
 
     def __init__(self, task_id: str) -> None:
         self.id = task_id
-        self.future: Future = Future()
-        self.inner: Future | None = None
+        self.future: Future[Any] = Future()
+        self.inner: Any = None          # the backend's own future (pebble's or Dask's), once submitted
         self.started = False
 
     def cancel(self) -> bool:

@@ -146,8 +146,10 @@ class DaskExecutor(TaskBook):
             self._admit(task, on_start, on_progress)
             if timeout is not None:
                 self._timeouts[task.id] = timeout
+            client = self._client
+            assert client is not None       # _admit refused the task otherwise
             try:
-                inner = self._client.submit(_invoke, fn, payload, task.id, report, pure=False,
+                inner = client.submit(_invoke, fn, payload, task.id, report, pure=False,
                                             key=f"{task.id}-{uuid.uuid4().hex[:8]}")
             except BaseException:
                 self._forget(task.id)
@@ -184,8 +186,8 @@ class DaskExecutor(TaskBook):
     def _done(self, task: Task, inner: Any) -> None:
         """Client thread: map Dask's outcome onto the task's future."""
         with self._lock:
-            if self._inner.get(task.id) is not inner:
-                return
+            if task.id not in self._inner or self._inner[task.id] is not inner:
+                return      # an outcome of an earlier, released run
             self._forget(task.id)
         outer = task.future
         if outer.done():
@@ -219,7 +221,7 @@ class DaskExecutor(TaskBook):
             return
         self._release(task)
 
-    def _on_event(self, event: tuple[float, dict]) -> None:
+    def _on_event(self, event: tuple[float, dict[str, Any]]) -> None:
         """Client event loop: a worker's start or progress event."""
         msg = event[1]
         self._deliver(msg["task"], msg["kind"], msg["value"])

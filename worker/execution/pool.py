@@ -162,7 +162,7 @@ class PoolExecutor(TaskBook):
     def _running(self) -> bool:
         return self._pool is not None
 
-    def _schedule(self, task: Task, args: tuple, timeout: float | None, retry: bool) -> None:
+    def _schedule(self, task: Task, args: tuple[Any, ...], timeout: float | None, retry: bool) -> None:
         """Hand the task to the current pool (the caller holds the lock)."""
         try:
             inner = self._ensure_pool().schedule(_invoke, args=args, timeout=timeout)
@@ -171,7 +171,7 @@ class PoolExecutor(TaskBook):
         task.inner = inner
         inner.add_done_callback(lambda f: self._done(task, f, args, timeout, retry))
 
-    def _done(self, task: Task, inner: Future, args: tuple, timeout: float | None, retry: bool) -> None:
+    def _done(self, task: Task, inner: Future[Any], args: tuple[Any, ...], timeout: float | None, retry: bool) -> None:
         """Pool thread: map the backend's outcome onto the task's future."""
         error = None if inner.cancelled() else inner.exception()
         if isinstance(error, BrokenProcessPool) and retry and not task.started and not task.future.done():
