@@ -21,14 +21,14 @@ PUBLIC = {
     worker.execution: ["Executor", "OnProgress", "OnStart", "PoolExecutor", "QueueFull", "Reporter", "Task",
                        "TaskTimeout", "WorkerDied", "ping"],
     client: ["AsyncClient", "BaseClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError",
-             "OverloadedError", "ServiceError", "UnauthorizedError"],
+             "OverloadedError", "ServiceError", "UnauthorizedError", "blend_plan"],
 }
 
 
 @pytest.mark.parametrize("module", list(PUBLIC), ids=lambda m: m.__name__)
 def test_all_is_sorted_complete_and_importable(module: object) -> None:
     names = module.__all__  # type: ignore[attr-defined]
-    assert names == sorted(names) == PUBLIC[module]       # a new public name is added here on purpose
+    assert names == sorted(names, key=lambda n: (n[0].islower(), n)) == PUBLIC[module]   # classes, then functions       # a new public name is added here on purpose
     for name in names:
         assert getattr(module, name) is not None
     assert set(names) <= set(dir(module))
