@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from worker.engine.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.dp import plan
 from worker.engine.errors import InvalidProblem
-from worker.engine.problem import disturbance_from_spec
 from worker.engine.sets import Polytope
 from worker.engine.sizes import needs, result_bytes
 from worker.entry import Query, build
@@ -68,11 +68,11 @@ class _Errors:
         self.add(loc, msg, "limit_exceeded")
 
 
-def _is_per_step(value: list) -> bool:
+def _is_per_step(value: list[Any]) -> bool:
     return isinstance(value[0][0], list)
 
 
-def _shape(e: _Errors, loc: Loc, value: list, horizon: int | None, rows: int | None) -> tuple[int, int] | None:
+def _shape(e: _Errors, loc: Loc, value: list[Any], horizon: int | None, rows: int | None) -> tuple[int, int] | None:
     """Rows and columns of a matrix or of every matrix of a time-varying list (all equal).
 
     ``horizon=None`` (a system registered on its own) leaves the list's length unchecked.
@@ -123,7 +123,9 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
     if N > lim.max_horizon:
         e.limit(("horizon",), f"at most {lim.max_horizon} steps (server limit max_horizon), got {N}")
         return e.items
-    dims = _check_system(e, req.system, N, lim)
+    system = req.system
+    assert isinstance(system, SystemSpec), "a registered system is resolved before validation"
+    dims = _check_system(e, system, N, lim)
     if dims is None:
         return e.items
     n, m = dims
@@ -153,12 +155,12 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
         if len(x) != n:
             e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
             break
-    if req.method == "chance" and req.system.disturbance.type != "gaussian":
+    if req.method == "chance" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
-              f"{req.system.disturbance.type!r}; use ftbu")
-    if req.method == "affine" and req.system.disturbance.type != "gaussian":
+              f"{system.disturbance.type!r}; use ftbu")
+    if req.method == "affine" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
-              f"{req.system.disturbance.type!r}; use ftbu for an open-loop plan")
+              f"{system.disturbance.type!r}; use ftbu for an open-loop plan")
     if req.input_sequence is not None:
         if req.method in ("dp", "affine"):
             e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
@@ -200,43 +202,38 @@ def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) ->
 
 
 def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
-    """Every vector of the disturbance has p entries and every matrix is p x p."""
+    """Every field of the disturbance has the size its ``FIELDS`` shape asks for (p entries, p x p, ...)."""
     loc = ("system", "disturbance")
 
-    def vector(name: str, v: list, where: Loc = ()) -> None:
+    def vector(name: str, v: list[float], where: Loc = ()) -> None:
         if len(v) != p:
             e.add(loc + (name, *where), f"expected {p} entries ({src}), got {len(v)}")
 
-    def square(name: str, M: list, where: Loc = ()) -> None:
+    def square(name: str, M: list[list[float]], where: Loc = ()) -> None:
         if len(M) != p or any(len(r) != p for r in M):
             e.add(loc + (name, *where), f"expected a {p} x {p} matrix ({src})")
 
-    match dist.type:
-        case "gaussian":
-            vector("mean", dist.mean)
-            square("cov", dist.cov)
-        case "student_t":
-            vector("mean", dist.mean)
-            square("scale", dist.scale)
-        case "laplace":
-            vector("mean", dist.mean)
-            vector("scale", dist.scale)
-        case "uniform":
-            vector("lower", dist.lower)
-            vector("upper", dist.upper)
-        case "gaussian_mixture":
-            k = len(dist.weights)
-            if len(dist.means) != k or len(dist.covs) != k:
-                e.add(loc + ("weights",), f"means and covs need one entry per weight ({k}), got "
-                      f"{len(dist.means)} and {len(dist.covs)}")
-            for i, mean in enumerate(dist.means):
-                vector("means", mean, (i,))
-            for i, cov in enumerate(dist.covs):
-                square("covs", cov, (i,))
-        case "samples":
-            for i, row in enumerate(dist.samples):
+    fields = DISTURBANCES[dist.type].FIELDS
+    per_component = [name for name, shape in fields.items() if shape in ("vectors", "squares")]
+    for name, shape in fields.items():
+        value = getattr(dist, name)
+        if shape == "weights" and any(len(getattr(dist, other)) != len(value) for other in per_component):
+            e.add(loc + (name,), f"{' and '.join(per_component)} need one entry per weight ({len(value)}), got "
+                  f"{' and '.join(str(len(getattr(dist, other))) for other in per_component)}")
+        elif shape == "vector":
+            vector(name, value)
+        elif shape == "square":
+            square(name, value)
+        elif shape == "vectors":
+            for i, v in enumerate(value):
+                vector(name, v, (i,))
+        elif shape == "squares":
+            for i, M in enumerate(value):
+                square(name, M, (i,))
+        elif shape == "rows":
+            for i, row in enumerate(value):
                 if len(row) != p:
-                    e.add(loc + ("samples", i), f"expected {p} entries ({src}), got {len(row)}")
+                    e.add(loc + (name, i), f"expected {p} entries ({src}), got {len(row)}")
                     break
 
 

@@ -27,11 +27,12 @@ from .batch import run_batch
 from .cache import CACHE, nbytes
 from .chance import boole_bound, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
+from .disturbances import Gaussian
 from .errors import InvalidProblem
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult
+from .problem import Options, Problem, QueryResult
 from .sizes import point_set_bytes
 
 __all__ = ["solve_open_loop", "certify", "certify_estimator"]
@@ -183,7 +184,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
             ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
 
             def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return genz(pre, x0, Ux, ps.points, gradient=True)
+                w, grad = genz(pre, x0, Ux, ps.points, gradient=True)
+                assert grad is not None
+                return w, grad
 
         def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
             w, dlogw = weights_and_grad(Ux)

@@ -43,11 +43,11 @@ from scipy.stats import beta, norm
 from .batch import run_batch
 from .cache import CACHE
 from .chance import maximize_boole
-from .disturbances import Samples
+from .disturbances import Gaussian, Samples
 from .errors import InvalidProblem
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult, System
+from .problem import Options, Problem, QueryResult, System
 from .sets import intervals_of, stack_intervals
 
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
@@ -230,6 +230,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     N, p = problem.horizon, problem.p
     if isinstance(d, Samples):
         data = d.samples if all_rows else draws.held_out
+        assert data is not None       # Samples disturbances always hold rows out
         n = data.shape[0] // N
         W = data[:n * N].reshape(n, N, p)
         return hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U), n, False
