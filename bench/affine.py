@@ -161,7 +161,7 @@ def figures(args) -> None:
         fig.colorbar(im, ax=ax)
     gap = np.where(dp - ol > 0.01, (af - ol) / np.maximum(dp - ol, 1e-12), np.nan)
     im = axes[3].imshow(gap, origin="lower", extent=(-1, 1, -1, 1), vmin=0, vmax=1, cmap="magma")
-    axes[3].set_title("share of the gap closed (affine - open) / (DP - open)")
+    axes[3].set_title("gap closed: (affine - open) / (DP - open)")
     fig.colorbar(im, ax=axes[3])
     fig.tight_layout()
     fig.savefig(OUT / "affine_di.png", dpi=110)

@@ -96,7 +96,7 @@ def _random_problem(seed: int, polytopes: bool, ltv: bool) -> tuple[Problem, np.
     return problem, rng.uniform(-0.8, 0.8, n)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), polytopes=st.booleans(), ltv=st.booleans())
 def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv: bool) -> None:
     problem, x0 = _random_problem(seed, polytopes, ltv)
@@ -109,6 +109,8 @@ def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv:
     p, se = _closed_loop_mc(problem, x0, offsets, K, 40_000, seed + 1)
     assert res.bound_source in ("joint", "saturated_mc")
     assert res.lower_bound <= p + 4 * se, (res.lower_bound, p, res.bound_source)
+    open_loop = solve(problem, x0, "ftbu", Options(**FAST)).results[0].lower_bound
+    assert res.lower_bound >= open_loop - FAST["tolerance"], (res.lower_bound, open_loop)
 
 
 def test_cwh_feedback_beats_open_loop_by_far() -> None:

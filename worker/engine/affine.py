@@ -6,23 +6,26 @@ identity on the input set U that maps everything into U (clipping for a box, a r
 pull toward the Chebyshev centre for a polytope).  Per initial state:
 
 1. The open-loop FTBU plan and its certificate (:mod:`worker.engine.ftbu`): K = 0.
-2. A structured search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once):
-   finite-horizon LQR gains on the deviation from the nominal trajectory, with state
-   weights from the tube's interval rows and an input weight ``rho`` on a log grid,
-   converted *exactly* to innovation form (:func:`innovation_form`); for the best gains
-   a pattern search on the offsets ``d`` (which may leave U: the saturation makes any
-   offset implementable).  The score is the saturated loop's hit count.
-3. If the best policy beats K = 0 on those draws by more than their noise, it is certified
-   on fresh draws: by plain simulation of the saturated loop with an exact one-sided
-   Clopper-Pearson bound (``saturated_mc``), and/or by the Gaussian polytope probability of
-   the joint event "every state in its tube set and every *unsaturated* input in U"
-   (``joint``), a lower bound for the saturated loop since saturation is then inactive.
-   The joint event's rows are affine in the whitened noise; they go through the same
-   prioritized RQMC estimator and certificate sizing as FTBU.  Which certificates run is
-   decided from the optimizer's draws alone; when both run each gets half the risk
-   (union bound).  Otherwise the open-loop result is returned unchanged (K = 0).
+2. A search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once): finite-horizon
+   LQR gains on the deviation from the nominal trajectory (state weights from the tube's
+   interval rows, an input weight ``rho`` on a log grid), converted *exactly* to innovation
+   form (:func:`innovation_form`) and scored by the saturated loop's hit count; from the
+   best, L-BFGS over the full (d, K) on a smoothed saturated-loop objective (box input
+   sets; a polytope gets a pattern search on the offsets instead).  Offsets may leave U:
+   the saturation makes any offset implementable.
+3. On fresh validation draws (still the optimizer's side), the policy is kept only if its
+   predicted certified value beats the open loop's success rate by more than the noise.
+   Then it is certified on fresh draws: by plain simulation of the saturated loop with an
+   exact one-sided Clopper-Pearson bound (``saturated_mc``), and/or by the Gaussian
+   polytope probability of the joint event "every state in its tube set and every
+   *unsaturated* input in U" (``joint``), a lower bound for the saturated loop since
+   saturation is then inactive.  The joint event's rows are affine in the whitened noise;
+   they go through the same prioritized RQMC estimator and certificate sizing as FTBU.
+   Which certificates run is decided from the validation draws alone; when both run each
+   gets half the risk (union bound).  Otherwise the open-loop result is returned unchanged
+   (K = 0, FTBU's certificate).
 
-The search space (LQR-shaped gains) is a measured choice: see ``docs/affine.md``.
+The search space and its stages are measured choices: see ``docs/affine.md``.
 """
 
 from __future__ import annotations
@@ -539,18 +542,22 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
     noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
-    if p_sat - p_ol <= noise:
+    # predicted certified values (the saturated certificate's margin at the sample size it will get);
+    # the open loop's own certificate is about p_ol, so feedback must beat that, not just p_ol's noise
+    alpha = 1.0 - options.confidence
+    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
+    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
+    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
+    if max(pred_sat, pred_joint) - p_ol <= noise:
         ol.iterations = search.evaluations
-        ol.message += "; no feedback gain beat it on the optimizer's draws"
+        ol.message += (f"; feedback did not beat it by enough on the optimizer's draws "
+                       f"({p_sat:.4f} vs {p_ol:.4f})")
         if timed_out:
             ol.status = "time_limit"
         ol.solve_s = time.perf_counter() - t_start
         return ol
     policy = search.best
-    alpha = 1.0 - options.confidence
-    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(p_sat * (1.0 - p_sat)
-                                                         / _cert_samples(p_sat, options, 1.0 - alpha / 2))
-    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
     use_sat = pred_sat + noise >= pred_joint
     use_joint = pred_joint + noise >= pred_sat
     conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence
