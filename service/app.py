@@ -19,7 +19,7 @@ from .errors import install_handlers
 from .jobs import JobManager, JobStore
 from .metrics import Metrics
 from .middleware import RequestContext
-from .routes import health, jobs, systems, underapprox
+from .routes import docs, health, jobs, systems, underapprox
 from .settings import Settings
 from .systems import SystemStore
 
@@ -74,7 +74,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             app.state.jobs = None
 
     app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
-                  description=DESCRIPTION, lifespan=lifespan)
+                  description=DESCRIPTION, lifespan=lifespan, docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.compute = compute
     app.state.metrics = metrics
@@ -82,6 +82,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     install_handlers(app)
     for module in (underapprox, jobs, systems, health):
         app.include_router(module.router)
+    docs.install(app)
     token = settings.token.get_secret_value() if settings.token else None
     app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes)
     if settings.cors_origins:

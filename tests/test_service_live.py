@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import time
 from collections.abc import Iterator
@@ -54,6 +55,11 @@ def test_operations_endpoints(server: LiveServer) -> None:
         assert "reachavoid_queue_depth" in metrics.text
         docs = http.get("/docs")
         assert docs.status_code == 200 and "swagger" in docs.text.lower()
+        assets = re.findall(r'(?:src|href)="([^"]+)"', docs.text)      # all served here: /docs works offline
+        assert len(assets) >= 3 and not [a for a in assets if not a.startswith("/")], assets
+        for asset in assets:
+            got = http.get(asset)
+            assert got.status_code == 200 and len(got.content) > 100, asset
         assert "/v1/underapprox" in http.get("/openapi.json").json()["paths"]
 
 

@@ -1,5 +1,5 @@
-"""The routes, one module per resource."""
+"""The routes, one module per resource (``docs``: Swagger UI with its assets served locally)."""
 
-from . import health, jobs, systems, underapprox
+from . import docs, health, jobs, systems, underapprox
 
-__all__ = ["health", "jobs", "systems", "underapprox"]
+__all__ = ["docs", "health", "jobs", "systems", "underapprox"]
