@@ -19,7 +19,7 @@ from .errors import install_handlers
 from .jobs import JobManager, JobStore
 from .metrics import Metrics
 from .middleware import RequestContext
-from .routes import health, jobs, systems, underapprox
+from .routes import health, jobs, reach_sets, systems, underapprox
 from .settings import Settings
 from .systems import SystemStore
 
@@ -80,7 +80,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.metrics = metrics
     app.state.jobs = None
     install_handlers(app)
-    for module in (underapprox, jobs, systems, health):
+    for module in (underapprox, reach_sets, jobs, systems, health):
         app.include_router(module.router)
     token = settings.token.get_secret_value() if settings.token else None
     app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes)

@@ -31,6 +31,8 @@ from .models import (
     Health,
     Job,
     JobCreated,
+    ReachSetRequest,
+    ReachSetResponse,
     Ready,
     RegisteredSystem,
     SystemSpec,
@@ -149,6 +151,10 @@ class Client:
         """Solve now (``POST /v1/underapprox``)."""
         return UnderapproxResponse.model_validate(self._call("POST", "/v1/underapprox", request))
 
+    def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
+        """A certified reach set now (``POST /v1/reach_sets``); plans for its points: :func:`blend_plan`."""
+        return ReachSetResponse.model_validate(self._call("POST", "/v1/reach_sets", request))
+
     def submit_job(self, request: Request) -> JobCreated:
         """Queue a job (``POST /v1/jobs``)."""
         return JobCreated.model_validate(self._call("POST", "/v1/jobs", request))
@@ -218,6 +224,9 @@ class AsyncClient:
 
     async def underapprox(self, request: Request) -> UnderapproxResponse:
         return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
+
+    async def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
+        return ReachSetResponse.model_validate(await self._call("POST", "/v1/reach_sets", request))
 
     async def submit_job(self, request: Request) -> JobCreated:
         return JobCreated.model_validate(await self._call("POST", "/v1/jobs", request))

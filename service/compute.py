@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+import uuid
 from concurrent.futures import CancelledError
 from typing import Any
 
@@ -13,12 +14,13 @@ from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
+from . import fanout
 from .errors import ApiError
 from .metrics import Metrics
-from .models import UnderapproxRequest
+from .models import ReachSetRequest, UnderapproxRequest
 from .settings import Settings
 from .systems import SystemStore
-from .validation import InvalidRequest, prepare
+from .validation import InvalidRequest, prepare, prepare_reach
 
 __all__ = ["Compute"]
 
@@ -34,7 +36,7 @@ class Compute:
         self.metrics = metrics
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest) -> dict[str, Any]:
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest) -> dict[str, Any]:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -42,15 +44,25 @@ class Compute:
                 raise InvalidRequest([{"loc": ("system",), "type": "not_found",
                                        "msg": f"system: no registered system {req.system!r} (POST /v1/systems)"}])
             req = req.model_copy(update={"system": spec})
+        if isinstance(req, ReachSetRequest):
+            return prepare_reach(req, self.settings)
         return prepare(req, self.settings)
 
     def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
                on_progress: OnProgress | None = None) -> tuple[Task, float]:
         """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
         timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
+        grace = self.settings.timeout_grace_s
+        task_id = task_id or uuid.uuid4().hex
         try:
-            task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
-                                        on_start=on_start, on_progress=on_progress)
+            if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
+                task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
+            elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
+                    and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
+                task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
+            else:
+                task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
+                                            on_start=on_start, on_progress=on_progress)
         except QueueFull as exc:
             raise ApiError(503, "queue_full", f"{exc}; retry later",
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
@@ -66,6 +78,10 @@ class Compute:
         now = time.time()
         timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
         timing["total_s"] = max(0.0, now - submitted_at)
+        if "cache" not in response:      # a reach set
+            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"],
+                                        False)
+            return response
         self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
                                     timing["queue_s"], response["cache"]["hit"])
         return response

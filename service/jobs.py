@@ -39,6 +39,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     status      TEXT NOT NULL,
     progress    REAL NOT NULL DEFAULT 0,
     method      TEXT NOT NULL,
+    kind        TEXT NOT NULL DEFAULT 'underapprox',
     request_id  TEXT,
     created_at  REAL NOT NULL,
     started_at  REAL,
@@ -61,14 +62,16 @@ class JobStore:
         self._lock = threading.Lock()
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
+        if "kind" not in {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}:   # a store from before
+            self._db.execute("ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'underapprox'")
 
     def _exec(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
 
-    def create(self, job_id: str, method: str, rid: str | None) -> None:
-        self._exec("INSERT INTO jobs (id, status, method, request_id, created_at) VALUES (?, 'queued', ?, ?, ?)",
-                   (job_id, method, rid, time.time()))
+    def create(self, job_id: str, method: str, rid: str | None, kind: str = "underapprox") -> None:
+        self._exec("INSERT INTO jobs (id, status, method, kind, request_id, created_at) "
+                   "VALUES (?, 'queued', ?, ?, ?, ?)", (job_id, method, kind, rid, time.time()))
 
     def delete(self, job_id: str) -> None:
         self._exec("DELETE FROM jobs WHERE id = ?", (job_id,))
@@ -101,12 +104,13 @@ class JobStore:
 
     def get(self, job_id: str) -> dict[str, Any] | None:
         """The job as the API shows it, or None."""
-        row = self._exec("SELECT id, status, progress, method, created_at, started_at, finished_at, result, error "
-                         "FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        row = self._exec("SELECT id, status, progress, method, kind, created_at, started_at, finished_at, result, "
+                         "error FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None:
             return None
-        jid, status, progress, method, created, started, finished, result, error = row
-        return {"id": jid, "status": status, "progress": progress, "method": method, "created_at": _iso(created),
+        jid, status, progress, method, kind, created, started, finished, result, error = row
+        return {"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
+                "created_at": _iso(created),
                 "started_at": _iso(started), "finished_at": _iso(finished),
                 "result": None if result is None else json.loads(result),
                 "error": None if error is None else json.loads(error)}
@@ -128,7 +132,7 @@ class JobManager:
     def submit(self, payload: dict[str, Any]) -> str:
         """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full (nothing stored)."""
         job_id = uuid.uuid4().hex
-        self.store.create(job_id, payload["method"], request_id.get())
+        self.store.create(job_id, payload["method"], request_id.get(), payload.get("kind", "underapprox"))
         try:
             task, submitted = self.compute.submit(
                 payload, task_id=job_id, on_start=lambda pid: self.store.start(job_id),

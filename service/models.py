@@ -32,6 +32,8 @@ __all__ = [
     "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
+    "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
+    "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
 ]
 
 
@@ -214,6 +216,10 @@ class Options(_Model):
                                                         "function on the grid in `grid`.")
 
 
+def _count_or_vectors(value: Any) -> str:
+    return "vectors" if isinstance(value, list) else "count"
+
+
 def _system_kind(value: Any) -> str:
     return "ref" if isinstance(value, str) else "spec"
 
@@ -229,8 +235,8 @@ class RegisteredSystem(BaseModel):
     system: SystemSpec
 
 
-class UnderapproxRequest(_Model):
-    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+class ProblemSpec(_Model):
+    """What every computation is about: a system, a horizon and the sets (the fields requests share)."""
 
     system: Annotated[
         Annotated[SystemSpec, Tag("spec")] | Annotated[SystemId, Tag("ref")],
@@ -245,6 +251,11 @@ class UnderapproxRequest(_Model):
     target_set: ConvexSet | None = Field(None, description="T: x_N must lie in it.")
     tube: Annotated[list[ConvexSet], Field(min_length=1)] | None = Field(
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
+
+
+class UnderapproxRequest(ProblemSpec):
+    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+
     x0: Annotated[
         Annotated[Vector, Tag("point")] | Annotated[Annotated[list[Vector], Field(min_length=1)], Tag("batch")],
         Discriminator(_point_or_batch),
@@ -258,7 +269,35 @@ class UnderapproxRequest(_Model):
     options: Options = Field(default_factory=Options)
 
 
+class SliceSpec(_Model):
+    """The initial states with `E x0 = f` (e.g. fixed initial velocities): q rows of n entries."""
+
+    E: Matrix
+    f: Vector
+
+
+class ReachSetRequest(ProblemSpec):
+    """A stochastic reach set: the initial states (in a slice) that succeed with probability >= threshold."""
+
+    threshold: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] = Field(
+        description="theta: the set's initial states succeed with probability at least this.")
+    slice: SliceSpec | None = Field(None, description="Only initial states with E x0 = f (default: all of R^n).")
+    directions: Annotated[
+        Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer), Tag("count")]
+        | Annotated[Annotated[list[Vector], Field(min_length=1, max_length=1024)], Tag("vectors")],
+        Discriminator(_count_or_vectors),
+        Field(description="How many ray directions, spread evenly over the slice (in two dimensions evenly "
+              "spaced angles; in one, +-1), or the directions themselves (nonzero vectors with E d = 0)."),
+    ] = 20
+    method: Literal["ftbu", "chance"] = Field(
+        "ftbu", description="`ftbu`: vertices with sampled certificates (at least as large as chance's); "
+        "`chance`: vertices with Boole's analytic bound (no sampling error).")
+    options: Options = Field(default_factory=Options, description="As for `/v1/underapprox`; `confidence` "
+                             "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
+
+
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
+                        "count", "vectors", "underapprox", "reach_set",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -313,6 +352,90 @@ class UnderapproxResponse(BaseModel):
     grid: dict[str, Any] | None = Field(None, description="DP only: the grid actually used.")
 
 
+class UnderapproxJob(UnderapproxRequest):
+    """`POST /v1/jobs` body for an underapprox computation (`kind` may be omitted)."""
+
+    kind: Literal["underapprox"] = "underapprox"
+
+
+class ReachSetJob(ReachSetRequest):
+    """`POST /v1/jobs` body for a reach set."""
+
+    kind: Literal["reach_set"]
+
+
+def _job_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "reach_set" if value.get("kind") == "reach_set" else "underapprox"
+    return "reach_set" if isinstance(value, ReachSetRequest) else "underapprox"
+
+
+JobRequest = Annotated[
+    Annotated[UnderapproxJob, Tag("underapprox")] | Annotated[ReachSetJob, Tag("reach_set")],
+    Discriminator(_job_kind),
+    Field(description='An `/v1/underapprox` body, or a `/v1/reach_sets` body with `"kind": "reach_set"`.'),
+]
+
+
+class ReachAnchor(BaseModel):
+    """The slice's initial state with the largest certified probability (not a vertex of the hull)."""
+
+    x0: list[float]
+    lower_bound: float = Field(description="Certified at `confidence`.")
+    input_sequence: list[list[float]]
+    bound_source: str | None = None
+    status: str
+
+
+class ReachVertex(BaseModel):
+    """The end of one ray: its plan succeeds with probability >= lower_bound >= threshold."""
+
+    x0: list[float]
+    direction: list[float]
+    step: float = Field(description="t: x0 = anchor + t * direction.")
+    lower_bound: float = Field(description="Certified at `vertex_confidence` (`boole`: exact).")
+    input_sequence: list[list[float]]
+    bound_source: str | None = Field(None, description="`sampled` (fresh RQMC points) or `boole` (analytic).")
+    status: str = Field(description="`boundary`, `safe_set_edge`, `unbounded`, `boole_fallback` (the sampled "
+                        "certificate fell short: the Boole vertex is used) or `time_limit`.")
+    evaluations: int
+
+
+class ReachPolytope(BaseModel):
+    """The hull: `H x <= g` within `E x = f`."""
+
+    H: list[list[float]]
+    g: list[float]
+    E: list[list[float]]
+    f: list[float]
+
+
+class ReachTiming(BaseModel):
+    """Seconds: the anchor, the rays (all workers, wall clock), the hull, and the whole request."""
+
+    queue_s: float = 0.0
+    anchor_s: float = 0.0
+    rays_s: float = 0.0
+    hull_s: float = 0.0
+    total_s: float = 0.0
+
+
+class ReachSetResponse(BaseModel):
+    status: str = Field(description="`ok`, `empty` (nothing reaches the threshold, or the slice misses S) or "
+                        "`time_limit` (the vertices found in time: a smaller hull, still certified).")
+    message: str | None = None
+    method: str
+    threshold: float
+    confidence: float = Field(description="The whole hull holds at this confidence (union bound over vertices).")
+    vertex_confidence: float
+    directions: int
+    anchor: ReachAnchor | None
+    vertices: list[ReachVertex]
+    polytope: ReachPolytope | None
+    volume: float = Field(description="Measure of the hull within the slice (an area in two dimensions).")
+    timing: ReachTiming
+
+
 class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
@@ -337,12 +460,13 @@ class Job(BaseModel):
 
     id: str
     status: JobStatus
-    progress: float = Field(description="Fraction of the initial states done, 0..1.")
+    progress: float = Field(description="Fraction of the initial states (a reach set: of its rays) done, 0..1.")
     method: str
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None
-    result: UnderapproxResponse | None = None
+    kind: Literal["underapprox", "reach_set"] = "underapprox"
+    result: UnderapproxResponse | ReachSetResponse | None = None
     error: JobError | None = None
 
 

@@ -47,7 +47,8 @@ class Settings(BaseSettings):
     max_dim: int = Field(100, ge=1, description="Largest state, input or disturbance dimension (n, m, p).")
     max_horizon: int = Field(1000, ge=1, description="Largest horizon N.")
     max_dim_horizon: int = Field(10_000, ge=1, description="Largest n * N (the integration dimension).")
-    max_batch: int = Field(1024, ge=1, description="Most initial states in one request.")
+    max_batch: int = Field(4096, ge=1, description="Most initial states in one request (a 64 x 64 grid); "
+                           "batches of 64 or more are split across the workers.")
     max_time_limit_s: float = Field(600.0, gt=0, description="Largest options.time_limit_s.")
     max_mc_samples: int = Field(10_000_000, ge=0, description="Largest options.mc_samples.")
     max_dp_cells: int = Field(4_000_000, ge=1, description="Largest DP state grid (cells over the bounding "

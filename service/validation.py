@@ -27,11 +27,12 @@ from worker.engine.problem import disturbance_from_spec
 from worker.engine.sets import Polytope
 from worker.engine.sizes import needs, result_bytes
 from worker.entry import Query, build
+from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, SystemSpec, UnderapproxRequest
+from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
 from .settings import Settings
 
-__all__ = ["InvalidRequest", "check_system", "field_path", "prepare"]
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
 
 Loc = tuple[str | int, ...]
 
@@ -352,4 +353,41 @@ def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)
+    return payload
+
+
+def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for a reach set; :class:`InvalidRequest` naming every field at fault.
+
+    The problem is checked as the one-point query (same method and options) every ray
+    evaluation is, then the slice and the directions: shapes here, consistency (E x0 = f
+    solvable, directions nonzero and in the slice) by the engine.
+    """
+    A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
+    n = len(A[0][0]) if _is_per_step(A) else len(A[0])
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
+    payload = prepare(probe, limits)
+    e = _Errors()
+    if req.slice is not None:
+        for i, row in enumerate(req.slice.E):
+            if len(row) != n:
+                e.add(("slice", "E", i), f"expected {n} entries (n), got {len(row)}")
+                break
+        if len(req.slice.f) != len(req.slice.E):
+            e.add(("slice", "f"), f"expected {len(req.slice.E)} entries (the rows of E), got {len(req.slice.f)}")
+    if isinstance(req.directions, list):
+        for i, d in enumerate(req.directions):
+            if len(d) != n:
+                e.add(("directions", i), f"expected {n} entries (n), got {len(d)}")
+                break
+    if e.items:
+        raise InvalidRequest(e.items)
+    del payload["x0"], payload["input_sequence"]
+    payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
+                   slice=None if req.slice is None else req.slice.model_dump())
+    try:
+        check_reach(payload)
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
     return payload

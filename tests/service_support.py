@@ -196,3 +196,17 @@ class ServerProcess:
                 os.killpg(self.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def cwh_request(**fields: Any) -> dict[str, Any]:
+    """The CWH rendezvous problem (:func:`worker.engine.reference.cwh`) as a request body, plus ``fields``."""
+    from worker.engine.reference import cwh
+
+    p = cwh()
+    S, T = p.initial_set, p.tube[-1]
+    cov = p.system.disturbance.cov.tolist()
+    return {"system": {"A": p.As[0].tolist(), "B": p.Bs[0].tolist(),
+                       "disturbance": {"type": "gaussian", "mean": [0.0] * 4, "cov": cov}},
+            "horizon": p.horizon, "input_set": {"lower": [-0.1, -0.1], "upper": [0.1, 0.1]},
+            "safe_set": {"H": S.H.tolist(), "g": S.g.tolist()},
+            "target_set": {"lower": T.lower.tolist(), "upper": T.upper.tolist()}, **fields}

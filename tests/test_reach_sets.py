@@ -9,12 +9,15 @@ resolution; a slice that misses S gives an empty set.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
-from service.client import blend_plan
+from service.client import Client, blend_plan
+from tests.service_support import DI, LiveServer, cwh_request
 from worker import Box, Options, Polytope, Problem, solve
 from worker.engine import reach
 from worker.engine.errors import InvalidProblem
@@ -232,3 +235,104 @@ def test_inconsistent_slice_is_refused() -> None:
     with pytest.raises(InvalidProblem) as info:
         reach.reach_set(cwh(), 1.0, *SLICE)
     assert info.value.loc == "threshold"
+
+
+# --- the service: the endpoint, jobs, the blended plan certified, batches split, Dask -------------
+
+DI_REACH = {k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    with LiveServer(tmp_path_factory.mktemp("reach"), workers=2) as srv:
+        yield srv
+
+
+def test_endpoint_answers_a_set_whose_blended_plans_the_service_certifies(server: LiveServer) -> None:
+    with Client(server.url, timeout=120) as client:
+        rs = client.reach_set({**DI_REACH, "threshold": THETA_DI, "directions": 10, "options": {"tolerance": 5e-3}})
+        assert rs.status == "ok" and len(rs.vertices) == 10 and rs.polytope is not None and rs.volume > 1.0
+        assert rs.vertex_confidence == pytest.approx(1 - 0.01 / 10)
+        V = np.array([v.x0 for v in rs.vertices])
+        x = np.random.default_rng(0).dirichlet(np.ones(10), size=3) @ V
+        for point in x:
+            U = blend_plan(rs, point)
+            answer = client.underapprox({**DI_REACH, "x0": point.tolist(), "input_sequence": U, "method": "ftbu"})
+            assert answer.results[0].lower_bound >= THETA_DI
+
+
+@pytest.mark.parametrize(("change", "field"), [
+    ({"threshold": 1.0}, "threshold"),
+    ({"threshold": 0.0}, "threshold"),
+    ({"directions": 1}, "directions"),
+    ({"directions": [[1.0, 0.0], [0.0, 0.0]]}, "directions[1]"),
+    ({"directions": [[1.0, 0.0, 0.0]]}, "directions[0]"),
+    ({"slice": {"E": [[1.0, 0.0, 0.0]], "f": [0.0]}}, "slice.E[0]"),
+    ({"slice": {"E": [[1.0, 0.0]], "f": [0.0, 1.0]}}, "slice.f"),
+    ({"slice": {"E": [[1.0, 0.0], [2.0, 0.0]], "f": [0.0, 1.0]}}, "slice.f"),
+    ({"directions": [[1.0, 0.0]], "slice": {"E": [[1.0, 0.0]], "f": [0.0]}}, "directions[0]"),
+    ({"method": "dp"}, "method"),
+])
+def test_bad_reach_requests_are_422_naming_the_field(server: LiveServer, change: dict, field: str) -> None:
+    r = httpx.post(server.url + "/v1/reach_sets", json={**DI_REACH, "threshold": 0.4, **change})
+    assert r.status_code == 422, r.text
+    assert field in [d["field"] for d in r.json()["detail"]], r.json()
+
+
+def test_reach_set_job_reports_progress_and_its_result(server: LiveServer) -> None:
+    with Client(server.url, timeout=60) as client:
+        job = client.submit_job({**DI_REACH, "kind": "reach_set", "threshold": 0.2, "directions": 8,
+                                 "method": "chance"})
+        done = client.wait_job(job.id, timeout=60)
+        assert done.status == "succeeded" and done.kind == "reach_set" and done.progress == 1.0
+        assert done.result is not None and done.result.status == "ok" and len(done.result.vertices) == 8
+        empty = client.submit_job({**DI_REACH, "kind": "reach_set", "threshold": 0.4, "method": "chance",
+                                   "slice": {"E": [[1.0, 0.0]], "f": [3.0]}})       # x1 = 3 misses S
+        result = client.wait_job(empty.id, timeout=60).result
+        assert result is not None and result.status == "empty" and result.vertices == []
+
+
+def test_large_batch_is_split_across_the_pool_with_results_in_order(server: LiveServer) -> None:
+    axis = np.linspace(-0.95, 0.95, 12)
+    X = [[a, b] for a in axis for b in axis]
+    r = httpx.post(server.url + "/v1/underapprox", json={**DI_REACH, "x0": X, "method": "chance"}, timeout=120)
+    assert r.status_code == 200
+    results = r.json()["results"]
+    assert [res["x0"] for res in results] == X
+    alone = solve(double_integrator(), np.array(X[::29]), "chance").results    # Boole's bound is deterministic
+    assert [res["lower_bound"] for res in results[::29]] == pytest.approx([a.lower_bound for a in alone], abs=1e-12)
+
+
+def test_rays_run_on_a_dask_cluster() -> None:
+    from distributed import LocalCluster
+
+    from service.fanout import reach_set
+    from worker.execution.dask_cluster import DaskExecutor
+
+    payload = {**DI_REACH, "threshold": 0.4, "directions": 6, "method": "chance", "slice": None,
+               "kind": "reach_set", "options": {**Options().__dict__, "time_limit_s": 60.0}}
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        ex = DaskExecutor(cluster.scheduler_address)
+        ex.start()
+        try:
+            got = reach_set(ex, 10.0, payload, "dask-reach").future.result(timeout=120)["response"]
+        finally:
+            ex.shutdown()
+    here = reach.reach_set(double_integrator(), 0.4, directions=6, method="chance")
+    assert got["status"] == "ok" and len(got["vertices"]) == 6
+    assert np.allclose([v["x0"] for v in got["vertices"]], [v.x0 for v in here.vertices], atol=1e-9)
+    assert got["volume"] == pytest.approx(here.volume, rel=1e-9)
+
+
+def test_time_limit_over_http_returns_a_smaller_certified_hull(server: LiveServer) -> None:
+    problem = cwh()
+    body = cwh_request(threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()}, directions=64,
+                       options={"time_limit_s": 1.0, "tolerance": 5e-3})
+    r = httpx.post(server.url + "/v1/reach_sets", json=body, timeout=60)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["status"] == "time_limit" and len(out["vertices"]) < 64
+    for v in out["vertices"]:
+        p, se = mc(problem, v["x0"], v["input_sequence"], samples=5000)
+        assert v["lower_bound"] >= THETA_CWH and p >= THETA_CWH - 4 * se

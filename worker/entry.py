@@ -34,7 +34,7 @@ from .engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp")
+ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp", "worker.reach_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 

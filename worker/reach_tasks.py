@@ -5,7 +5,8 @@ fields of :func:`worker.entry.build_problem` plus ``threshold``, ``slice``
 (``{"E", "f"}`` or None), ``directions`` (a count or vectors), ``method`` and
 ``options``.  The construction is split so the K rays can run on different workers:
 
-    start(payload)                      -> {"anchor", "directions"} or {"response"} (an empty set)
+    start(payload)                      -> {"anchor", "directions", "timing", "worker"}
+                                           or {"response", "worker"} (an empty set)
     rays({..payload, "anchor", "rays"}) -> {"vertices": [vertex or None per ray]}   (any grouping)
     finish({..payload, "anchor", "vertices", "timed_out", "timing"}) -> the response body
 
@@ -14,6 +15,7 @@ fields of :func:`worker.entry.build_problem` plus ``threshold``, ``slice``
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -24,7 +26,7 @@ from .engine import reach
 from .engine.problem import Options, Problem
 from .entry import build_problem, plain
 
-__all__ = ["finish", "response", "run", "rays", "start"]
+__all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
 
 
 def _parts(payload: Mapping[str, Any]) -> tuple[Problem, reach.Frame, Options, float, str]:
@@ -71,16 +73,27 @@ def response(rs: reach.ReachSet) -> dict[str, Any]:
                   "volume": rs.volume, "timing": rs.timing})
 
 
-def start(payload: Mapping[str, Any]) -> dict[str, Any]:
-    """The anchor and the directions, or the whole (empty) response when nothing reaches the threshold."""
+def check_reach(payload: Mapping[str, Any]) -> None:
+    """What validation asks of the engine: the problem, threshold, method, slice and directions are usable
+    (:class:`~worker.engine.errors.InvalidProblem` naming the field otherwise); cheap, no solve."""
+    _, fr, _, _, _ = _parts(payload)
+    reach.directions_for(fr, payload.get("directions", 20))
+
+
+def start(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """The anchor and the directions, or the whole (empty) response when nothing reaches the threshold.
+
+    (``progress`` is accepted like every task's and not used: the job's progress counts rays.)"""
+    worker = {"pid": os.getpid(), "started_at": time.time()}
     t0 = time.perf_counter()
     problem, fr, options, threshold, method = _parts(payload)
     D = reach.directions_for(fr, payload.get("directions", 20))
     anchor = reach.find_anchor(problem, fr, method, options)
     timing = {"anchor_s": time.perf_counter() - t0}
     if anchor is None or anchor.lower_bound < threshold:
-        return {"response": response(reach.empty(problem, fr, threshold, method, options, anchor, len(D), timing))}
-    return plain({"anchor": _anchor_dict(anchor), "directions": D, "timing": timing})
+        return {"response": response(reach.empty(problem, fr, threshold, method, options, anchor, len(D), timing)),
+                "worker": worker}
+    return plain({"anchor": _anchor_dict(anchor), "directions": D, "timing": timing, "worker": worker})
 
 
 def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
@@ -94,6 +107,9 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     deadline = time.perf_counter() + options.time_limit_s
     out = []
     for j, i in enumerate(payload["rays"]):
+        if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
+            out.extend([None] * (len(payload["rays"]) - j))
+            break
         v = reach.shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
         out.append(None if v is None else _vertex_dict(v))
         if progress is not None:
@@ -101,8 +117,8 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     return plain({"vertices": out})
 
 
-def finish(payload: Mapping[str, Any]) -> dict[str, Any]:
-    """The hull of the vertices found and the response body."""
+def finish(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """The hull of the vertices found and the response body (``progress`` unused, as in :func:`start`)."""
     problem, fr, options, threshold, method = _parts(payload)
     anchor = _anchor_from(payload["anchor"])
     vertices = [_vertex_from(v) for v in payload["vertices"]]

@@ -1,5 +1,5 @@
 """The routes, one module per resource."""
 
-from . import health, jobs, systems, underapprox
+from . import health, jobs, reach_sets, systems, underapprox
 
-__all__ = ["health", "jobs", "systems", "underapprox"]
+__all__ = ["health", "jobs", "reach_sets", "systems", "underapprox"]

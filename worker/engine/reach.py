@@ -485,6 +485,8 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
     done = [0]
 
     def ray(i: int) -> Vertex | None:
+        if time.perf_counter() > deadline:       # out of time: no vertex on this ray
+            return None
         v = shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
         done[0] += 1
         if progress is not None:
