@@ -65,7 +65,7 @@ class JobStore:
         if "kind" not in {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}:   # a store from before
             self._db.execute("ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'underapprox'")
 
-    def _exec(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
+    def _exec(self, sql: str, args: tuple[Any, ...] = ()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
 
@@ -83,7 +83,8 @@ class JobStore:
     def progress(self, job_id: str, fraction: float) -> None:
         self._exec("UPDATE jobs SET progress = ? WHERE id = ? AND status = 'running'", (fraction, job_id))
 
-    def finish(self, job_id: str, status: str, result: dict | None = None, error: dict | None = None,
+    def finish(self, job_id: str, status: str, result: dict[str, Any] | None = None,
+               error: dict[str, Any] | None = None,
                started_at: float | None = None) -> bool:
         """Record the outcome of an unfinished job; False if it had already finished."""
         cur = self._exec(
@@ -144,7 +145,7 @@ class JobManager:
         task.future.add_done_callback(lambda f: self._finished(job_id, f, submitted))
         return job_id
 
-    def _finished(self, job_id: str, future: Future, submitted: float) -> None:
+    def _finished(self, job_id: str, future: Future[Any], submitted: float) -> None:
         self._tasks.pop(job_id, None)
         try:
             if future.cancelled():
@@ -154,13 +155,13 @@ class JobManager:
                 else:
                     status, error = "cancelled", {"code": "cancelled", "message": "cancelled by request"}
                 done = self.store.finish(job_id, status, error=error)
-            elif future.exception() is None:
+            elif (exc := future.exception()) is None:
                 status = "succeeded"
                 raw = future.result()   # its start event may still be on its way: take the worker's clock
                 done = self.store.finish(job_id, status, result=self.compute.finish(raw, submitted),
                                          started_at=raw["worker"]["started_at"])
             else:
-                err = self.compute.failure(future.exception())
+                err = self.compute.failure(exc)
                 status = "failed"
                 code = err.code if isinstance(err, ApiError) else "validation_error"
                 done = self.store.finish(job_id, status, error={"code": code, "message": str(err)})

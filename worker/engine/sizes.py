@@ -101,7 +101,7 @@ def _chance(problem: Problem, options: Options, batch: int) -> list[Need]:
 
 @estimator("ftbu")
 def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
-    from .problem import Gaussian
+    from .disturbances import Gaussian
     if not isinstance(problem.system.disturbance, Gaussian):
         return _sampled(problem)
     dim = problem.horizon * problem.p
