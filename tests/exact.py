@@ -1,0 +1,293 @@
+"""Exact reach-avoid probabilities, computed without the engine's estimators.
+
+1-D chains ``x_{k+1} = a x_k + b u_k + w_k`` with interval tubes: the
+(unnormalized) density of x_k restricted to the tube so far is propagated on
+Gauss-Legendre nodes, ``f_{k+1}(y) = int_{lo_k}^{hi_k} f_k(x) p(y - a x - b u_k) dx``,
+and the probability is the mass of the last density.  Accuracy for densities
+that are not smooth (Laplace's kink, uniform's jumps) comes from splitting the
+intervals at every point where the integrand is not smooth: each density is
+kept on panels whose edges are the tube edges and the images ``a e + b u + kappa``
+of earlier edges ``e`` under every kink ``kappa`` of ``p``; inside a panel it is
+analytic, so Gauss-Legendre converges geometrically (``test_exact`` checks
+~1e-12 by doubling the nodes).  When the kernel has kinks the integral for each
+node is also split where ``y - a x - b u`` crosses a kink, with the density
+evaluated off its nodes by barycentric interpolation inside its panel.
+
+Decoupled n-D systems (diagonal A, B, noise, boxes) are products of 1-D truths.
+Only scipy's densities are used here; the engine builds the problems only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from worker import Box, Gaussian, Laplace, Polytope, Problem, StudentT, System, Uniform
+
+__all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "Decoupled"]
+
+
+@dataclass(frozen=True)
+class Noise:
+    """A 1-D disturbance density, the points where it is not smooth, and its engine twin."""
+
+    pdf: Callable[[np.ndarray], np.ndarray]
+    kinks: tuple[float, ...]
+    scale: float                    # a typical width (sets the panel size)
+    spec: tuple[str, tuple[float, ...]]   # (engine type, parameters) for n-D engine problems
+
+
+def gaussian(mean: float, std: float) -> Noise:
+    return Noise(stats.norm(mean, std).pdf, (), std, ("gaussian", (mean, std)))
+
+
+def laplace(mean: float, scale: float) -> Noise:
+    return Noise(stats.laplace(mean, scale).pdf, (mean,), scale, ("laplace", (mean, scale)))
+
+
+def uniform(lower: float, upper: float) -> Noise:
+    d = stats.uniform(lower, upper - lower)
+    return Noise(d.pdf, (lower, upper), (upper - lower) / 2, ("uniform", (lower, upper)))
+
+
+def student_t(mean: float, scale: float, dof: float) -> Noise:
+    """The engine's ``StudentT(mean, scale, dof)`` in 1-D: ``scale`` is the squared spread."""
+    return Noise(stats.t(dof, mean, np.sqrt(scale)).pdf, (), np.sqrt(scale), ("student_t", (mean, scale, dof)))
+
+
+def _engine_disturbance(noises: Sequence[Noise]) -> Gaussian | Laplace | Uniform | StudentT:
+    kinds = {nz.spec[0] for nz in noises}
+    if len(kinds) != 1:
+        raise ValueError("one disturbance type for every coordinate")
+    kind = kinds.pop()
+    p = np.array([nz.spec[1] for nz in noises])
+    if kind == "gaussian":
+        return Gaussian(p[:, 0], np.diag(p[:, 1] ** 2))
+    if kind == "laplace":
+        return Laplace(p[:, 0], p[:, 1])
+    if kind == "uniform":
+        return Uniform(p[:, 0], p[:, 1])
+    if len(noises) != 1:
+        raise ValueError("the engine's Student t is multivariate (coupled coordinates): 1-D only")
+    return StudentT(p[:, 0], np.diag(p[:, 1]), p[0, 2])
+
+
+@dataclass(frozen=True)
+class _Panels:
+    """A density on panels: edges (M+1,), nodes and weights (M, q), values at the nodes (M, q)."""
+
+    edges: np.ndarray
+    nodes: np.ndarray
+    weights: np.ndarray
+    values: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+def _legendre(q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [-1, 1] and their barycentric weights."""
+    t, w = np.polynomial.legendre.leggauss(q)
+    bary = (-1.0) ** np.arange(q) * np.sqrt((1.0 - t * t) * w)
+    return t, w, bary
+
+
+def _panels(lo: float, hi: float, cuts: np.ndarray, width: float, q: int) -> _Panels:
+    """Panels of [lo, hi]: edges at the cuts inside it, each panel split to at most ``width``."""
+    tol = 1e-13 * max(1.0, hi - lo)
+    raw = [lo]
+    for c in np.sort(cuts[(cuts > lo + tol) & (cuts < hi - tol)]):
+        if c - raw[-1] > tol:
+            raw.append(c)
+    raw.append(hi)
+    edges = [raw[0]]
+    for left, right in zip(raw[:-1], raw[1:], strict=True):
+        k = max(1, int(np.ceil((right - left) / width)))
+        edges.extend(np.linspace(left, right, k + 1)[1:])
+    e = np.asarray(edges)
+    t, w, _ = _legendre(q)
+    half = 0.5 * np.diff(e)[:, None]
+    return _Panels(e, e[:-1, None] + half * (t + 1.0), half * w)
+
+
+def _interpolate(src: _Panels, panel: np.ndarray, x: np.ndarray, bary: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Values of the density at points ``x`` lying in panels ``panel`` (same shapes)."""
+    left, right = src.edges[panel], src.edges[panel + 1]
+    s = 2.0 * (x - left) / (right - left) - 1.0          # reference coordinate in [-1, 1]
+    d = s[..., None] - t
+    hit = d == 0.0
+    d = np.where(hit, 1.0, d)
+    c = bary / d
+    v = src.values[panel]
+    out = (c * v).sum(-1) / c.sum(-1)
+    exact = hit.any(-1)
+    if exact.any():
+        out = np.where(exact, (v * hit).sum(-1), out)
+    return out
+
+
+def _step(src: _Panels, dst: _Panels, a: float, shift: float, noise: Noise, q: int) -> np.ndarray:
+    """Values at ``dst``'s nodes of y -> int f(x) p(y - a x - shift) dx, f given on ``src``.
+
+    The plain node sum is exact wherever the kernel is smooth in x; in the (at most one per
+    kink) panel where ``y - a x - shift`` crosses a kink, that panel's node sum is replaced by
+    Gauss-Legendre on the pieces between the crossings.
+    """
+    y = dst.nodes.reshape(-1)
+    mass = (src.weights * src.values).reshape(-1)
+    xn = a * src.nodes.reshape(-1) + shift
+    src_index = np.arange(xn.size).reshape(src.nodes.shape)
+    out = np.concatenate([noise.pdf(y[i:i + 1024, None] - xn[None, :]) @ mass for i in range(0, y.size, 1024)])
+    if noise.kinks:
+        t, w, bary = _legendre(q)
+        M = src.edges.size - 1
+        xs = np.sort((y[:, None] - shift - np.asarray(noise.kinks)[None, :]) / a, axis=1)   # (Y, K)
+        panel = np.searchsorted(src.edges, xs, side="right") - 1                          # (Y, K)
+        valid = (panel >= 0) & (panel < M)
+        valid[:, 1:] &= panel[:, 1:] != panel[:, :-1]          # a panel crossed twice is split once
+        j = np.clip(panel, 0, M - 1)
+        left, right = src.edges[j], src.edges[j + 1]                                       # (Y, K)
+        cuts = np.clip(xs[:, None, :], left[..., None], right[..., None])                 # (Y, K, K)
+        bounds = np.concatenate([left[..., None], cuts, right[..., None]], -1)
+        half = 0.5 * np.diff(bounds, axis=-1)                                               # (Y, K, K+1)
+        x = bounds[..., :-1, None] + half[..., None] * (t + 1.0)                            # (Y, K, K+1, q)
+        jj = np.broadcast_to(j[..., None, None], x.shape)
+        f = _interpolate(src, jj, x, bary, t)
+        split = (half[..., None] * w * f * noise.pdf(y[:, None, None, None] - a * x - shift)).sum(axis=(2, 3))
+        # the same expression as the node sum above, so that a node at a jump cancels exactly
+        stored = (src.weights[j] * src.values[j] * noise.pdf(y[:, None, None] - xn[src_index[j]])).sum(-1)
+        out = out + np.where(valid, split - stored, 0.0).sum(1)
+    return out.reshape(dst.nodes.shape)
+
+
+def tube_probability(a: float, b: float, x0: float, us: Sequence[float], noise: Noise,
+                     tube: Sequence[tuple[float, float]], nodes: int = 20, panel: float = 1.0) -> float:
+    """P(x_k in [lo_k, hi_k] for k = 1..N) for ``x_{k+1} = a x_k + b u_k + w_k``, w_k iid ``noise``.
+
+    ``nodes`` Gauss-Legendre nodes per panel; panels are at most ``panel * noise.scale`` wide.
+    """
+    width = panel * noise.scale
+    kinks = np.asarray(noise.kinks, float)
+    shift = b * us[0]
+    lo, hi = tube[0]
+    cur = _panels(lo, hi, a * x0 + shift + kinks, width, nodes)
+    cur = _Panels(cur.edges, cur.nodes, cur.weights, noise.pdf(cur.nodes - a * x0 - shift))
+    for k in range(1, len(tube)):
+        lo, hi = tube[k]
+        shift = b * us[k]
+        cuts = (a * cur.edges[:, None] + shift + kinks[None, :]).reshape(-1)
+        nxt = _panels(lo, hi, cuts, width, nodes)
+        cur = _Panels(nxt.edges, nxt.nodes, nxt.weights, _step(cur, nxt, a, shift, noise, nodes))
+    return float((cur.weights * cur.values).sum())
+
+
+@dataclass(frozen=True)
+class Decoupled:
+    """``x_{k+1} = diag(a) x_k + diag(b) u_k + w_k`` with independent coordinates, box sets.
+
+    ``safe``/``target`` are (lo, hi) per coordinate; inputs live in [-u_max, u_max]^n.
+    ``coupled_row`` adds, at every step, the row ``mean(x) <= max(hi) + 1``: redundant on the
+    box (so the probability is unchanged) but not parallel to any box row, which makes the
+    stacked row covariance singular and sends the engine down its time-ordered estimator.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    noises: tuple[Noise, ...]
+    safe: np.ndarray        # (n, 2)
+    target: np.ndarray      # (n, 2)
+    horizon: int
+    u_max: float = 1.0
+    coupled_row: bool = False
+
+    @property
+    def n(self) -> int:
+        return self.a.size
+
+    def _set(self, box: np.ndarray) -> Box | Polytope:
+        if not self.coupled_row:
+            return Box(box[:, 0], box[:, 1])
+        n = self.n
+        H = np.vstack([np.eye(n), -np.eye(n), np.full((1, n), 1.0 / n)])
+        return Polytope(H, np.concatenate([box[:, 1], -box[:, 0], [box[:, 1].max() + 1.0]]))
+
+    def problem(self) -> Problem:
+        system = System(np.diag(self.a), np.diag(self.b), _engine_disturbance(self.noises))
+        tube = (self._set(self.safe),) * (self.horizon - 1) + (self._set(self.target),)
+        return Problem(system, self.horizon, Box(-self.u_max * np.ones(self.n), self.u_max * np.ones(self.n)),
+                       tube, initial_set=Box(self.safe[:, 0], self.safe[:, 1]))
+
+    def coordinate(self, i: int, x0: np.ndarray, U: np.ndarray, nodes: int = 20, panel: float = 1.0) -> float:
+        tube = [tuple(self.safe[i])] * (self.horizon - 1) + [tuple(self.target[i])]
+        return tube_probability(float(self.a[i]), float(self.b[i]), float(x0[i]), list(np.asarray(U)[:, i]),
+                                self.noises[i], tube, nodes, panel)
+
+    def truth(self, x0: np.ndarray, U: np.ndarray, nodes: int = 20, panel: float = 1.0) -> float:
+        """The exact probability of the plan ``U`` (N x n) from ``x0``: a product over coordinates."""
+        x0 = np.asarray(x0, float)
+        if np.any(x0 < self.safe[:, 0]) or np.any(x0 > self.safe[:, 1]):
+            return 0.0
+        return float(np.prod([self.coordinate(i, x0, U, nodes, panel) for i in range(self.n)]))
+
+
+# --- coverage runs: the catalogue shared by tests/test_coverage.py and bench/coverage.py ---------------------
+
+def gaussian_case(n: int, std: tuple[float, float], target: float, coupled_row: bool = False,
+                  seed: int = 5) -> tuple[Decoupled, np.ndarray, np.ndarray]:
+    """A decoupled Gaussian system (N = 10, S = [-1, 1]^n, T = [-target, target]^n), an x0 and a given plan."""
+    rng = np.random.default_rng(seed)
+    case = Decoupled(rng.uniform(0.8, 1.0, n), rng.uniform(0.3, 0.6, n),
+                     tuple(gaussian(0.0, s) for s in rng.uniform(*std, n)), np.tile([-1.0, 1.0], (n, 1)),
+                     np.tile([-target, target], (n, 1)), 10, coupled_row=coupled_row)
+    return case, rng.uniform(-0.3, 0.3, n), rng.uniform(-0.1, 0.1, (10, n))
+
+
+def scalar_case(noise: Noise, a: float = 1.0, horizon: int = 6) -> tuple[Decoupled, np.ndarray, np.ndarray]:
+    """A 1-D chain (S = [-1, 1], T = [-0.5, 0.5]) with any noise, an x0 and a given plan.
+
+    a = 1 keeps the panel count of a uniform noise polynomial in N (for a != 1 the kink
+    images ``a e + b u +- h`` do not coincide and the count grows geometrically).
+    """
+    case = Decoupled(np.array([a]), np.array([0.5]), (noise,), np.array([[-1.0, 1.0]]), np.array([[-0.5, 0.5]]),
+                     horizon)
+    return case, np.array([0.2]), np.array([[0.3, -0.2, 0.1, 0.5, -0.4, 0.0, 0.2, -0.1, 0.3, 0.05][:horizon]]).T
+
+
+def allowed(seeds: int, confidence: float, level: float = 1e-3) -> int:
+    """The most violations consistent with the nominal rate 1 - confidence: P(Bin >= k) > level."""
+    return int(stats.binom.ppf(1.0 - level, seeds, 1.0 - confidence))
+
+
+@dataclass
+class Coverage:
+    violations: int
+    seeds: int
+    limit: int
+    median_s: float
+    sources: set[str]
+
+    @property
+    def passed(self) -> bool:
+        return self.violations <= self.limit
+
+
+def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: float, seeds: int,
+             method: str = "ftbu", first_seed: int = 0, **options: float) -> Coverage:
+    """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds."""
+    import time
+
+    from worker import Options, solve
+    problem = case.problem()
+    truths: dict[bytes, float] = {}
+    violations, times, sources = 0, [], set()
+    for s in range(first_seed, first_seed + seeds):
+        t0 = time.perf_counter()
+        r = solve(problem, x0, method, Options(seed=s, confidence=confidence, **options), input_sequence=U).results[0]
+        times.append(time.perf_counter() - t0)
+        plan = np.asarray(r.input_sequence, float)
+        key = plan.tobytes()
+        if key not in truths:
+            truths[key] = case.truth(x0, plan)
+        violations += int(r.lower_bound > truths[key])
+        sources.add(str(r.bound_source))
+    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources)

@@ -1,0 +1,193 @@
+"""Certificates against exact truths (tests/exact.py): coverage over seeds, the margin, independence.
+
+The full runs (every path, both confidences, 200+ seeds) are ``bench/coverage.py``;
+these are the CI subset, chosen among the configurations that failed before the
+margin floor (docs/certificates.md has the before/after table).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+import worker.engine.ftbu as ftbu
+import worker.engine.sampled as sampled
+from tests import exact
+from worker import Options, solve
+
+NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
+          "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}
+
+
+# --- the truths themselves ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", NOISES)
+def test_exact_converges_by_doubling(name: str) -> None:
+    """N = 10 chains: doubling the nodes and halving the panels changes nothing above 1e-12."""
+    a = 1.0 if name == "uniform" else 0.9
+    case, x0, U = exact.scalar_case(NOISES[name], a=a, horizon=10)
+    coarse, fine = case.truth(x0, U), case.truth(x0, U, nodes=40, panel=0.5)
+    assert 0.05 < coarse < 0.95
+    assert abs(coarse - fine) < 1e-12
+
+
+@pytest.mark.parametrize("name", ["laplace", "uniform"])
+def test_exact_matches_adaptive_quadrature(name: str) -> None:
+    """N = 2: the nested integral by scipy's adaptive quadrature, split at the kinks by hand."""
+    nz = NOISES[name]
+    dist = stats.laplace(0.05, 0.2) if name == "laplace" else stats.uniform(-0.4, 0.9)
+    m1, m2 = 0.2 + 0.5 * 0.3, 0.5 * -0.2          # a = 1: x1 = x0 + b u0 + w, x2 = x1 + b u1 + w
+    kinks = [0.05] if name == "laplace" else [-0.4, 0.5]
+    points = [m1 + k for k in kinks] + [e - m2 - k for e in (-0.5, 0.5) for k in kinks]
+
+    def f(x: float) -> float:
+        return dist.pdf(x - m1) * (dist.cdf(0.5 - x - m2) - dist.cdf(-0.5 - x - m2))
+    ref = integrate.quad(f, -1.0, 1.0, points=[p for p in points if -1 < p < 1], epsabs=1e-14, limit=200)[0]
+    got = exact.tube_probability(1.0, 0.5, 0.2, [0.3, -0.2], nz, [(-1.0, 1.0), (-0.5, 0.5)])
+    assert abs(got - ref) < 1e-12
+
+
+def test_exact_decoupled_matches_simulation() -> None:
+    """The product of 1-D truths against plain simulation of the n-D system, written here."""
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5)
+    rng = np.random.default_rng(0)
+    S = 400_000
+    x = np.tile(x0, (S, 1))
+    ok = np.ones(S, bool)
+    stds = np.array([nz.spec[1][1] for nz in case.noises])
+    for k in range(case.horizon):
+        x = case.a * x + case.b * U[k] + stds * rng.standard_normal((S, 3))
+        box = case.target if k == case.horizon - 1 else case.safe
+        ok &= np.all((x >= box[:, 0]) & (x <= box[:, 1]), axis=1)
+    p = ok.mean()
+    assert abs(case.truth(x0, U) - p) < 4.5 * np.sqrt(p * (1 - p) / S)
+
+
+# --- coverage over seeds (the claim itself) ----------------------------------------------------------------
+
+def _check(c: exact.Coverage) -> None:
+    assert c.passed, f"{c.violations} of {c.seeds} bounds above the exact truth (at most {c.limit} allowed)"
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
+def test_coverage_prioritized_tiny_standard_error() -> None:
+    """n = 10, 100 stacked rows, r ~ 0.91, std_error ~ 1e-9: the issue's failure (17 of 20 above before)."""
+    case, x0, U = exact.gaussian_case(10, (0.05, 0.1), 0.5)
+    c = exact.coverage(case, x0, U, 0.9, 30)
+    assert c.sources == {"sampled"}
+    _check(c)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
+def test_coverage_prioritized_moderate() -> None:
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5)
+    _check(exact.coverage(case, x0, U, 0.9, 40))
+
+
+def test_coverage_time_ordered() -> None:
+    """A redundant coupled row per step makes the row covariance singular: the time-ordered estimator."""
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=True)
+    assert ftbu.prioritized(ftbu.cached_precompute(case.problem())[0], x0, U) is None
+    _check(exact.coverage(case, x0, U, 0.9, 20))
+
+
+def test_boole_never_exceeds_truth() -> None:
+    case, x0, U = exact.gaussian_case(10, (0.05, 0.1), 0.5)
+    for plan in (U, None):
+        c = exact.coverage(case, x0, plan, 0.9, 3, method="chance")
+        assert c.violations == 0 and c.sources == {"boole"}
+
+
+def test_coverage_sampled_laplace() -> None:
+    case, x0, U = exact.scalar_case(NOISES["laplace"], a=0.9)
+    _check(exact.coverage(case, x0, U, 0.9, 40, tolerance=1e-2))
+
+
+# --- the margin is the documented one (a halved or missing margin fails here) ------------------------------
+
+@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
+@pytest.mark.parametrize("coupled", [False, True])
+def test_rqmc_margin_is_at_least_t_times_se_plus_floor(coupled: bool) -> None:
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=coupled)
+    for conf in (0.9, 0.99):
+        o = Options(seed=3, confidence=conf)
+        r = solve(case.problem(), x0, "ftbu", o, input_sequence=U).results[0]
+        assert r.bound_source == "sampled"
+        t = stats.t.ppf(conf, o.randomizations - 1)
+        floor = np.log(1.0 / (1.0 - conf)) / r.samples
+        assert r.lower_bound <= r.estimate - t * r.std_error - floor
+        assert r.lower_bound > 0.0
+
+
+def test_clopper_pearson_margin() -> None:
+    case, x0, U = exact.scalar_case(NOISES["uniform"])
+    for conf in (0.9, 0.99):
+        r = solve(case.problem(), x0, "ftbu", Options(seed=1, confidence=conf, tolerance=1e-2),
+                  input_sequence=U).results[0]
+        hits = round(r.estimate * r.samples)
+        assert r.lower_bound <= stats.beta.ppf(1.0 - conf, hits, r.samples - hits + 1) + 1e-15
+        assert r.lower_bound > 0.0
+
+
+# --- certification points are not the optimizer's ----------------------------------------------------------
+
+def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Spies on the point sets handed out and on the estimates computed: the returned estimate
+    must come from a point set that is neither the optimizer's nor a prefix-sharing twin of it."""
+    handed: list[tuple[int, np.ndarray]] = []
+    estimates: list[tuple[float, np.ndarray]] = []
+    get = ftbu._Points.get
+
+    def spy_get(self: ftbu._Points, dim: int, stream: int, per: int) -> ftbu.PointSet:
+        ps = get(self, dim, stream, per)
+        handed.append((stream, ps.points))
+        return ps
+    real_dense = ftbu.estimate_dense
+
+    def spy_dense(factor: object, ps: ftbu.PointSet) -> ftbu.Estimate:
+        e = real_dense(factor, ps)
+        estimates.append((e.value, ps.points))
+        return e
+    monkeypatch.setattr(ftbu._Points, "get", spy_get)
+    monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
+    ftbu._Points._cache.clear()
+    case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
+    r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
+    ftbu._Points._cache.clear()
+    assert r.bound_source == "sampled" and r.iterations > 0
+    optimizer = [p for s, p in handed if s == ftbu._OPT_STREAM]
+    assert optimizer, "the optimizer's point set was not drawn through the point cache"
+    used = [p for v, p in estimates if v == r.estimate]
+    assert len(used) == 1
+    final = used[0]
+    for opt in optimizer:
+        assert not np.shares_memory(final, opt)
+        k = min(len(opt), len(final))
+        assert not np.any(np.all(np.isclose(final[:k, None, :min(opt.shape[1], final.shape[1])],
+                                            opt[None, :k, :min(opt.shape[1], final.shape[1])]), axis=-1))
+
+
+def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The hits behind the returned estimate come from trajectories that share no row with the optimizer's."""
+    calls: list[tuple[np.ndarray, int]] = []
+    real = sampled.hit_count
+
+    def spy(rows: object, noise: np.ndarray, x0: np.ndarray, U: np.ndarray) -> int:
+        k = real(rows, noise, x0, U)
+        calls.append((noise, k))
+        return k
+    monkeypatch.setattr(sampled, "hit_count", spy)
+    sampled._cache.clear()
+    case, x0, _ = exact.scalar_case(NOISES["laplace"], a=0.9)
+    problem = case.problem()
+    r = solve(problem, x0, "ftbu", Options(seed=4, confidence=0.9, tolerance=1e-2)).results[0]
+    draws, _ = sampled._draws(problem, Options(seed=4))
+    sampled._cache.clear()
+    opt_rows = {row.tobytes() for row in draws.noise}
+    fresh = [(noise, k) for noise, k in calls if not np.shares_memory(noise, draws.noise)]
+    assert sum(len(n) for n, _ in fresh) >= r.samples
+    cert = fresh[-int(np.ceil(r.samples / sampled._CHUNK)):]
+    assert sum(len(n) for n, _ in cert) == r.samples
+    assert sum(k for _, k in cert) == round(r.estimate * r.samples)
+    assert not any(row.tobytes() in opt_rows for noise, _ in cert for row in noise)
