@@ -12,10 +12,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linprog, minimize
 
+from .errors import InvalidProblem
 from .problem import Problem
 from .sets import Box, Polytope
 
@@ -63,7 +65,7 @@ def make_feasible(problem: Problem, U: np.ndarray) -> np.ndarray:
         return U
     centre = interior_point(problem)
     if not problem.input_feasible(centre[None, :]):
-        raise ValueError("input_set: could not find a strictly feasible input")
+        raise InvalidProblem("input_set", "could not find a strictly feasible input")
     lo, hi = 0.0, 1.0                        # largest step from the centre that stays feasible
     for _ in range(60):
         mid = 0.5 * (lo + hi)
@@ -82,7 +84,7 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
              ftol: float = 1e-9) -> Outcome:
     """Maximize ``fun`` (value, gradient w.r.t. U flattened) over U in U^N from ``U0``."""
     N, m = problem.horizon, problem.m
-    best = {"f": -np.inf, "x": make_feasible(problem, U0).ravel()}
+    best: dict[str, Any] = {"f": -np.inf, "x": make_feasible(problem, U0).ravel()}
     timed_out = False
 
     def neg(xf: np.ndarray) -> tuple[float, np.ndarray]:
