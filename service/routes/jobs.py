@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Response
 
 from ..deps import ComputeDep, JobsDep, bearer
 from ..errors import ERROR_RESPONSES, ApiError
-from ..models import ErrorResponse, Job, JobCreated, UnderapproxRequest
+from ..models import ErrorResponse, Job, JobCreated, JobRequest
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(bearer)])
 
@@ -24,9 +24,10 @@ def _found(job: dict[str, Any] | None, job_id: str) -> dict[str, Any]:
 
 @router.post("", status_code=202, response_model=JobCreated, responses=ERROR_RESPONSES, operation_id="create_job",
              summary="Submit a job",
-             description="The same body as `POST /v1/underapprox`; answers at once with the job id "
-                         "(and its URL in `Location`). Poll `GET /v1/jobs/{id}` for the result.")
-async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDep, response: Response
+             description="The same body as `POST /v1/underapprox`, or as `POST /v1/reach_sets` with "
+                         '`"kind": "reach_set"`; answers at once with the job id (and its URL in `Location`). '
+                         "Poll `GET /v1/jobs/{id}` for the result.")
+async def create_job(body: JobRequest, compute: ComputeDep, jobs: JobsDep, response: Response
                      ) -> dict[str, Any]:
     job_id = jobs.submit(compute.prepare(body))
     response.headers["Location"] = f"/v1/jobs/{job_id}"
@@ -34,7 +35,8 @@ async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDe
 
 
 @router.get("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="get_job", summary="Get a job",
-            description="Status, progress (fraction of the initial states done), and the result or the error.")
+            description="Status, progress (fraction of the initial states, or of a reach set's rays, done), "
+                        "and the result or the error.")
 async def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
     return _found(jobs.get(job_id), job_id)
 
