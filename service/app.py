@@ -22,7 +22,7 @@ from .jobs import JobManager, JobStore
 from .metrics import Metrics
 from .middleware import RequestContext
 from .offload import Offload
-from .routes import health, jobs, systems, underapprox
+from .routes import docs, health, jobs, reach_sets, systems, underapprox
 from .settings import Settings
 from .systems import SystemStore
 
@@ -82,7 +82,8 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             app.state.jobs = None
 
     app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
-                  description=DESCRIPTION, lifespan=lifespan, redirect_slashes=False)
+                  description=DESCRIPTION, lifespan=lifespan, docs_url=None, redoc_url=None,
+                  redirect_slashes=False)
     app.state.settings = settings
     app.state.compute = compute
     app.state.metrics = metrics
@@ -91,9 +92,10 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     install_handlers(app)
     token = settings.token.get_secret_value() if settings.token else None
     auth = [Depends(bearer)] if token else []     # the OpenAPI declares bearer auth only when it is on
-    for module in (underapprox, jobs, systems):
+    for module in (underapprox, reach_sets, jobs, systems):
         app.include_router(module.router, dependencies=auth)
     app.include_router(health.router)
+    docs.install(app)
     app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes,
                        max_headers=settings.max_headers)
     if settings.cors_origins:

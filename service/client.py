@@ -31,6 +31,8 @@ from .models import (
     Health,
     Job,
     JobCreated,
+    ReachSetRequest,
+    ReachSetResponse,
     Ready,
     RegisteredSystem,
     SystemSpec,
@@ -38,8 +40,8 @@ from .models import (
     UnderapproxResponse,
 )
 
-__all__ = ["AsyncClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError", "OverloadedError",
-           "ServiceError", "UnauthorizedError"]
+__all__ = ["AsyncClient", "BaseClient", "Client", "ComputeError", "InvalidRequestError", "NotFoundError",
+           "OverloadedError", "PolicyRunner", "ServiceError", "UnauthorizedError", "blend_plan"]
 
 Request = UnderapproxRequest | Mapping[str, Any]
 _FINAL = {"succeeded", "failed", "cancelled", "interrupted"}
@@ -104,24 +106,63 @@ def _raise_for(response: httpx.Response) -> None:
         body = {}
     if not isinstance(body, dict):
         body = {}
-    retry = response.headers.get("Retry-After")
     cls = _BY_STATUS.get(response.status_code, ServiceError)
     raise cls(response.status_code, body.get("code", "error"), body.get("message", response.text[:200]),
               body.get("request_id") or response.headers.get("X-Request-ID"), body.get("detail"),
-              float(retry) if retry and retry.replace(".", "", 1).isdigit() else None)
+              _retry_seconds(response))
 
 
-def _headers(token: str | None) -> dict[str, str]:
-    return {"Authorization": f"Bearer {token}"} if token else {}
+def _retry_seconds(response: httpx.Response) -> float | None:
+    """The ``Retry-After`` header in seconds (None when absent or not a number)."""
+    retry = response.headers.get("Retry-After")
+    return float(retry) if retry and retry.replace(".", "", 1).isdigit() else None
 
 
-class Client:
+class BaseClient:
+    """What :class:`Client` and :class:`AsyncClient` share, everything but the I/O (as in httpx):
+    headers, request bodies, error decoding, the 503 retry decision and the job-polling deadline."""
+
+    def __init__(self, token: str | None, retries: int) -> None:
+        self.retries = retries
+        self._headers = {"Authorization": f"Bearer {token}"} if token else {}
+
+    @staticmethod
+    def _json(body: Any) -> Any:
+        return None if body is None else _jsonable(body)
+
+    def _retry_after(self, response: httpx.Response, attempt: int) -> float | None:
+        """Seconds to wait before retrying ``response`` (an overloaded 503 with retries left), else None."""
+        if response.status_code != 503 or attempt >= self.retries:
+            return None
+        return _retry_seconds(response) or 1.0
+
+    @staticmethod
+    def _decode(response: httpx.Response) -> Any:
+        """The JSON body of a 2xx answer; a :class:`ServiceError` subclass for any other."""
+        _raise_for(response)
+        return response.json()
+
+    @staticmethod
+    def _deadline(timeout: float | None) -> float | None:
+        return None if timeout is None else time.monotonic() + timeout
+
+    @staticmethod
+    def _finished(job: Job, deadline: float | None, timeout: float | None) -> bool:
+        """Whether polling can stop (the job is final); ``TimeoutError`` past the deadline."""
+        if job.status in _FINAL:
+            return True
+        if deadline is not None and time.monotonic() > deadline:
+            raise TimeoutError(f"job {job.id} still {job.status} after {timeout} s")
+        return False
+
+
+class Client(BaseClient):
     """Synchronous client.  ``retries``: how often to retry a 503 after its ``Retry-After``."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
                  timeout: float = 120.0, retries: int = 0, transport: httpx.BaseTransport | None = None) -> None:
-        self.retries = retries
-        self._http = httpx.Client(base_url=base_url, headers=_headers(token), timeout=timeout, transport=transport)
+        super().__init__(token, retries)
+        self._http = httpx.Client(base_url=base_url, headers=self._headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> Client:
         return self
@@ -135,19 +176,20 @@ class Client:
     def _call(self, method: str, path: str, body: Any = None) -> Any:
         attempt = 0
         while True:
-            response = self._http.request(method, path, json=None if body is None else _jsonable(body))
-            try:
-                _raise_for(response)
-                return response.json()
-            except OverloadedError as exc:
-                if attempt >= self.retries:
-                    raise
-                attempt += 1
-                time.sleep(exc.retry_after or 1.0)
+            response = self._http.request(method, path, json=self._json(body))
+            delay = self._retry_after(response, attempt)
+            if delay is None:
+                return self._decode(response)
+            attempt += 1
+            time.sleep(delay)
 
     def underapprox(self, request: Request) -> UnderapproxResponse:
         """Solve now (``POST /v1/underapprox``)."""
         return UnderapproxResponse.model_validate(self._call("POST", "/v1/underapprox", request))
+
+    def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
+        """A certified reach set now (``POST /v1/reach_sets``); plans for its points: :func:`blend_plan`."""
+        return ReachSetResponse.model_validate(self._call("POST", "/v1/reach_sets", request))
 
     def submit_job(self, request: Request) -> JobCreated:
         """Queue a job (``POST /v1/jobs``)."""
@@ -161,14 +203,10 @@ class Client:
 
     def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
         """Poll until the job has finished (any final status); ``TimeoutError`` after ``timeout`` seconds."""
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = self.get_job(job_id)
-            if job.status in _FINAL:
-                return job
-            if end is not None and time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+        deadline = self._deadline(timeout)
+        while not self._finished(job := self.get_job(job_id), deadline, timeout):
             time.sleep(poll_s)
+        return job
 
     def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
         """Store a system once (``POST /v1/systems``); pass ``.id`` as a request's ``system`` afterwards."""
@@ -184,14 +222,14 @@ class Client:
         return Ready.model_validate(self._call("GET", "/readyz"))
 
 
-class AsyncClient:
+class AsyncClient(BaseClient):
     """Asynchronous client (the same methods as :class:`Client`, awaitable)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", *, token: str | None = None,
                  timeout: float = 120.0, retries: int = 0,
                  transport: httpx.AsyncBaseTransport | None = None, limits: httpx.Limits | None = None) -> None:
-        self.retries = retries
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(token), timeout=timeout,
+        super().__init__(token, retries)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=self._headers, timeout=timeout,
                                        transport=transport, limits=limits or httpx.Limits())
 
     async def __aenter__(self) -> AsyncClient:
@@ -206,18 +244,18 @@ class AsyncClient:
     async def _call(self, method: str, path: str, body: Any = None) -> Any:
         attempt = 0
         while True:
-            response = await self._http.request(method, path, json=None if body is None else _jsonable(body))
-            try:
-                _raise_for(response)
-                return response.json()
-            except OverloadedError as exc:
-                if attempt >= self.retries:
-                    raise
-                attempt += 1
-                await asyncio.sleep(exc.retry_after or 1.0)
+            response = await self._http.request(method, path, json=self._json(body))
+            delay = self._retry_after(response, attempt)
+            if delay is None:
+                return self._decode(response)
+            attempt += 1
+            await asyncio.sleep(delay)
 
     async def underapprox(self, request: Request) -> UnderapproxResponse:
         return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
+
+    async def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
+        return ReachSetResponse.model_validate(await self._call("POST", "/v1/reach_sets", request))
 
     async def submit_job(self, request: Request) -> JobCreated:
         return JobCreated.model_validate(await self._call("POST", "/v1/jobs", request))
@@ -229,14 +267,10 @@ class AsyncClient:
         return Job.model_validate(await self._call("DELETE", f"/v1/jobs/{job_id}"))
 
     async def wait_job(self, job_id: str, timeout: float | None = None, poll_s: float = 0.1) -> Job:
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = await self.get_job(job_id)
-            if job.status in _FINAL:
-                return job
-            if end is not None and time.monotonic() > end:
-                raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
+        deadline = self._deadline(timeout)
+        while not self._finished(job := await self.get_job(job_id), deadline, timeout):
             await asyncio.sleep(poll_s)
+        return job
 
     async def register_system(self, system: SystemSpec | Mapping[str, Any]) -> RegisteredSystem:
         return RegisteredSystem.model_validate(await self._call("POST", "/v1/systems", system))
@@ -249,3 +283,123 @@ class AsyncClient:
 
     async def ready(self) -> Ready:
         return Ready.model_validate(await self._call("GET", "/readyz"))
+
+
+def blend_plan(reach_set: BaseModel | Mapping[str, Any], x0: Any, tol: float = 1e-7) -> list[list[float]]:
+    """A plan for any ``x0`` of a reach set's hull: the vertices' plans blended with barycentric weights.
+
+    The weights l >= 0, sum l = 1, sum l_i v_i = x0 come from a linear program; the plan
+    sum l_i U_i lies in the input set (it is convex) and, by the joint log-concavity of the
+    probability, succeeds with probability at least the threshold from x0.  Certify it with
+    ``/v1/underapprox`` (``input_sequence``).  ``ValueError`` when x0 is not in the hull (up
+    to ``tol`` times the vertices' scale).  Needs numpy and scipy (imported here, not with the client).
+    """
+    import numpy as np
+    from scipy.optimize import linprog
+
+    body = reach_set.model_dump() if isinstance(reach_set, BaseModel) else reach_set
+    vertices = body["vertices"]
+    if not vertices:
+        raise ValueError("the reach set has no vertices")
+    V = np.array([v["x0"] for v in vertices], dtype=float)          # K x n
+    plans = np.array([v["input_sequence"] for v in vertices], dtype=float)   # K x N x m
+    x = np.asarray(x0, dtype=float).reshape(-1)
+    K, n = V.shape
+    # minimize the L1 residual |V^T l - x| over the simplex: zero exactly when x is in the hull
+    c = np.concatenate([np.zeros(K), np.ones(2 * n)])
+    A_eq = np.block([[V.T, np.eye(n), -np.eye(n)], [np.ones((1, K)), np.zeros((1, 2 * n))]])
+    b_eq = np.concatenate([x, [1.0]])
+    res = linprog(c, A_eq=A_eq, b_eq=b_eq, bounds=[(0, None)] * (K + 2 * n), method="highs")
+    scale = 1.0 + float(np.abs(V).max())
+    if res.status != 0 or res.fun > tol * scale:
+        raise ValueError(f"x0 is not in the reach set's hull (distance {res.fun:.3g} in the L1 norm)")
+    weights = np.clip(res.x[:K], 0.0, None)
+    weights /= weights.sum()
+    U = np.tensordot(weights, plans, axes=1)
+    # rounding must not leave the range the vertex plans span (each of them is feasible)
+    blended: list[list[float]] = np.clip(U, plans.min(axis=0), plans.max(axis=0)).tolist()
+    return blended
+
+
+class PolicyRunner:
+    """Applies an affine disturbance-feedback policy (``method: "affine"``) step by step::
+
+        runner = PolicyRunner.from_request(result.policy, request)
+        x = x0
+        for k in range(horizon):
+            u = runner.input(x)          # x_k as observed -> u_k, always inside the input set
+            x = plant(x, u)              # the real system moves (disturbed)
+
+    ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the innovations ``e_j = x_{j+1} - A_j x_j - B_j u_j``
+    computed from the observed states and the inputs actually applied; ``sat`` is clipping for a
+    box input set and, for a polytope, the pull toward its Chebyshev centre (the map the
+    certificate assumes).  Needs numpy (and scipy for a polytope), imported here.
+    """
+
+    def __init__(self, policy: BaseModel | Mapping[str, Any], A: Any, B: Any,
+                 input_set: BaseModel | Mapping[str, Any]) -> None:
+        import numpy as np
+
+        body = policy.model_dump() if isinstance(policy, BaseModel) else policy
+        self._d = np.asarray(body["offsets"], dtype=float)
+        self._K = np.asarray(body["feedback"], dtype=float)
+        N, m = self._d.shape
+        A_, B_ = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+        self._A = A_ if A_.ndim == 3 else np.broadcast_to(A_, (N, *A_.shape))
+        self._B = B_ if B_.ndim == 3 else np.broadcast_to(B_, (N, *B_.shape))
+        self._n = self._A.shape[1]
+        if self._K.shape != (N * m, N * self._n):
+            raise ValueError(f"policy.feedback: expected {N * m} x {N * self._n}, got {self._K.shape}")
+        s = input_set.model_dump() if isinstance(input_set, BaseModel) else input_set
+        self._H: np.ndarray | None
+        if s.get("H") is not None:
+            from scipy.optimize import linprog
+            self._H, self._g = np.asarray(s["H"], dtype=float), np.asarray(s["g"], dtype=float)
+            norms = np.linalg.norm(self._H, axis=1)
+            res = linprog(np.r_[np.zeros(m), -1.0], A_ub=np.c_[self._H, norms], b_ub=self._g,
+                          bounds=[(None, None)] * m + [(0, 1e6)], method="highs")
+            self._centre = res.x[:m]
+        else:
+            self._lo = np.array([-np.inf if v is None else v for v in s["lower"]], dtype=float)
+            self._hi = np.array([np.inf if v is None else v for v in s["upper"]], dtype=float)
+            self._H = None
+        self._e = np.zeros(N * self._n)
+        self._k = 0
+        self._last: tuple[Any, Any] | None = None
+
+    @classmethod
+    def from_request(cls, policy: BaseModel | Mapping[str, Any], request: Request) -> PolicyRunner:
+        """The runner for a policy answered to ``request`` (whose ``system`` must be given inline)."""
+        body = request.model_dump() if isinstance(request, BaseModel) else request
+        system = body["system"]
+        if isinstance(system, str):
+            raise ValueError("system: a registered id; construct PolicyRunner(policy, A, B, input_set) instead")
+        return cls(policy, system["A"], system["B"], body["input_set"])
+
+    def _saturate(self, v: Any) -> Any:
+        import numpy as np
+        if self._H is None:
+            return np.clip(v, self._lo, self._hi)
+        c = self._centre
+        t = float(np.max(self._H @ (v - c) / (self._g - self._H @ c)))
+        if t <= 1.0:
+            return v
+        u = c + (v - c) / t * (1.0 - 1e-12)
+        return u if np.all(self._H @ u <= self._g) else c
+
+    def input(self, x: Any) -> list[float]:
+        """The input for the observed state ``x`` of the current step (then the step advances)."""
+        import numpy as np
+        x = np.asarray(x, dtype=float).reshape(-1)
+        k, n = self._k, self._n
+        m = self._d.shape[1]
+        if k >= self._d.shape[0]:
+            raise IndexError("the policy's horizon is over")
+        if self._last is not None:
+            x_prev, u_prev = self._last
+            self._e[(k - 1) * n:k * n] = x - self._A[k - 1] @ x_prev - self._B[k - 1] @ u_prev
+        v = self._d[k] + self._K[k * m:(k + 1) * m] @ self._e
+        u = self._saturate(v)
+        self._last = (x, u)
+        self._k += 1
+        return [float(a) for a in u]

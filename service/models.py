@@ -24,14 +24,17 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from worker.engine.disturbances import DISTURBANCES
 from worker.engine.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
     "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
     "UniformDisturbance",
-    "Job", "JobCreated", "JobError", "JobStatus", "Options", "PolytopeSet", "QueryResult", "Ready",
+    "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
+    "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
+    "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
 ]
 
 
@@ -109,7 +112,7 @@ ConvexSet = Annotated[
 
 class GaussianDisturbance(_Model):
     """`w ~ N(mean, cov)`: `cov` symmetric positive semidefinite (singular allowed), checked to a
-    relative eigenvalue tolerance of 1e-9 (`worker.engine.problem.PSD_TOL`)."""
+    relative eigenvalue tolerance of 1e-9."""
 
     type: Literal["gaussian"]
     mean: Vector
@@ -162,8 +165,9 @@ Disturbance = Annotated[
     | GaussianMixtureDisturbance | SamplesDisturbance,
     Field(discriminator="type"),
 ]
-DISTURBANCE_TYPES = ("gaussian", "student_t", "laplace", "uniform", "gaussian_mixture", "samples")
-"""The `type` tags of :data:`Disturbance` (the exact Genz estimator is Gaussian-only; the others are sampled)."""
+DISTURBANCE_TYPES = tuple(DISTURBANCES)
+"""The `type` tags of :data:`Disturbance`, from the engine's registry (a test checks every model against
+its engine type's ``FIELDS``; the exact Genz estimator is Gaussian-only, the others are sampled)."""
 
 
 class SystemSpec(_Model):
@@ -216,6 +220,10 @@ class Options(_Model):
                                                         "function on the grid in `grid`.")
 
 
+def _count_or_vectors(value: Any) -> str:
+    return "vectors" if isinstance(value, list) else "count"
+
+
 def _system_kind(value: Any) -> str:
     return "ref" if isinstance(value, str) else "spec"
 
@@ -231,8 +239,8 @@ class RegisteredSystem(BaseModel):
     system: SystemSpec
 
 
-class UnderapproxRequest(_Model):
-    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+class ProblemSpec(_Model):
+    """What every computation is about: a system, a horizon and the sets (the fields requests share)."""
 
     system: Annotated[
         Annotated[SystemSpec, Tag("spec")] | Annotated[SystemId, Tag("ref")],
@@ -247,6 +255,11 @@ class UnderapproxRequest(_Model):
     target_set: ConvexSet | None = Field(None, description="T: x_N must lie in it.")
     tube: Annotated[list[ConvexSet], Field(min_length=1, fail_fast=True)] | None = Field(
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
+
+
+class UnderapproxRequest(ProblemSpec):
+    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+
     x0: Annotated[
         Annotated[Vector, Tag("point")]
         | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
@@ -255,13 +268,42 @@ class UnderapproxRequest(_Model):
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
-    method: Literal["ftbu", "chance", "dp"] = Field(
+    method: Literal["ftbu", "chance", "dp", "affine"] = Field(
         "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
-        "`dp`: grid dynamic programming (n <= 4, bounded sets).")
+        "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
+        "disturbance-feedback policy (Gaussian disturbances).")
     options: Options = Field(default_factory=Options)
 
 
+class SliceSpec(_Model):
+    """The initial states with `E x0 = f` (e.g. fixed initial velocities): q rows of n entries."""
+
+    E: Matrix
+    f: Vector
+
+
+class ReachSetRequest(ProblemSpec):
+    """A stochastic reach set: the initial states (in a slice) that succeed with probability >= threshold."""
+
+    threshold: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] = Field(
+        description="theta: the set's initial states succeed with probability at least this.")
+    slice: SliceSpec | None = Field(None, description="Only initial states with E x0 = f (default: all of R^n).")
+    directions: Annotated[
+        Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer), Tag("count")]
+        | Annotated[Annotated[list[Vector], Field(min_length=1, max_length=1024)], Tag("vectors")],
+        Discriminator(_count_or_vectors),
+        Field(description="How many ray directions, spread evenly over the slice (in two dimensions evenly "
+              "spaced angles; in one, +-1), or the directions themselves (nonzero vectors with E d = 0)."),
+    ] = 20
+    method: Literal["ftbu", "chance"] = Field(
+        "ftbu", description="`ftbu`: vertices with sampled certificates (at least as large as chance's); "
+        "`chance`: vertices with Boole's analytic bound (no sampling error).")
+    options: Options = Field(default_factory=Options, description="As for `/v1/underapprox`; `confidence` "
+                             "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
+
+
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
+                        "count", "vectors", "underapprox", "reach_set",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -270,18 +312,28 @@ strips them, and a disturbance type tag right after ``disturbance``."""
 # --- responses ----------------------------------------------------------------------------------
 
 
+class Policy(BaseModel):
+    """`u_k = sat(offsets[k] + sum_{j<k} K_{k,j} e_j)`, `e_j = x_{j+1} - A_j x_j - B_j u_j` the observed
+    innovation, `sat` clipping to a box input set (a polytope: the pull toward its Chebyshev centre)."""
+
+    offsets: list[list[float]] = Field(description="N rows of m: d_k.")
+    feedback: list[list[float]] = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k.")
+
+
 class QueryResult(BaseModel):
     """The answer for one initial state (fields that do not apply to the method are null)."""
 
     x0: list[float]
     lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
-                                      "requested confidence for the returned input_sequence.")
+                                      "requested confidence for the returned input_sequence (affine: the policy).")
     estimate: float | None = Field(None, description="The point estimate behind the bound.")
     std_error: float | None = None
     input_sequence: list[list[float]] | None = Field(None, description="N rows of m inputs.")
     status: str = Field(description="`optimal`, `time_limit`, `infeasible`, `checked`, ...")
     message: str | None = None
-    bound_source: str | None = Field(None, description="`sampled` (RQMC certificate) or `boole` (analytic).")
+    bound_source: str | None = Field(None, description="`sampled` (RQMC certificate) or `boole` (analytic); "
+                                     "affine: `joint` (tube and unsaturated-input rows, RQMC) or `saturated_mc` "
+                                     "(Clopper-Pearson on simulated saturated trajectories).")
     chance_bound: float | None = Field(None, description="Boole's analytic lower bound.")
     samples: int | None = None
     iterations: int | None = None
@@ -289,6 +341,8 @@ class QueryResult(BaseModel):
     mc_std_error: float | None = None
     value: float | None = Field(None, description="DP only: the grid approximation of V*(x0), not a bound.")
     first_input: list[float] | None = Field(None, description="DP only: the DP policy at x0.")
+    policy: Policy | None = Field(None, description="affine only: the policy whose saturated closed loop "
+                                  "lower_bound certifies.")
     solve_s: float = 0.0
 
 
@@ -316,6 +370,90 @@ class UnderapproxResponse(BaseModel):
     grid: dict[str, Any] | None = Field(None, description="DP only: the grid actually used.")
 
 
+class UnderapproxJob(UnderapproxRequest):
+    """`POST /v1/jobs` body for an underapprox computation (`kind` may be omitted)."""
+
+    kind: Literal["underapprox"] = "underapprox"
+
+
+class ReachSetJob(ReachSetRequest):
+    """`POST /v1/jobs` body for a reach set."""
+
+    kind: Literal["reach_set"]
+
+
+def _job_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "reach_set" if value.get("kind") == "reach_set" else "underapprox"
+    return "reach_set" if isinstance(value, ReachSetRequest) else "underapprox"
+
+
+JobRequest = Annotated[
+    Annotated[UnderapproxJob, Tag("underapprox")] | Annotated[ReachSetJob, Tag("reach_set")],
+    Discriminator(_job_kind),
+    Field(description='An `/v1/underapprox` body, or a `/v1/reach_sets` body with `"kind": "reach_set"`.'),
+]
+
+
+class ReachAnchor(BaseModel):
+    """The slice's initial state with the largest certified probability (not a vertex of the hull)."""
+
+    x0: list[float]
+    lower_bound: float = Field(description="Certified at `confidence`.")
+    input_sequence: list[list[float]]
+    bound_source: str | None = None
+    status: str
+
+
+class ReachVertex(BaseModel):
+    """The end of one ray: its plan succeeds with probability >= lower_bound >= threshold."""
+
+    x0: list[float]
+    direction: list[float]
+    step: float = Field(description="t: x0 = anchor + t * direction.")
+    lower_bound: float = Field(description="Certified at `vertex_confidence` (`boole`: exact).")
+    input_sequence: list[list[float]]
+    bound_source: str | None = Field(None, description="`sampled` (fresh RQMC points) or `boole` (analytic).")
+    status: str = Field(description="`boundary`, `safe_set_edge`, `unbounded`, `boole_fallback` (the sampled "
+                        "certificate fell short: the Boole vertex is used) or `time_limit`.")
+    evaluations: int
+
+
+class ReachPolytope(BaseModel):
+    """The hull: `H x <= g` within `E x = f`."""
+
+    H: list[list[float]]
+    g: list[float]
+    E: list[list[float]]
+    f: list[float]
+
+
+class ReachTiming(BaseModel):
+    """Seconds: the anchor, the rays (all workers, wall clock), the hull, and the whole request."""
+
+    queue_s: float = 0.0
+    anchor_s: float = 0.0
+    rays_s: float = 0.0
+    hull_s: float = 0.0
+    total_s: float = 0.0
+
+
+class ReachSetResponse(BaseModel):
+    status: str = Field(description="`ok`, `empty` (nothing reaches the threshold, or the slice misses S) or "
+                        "`time_limit` (the vertices found in time: a smaller hull, still certified).")
+    message: str | None = None
+    method: str
+    threshold: float
+    confidence: float = Field(description="The whole hull holds at this confidence (union bound over vertices).")
+    vertex_confidence: float
+    directions: int
+    anchor: ReachAnchor | None
+    vertices: list[ReachVertex]
+    polytope: ReachPolytope | None
+    volume: float = Field(description="Measure of the hull within the slice (an area in two dimensions).")
+    timing: ReachTiming
+
+
 class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
@@ -340,12 +478,13 @@ class Job(BaseModel):
 
     id: str
     status: JobStatus
-    progress: float = Field(description="Fraction of the initial states done, 0..1.")
+    progress: float = Field(description="Fraction of the initial states (a reach set: of its rays) done, 0..1.")
     method: str
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None
-    result: UnderapproxResponse | None = None
+    kind: Literal["underapprox", "reach_set"] = "underapprox"
+    result: UnderapproxResponse | ReachSetResponse | None = None
     error: JobError | None = None
 
 

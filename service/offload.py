@@ -22,7 +22,6 @@ from fastapi import Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, ValidationError
 
 __all__ = ["JSONBodyRoute", "Offload", "json_response"]
 
@@ -52,9 +51,9 @@ def _is_json(request: Request) -> bool:
     return kind == "application/json" or (kind.startswith("application/") and kind.endswith("+json"))
 
 
-def _parse(body: bytes, model: type[BaseModel]) -> BaseModel:
-    """Decode and validate ``body``; FastAPI's :class:`RequestValidationError` when invalid (the same
-    errors FastAPI would raise, so the 422 is unchanged)."""
+def _parse(body: bytes, field: Any) -> Any:
+    """Decode ``body`` and validate it as FastAPI would (``field`` is the route's body field);
+    FastAPI's :class:`RequestValidationError` when invalid, so the 422 is the same."""
     try:
         data = json.loads(body)
     except json.JSONDecodeError as exc:
@@ -63,33 +62,31 @@ def _parse(body: bytes, model: type[BaseModel]) -> BaseModel:
     except UnicodeDecodeError:
         raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": "the body is not UTF-8",
                                        "input": {}}]) from None
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
-                                     ) from None
+    value, errors = field.validate(data, {}, loc=("body",))
+    if errors:
+        raise RequestValidationError(errors)
+    return value
 
 
 class JSONBodyRoute(APIRoute):
     """An :class:`~fastapi.routing.APIRoute` whose JSON body is decoded and validated in the offload pool.
 
     The validated model is handed to FastAPI as the already-decoded body (an instance of the
-    body's model passes FastAPI's own validation as is), so the OpenAPI document and the
-    endpoint's signature are unchanged.
+    body's model, or of a member of a union of models, passes FastAPI's own validation as is),
+    so the OpenAPI document and the endpoint's signature are unchanged.
     """
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
         field = self.body_field
-        model = field.field_info.annotation if field is not None else None
-        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        if field is None:
             return handler
 
         async def parse_then_handle(request: Request) -> Response:
             body = await request.body()
             if body and _is_json(request):
                 offload: Offload = request.app.state.offload
-                request._json = await offload.run(_parse, body, model)
+                request._json = await offload.run(_parse, body, field)
             return await handler(request)
 
         return parse_then_handle

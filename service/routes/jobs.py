@@ -9,7 +9,7 @@ from fastapi import APIRouter, Response
 from ..deps import ComputeDep, JobsDep, OffloadDep
 from ..errors import ERROR_RESPONSES, ApiError
 from ..jobs import JobManager
-from ..models import ErrorResponse, Job, JobCreated, UnderapproxRequest
+from ..models import ErrorResponse, Job, JobCreated, JobRequest
 from ..offload import JSONBodyRoute, json_response
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
@@ -31,9 +31,10 @@ def _job_response(jobs: JobManager, job_id: str, cancel: bool) -> Response:
 
 @router.post("", status_code=202, response_model=JobCreated, responses=ERROR_RESPONSES, operation_id="create_job",
              summary="Submit a job",
-             description="The same body as `POST /v1/underapprox`; answers at once with the job id "
-                         "(and its URL in `Location`). Poll `GET /v1/jobs/{id}` for the result.")
-async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDep, offload: OffloadDep,
+             description="The same body as `POST /v1/underapprox`, or as `POST /v1/reach_sets` with "
+                         '`"kind": "reach_set"`; answers at once with the job id (and its URL in `Location`). '
+                         "Poll `GET /v1/jobs/{id}` for the result.")
+async def create_job(body: JobRequest, compute: ComputeDep, jobs: JobsDep, offload: OffloadDep,
                      response: Response) -> dict[str, Any]:
     job_id = await offload.run(lambda: jobs.submit(compute.prepare(body)))
     response.headers["Location"] = f"/v1/jobs/{job_id}"
@@ -41,7 +42,8 @@ async def create_job(body: UnderapproxRequest, compute: ComputeDep, jobs: JobsDe
 
 
 @router.get("/{job_id}", response_model=Job, responses=_NOT_FOUND, operation_id="get_job", summary="Get a job",
-            description="Status, progress (fraction of the initial states done), and the result or the error.")
+            description="Status, progress (fraction of the initial states, or of a reach set's rays, done), "
+                        "and the result or the error.")
 async def get_job(job_id: str, jobs: JobsDep, offload: OffloadDep) -> Response:
     return await offload.run(_job_response, jobs, job_id, False)
 

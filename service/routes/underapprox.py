@@ -29,10 +29,10 @@ status `time_limit`; a computation still running `timeout_grace_s` after it is s
 async def _solve_now(body: UnderapproxRequest, compute: Compute, offload: Offload, request: Request) -> Response:
     """Validate (off the loop), compute and wait (cancelled if the client leaves), serialize (off the loop)."""
     payload = await offload.run(compute.prepare, body)
-    return await offload.run(json_response, await compute.run(payload, lambda: _disconnect(request)))
+    return await offload.run(json_response, await compute.run(payload, lambda: disconnected(request)))
 
 
-async def _disconnect(request: Request) -> None:
+async def disconnected(request: Request) -> None:
     """Returns when the client has closed its connection (the body is already read)."""
     while (await request.receive())["type"] != "http.disconnect":
         pass
