@@ -4,9 +4,10 @@
   against a live server: how many were tried, how many were not a 422, how many 5xx;
 - recovery after ``kill -9`` of the worker running a job: seconds until the next request succeeds;
 - throughput of FTBU double-integrator requests (DESIGN section 6) on a Dask ``LocalCluster`` with 1 and
-  2 worker processes (1 thread each), at concurrency 8.
+  2 worker processes (1 thread each), at concurrency 8;
+- the hardening reproductions of issue 10, one line per item (:mod:`bench.hardening`).
 
-Usage: python -m bench.reliability [--malformed 300] [--requests 40]
+Usage: python -m bench.reliability [--malformed 300] [--requests 40] [--idle 10000]
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import Any
 import httpx
 from distributed import LocalCluster
 
+from bench import hardening
 from tests.service_support import DI, LiveServer, di_request, timed_request
 from tests.test_reliability import PATHS, STRUCTURAL, _set
 
@@ -82,6 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--malformed", type=int, default=300, help="random bad-number requests")
     parser.add_argument("--requests", type=int, default=40, help="requests per throughput measurement")
+    parser.add_argument("--idle", type=int, default=10_000, help="idle partial connections (hardening item 5)")
     args = parser.parse_args(argv)
     print(f"# reliability: python {platform.python_version()} on {platform.machine()} ({os.cpu_count()} CPUs)")
     with tempfile.TemporaryDirectory() as tmp:
@@ -98,6 +101,8 @@ def main(argv: list[str] | None = None) -> None:
                 rates[n] = throughput(server.url, args.requests)
             print(f"dask workers {n}: {rates[n]:.1f} requests/s (ftbu, concurrency 8, {args.requests} requests)")
         print(f"speed-up 1 -> 2 workers: {rates[2] / rates[1]:.2f}x")
+        print("# hardening (issue 10), one line per item")
+        hardening.report(Path(tmp), idle=args.idle)
 
 
 if __name__ == "__main__":

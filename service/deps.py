@@ -36,7 +36,8 @@ async def _metrics(request: Request) -> Metrics:
 
 
 async def _offload(request: Request) -> Offload:
-    return request.app.state.offload
+    offload: Offload = request.app.state.offload
+    return offload
 
 
 async def _systems(request: Request) -> SystemStore:

@@ -75,8 +75,9 @@ class GuardedH11(H11Protocol):
             self._cancel_head_timer()
 
     def _cancel_head_timer(self) -> None:
-        if getattr(self, "_head_timer", None) is not None:
-            self._head_timer.cancel()
+        timer = getattr(self, "_head_timer", None)
+        if timer is not None:
+            timer.cancel()
             self._head_timer = None
             self._waiting.pop(id(self), None)
 
