@@ -1,6 +1,6 @@
 """Paper Table 3: grid DP on the double integrator, against the paper and a transition-matrix DP.
 
-The case of DESIGN section 6: Ts = 0.1, u in [-1, 1], w ~ N(0, 0.01 I), N = 10,
+The case of reference values (docs/method.md): Ts = 0.1, u in [-1, 1], w ~ N(0, 0.01 I), N = 10,
 S = [-1, 1]^2, T = [-0.5, 0.5]^2, x1 = [0.1, 0.9], x2 = -x1.  For each grid
 spacing it times a cold ``worker.engine.dp.solve_dp`` (blur and interpolate, both x0
 in one DP solve) and prints V*(x1), V*(x2) next to the paper's values and
@@ -25,23 +25,13 @@ import scipy
 from scipy.special import ndtr
 from threadpoolctl import threadpool_limits
 
-from worker import Box, Gaussian, Options, Problem, System
+from worker import Box, Options, Problem
 from worker.engine.dp import clear_cache, solve_dp
+from worker.engine.reference import X1, X2, double_integrator
 
-X1 = np.array([0.1, 0.9])
-X2 = -X1
 PAPER = {0.1: (0.422, 0.527, 11.22), 0.05: (0.506, 0.510, 42.68), 0.01: (0.476, 0.483, 1206.59),
          0.005: (0.478, 0.479, 5710.06)}
 NAIVE_MAX_MB = 1024.0
-
-
-def double_integrator() -> Problem:
-    ts = 0.1
-    A = np.array([[1.0, ts], [0.0, 1.0]])
-    B = np.array([[ts**2 / 2], [ts]])
-    system = System(A, B, Gaussian(np.zeros(2), 0.01 * np.eye(2)))
-    return Problem.reach_avoid(system, 10, Box([-1.0], [1.0]), Box([-1.0, -1.0], [1.0, 1.0]),
-                               Box([-0.5, -0.5], [0.5, 0.5]))
 
 
 def naive_dp(problem: Problem, h: float, hu: float, boundary: str = "closed") -> tuple[float, float, float, int]:

@@ -12,7 +12,6 @@ returned inputs.  Writes ``bench/figures/figure1.png`` (time per query against n
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -21,13 +20,11 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from tests.cases import X1, X2, chain_problem  # noqa: E402
-from worker import Options, Problem, solve  # noqa: E402
-from worker.engine.montecarlo import monte_carlo  # noqa: E402
-from worker.engine.precompute import precompute  # noqa: E402
-from worker.execution.threads import limit_blas_threads  # noqa: E402
+from worker import Options, Problem, solve
+from worker.engine.montecarlo import monte_carlo
+from worker.engine.precompute import precompute
+from worker.engine.reference import X1, X2, chain_problem
+from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"
 

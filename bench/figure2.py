@@ -13,7 +13,6 @@ converged DP).  Writes heatmaps to bench/figures/figure2.png.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -21,11 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from tests.cases import double_integrator  # noqa: E402
-from worker import Options, solve  # noqa: E402
-from worker.execution.threads import limit_blas_threads  # noqa: E402
+from worker import Options, solve
+from worker.engine.reference import double_integrator
+from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"
 

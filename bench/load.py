@@ -2,7 +2,7 @@
 
 Starts its own server (``python -m service`` on a free 127.0.0.1 port, a temporary
 data directory), then with httpx + asyncio measures, for the double-integrator query
-of DESIGN section 6 (S = [-1,1]^2, T = [-0.5,0.5]^2, x0 = [0.1, 0.9]):
+of the reference problem (S = [-1,1]^2, T = [-0.5,0.5]^2, x0 = [0.1, 0.9]):
 
 - throughput and p50/p95/p99 latency at concurrency 1, 8 and 64 (a repeated system:
   cache hits once each worker has seen it), counting errors and 503s separately;
@@ -36,10 +36,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from worker.engine.reference import X1, as_request, double_integrator
 
-from tests.service_support import DI  # noqa: E402  (the double integrator of DESIGN section 6)
+ROOT = Path(__file__).resolve().parents[1]
+DI = as_request(double_integrator(), X1)
+"""The reference double integrator from x1 = (0.1, 0.9) as a request body."""
 
 
 def query(method: str, fresh: int | None = None) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """Double integrator with each disturbance type at the same covariance 0.01 I.
 
-Case of DESIGN section 6 (Ts = 0.1, u in [-1, 1], N = 10, S = [-1, 1]^2,
+The reference double integrator (Ts = 0.1, u in [-1, 1], N = 10, S = [-1, 1]^2,
 T = [-0.5, 0.5]^2, x0 = [0.1, 0.9]) with w drawn from: Gaussian N(0, 0.01 I)
 (the exact Genz path, for reference), Student t (dof 5, scale 0.006 I), Laplace
 (b = sqrt(0.005)), uniform (half-width sqrt(0.03)), a two-component Gaussian
@@ -23,9 +23,10 @@ import time
 import numpy as np
 import scipy
 
-from worker import Box, Gaussian, GaussianMixture, Laplace, Options, Problem, Samples, StudentT, System, Uniform, solve
+from worker import Gaussian, GaussianMixture, Laplace, Options, Problem, Samples, StudentT, System, Uniform, solve
+from worker.engine.reference import X1, double_integrator
 
-X0 = np.array([0.1, 0.9])
+X0 = X1
 MIX_COV = 0.0075 * np.eye(2) - 0.0025 * np.array([[0.0, 1.0], [1.0, 0.0]])
 
 
@@ -42,10 +43,9 @@ def disturbances() -> dict[str, object]:
 
 
 def problem(d) -> Problem:
-    A = np.array([[1.0, 0.1], [0.0, 1.0]])
-    B = np.array([[0.005], [0.1]])
-    return Problem.reach_avoid(System(A, B, d), 10, Box([-1.0], [1.0]), Box([-1.0, -1.0], [1.0, 1.0]),
-                               Box([-0.5, -0.5], [0.5, 0.5]))
+    """The reference double integrator with disturbance ``d``."""
+    di = double_integrator()
+    return Problem.reach_avoid(System(di.As[0], di.Bs[0], d), di.horizon, di.input_set, di.initial_set, di.tube[-1])
 
 
 def draw(d, rng: np.random.Generator, size: int) -> np.ndarray:

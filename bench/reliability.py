@@ -3,7 +3,7 @@
 - malformed requests: every structural mutation of ``tests/test_reliability.py`` plus random bad numbers,
   against a live server: how many were tried, how many were not a 422, how many 5xx;
 - recovery after ``kill -9`` of the worker running a job: seconds until the next request succeeds;
-- throughput of FTBU double-integrator requests (DESIGN section 6) on a Dask ``LocalCluster`` with 1 and
+- throughput of FTBU double-integrator requests (reference values, docs/method.md) on a Dask ``LocalCluster`` with 1 and
   2 worker processes (1 thread each), at concurrency 8.
 
 Usage: python -m bench.reliability [--malformed 300] [--requests 40]
@@ -27,8 +27,8 @@ from typing import Any
 import httpx
 from distributed import LocalCluster
 
-from tests.service_support import DI, LiveServer, di_request, timed_request
-from tests.test_reliability import PATHS, STRUCTURAL, _set
+from tests.service_support import DI, LiveServer, di_request, timed_request, with_value
+from tests.test_reliability import PATHS, STRUCTURAL
 
 
 def malformed(url: str, count: int, seed: int = 0) -> dict[str, int]:
@@ -36,7 +36,7 @@ def malformed(url: str, count: int, seed: int = 0) -> dict[str, int]:
     rng = random.Random(seed)
     bodies = [make(di_request("chance")) for make in STRUCTURAL.values()]
     bad = [math.nan, math.inf, -math.inf, "1.0", True, [1.0], {"a": 1}]
-    bodies += [_set(DI | {"method": "chance"}, rng.choice(PATHS), rng.choice(bad)) for _ in range(count)]
+    bodies += [with_value(DI | {"method": "chance"}, rng.choice(PATHS), rng.choice(bad)) for _ in range(count)]
     out = {"tried": 0, "not_422": 0, "5xx": 0}
     with httpx.Client(base_url=url, timeout=30) as http:
         for body in bodies:

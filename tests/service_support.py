@@ -15,26 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import uvicorn
 
 from service.app import create_app
 from service.settings import Settings
-from tests.cases import chain
+from worker.engine.reference import CWH_X0, X1, as_request, chain_problem, cwh, double_integrator
 from worker.execution import QueueFull, Task
 
 ROOT = Path(__file__).resolve().parents[1]
 
-DI = {
-    "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]],
-               "disturbance": {"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]}},
-    "horizon": 10,
-    "input_set": {"lower": [-1.0], "upper": [1.0]},
-    "safe_set": {"lower": [-1.0, -1.0], "upper": [1.0, 1.0]},
-    "target_set": {"lower": [-0.5, -0.5], "upper": [0.5, 0.5]},
-    "x0": [0.1, 0.9],
-}
-"""The double integrator of DESIGN section 6."""
+DI = as_request(double_integrator(), X1)
+"""The reference double integrator (:mod:`worker.engine.reference`) from x1 = (0.1, 0.9), as a request body."""
 
 def di_request(method: str = "chance", **options: Any) -> dict[str, Any]:
     body = copy.deepcopy(DI)
@@ -44,26 +35,26 @@ def di_request(method: str = "chance", **options: Any) -> dict[str, Any]:
     return body
 
 
+def with_value(body: dict[str, Any], path: tuple[str | int, ...], value: Any) -> dict[str, Any]:
+    """A deep copy of ``body`` with the field at ``path`` (keys and indices) set to ``value``."""
+    body = copy.deepcopy(body)
+    node: Any = body
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return body
+
+
 N40 = 40
 X40 = [-8.5, 8.0] * (N40 // 2)
 X40_SLOW = [2.5] * N40    # W* ~ 0.9836 with a nonzero standard error: certification can always use more points
-"""DESIGN section 6, n = 40: the alternating initial state (W* ~ 0.999)."""
+"""n = 40 (docs/method.md, reference problems): the alternating initial state (W* ~ 0.999)."""
 
 
-def timed_request(seconds: float, x0: list | None = None) -> dict[str, Any]:
+def timed_request(seconds: float, x0: list[float] | None = None) -> dict[str, Any]:
     """An FTBU request on the n = 40 chain that keeps certifying until its time limit, ``seconds``."""
-    A, B = chain(N40)
-    return {
-        "system": {"A": A.tolist(), "B": B.tolist(),
-                   "disturbance": {"type": "gaussian", "mean": [0.0] * N40, "cov": (0.01 * np.eye(N40)).tolist()}},
-        "horizon": 10,
-        "input_set": {"lower": [-1.0], "upper": [1.0]},
-        "safe_set": {"lower": [-10.0] * N40, "upper": [10.0] * N40},
-        "target_set": {"lower": [-8.0] * N40, "upper": [8.0] * N40},
-        "x0": X40_SLOW if x0 is None else x0,
-        "method": "ftbu",
-        "options": {"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20},
-    }
+    return as_request(chain_problem(N40, 10.0, 8.0), X40_SLOW if x0 is None else x0, method="ftbu",
+                      options={"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20})
 
 
 class InlineExecutor:
@@ -199,14 +190,7 @@ class ServerProcess:
 
 
 def cwh_request(**fields: Any) -> dict[str, Any]:
-    """The CWH rendezvous problem (:func:`worker.engine.reference.cwh`) as a request body, plus ``fields``."""
-    from worker.engine.reference import cwh
-
-    p = cwh()
-    S, T = p.initial_set, p.tube[-1]
-    cov = p.system.disturbance.cov.tolist()
-    return {"system": {"A": p.As[0].tolist(), "B": p.Bs[0].tolist(),
-                       "disturbance": {"type": "gaussian", "mean": [0.0] * 4, "cov": cov}},
-            "horizon": p.horizon, "input_set": {"lower": [-0.1, -0.1], "upper": [0.1, 0.1]},
-            "safe_set": {"H": S.H.tolist(), "g": S.g.tolist()},
-            "target_set": {"lower": T.lower.tolist(), "upper": T.upper.tolist()}, **fields}
+    """The CWH rendezvous problem (:func:`worker.engine.reference.cwh`) without ``x0``, plus ``fields``."""
+    body = as_request(cwh(), CWH_X0)
+    del body["x0"]
+    return body | fields

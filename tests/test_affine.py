@@ -13,12 +13,11 @@ from numpy.polynomial.legendre import leggauss
 from scipy.optimize import linprog
 from scipy.stats import norm
 
-from tests.cases import X1, X2, double_integrator
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.affine import Policy, joint_bound
 from worker.engine.errors import InvalidProblem
 from worker.engine.precompute import cached_precompute
-from worker.engine.reference import CWH_X0, cwh
+from worker.engine.reference import CWH_X0, X1, X2, cwh, double_integrator
 
 FAST = {"time_limit_s": 5.0, "tolerance": 0.01}
 

@@ -168,7 +168,7 @@ def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> No
             answer = http.post("/v1/underapprox", json=di_request("ftbu", tolerance=5e-3))
         assert answer.status_code == 200, answer.text
         res = answer.json()["results"][0]
-        assert 0.40 < res["lower_bound"] <= res["estimate"] < 0.44       # DESIGN section 6: W* ~ 0.434
+        assert 0.40 < res["lower_bound"] <= res["estimate"] < 0.44       # reference values (docs/method.md): W* ~ 0.434
         job_id = client.submit_job(timed_request(1.0, x0=[X40, X40[::-1]])).id
         seen = set()
         while (job := client.get_job(job_id)).status in ("queued", "running"):

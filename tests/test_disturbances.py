@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-from tests.cases import X1, chain, double_integrator
 from worker import (
     Box,
     Gaussian,
@@ -29,6 +28,7 @@ from worker import (
 from worker.engine.disturbances import disturbance_from_spec
 from worker.engine.errors import InvalidProblem
 from worker.engine.ftbu import solve_open_loop
+from worker.engine.reference import X1, chain, double_integrator
 from worker.engine.sampled import clopper_pearson_lower, solve_sampled
 
 RNG_DATA = np.random.default_rng(12345)
@@ -157,7 +157,7 @@ def test_gaussian_through_sampled_path_agrees_with_genz():
     g = solve_open_loop(problem, X1[None], "ftbu", opts, given=U)[0][0]
     assert abs(r.estimate - g.estimate) <= 4 * np.hypot(r.std_error, g.std_error)
     assert r.lower_bound <= g.estimate + 4 * g.std_error
-    assert r.lower_bound >= 0.425                   # near W* = 0.434 (DESIGN section 6)
+    assert r.lower_bound >= 0.425                   # near W* = 0.434 (reference values, docs/method.md)
 
 
 @pytest.mark.parametrize("name", list(TYPES))

@@ -2,7 +2,7 @@
 
 References are closed forms (scipy.special.ndtr), quadrature (scipy.integrate.quad),
 scipy's multivariate normal CDF, plain Monte Carlo of the DP policy, and the
-converged double-integrator value of DESIGN section 6 (0.479, confirmed there by
+converged double-integrator value of the reference problem (0.479, docs/method.md; confirmed by
 simulation); none of them calls the DP code.
 """
 
@@ -16,13 +16,13 @@ from scipy.integrate import quad
 from scipy.special import ndtr
 from scipy.stats import multivariate_normal
 
-from tests.cases import X1, X2, chain, chain_problem, double_integrator
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.dp import clear_cache, dp_policy, solve_dp
 from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
+from worker.engine.reference import X1, X2, chain, chain_problem, double_integrator
 
-CONVERGED = 0.479          # DESIGN section 6: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
+CONVERGED = 0.479          # docs/method.md: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
 U21 = np.linspace(-1.0, 1.0, 21)   # the input grid input_spacing=0.1 must produce on [-1, 1]
 
 

@@ -7,13 +7,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tests.cases import X1, X2, double_integrator
 from tests.independent import brute_monte_carlo
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
+from worker.engine.reference import X1, X2, double_integrator
 
 
 def test_double_integrator_reference_points():
-    """DESIGN section 6: W* is about 0.434 at x1 and x2; the bound must be honest and near it."""
+    """reference values (docs/method.md): W* is about 0.434 at x1 and x2; the bound must be honest and near it."""
     problem = double_integrator()
     res = solve(problem, np.vstack([X1, X2]), "ftbu", Options(seed=3))
     for r in res.results:

@@ -8,12 +8,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from tests.cases import X1, double_integrator
 from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
 from worker.engine.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
 from worker.engine.gaussian import estimate, genz, point_set
 from worker.engine.precompute import precompute
+from worker.engine.reference import X1, double_integrator
 
 ORDERS = ["time", "prioritized"]
 

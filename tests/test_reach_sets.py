@@ -123,7 +123,7 @@ def test_double_integrator_set_lies_in_the_dp_super_level_set(di_ftbu: reach.Rea
     points = np.vstack([[v.x0 for v in di_ftbu.vertices], _random_hull_points(di_ftbu, 20)])
     dp = solve(problem, points, "dp", Options(grid_spacing=0.01, input_spacing=0.05))
     V = np.array([r.value for r in dp.results])
-    assert np.all(V >= THETA_DI - 0.01), V.min()             # grid DP error about 0.005 (DESIGN section 6)
+    assert np.all(V >= THETA_DI - 0.01), V.min()             # grid DP error about 0.005
     bounds = np.array([v.lower_bound for v in di_ftbu.vertices])
     assert np.all(bounds <= V[:len(bounds)] + 0.01)          # open loop <= closed loop
 

@@ -26,7 +26,7 @@ from scipy.stats import norm
 
 from service.app import create_app
 from service.settings import Settings
-from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_request, timed_request
+from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_request, timed_request, with_value
 from worker.engine.montecarlo import monte_carlo
 from worker.entry import build
 
@@ -69,15 +69,6 @@ PATHS = [("system", "A", 0, 1), ("system", "B", 1, 0), ("system", "disturbance",
          ("target_set", "lower", 0), ("x0", 1), ("horizon",)]
 
 
-def _set(body: dict, path: tuple, value: Any) -> dict:
-    body = copy.deepcopy(body)
-    node = body
-    for key in path[:-1]:
-        node = node[key]
-    node[path[-1]] = value
-    return body
-
-
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.sampled_from(PATHS), value=BAD_NUMBERS)
 def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any) -> None:
@@ -85,7 +76,7 @@ def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any
         value = "ten"
     if value is None and path[-2:-1] in (("lower",), ("upper",)):   # None is an unbounded side of a box: valid
         return
-    body = _is_422(_post(api, _set(DI, path, value)))
+    body = _is_422(_post(api, with_value(DI, path, value)))
     fields = [d["field"] for d in body["detail"]]
     assert any(f.startswith(path[0]) for f in fields), (path, fields)
 
@@ -94,7 +85,7 @@ def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any
 @given(path=st.sampled_from(PATHS[:-1]), magnitude=st.sampled_from([1e308, -1e308, 1e200, 1e-308]))
 def test_extreme_finite_numbers_are_answered_or_rejected_never_500(api: TestClient, path: tuple,
                                                                     magnitude: float) -> None:
-    response = _post(api, _set(DI, path, magnitude))
+    response = _post(api, with_value(DI, path, magnitude))
     assert response.status_code in (200, 422), response.text
     body = _strict(response.text)
     if response.status_code == 200:
@@ -103,35 +94,35 @@ def test_extreme_finite_numbers_are_answered_or_rejected_never_500(api: TestClie
 
 
 def _ragged(body: dict) -> dict:
-    return _set(body, ("system", "A", 1), [0.0, 1.0, 2.0])
+    return with_value(body, ("system", "A", 1), [0.0, 1.0, 2.0])
 
 
 STRUCTURAL = {
     "ragged A": _ragged,
-    "A nested too deep": lambda b: _set(b, ("system", "A"), [[[[1.0]]]]),
-    "A flat": lambda b: _set(b, ("system", "A"), [1.0, 0.1]),
-    "x0 as a string": lambda b: _set(b, ("x0",), "0.1, 0.9"),
-    "x0 nested three deep": lambda b: _set(b, ("x0",), [[[0.1, 0.9]]]),
-    "empty x0": lambda b: _set(b, ("x0",), []),
-    "zero-dimensional A": lambda b: _set(b, ("system", "A"), []),
-    "A of empty rows": lambda b: _set(b, ("system", "A"), [[]]),
-    "B with no columns": lambda b: _set(b, ("system", "B"), [[], []]),
-    "asymmetric covariance": lambda b: _set(b, ("system", "disturbance", "cov"), [[0.01, 0.005], [0.0, 0.01]]),
-    "indefinite covariance": lambda b: _set(b, ("system", "disturbance", "cov"), [[0.01, 0.1], [0.1, 0.01]]),
-    "negative variance": lambda b: _set(b, ("system", "disturbance", "cov"), [[-0.01, 0.0], [0.0, 0.01]]),
-    "empty box": lambda b: _set(b, ("target_set",), {"lower": [0.5, 0.5], "upper": [-0.5, 0.5]}),
-    "empty polytope": lambda b: _set(b, ("safe_set",), {"H": [[1.0, 0.0], [-1.0, 0.0]], "g": [-1.0, -1.0]}),
-    "polytope without rows": lambda b: _set(b, ("safe_set",), {"H": [], "g": []}),
-    "horizon 0": lambda b: _set(b, ("horizon",), 0),
-    "negative horizon": lambda b: _set(b, ("horizon",), -3),
-    "huge horizon": lambda b: _set(b, ("horizon",), 10**12),
-    "fractional horizon": lambda b: _set(b, ("horizon",), 2.5),
-    "unknown method": lambda b: _set(b, ("method",), "magic"),
-    "unknown field": lambda b: _set(b, ("surprise",), 1),
+    "A nested too deep": lambda b: with_value(b, ("system", "A"), [[[[1.0]]]]),
+    "A flat": lambda b: with_value(b, ("system", "A"), [1.0, 0.1]),
+    "x0 as a string": lambda b: with_value(b, ("x0",), "0.1, 0.9"),
+    "x0 nested three deep": lambda b: with_value(b, ("x0",), [[[0.1, 0.9]]]),
+    "empty x0": lambda b: with_value(b, ("x0",), []),
+    "zero-dimensional A": lambda b: with_value(b, ("system", "A"), []),
+    "A of empty rows": lambda b: with_value(b, ("system", "A"), [[]]),
+    "B with no columns": lambda b: with_value(b, ("system", "B"), [[], []]),
+    "asymmetric covariance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[0.01, 0.005], [0.0, 0.01]]),
+    "indefinite covariance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[0.01, 0.1], [0.1, 0.01]]),
+    "negative variance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[-0.01, 0.0], [0.0, 0.01]]),
+    "empty box": lambda b: with_value(b, ("target_set",), {"lower": [0.5, 0.5], "upper": [-0.5, 0.5]}),
+    "empty polytope": lambda b: with_value(b, ("safe_set",), {"H": [[1.0, 0.0], [-1.0, 0.0]], "g": [-1.0, -1.0]}),
+    "polytope without rows": lambda b: with_value(b, ("safe_set",), {"H": [], "g": []}),
+    "horizon 0": lambda b: with_value(b, ("horizon",), 0),
+    "negative horizon": lambda b: with_value(b, ("horizon",), -3),
+    "huge horizon": lambda b: with_value(b, ("horizon",), 10**12),
+    "fractional horizon": lambda b: with_value(b, ("horizon",), 2.5),
+    "unknown method": lambda b: with_value(b, ("method",), "magic"),
+    "unknown field": lambda b: with_value(b, ("surprise",), 1),
     "system missing": lambda b: {k: v for k, v in b.items() if k != "system"},
     "a list instead of an object": lambda b: [b],
-    "confidence 1": lambda b: _set(b, ("options",), {"confidence": 1.0}),
-    "time limit huge": lambda b: _set(b, ("options",), {"time_limit_s": 1e9}),
+    "confidence 1": lambda b: with_value(b, ("options",), {"confidence": 1.0}),
+    "time limit huge": lambda b: with_value(b, ("options",), {"time_limit_s": 1e9}),
 }
 
 

@@ -67,7 +67,7 @@ def test_ftbu_reproduces_the_reference_value(client: Client) -> None:
     answer = client.underapprox(di_request("ftbu", tolerance=5e-3) | {"x0": [[0.1, 0.9], [-0.1, -0.9]]})
     assert answer.method == "ftbu"
     for res in answer.results:
-        # DESIGN section 6: W*(x1) = W*(x2) ~ 0.434; the bound is certified below the truth
+        # reference values (docs/method.md): W*(x1) = W*(x2) ~ 0.434; the bound is certified below the truth
         assert 0.40 < res.lower_bound <= res.estimate < 0.44
         assert res.status == "optimal" and res.bound_source == "sampled"
         assert len(res.input_sequence) == 10
@@ -85,7 +85,7 @@ def test_alias_and_raw_http(server: LiveServer) -> None:
 def test_dp(client: Client) -> None:
     answer = client.underapprox(di_request("dp", grid_spacing=0.05))
     (res,) = answer.results
-    assert abs(res.value - 0.479) < 0.03          # DESIGN section 6: converged V*(x1) ~ 0.479
+    assert abs(res.value - 0.479) < 0.03          # reference values (docs/method.md): converged V*(x1) ~ 0.479
     assert len(res.first_input) == 1 and -1 <= res.first_input[0] <= 1
     assert answer.grid is not None and answer.grid["cells"] > 1000
 
@@ -120,7 +120,7 @@ def test_job_lifecycle_with_progress(server: LiveServer, client: Client) -> None
     assert job.progress == 1.0 and job.error is None
     assert any(0 < p < 1 for p in seen), seen
     assert [r.x0 for r in job.result.results] == x0s
-    assert all(0.9 < r.lower_bound <= 1.0 for r in job.result.results)   # DESIGN section 6: 0.999 and 0.984
+    assert all(0.9 < r.lower_bound <= 1.0 for r in job.result.results)   # W* ~ 0.999 and 0.984 (docs/method.md)
     assert job.started_at is not None and job.finished_at >= job.started_at
 
 
@@ -155,7 +155,7 @@ def test_time_limit_returns_the_best_bound_so_far(client: Client) -> None:
     answer = client.underapprox(timed_request(1.0))
     (res,) = answer.results
     assert res.status == "time_limit"
-    assert 0.98 < res.lower_bound <= 0.9836 + 0.0003   # certified so far (DESIGN: W* ~ 0.98359 +- 0.00013)
+    assert 0.98 < res.lower_bound <= 0.9836 + 0.0003   # certified so far (reference: W* ~ 0.98359 +- 0.00013)
 
 
 def test_client_errors_are_typed(client: Client) -> None:

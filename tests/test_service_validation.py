@@ -210,7 +210,7 @@ _DRAWS = np.round(0.1 * np.random.default_rng(7).standard_normal((2000, 2)), 4).
     ({"type": "samples", "samples": _DRAWS}, "clopper_pearson_holdout"),
 ])
 def test_non_gaussian_disturbances_are_served(client: TestClient, disturbance: dict, source: str) -> None:
-    """Every disturbance type of DESIGN section 5, at about the reference covariance 0.01 I (W* ~ 0.43)."""
+    """Every disturbance type of the API, at about the reference covariance 0.01 I (W* ~ 0.43)."""
     body = di_request("ftbu", tolerance=0.02)
     body["system"]["disturbance"] = disturbance
     response = client.post("/v1/underapprox", json=body)

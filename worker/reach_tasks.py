@@ -62,7 +62,7 @@ def _vertex_from(d: Mapping[str, Any]) -> reach.Vertex:
 
 
 def response(rs: reach.ReachSet) -> dict[str, Any]:
-    """The response body (DESIGN section 5) of a reach set, JSON-ready."""
+    """The response body of a reach set (docs/reach_sets.md), JSON-ready."""
     polytope = None if rs.H is None else {"H": rs.H, "g": rs.g, "E": rs.E, "f": rs.f}
     return plain({"status": rs.status, "message": rs.message, "method": rs.method, "threshold": rs.threshold,
                   "confidence": rs.confidence,

@@ -15,14 +15,15 @@ Tests, benchmarks and docs use these builders instead of their own copies:
 from __future__ import annotations
 
 from math import factorial
+from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
 
 from .problem import Gaussian, Problem, System
-from .sets import Box, Polytope
+from .sets import Box, ConvexSet, Polytope
 
-__all__ = ["CWH_X0", "X1", "X2", "chain", "chain_problem", "cwh", "cwh_matrices", "double_integrator"]
+__all__ = ["CWH_X0", "X1", "X2", "as_request", "chain", "chain_problem", "cwh", "cwh_matrices", "double_integrator"]
 
 
 def chain(n: int, ts: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -96,3 +97,32 @@ def cwh() -> Problem:
 
 CWH_X0 = np.array([-0.75, -0.75, 0.0, 0.0])
 """The toolbox's point example (open loop about 0.87)."""
+
+
+def _set_json(s: ConvexSet) -> dict[str, Any]:
+    if isinstance(s, Polytope):
+        return {"H": s.H.tolist(), "g": s.g.tolist()}
+    assert isinstance(s, Box)
+    return {"lower": [v if np.isfinite(v) else None for v in s.lower.tolist()],
+            "upper": [v if np.isfinite(v) else None for v in s.upper.tolist()]}
+
+
+def as_request(problem: Problem, x0: Any, **fields: Any) -> dict[str, Any]:
+    """A reference problem as the body of ``POST /v1/underapprox`` (time-invariant, Gaussian), plus ``fields``.
+
+    The reach-avoid form (``safe_set`` + ``target_set``) when the problem was made by
+    :meth:`Problem.reach_avoid`, else the ``tube``; ``F`` is given only when it is not the identity.
+    """
+    d = problem.system.disturbance
+    assert isinstance(d, Gaussian), "the reference problems have Gaussian disturbances"
+    system: dict[str, Any] = {"A": problem.As[0].tolist(), "B": problem.Bs[0].tolist(),
+                              "disturbance": {"type": "gaussian", "mean": d.mean.tolist(), "cov": d.cov.tolist()}}
+    if problem.system.F is not None:
+        system["F"] = problem.Fs[0].tolist()
+    body: dict[str, Any] = {"system": system, "horizon": problem.horizon, "input_set": _set_json(problem.input_set)}
+    S, tube = problem.initial_set, problem.tube
+    if S is not None and all(k is S for k in tube[:-1]):
+        body |= {"safe_set": _set_json(S), "target_set": _set_json(tube[-1])}
+    else:
+        body["tube"] = [_set_json(k) for k in tube]
+    return body | {"x0": np.asarray(x0, dtype=float).tolist()} | fields
