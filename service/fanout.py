@@ -204,6 +204,7 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
             tasks[t.future] = (gi, rays)
         found: dict[int, dict[str, Any]] = {}
         timed_out = False
+        cpu = 0.0
         pending = set(tasks)
         while pending:
             # the rays stop themselves at the deadline (a final certificate may take a little longer);
@@ -219,14 +220,15 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
                 gi, rays = tasks[f]
                 runner.finished(gi)
                 try:
-                    vertices = f.result()["vertices"]
+                    part = f.result()
+                    vertices, cpu = part["vertices"], cpu + part["cpu_s"]
                 except (WorkerDied, TaskTimeout, CancelledError) as exc:
                     log.warning("reach set %s: rays %s gave no vertex (%s)", composite.id, rays, exc)
                     timed_out = timed_out or not isinstance(exc, WorkerDied)
                     continue
                 found.update({i: v for i, v in zip(rays, vertices, strict=True) if v is not None})
                 timed_out = timed_out or None in vertices and time.time() > deadline
-        timing = {**begun["timing"], "rays_s": time.time() - t_rays}
+        timing = {**begun["timing"], "rays_s": time.time() - t_rays, "rays_cpu_s": cpu}
         last = runner.submit(reach_tasks.finish,
                              {**payload, "anchor": begun["anchor"], "directions": D, "timing": timing,
                               "vertices": [found[i] for i in sorted(found)], "timed_out": timed_out,

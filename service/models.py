@@ -426,11 +426,14 @@ class ReachPolytope(BaseModel):
 
 
 class ReachTiming(BaseModel):
-    """Seconds: the anchor, the rays (all workers, wall clock), the hull, and the whole request."""
+    """Seconds: waiting, the anchor, the rays (wall clock over all workers, and their CPU time), the hull, the
+    whole request."""
 
     queue_s: float = 0.0
     anchor_s: float = 0.0
     rays_s: float = 0.0
+    rays_cpu_s: float = Field(0.0, description="CPU seconds the workers spent on the rays (over rays_s: how "
+                              "many workers were busy on average).")
     hull_s: float = 0.0
     total_s: float = 0.0
 

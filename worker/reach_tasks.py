@@ -7,7 +7,7 @@ fields of :func:`worker.entry.build_problem` plus ``threshold``, ``slice``
 
     start(payload)                      -> {"anchor", "directions", "timing", "worker"}
                                            or {"response", "worker"} (an empty set)
-    rays({..payload, "anchor", "rays"}) -> {"vertices": [vertex or None per ray]}   (any grouping)
+    rays({..payload, "anchor", "rays"}) -> {"vertices": [vertex or None per ray], "cpu_s"}   (any grouping)
     finish({..payload, "anchor", "vertices", "timed_out", "timing"}) -> the response body
 
 :func:`run` does all three in one process (rays in turn).
@@ -105,7 +105,8 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     anchor = _anchor_from(payload["anchor"])
     D = np.asarray(payload["directions"], float)
     deadline = time.perf_counter() + options.time_limit_s
-    out = []
+    cpu = time.process_time()
+    out: list[dict[str, Any] | None] = []
     for j, i in enumerate(payload["rays"]):
         if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
             out.extend([None] * (len(payload["rays"]) - j))
@@ -114,7 +115,7 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
         out.append(None if v is None else _vertex_dict(v))
         if progress is not None:
             progress((j + 1) / len(payload["rays"]))
-    return plain({"vertices": out})
+    return plain({"vertices": out, "cpu_s": time.process_time() - cpu})
 
 
 def finish(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
