@@ -198,7 +198,7 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
         left = max(deadline - t_rays, 1e-3)
         base = {**payload, "anchor": begun["anchor"], "directions": D,
                 "options": {**payload["options"], "time_limit_s": left}}
-        tasks: dict[Future, tuple[int, list[int]]] = {}
+        tasks: dict[Future[Any], tuple[int, list[int]]] = {}
         for gi, rays in enumerate(groups):
             t = runner.submit(reach_tasks.rays, {**base, "rays": rays}, gi, float(len(rays)), deadline)
             tasks[t.future] = (gi, rays)

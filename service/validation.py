@@ -364,7 +364,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     solvable, directions nonzero and in the slice) by the engine.
     """
     A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
-    n = len(A[0][0]) if _is_per_step(A) else len(A[0])
+    first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
+    n = len(first_row)
     fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     payload = prepare(probe, limits)

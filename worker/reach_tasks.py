@@ -106,7 +106,7 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     D = np.asarray(payload["directions"], float)
     deadline = time.perf_counter() + options.time_limit_s
     cpu = time.process_time()
-    out: list[dict[str, Any] | None] = []
+    out: list[Any] = []
     for j, i in enumerate(payload["rays"]):
         if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
             out.extend([None] * (len(payload["rays"]) - j))
