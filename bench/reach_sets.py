@@ -18,6 +18,7 @@ The machine is shared and noisy: times are wall clock, measured once each.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -40,6 +41,11 @@ from worker.execution.threads import limit_blas_threads  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "figures"
 SLICE = reach.coordinate_slice(4, {2: 0.0, 3: 0.0})
+
+
+def _load() -> str:
+    """The machine's 1-minute load average (2 cores here): the context every time below was measured in."""
+    return f"  [load average {os.getloadavg()[0]:.1f}]"
 
 
 def cwh_body(method: str, directions: int = 20) -> dict[str, Any]:
@@ -71,7 +77,7 @@ def check_vertices(problem: Any, out: dict[str, Any], samples: int = 100_000) ->
 
 
 def cwh_section(plt: Any) -> None:
-    print("== CWH rendezvous: theta = 0.8, 20 directions, slice vx = vy = 0 (local pool)")
+    print("== CWH rendezvous: theta = 0.8, 20 directions, slice vx = vy = 0 (local pool)" + _load())
     results = {}
     for method in ("ftbu", "chance"):
         out, secs = on_pool(2, cwh_body(method))
@@ -126,7 +132,7 @@ def cwh_section(plt: Any) -> None:
 
 
 def di_section(plt: Any) -> None:
-    print("== Double integrator against the DP super-level sets (grid spacing 0.01)")
+    print("== Double integrator against the DP super-level sets (grid spacing 0.01)" + _load())
     problem = double_integrator()
     dp = solve(problem, np.zeros((1, 2)), "dp", Options(grid_spacing=0.01, input_spacing=0.05,
                                                          return_value_function=True))
@@ -173,7 +179,7 @@ def _ftbu(x0s: np.ndarray) -> list:
 
 
 def batch_section() -> None:
-    print("== Figure 2 batch: 1681 initial states, FTBU")
+    print("== Figure 2 batch: 1681 initial states, FTBU" + _load())
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 

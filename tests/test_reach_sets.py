@@ -15,6 +15,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from service.client import Client, blend_plan
 from tests.service_support import DI, LiveServer, cwh_request
@@ -197,6 +199,23 @@ def test_degenerate_hull_has_volume_zero_and_keeps_its_segment() -> None:
     assert np.all(pts @ H.T <= g + 1e-9)
     assert not np.all(np.array([0.2, 0.0]) @ H.T <= g + 1e-9)  # off the segment
     assert not np.all(np.array([0.6, 0.3]) @ H.T <= g + 1e-9)  # past its end
+
+
+@given(st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1)), min_size=3, max_size=30),
+       st.floats(0.0, 2 * np.pi))
+@settings(max_examples=60, deadline=None)
+def test_hull_contains_its_points_and_has_the_monotone_chain_area(points: list, angle: float) -> None:
+    """Any planar point cloud, embedded in the CWH slice vx = vy = 0 (rotated by ``angle``)."""
+    fr = reach.frame(cwh(), *SLICE)
+    P = np.array(points)
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    X = np.hstack([P @ R.T, np.zeros((len(P), 2))])
+    H, g, vol = reach.hull(fr, X)
+    assert np.all(X @ H.T <= g + 1e-9)
+    area = _monotone_chain_area(P) if len({tuple(p) for p in points}) >= 3 else 0.0
+    assert vol == pytest.approx(area, abs=1e-9)
+    far = np.hstack([3.0 * R[:, :1].T, np.zeros((1, 2))])       # beyond every point of [-1, 1]^2
+    assert not np.all(far @ H.T <= g + 1e-9)
 
 
 def test_square_hull_area() -> None:
