@@ -13,12 +13,11 @@ from numpy.polynomial.legendre import leggauss
 from scipy.optimize import linprog
 from scipy.stats import norm
 
-from tests.cases import X1, X2, double_integrator
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.affine import Policy, joint_bound
 from worker.engine.errors import InvalidProblem
 from worker.engine.precompute import cached_precompute
-from worker.engine.reference import CWH_X0, cwh
+from worker.engine.reference import CWH_X0, X1, X2, cwh, double_integrator
 
 FAST = {"time_limit_s": 5.0, "tolerance": 0.01}
 
@@ -96,7 +95,7 @@ def _random_problem(seed: int, polytopes: bool, ltv: bool) -> tuple[Problem, np.
     return problem, rng.uniform(-0.8, 0.8, n)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), polytopes=st.booleans(), ltv=st.booleans())
 def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv: bool) -> None:
     problem, x0 = _random_problem(seed, polytopes, ltv)
@@ -109,6 +108,8 @@ def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv:
     p, se = _closed_loop_mc(problem, x0, offsets, K, 40_000, seed + 1)
     assert res.bound_source in ("joint", "saturated_mc")
     assert res.lower_bound <= p + 4 * se, (res.lower_bound, p, res.bound_source)
+    open_loop = solve(problem, x0, "ftbu", Options(**FAST)).results[0].lower_bound
+    assert res.lower_bound >= open_loop - FAST["tolerance"], (res.lower_bound, open_loop)
 
 
 def test_cwh_feedback_beats_open_loop_by_far() -> None:
