@@ -1,6 +1,6 @@
 """Stochastic reach sets: the CWH set example, the double integrator against DP, workers, the Figure 2 batch.
 
-    python bench/reach_sets.py [--skip-batch]
+    python -m bench.reach_sets [--skip-batch]
 
 1. CWH rendezvous (theta = 0.8, 20 directions, slice vx = vy = 0) on the local
    process pool with 2 workers (the service's path: anchor, ray groups, hull),
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,17 +26,15 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from service.client import Client  # noqa: E402
-from service.fanout import reach_set as fan_out  # noqa: E402
-from tests.service_support import DI, LiveServer, cwh_request  # noqa: E402
-from worker import Options, solve  # noqa: E402
-from worker.engine import reach  # noqa: E402
-from worker.engine.montecarlo import monte_carlo  # noqa: E402
-from worker.engine.reference import cwh, double_integrator  # noqa: E402
-from worker.execution import PoolExecutor  # noqa: E402
-from worker.execution.threads import limit_blas_threads  # noqa: E402
+from service.client import Client
+from service.fanout import reach_set as fan_out
+from tests.service_support import LiveServer
+from worker import Options, solve
+from worker.engine import reach
+from worker.engine.montecarlo import monte_carlo
+from worker.engine.reference import as_request, cwh, double_integrator
+from worker.execution import PoolExecutor
+from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"
 SLICE = reach.coordinate_slice(4, {2: 0.0, 3: 0.0})
@@ -49,9 +46,9 @@ def _load() -> str:
 
 
 def cwh_body(method: str, directions: int = 20) -> dict[str, Any]:
-    return cwh_request(threshold=0.8, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()}, directions=directions,
-                       method=method, kind="reach_set",
-                       options={**Options().__dict__, "tolerance": 5e-3, "time_limit_s": 120.0})
+    return as_request(cwh(), threshold=0.8, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()},
+                      directions=directions, method=method, kind="reach_set",
+                      options={**Options().__dict__, "tolerance": 5e-3, "time_limit_s": 120.0})
 
 
 def on_pool(workers: int, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
@@ -194,8 +191,7 @@ def batch_section() -> None:
         parts = list(pool.map(_ftbu, np.array_split(X, 2)))
         t_two = time.perf_counter() - t0
     with LiveServer(Path(tempfile.mkdtemp()), workers=2) as srv, Client(srv.url, timeout=600) as client:
-        body = {**{k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")},
-                "method": "ftbu", "options": {"time_limit_s": 600}}
+        body = as_request(double_integrator(), method="ftbu", options={"time_limit_s": 600})
         client.underapprox({**body, "x0": X[:4].tolist()})
         t0 = time.perf_counter()
         http = client.underapprox({**body, "x0": X.tolist()})

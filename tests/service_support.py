@@ -19,7 +19,7 @@ import uvicorn
 
 from service.app import create_app
 from service.settings import Settings
-from worker.engine.reference import CWH_X0, X1, as_request, chain_problem, cwh, double_integrator
+from worker.engine.reference import X1, as_request, chain_problem, double_integrator
 from worker.execution import QueueFull, Task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -188,9 +188,3 @@ class ServerProcess:
             except ProcessLookupError:
                 pass
 
-
-def cwh_request(**fields: Any) -> dict[str, Any]:
-    """The CWH rendezvous problem (:func:`worker.engine.reference.cwh`) without ``x0``, plus ``fields``."""
-    body = as_request(cwh(), CWH_X0)
-    del body["x0"]
-    return body | fields

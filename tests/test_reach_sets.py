@@ -19,11 +19,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.client import Client, blend_plan
-from tests.service_support import DI, LiveServer, cwh_request
+from tests.service_support import LiveServer
 from worker import Box, Options, Polytope, Problem, solve
 from worker.engine import reach
 from worker.engine.errors import InvalidProblem
-from worker.engine.reference import cwh, double_integrator
+from worker.engine.reference import as_request, cwh, double_integrator
 from worker.reach_tasks import response
 
 THETA_CWH = 0.8
@@ -258,7 +258,7 @@ def test_inconsistent_slice_is_refused() -> None:
 
 # --- the service: the endpoint, jobs, the blended plan certified, batches split, Dask -------------
 
-DI_REACH = {k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")}
+DI_REACH = as_request(double_integrator())
 
 
 @pytest.fixture(scope="module")
@@ -346,8 +346,8 @@ def test_rays_run_on_a_dask_cluster() -> None:
 
 def test_time_limit_over_http_returns_a_smaller_certified_hull(server: LiveServer) -> None:
     problem = cwh()
-    body = cwh_request(threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()}, directions=64,
-                       options={"time_limit_s": 1.0, "tolerance": 5e-3})
+    body = as_request(problem, threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()},
+                      directions=64, options={"time_limit_s": 1.0, "tolerance": 5e-3})
     r = httpx.post(server.url + "/v1/reach_sets", json=body, timeout=60)
     assert r.status_code == 200, r.text
     out = r.json()

@@ -17,14 +17,17 @@ construction:
    whose input set also holds "x_p + Z y in S", so the ordinary FTBU (or
    Boole) solver does the joint optimization and its certificate.
 3. **Rays** (:func:`shoot`): along each direction d, the largest step t with a
-   bound >= theta at anchor + t d, by a safeguarded regula falsi (Illinois)
-   bracket to a resolution of ``RESOLUTION`` of the ray's length inside S.
-   Method ``chance`` uses Boole's bound (exact: no sampling error).  Method
-   ``ftbu`` first finds the Boole step t_B, then searches beyond it with FTBU
-   bounds computed on *search* point sets, and finally certifies the chosen
-   point once, on fresh point sets, at the per-vertex confidence
-   1 - (1 - c)/K; should that certificate fall below theta, the Boole vertex
-   at t_B (exact) is used instead, so a vertex is never weaker than chance's.
+   bound >= theta at anchor + t d, by bisection to ``RESOLUTION`` of the ray's
+   length inside S (the set is convex: each ray leaves it once).  Method
+   ``chance`` bisects on Boole's bound (exact: no sampling error), each trial's
+   maximization warm-started from the last plan.  Method ``ftbu`` first finds
+   that Boole step t_B, then steps out from it (doubling, then bisecting) with
+   Boole's plan scored by its FTBU estimate on *search* point sets (less two
+   standard errors and the margin the final certificate will subtract), and
+   finally certifies the chosen point's plan once, on fresh point sets, at the
+   per-vertex confidence 1 - (1 - c)/K.  Should that certificate fall below
+   theta, the Boole vertex at t_B (exact) is used instead, so no ray ends
+   short of chance's.
 4. **Hull** (:func:`hull`): ``H x <= g`` within ``E x = f`` from qhull in the
    slice coordinates (an interval in one dimension; a hull of lower dimension
    adds equality rows and has volume 0).
@@ -330,8 +333,8 @@ def _evaluate(problem: Problem, x: np.ndarray, method: str, options: Options, de
 
 
 class _Ray:
-    """The searches along one ray ``anchor + t d``: Boole trials warm-started from the last plan,
-    FTBU trials scoring that plan on search point sets."""
+    """The trials along one ray ``anchor + t d``: Boole's bound maximized from the last plan, and
+    that plan's FTBU estimate on search point sets."""
 
     def __init__(self, problem: Problem, anchor: Anchor, d: np.ndarray, options: Options, deadline: float) -> None:
         self.problem, self.a, self.d, self.deadline = problem, anchor.x0, d, deadline
@@ -356,13 +359,6 @@ class _Ray:
         res = _evaluate(self.problem, self.a + t * self.d, "ftbu", self.search, self.deadline, b.plan)
         est = (res.estimate or 0.0) - 2.0 * (res.std_error or 0.0) - _SIZE_SAFETY * self.options.tolerance
         return _Trial(t, max(b.boole, est), b.plan, b.boole)
-
-    def optimized(self, t: float) -> np.ndarray:
-        """FTBU's own plan at t (search point sets) when its search estimate beats Boole's plan's."""
-        x = self.a + t * self.d
-        own = _evaluate(self.problem, x, "ftbu", self.search, self.deadline)
-        mine = _evaluate(self.problem, x, "ftbu", self.search, self.deadline, self.plan)
-        return np.asarray(own.input_sequence) if (own.estimate or 0.0) > (mine.estimate or 0.0) else self.plan
 
 
 def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: float, method: str,
@@ -395,8 +391,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     ray.plan = lo.plan
     best, n, timed_out = _largest(ray.ftbu, threshold, lo, length, tol, deadline, gallop=best_b is not None)
     evaluations += n
-    ray.plan = best.plan
-    plan = ray.optimized(best.t)
+    plan = best.plan
     final_opts = dataclasses.replace(_seeded(options, 2), confidence=vertex_confidence(options.confidence, count))
     final = _evaluate(problem, anchor.x0 + best.t * d, "ftbu", final_opts,
                       max(deadline, time.perf_counter() + 1.0), plan)

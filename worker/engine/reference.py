@@ -107,8 +107,9 @@ def _set_json(s: ConvexSet) -> dict[str, Any]:
             "upper": [v if np.isfinite(v) else None for v in s.upper.tolist()]}
 
 
-def as_request(problem: Problem, x0: Any, **fields: Any) -> dict[str, Any]:
-    """A reference problem as the body of ``POST /v1/underapprox`` (time-invariant, Gaussian), plus ``fields``.
+def as_request(problem: Problem, x0: Any = None, **fields: Any) -> dict[str, Any]:
+    """A reference problem as the body of ``POST /v1/underapprox`` (time-invariant, Gaussian), plus ``fields``;
+    without ``x0`` the problem fields alone (e.g. for ``POST /v1/reach_sets``).
 
     The reach-avoid form (``safe_set`` + ``target_set``) when the problem was made by
     :meth:`Problem.reach_avoid`, else the ``tube``; ``F`` is given only when it is not the identity.
@@ -125,4 +126,6 @@ def as_request(problem: Problem, x0: Any, **fields: Any) -> dict[str, Any]:
         body |= {"safe_set": _set_json(S), "target_set": _set_json(tube[-1])}
     else:
         body["tube"] = [_set_json(k) for k in tube]
-    return body | {"x0": np.asarray(x0, dtype=float).tolist()} | fields
+    if x0 is not None:
+        body["x0"] = np.asarray(x0, dtype=float).tolist()
+    return body | fields
