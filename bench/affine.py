@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.engine import timed  # noqa: E402
 from worker import Options, Problem, solve  # noqa: E402
 from worker.engine.affine import (  # noqa: E402
     Policy,
@@ -44,21 +45,12 @@ def _policy(res) -> Policy:
     return Policy(np.asarray(res.policy["offsets"], float), np.asarray(res.policy["feedback"], float))
 
 
-def _timed(fn, repeats: int):
-    times, value = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        value = fn()
-        times.append(time.perf_counter() - t0)
-    return value, float(np.median(times))
-
-
 def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: float | None = None,
              **options) -> None:
     opts = Options(**options)
     solve(problem, x0, "affine", opts)                       # warm: compiled kernels, caches
-    ol, t_ol = _timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
-    af, t_af = _timed(lambda: solve(problem, x0, "affine", opts).results[0], repeats)
+    ol, t_ol = timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
+    af, t_af = timed(lambda: solve(problem, x0, "affine", opts).results[0], repeats)
     mc = closed_loop_monte_carlo(problem, x0, _policy(af), MC, seed=12345)
     line = (f"{name}: open loop {ol.lower_bound:.4f} ({t_ol:.2f} s) | affine {af.lower_bound:.4f} "
             f"[{af.bound_source}, {af.status}, {af.samples} samples] ({t_af:.2f} s, {t_af / t_ol:.1f}x) | "

@@ -300,3 +300,14 @@ def test_api_end_to_end(tmp_path) -> None:
         with pytest.raises(InvalidRequestError) as err:
             client.underapprox(given)
         assert err.value.detail[0]["field"] == "input_sequence"
+
+
+def test_time_limit_returns_a_certified_policy() -> None:
+    """A budget far too short for the search: still a policy, a bound below its Monte Carlo, time_limit."""
+    from worker.engine.reference import chain_problem
+    problem = chain_problem(10, 1.5, 0.6)
+    x0 = np.zeros(10)
+    res = solve(problem, x0, "affine", Options(time_limit_s=0.3)).results[0]
+    assert res.status == "time_limit" and res.policy is not None
+    p, se = _closed_loop_mc(problem, x0, *_policy(res), 40_000, 9)
+    assert 0.0 < res.lower_bound <= p + 4 * se
