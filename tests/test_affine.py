@@ -14,6 +14,7 @@ from scipy.optimize import linprog
 from scipy.stats import norm
 
 from tests.cases import X1, X2, double_integrator
+from tests.exact import allowed
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.affine import Policy, joint_bound
 from worker.engine.errors import InvalidProblem
@@ -202,7 +203,8 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
 
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
-    at most about 10% of the time (with no margin they would about half the time); feedback helps."""
+    at most about 10% of the time (with no margin they would about half the time); feedback helps.
+    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`_exact_1d`.)"""
     problem = _one_d()
     x0 = np.array([X0_1D])
     seeds = range(24)
@@ -225,7 +227,8 @@ def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
         exceed_joint += jb[0] > _exact_1d(gentle.offsets, gentle.feedback, True)
     open_loop = solve(problem, x0, "ftbu", Options(confidence=confidence)).results[0].lower_bound
     assert min(gains) > open_loop + 0.02
-    assert exceed_sat <= 6 and exceed_joint <= 6, (exceed_sat, exceed_joint)
+    limit = allowed(len(seeds), confidence)      # what the nominal 10% rate allows (P(Bin >= k) > 1e-3)
+    assert exceed_sat <= limit and exceed_joint <= limit, (exceed_sat, exceed_joint, limit)
     assert estimate_above >= 5          # the margin, not a biased estimate, keeps the bounds below
 
 
