@@ -52,8 +52,9 @@ from .problem import Gaussian, Options, Problem, QueryResult
 from .sampled import clopper_pearson_lower
 from .sets import Box, Intervals, Polytope, intervals_of
 
-__all__ = ["Policy", "saturate", "simulate", "closed_loop_monte_carlo", "lqr_gains", "innovation_form",
-           "joint_bound", "solve_affine"]
+__all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
+           "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
+           "solve_affine"]
 
 _OPT_SAMPLES = 2048             # common-random-number trajectories for the search
 VAL_SAMPLES = 8192              # fresh optimizer-side trajectories deciding feedback vs open loop
@@ -117,7 +118,7 @@ def _centre(problem: Problem) -> np.ndarray:
     return c
 
 
-def _input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half-widths of the input set's bounding box (unbounded sides: width 1)."""
     b = problem.input_set if isinstance(problem.input_set, Box) else problem.input_set.bounding_box()
     c = interior_point(problem)
@@ -125,7 +126,7 @@ def _input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return c, np.maximum(half, 1e-12)
 
 
-def _draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
+def draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
     """Innovations e_k = F_k w_k of ``samples`` trajectories: shape (S, N, n)."""
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
@@ -185,7 +186,7 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
         return 0
     hits = 0
     for start in range(0, samples, CHUNK):
-        E = _draw_innovations(problem, rng, min(CHUNK, samples - start))
+        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
         hits += int(simulate(problem, x0, policy, E)[0].sum())
     return hits
 
@@ -193,7 +194,7 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
 # --- the structured gain family ---------------------------------------------------------------
 
 
-def _nominal(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
+def nominal_trajectory(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
     """Mean states x_1..x_N under the open-loop plan U: (N, n)."""
     xs, x = [], np.asarray(x0, float)
     for k in range(problem.horizon):
@@ -202,7 +203,7 @@ def _nominal(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray
     return np.array(xs)
 
 
-def _state_weights(problem: Problem, nominal: np.ndarray) -> list[np.ndarray]:
+def state_weights(problem: Problem, nominal: np.ndarray) -> list[np.ndarray]:
     """Q_k = sum_i c_i c_i^T / w_i^2 over the interval rows of K_k, w_i the half-width of a
     two-sided row or the nominal margin of a one-sided one (the deviations that matter)."""
     Qs = []
@@ -384,8 +385,8 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
     search = _Search(problem, tube, x0, E, base, 0)
     ol_hits = search.score(base.offsets, np.zeros(E.shape[:2] + (problem.m,)))
     search.hits = ol_hits
-    centre, half = _input_box(problem)
-    Qs = _state_weights(problem, _nominal(problem, x0, U, e_mean))
+    centre, half = input_box(problem)
+    Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
     R = np.diag(1.0 / half ** 2)
     scored = []
     for rho in _RHOS:
@@ -528,11 +529,11 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
     e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
-    E = _draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
                           _OPT_SAMPLES)
     search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
-    E = _draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
                           VAL_SAMPLES)
     t0 = time.perf_counter()
     hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
