@@ -13,6 +13,7 @@ from numpy.polynomial.legendre import leggauss
 from scipy.optimize import linprog
 from scipy.stats import norm
 
+from tests.exact import allowed
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.affine import Policy, joint_bound
 from worker.engine.errors import InvalidProblem
@@ -201,7 +202,8 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
 
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
-    at most about 10% of the time (with no margin they would about half the time); feedback helps."""
+    at most about 10% of the time (with no margin they would about half the time); feedback helps.
+    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`_exact_1d`.)"""
     problem = _one_d()
     x0 = np.array([X0_1D])
     seeds = range(24)
@@ -224,7 +226,8 @@ def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
         exceed_joint += jb[0] > _exact_1d(gentle.offsets, gentle.feedback, True)
     open_loop = solve(problem, x0, "ftbu", Options(confidence=confidence)).results[0].lower_bound
     assert min(gains) > open_loop + 0.02
-    assert exceed_sat <= 6 and exceed_joint <= 6, (exceed_sat, exceed_joint)
+    limit = allowed(len(seeds), confidence)      # what the nominal 10% rate allows (P(Bin >= k) > 1e-3)
+    assert exceed_sat <= limit and exceed_joint <= limit, (exceed_sat, exceed_joint, limit)
     assert estimate_above >= 5          # the margin, not a biased estimate, keeps the bounds below
 
 
@@ -299,3 +302,14 @@ def test_api_end_to_end(tmp_path) -> None:
         with pytest.raises(InvalidRequestError) as err:
             client.underapprox(given)
         assert err.value.detail[0]["field"] == "input_sequence"
+
+
+def test_time_limit_returns_a_certified_policy() -> None:
+    """A budget far too short for the search: still a policy, a bound below its Monte Carlo, time_limit."""
+    from worker.engine.reference import chain_problem
+    problem = chain_problem(10, 1.5, 0.6)
+    x0 = np.zeros(10)
+    res = solve(problem, x0, "affine", Options(time_limit_s=0.3)).results[0]
+    assert res.status == "time_limit" and res.policy is not None
+    p, se = _closed_loop_mc(problem, x0, *_policy(res), 40_000, 9)
+    assert 0.0 < res.lower_bound <= p + 4 * se
