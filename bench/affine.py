@@ -12,29 +12,27 @@ double integrator) and bench/figures/affine_cwh.png (Monte Carlo trajectories on
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from engine import timed  # (bench/engine.py: a script's own folder is on sys.path)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from worker import Options, Problem, solve  # noqa: E402
-from worker.engine.affine import (  # noqa: E402
+from worker import Options, Problem, solve
+from worker.engine.affine import (
     Policy,
-    _draw_innovations,
-    _input_box,
-    _nominal,
-    _state_weights,
     closed_loop_monte_carlo,
+    draw_innovations,
     innovation_form,
+    input_box,
     lqr_gains,
+    nominal_trajectory,
     open_loop,
     simulate,
+    state_weights,
 )
-from worker.engine.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator  # noqa: E402
-from worker.execution.threads import limit_blas_threads  # noqa: E402
+from worker.engine.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
+from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"
 MC = 400_000
@@ -44,21 +42,12 @@ def _policy(res) -> Policy:
     return Policy(np.asarray(res.policy["offsets"], float), np.asarray(res.policy["feedback"], float))
 
 
-def _timed(fn, repeats: int):
-    times, value = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        value = fn()
-        times.append(time.perf_counter() - t0)
-    return value, float(np.median(times))
-
-
 def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: float | None = None,
              **options) -> None:
     opts = Options(**options)
     solve(problem, x0, "affine", opts)                       # warm: compiled kernels, caches
-    ol, t_ol = _timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
-    af, t_af = _timed(lambda: solve(problem, x0, "affine", opts).results[0], repeats)
+    ol, t_ol = timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
+    af, t_af = timed(lambda: solve(problem, x0, "affine", opts).results[0], repeats)
     mc = closed_loop_monte_carlo(problem, x0, _policy(af), MC, seed=12345)
     line = (f"{name}: open loop {ol.lower_bound:.4f} ({t_ol:.2f} s) | affine {af.lower_bound:.4f} "
             f"[{af.bound_source}, {af.status}, {af.samples} samples] ({t_af:.2f} s, {t_af / t_ol:.1f}x) | "
@@ -93,8 +82,8 @@ def chains(args) -> None:
 def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray) -> tuple[float, float]:
     """Best of the LQR-shaped innovation gains on ``E`` (the search's first stage): (rho, hit rate)."""
     e_mean = np.zeros((problem.horizon, problem.n))
-    Qs = _state_weights(problem, _nominal(problem, x0, U, e_mean))
-    _, half = _input_box(problem)
+    Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
+    _, half = input_box(problem)
     best = (0.0, float(simulate(problem, x0, open_loop(U, problem.n), E)[0].mean()))
     for rho in 10.0 ** np.arange(-3.0, 3.25, 0.25):
         pol = innovation_form(problem, lqr_gains(problem, Qs, rho * np.diag(1 / half ** 2)), U, e_mean)
@@ -108,7 +97,7 @@ def structure(args) -> None:
     for name, problem, x0 in (("CWH", cwh(), CWH_X0), ("DI x1", double_integrator(), X1),
                               ("chain n=10", chain_problem(10, 1.5, 0.6), np.zeros(10))):
         U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence)
-        E = _draw_innovations(problem, np.random.default_rng(777), 200_000)      # fresh draws for both
+        E = draw_innovations(problem, np.random.default_rng(777), 200_000)      # fresh draws for both
         rho, p_lqr = _structured(problem, x0, U, E)
         full = _policy(solve(problem, x0, "affine").results[0])
         p_full = float(simulate(problem, x0, full, E)[0].mean())
@@ -119,7 +108,7 @@ def structure(args) -> None:
 
 def _trajectories(problem: Problem, x0: np.ndarray, policy: Policy, runs: int, seed: int) -> np.ndarray:
     """States (runs, N + 1, n) of the saturated loop u_k = clip(d_k + sum_j K_kj e_j)."""
-    E = _draw_innovations(problem, np.random.default_rng(seed), runs)
+    E = draw_innovations(problem, np.random.default_rng(seed), runs)
     N, m = problem.horizon, problem.m
     lo, hi = problem.input_set.lower, problem.input_set.upper
     xs = [np.tile(x0, (runs, 1))]
@@ -173,7 +162,7 @@ def figures(args) -> None:
     for ax, pol, title in ((axes[0], open_loop(np.asarray(ftbu.input_sequence), 4), "open loop (FTBU plan)"),
                            (axes[1], _policy(aff), "affine disturbance feedback")):
         X = _trajectories(problem, CWH_X0, pol, 300, 3)
-        ok = simulate(problem, CWH_X0, pol, _draw_innovations(problem, np.random.default_rng(3), 300))[0]
+        ok = simulate(problem, CWH_X0, pol, draw_innovations(problem, np.random.default_rng(3), 300))[0]
         for i in range(X.shape[0]):
             ax.plot(X[i, :, 0], X[i, :, 1], color="tab:blue" if ok[i] else "tab:red", alpha=0.25, lw=0.8)
         ax.plot([-1.2, 0, 1.2], [-1.2, 0, -1.2], "k-", lw=1)                  # line-of-sight cone
