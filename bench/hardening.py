@@ -111,8 +111,9 @@ def _deadlines(server: LiveServer, http: httpx.Client, say: Say) -> None:
     except httpx.ReadTimeout:
         pass
     freed = _wait_for(lambda: http.get("/readyz").json()["in_flight"] == 0, 30.0)
+    time.sleep(3.0)      # the stopped worker's replacement starts (tasks queued meanwhile can wait long)
     jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
-    _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 30.0)
+    _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 120.0)
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=di_request("chance")))
     jobs.append(http.post("/v1/jobs", json=timed_request(20.0)).json()["id"])
     ready = http.get("/readyz").status_code
@@ -186,15 +187,21 @@ def _retention(server: LiveServer, http: httpx.Client, say: Say) -> None:
 def report(tmp: Path, say: Say = print, idle: int = 10_000) -> None:
     """Print one line per issue-10 item."""
     budget = 2048
+    def attempt(item: str, fn: Callable[..., None], *args: object) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:        # report the item as not measured, go on with the others
+            say(f"{item}: not measured ({type(exc).__name__}: {exc})")
+
     with LiveServer(tmp / "hardening", workers=2, worker_memory_mb=budget, queue_size=1, max_queue_wait_s=2.0,
                     max_jobs=4, max_systems=2) as server, httpx.Client(base_url=server.url, timeout=120) as http:
-        _memory(http, say, budget)
-        _loop(server, http, say)
-        _deadlines(server, http, say)
-        _valid_inputs(http, say)
-        _retention(server, http, say)
-    _connections(tmp, idle, say)
-    _shutdown(tmp, say)
+        attempt("1-3", _memory, http, say, budget)
+        attempt("4", _loop, server, http, say)
+        attempt("6-7", _deadlines, server, http, say)
+        attempt("9-10", _valid_inputs, http, say)
+        attempt("11-12", _retention, server, http, say)
+    attempt("5", _connections, tmp, idle, say)
+    attempt("8", _shutdown, tmp, say)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from .problem import Problem
 
 __all__ = ["MonteCarlo", "monte_carlo"]
 
-_CHUNK_ENTRIES = 1 << 24   # state entries simulated per chunk (samples x horizon x n)
+_CHUNK_ENTRIES = 1 << 21   # state entries simulated per chunk (samples x horizon x n): a chunk stays short
 
 
 @dataclass(frozen=True)
