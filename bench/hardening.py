@@ -119,8 +119,11 @@ def _deadlines(server: LiveServer, http: httpx.Client, say: Say) -> None:
     ready = http.get("/readyz").status_code
     for j in jobs:
         http.delete(f"/v1/jobs/{j}")
+    # the stopped workers' replacements take a few seconds to start (measured ~4 s on this machine)
+    back = _wait_for(lambda: http.post("/v1/underapprox", json=di_request("chance")).status_code == 200, 120.0)
     say(f"7 abandoned work: a client gone after 1 s frees its worker {freed:.2f} s later; with both workers busy "
-        f"a request waits {dt:.2f} s -> {r.status_code} {r.json().get('code')}; /readyz at capacity -> {ready}")
+        f"a request waits {dt:.2f} s -> {r.status_code} {r.json().get('code')}; /readyz at capacity -> {ready}; "
+        f"after cancelling the jobs a request succeeds again within {back:.1f} s (the replacement workers start)")
 
 
 def _shutdown(tmp: Path, say: Say) -> None:

@@ -218,6 +218,7 @@ def test_7_a_disconnected_client_frees_its_worker(server: LiveServer, http: http
     with pytest.raises(httpx.ReadTimeout):
         httpx.post(server.url + "/v1/underapprox", json=timed_request(60.0), timeout=1.5)
     assert _wait_for(lambda: _in_flight(http) == 0, 10.0) < 10.0
+    time.sleep(3.0)      # let the stopped worker's replacement start before the next test fills the pool
 
 
 def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> None:
