@@ -5,20 +5,28 @@
 over all interval rows i of all steps k, with m_k = E[x_k] affine in (x0, U)
 and s_i the standard deviation of c_i^T x_k.  No sampling error: the bound
 holds exactly.  It is a method of its own and FTBU's warm start.
+
+When the violation probabilities add up to more than 1 the bound is 0 for
+every plan and its maximizer says little; :func:`max_margin_plan` is then a
+second start: the plan whose worst row is the most standard deviations inside
+its interval (a linear program).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
-from .inputs import Outcome, interior_point, maximize
+from .inputs import Outcome, interior_point, make_feasible, maximize
 from .precompute import Precomputed
 from .problem import Problem
+from .sets import Box, Polytope
 
-__all__ = ["boole_bound", "maximize_boole"]
+__all__ = ["boole_bound", "maximize_boole", "max_margin_plan"]
 
 _SMOOTH_STD = 1e-9   # stand-in for a zero std while optimizing (the bound itself uses the exact indicator)
+_MAX_MARGIN = 40.0   # normalized margins beyond this change nothing in double precision (Phi(-40) ~ 4e-350)
 
 
 def _margins(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -75,6 +83,48 @@ def maximize_boole(problem: Problem, pre: Precomputed, x0: np.ndarray, deadline:
         return first, boole_bound(pre, x0, first.U)
     second = maximize(problem, lambda U: _objective(pre, x0, U, False), first.U, max_iter, deadline)
     b1, b2 = boole_bound(pre, x0, first.U), boole_bound(pre, x0, second.U)
-    if b2 >= b1:
+    # both 0: the violation sum (> 1) says nothing, the product of marginals still does
+    if b2 >= b1 and b2 > 0.0:
         return second, b2
     return first, b1
+
+
+def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The plan maximizing the smallest normalized margin and that margin, or None when no plan
+    satisfies the noise-free rows.
+
+    Over U in U^N, maximize t subject to (hi_i - c_i^T m(U)) / s_i >= t and
+    (c_i^T m(U) - lo_i) / s_i >= t for every interval row with s_i > 0 (noise-free
+    rows must simply hold).  Unlike Boole's bound this stays informative when the
+    violation probabilities sum to more than 1: it centres the mean trajectory in
+    the tube, measured in standard deviations.  The plan returned satisfies the
+    input constraints exactly.
+    """
+    r = pre.rows
+    N, m = problem.horizon, problem.m
+    base = r.x0_map @ np.asarray(x0, float) + r.const
+    noisy = r.std > 0.0
+    s = np.where(noisy, r.std, 1.0)
+    t_col = noisy.astype(float)[:, None]
+    blocks, rhs = [], []
+    for sign, side, finite in ((1.0, r.hi, np.isfinite(r.hi)), (-1.0, r.lo, np.isfinite(r.lo))):
+        # sign * (c^T m - side) / s + t <= 0 for the rows whose side is finite
+        blocks.append(np.hstack([sign * r.U_map / s[:, None], t_col])[finite])
+        rhs.append((sign * (side - base) / s)[finite])
+    ins = problem.input_set
+    if isinstance(ins, Polytope):
+        blocks.append(np.hstack([np.kron(np.eye(N), ins.H), np.zeros((N * ins.H.shape[0], 1))]))
+        rhs.append(np.tile(ins.g, N))
+        bounds = [(None, None)] * (N * m)
+    else:
+        assert isinstance(ins, Box)
+        bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+                  for lo, hi in zip(np.tile(ins.lower, N), np.tile(ins.upper, N), strict=True)]
+    cost = np.zeros(N * m + 1)
+    cost[-1] = -1.0
+    with np.errstate(invalid="ignore"):
+        res = linprog(cost, A_ub=np.vstack(blocks), b_ub=np.concatenate(rhs),
+                      bounds=bounds + [(-_MAX_MARGIN, _MAX_MARGIN)], method="highs")
+    if res.status != 0:
+        return None
+    return make_feasible(problem, res.x[:-1].reshape(N, m)), float(res.x[-1])

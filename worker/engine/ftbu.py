@@ -6,8 +6,13 @@ Per initial state:
 2. Boole's bound and its maximizer U_c (method ``chance`` stops here).
 3. Maximize log r(x0, U) on a fixed RQMC point set (smooth, log-concave, exact
    gradients), warm-started at U_c; skipped when Boole's bound is already
-   within the tolerance of 1.  The surrogate is the prioritized recursion of
-   :mod:`worker.engine.dense` in the ordering chosen at U_c, else the time-ordered one.
+   within the tolerance of 1.  When Boole's bound is 0 (its maximizer then says
+   little) the plan with the largest smallest normalized margin (an LP) is a
+   second start, and the better of the two by the fixed-sample objective wins.
+   The surrogate is the prioritized recursion of :mod:`worker.engine.dense` in
+   the ordering chosen at the start, else the time-ordered one.  The optimizer
+   stops when the Frank-Wolfe gap (for a concave objective, a bound on what is
+   left to gain) can no longer move the probability by a tenth of the tolerance.
 4. Certify the final U on independent point sets (prioritized estimator where
    it applies): pilots size the final set, the final set alone gives
    ``estimate``, ``std_error`` and ``lower_bound = max(0, estimate - t_{R-1,
@@ -25,7 +30,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .batch import run_batch
-from .chance import boole_bound, maximize_boole
+from .chance import boole_bound, max_margin_plan, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
@@ -41,6 +46,7 @@ _SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
 _MEASURE_RATE_ABOVE = 8   # a second pilot (4x the first) pays off only for finals above 8x the first
 _ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
 _DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
+_NEGLIGIBLE = 0.1      # stop optimizing when what is left to gain moves p by less than this times the tolerance
 
 
 def _pow2(x: float) -> int:
@@ -133,6 +139,38 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     return final, max(0.0, final.value - tq * final.std_error - rounding), timed_out
 
 
+def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options,
+               points: _Points) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
+    """log of the fixed-sample estimate and its exact gradient, as a function of the plan.
+
+    The prioritized recursion in the ordering chosen at ``U`` (a fixed ordering keeps it
+    smooth in the plan; its variance is far lower, so fewer points do), else the
+    time-ordered one.
+    """
+    factor = prioritized(pre, x0, U)
+    if factor is not None:
+        ps = points.get(factor.rows, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
+
+        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return weights_grad(pre, factor, Ux, ps.points)
+    else:
+        ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
+
+        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return genz(pre, x0, Ux, ps.points, gradient=True)
+
+    def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
+        w, dlogw = weights_and_grad(Ux)
+        total = w.sum()
+        if total <= 0.0:
+            return -1e300, np.zeros(Ux.size)
+        # a sample whose mass underflowed can carry an infinite d log w with a zero weight
+        used = (w > 0.0) & np.isfinite(dlogw).all(axis=0)
+        return float(np.log(total / w.size)), (dlogw[:, used] @ w[used]) / total
+
+    return objective
+
+
 def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
     return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
                        input_sequence=U.tolist(), bound_source="exact", chance_bound=0.0, samples=0,
@@ -165,34 +203,23 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
 
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
-        # the surrogate: the prioritized recursion in the ordering chosen at the warm start
-        # (a fixed ordering keeps it smooth in U; its variance is far lower, so fewer points do),
-        # else the time-ordered one
-        factor = prioritized(pre, x0, U_c)
-        if factor is not None:
-            ps = points.get(factor.rows, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
-
-            def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return weights_grad(pre, factor, Ux, ps.points)
-        else:
-            ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
-
-            def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return genz(pre, x0, Ux, ps.points, gradient=True)
-
-        def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
-            w, dlogw = weights_and_grad(Ux)
-            total = w.sum()
-            if total <= 0.0:
-                return -1e300, np.zeros(Ux.size)
-            # a sample whose mass underflowed can carry an infinite d log w with a zero weight
-            used = (w > 0.0) & np.isfinite(dlogw).all(axis=0)
-            return float(np.log(total / w.size)), (dlogw[:, used] @ w[used]) / total
-
+        starts = [U_c]
+        if chance == 0.0:           # Boole's bound carries no information: also start from the LP plan
+            lp = max_margin_plan(problem, pre, x0)
+            if lp is not None:
+                starts.append(lp[0])
+        # the better start by the fixed-sample objective, each in the ordering chosen at it
+        candidates = [(_surrogate(pre, x0, start, options, points), start) for start in starts]
+        objective, U0 = candidates[0] if len(candidates) == 1 else max(candidates, key=lambda c: c[0](c[1])[0])
         remaining = deadline - time.perf_counter()
         opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining
-        # log p changes below tolerance/10 (relative) are far inside the certification margin
-        out = maximize(problem, objective, U_c, options.max_iterations, opt_deadline, ftol=0.1 * options.tolerance)
+
+        def negligible(log_p: float, gain: float) -> bool:
+            # a gain in log p that moves p by less than a fraction of the tolerance is invisible to the
+            # certificate (whose margin is sized to the tolerance): stop there, not at scipy's ftol
+            return bool(np.exp(log_p) * np.expm1(gain) <= _NEGLIGIBLE * options.tolerance)
+
+        out = maximize(problem, objective, U0, options.max_iterations, opt_deadline, negligible=negligible)
         U, timed_out = out.U, out.timed_out
         iterations += max(out.iterations, 0)
         converged = converged and out.converged
