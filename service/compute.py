@@ -5,19 +5,22 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+import uuid
 from concurrent.futures import CancelledError
 from typing import Any
 
 from worker import entry
+from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
+from . import fanout
 from .errors import ApiError
 from .metrics import Metrics
-from .models import UnderapproxRequest
+from .models import ReachSetRequest, UnderapproxRequest
 from .settings import Settings
 from .systems import SystemStore
-from .validation import InvalidRequest, prepare
+from .validation import InvalidRequest, prepare, prepare_reach
 
 __all__ = ["Compute"]
 
@@ -33,7 +36,7 @@ class Compute:
         self.metrics = metrics
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest) -> dict[str, Any]:
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest) -> dict[str, Any]:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -41,15 +44,25 @@ class Compute:
                 raise InvalidRequest([{"loc": ("system",), "type": "not_found",
                                        "msg": f"system: no registered system {req.system!r} (POST /v1/systems)"}])
             req = req.model_copy(update={"system": spec})
+        if isinstance(req, ReachSetRequest):
+            return prepare_reach(req, self.settings)
         return prepare(req, self.settings)
 
     def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
                on_progress: OnProgress | None = None) -> tuple[Task, float]:
         """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
         timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
+        grace = self.settings.timeout_grace_s
+        task_id = task_id or uuid.uuid4().hex
         try:
-            task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
-                                        on_start=on_start, on_progress=on_progress)
+            if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
+                task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
+            elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
+                    and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
+                task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
+            else:
+                task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
+                                            on_start=on_start, on_progress=on_progress)
         except QueueFull as exc:
             raise ApiError(503, "queue_full", f"{exc}; retry later",
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
@@ -60,19 +73,27 @@ class Compute:
 
     def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
         """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
-        response = raw["response"]
+        response: dict[str, Any] = raw["response"]
         timing = response["timing"]
         now = time.time()
         timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
         timing["total_s"] = max(0.0, now - submitted_at)
+        if "cache" not in response:      # a reach set
+            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"],
+                                        False)
+            return response
         self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
                                     timing["queue_s"], response["cache"]["hit"])
         return response
 
     def failure(self, exc: BaseException) -> ApiError | InvalidRequest:
-        """The error for a computation that did not return (the worker's ValueError is a 422)."""
-        if isinstance(exc, ValueError):
-            return InvalidRequest.from_message(str(exc))
+        """The error for a computation that did not return.
+
+        Only the engine's :class:`InvalidProblem` is the client's mistake (a 422); any other
+        exception raised by the computation is a 500 ``compute_error``, logged with its traceback.
+        """
+        if isinstance(exc, InvalidProblem):
+            return InvalidRequest.from_problem(exc)
         if isinstance(exc, TaskTimeout | TimeLimitExceeded):
             self.metrics.failures.labels("timeout").inc()
             return ApiError(504, "timeout", f"no result: {exc}")
@@ -82,7 +103,8 @@ class Compute:
         if isinstance(exc, CancelledError):
             return ApiError(503, "cancelled", "the computation was cancelled (the service is shutting down)")
         self.metrics.failures.labels("error").inc()
-        log.error("computation failed: %r\n%s", exc, getattr(exc, "traceback", ""))
+        log.error("computation failed: %r%s", exc, _remote_traceback(exc),
+                  exc_info=(type(exc), exc, exc.__traceback__))
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
@@ -99,3 +121,9 @@ class Compute:
         except Exception as exc:
             raise self.failure(exc) from None
         return self.finish(raw, submitted)
+
+
+def _remote_traceback(exc: BaseException) -> str:
+    """The worker-side traceback a process pool attaches to an exception it pickled back (pebble: ``traceback``)."""
+    remote = getattr(exc, "traceback", None)
+    return f"\nworker traceback:\n{remote}" if isinstance(remote, str) and remote else ""

@@ -8,24 +8,31 @@ per problem found, each naming its field.  Three passes:
    the configured limits (no worker code involved);
 2. building the worker's dataclasses (:func:`worker.entry.build`), whose
    constructors check what needs arithmetic: a symmetric PSD covariance;
-3. on the built objects: non-empty sets (an LP for a polytope), the given
-   input_sequence inside the input set, and the DP grid sizes.
+3. on the built objects: non-empty sets (an LP for a polytope, at most
+   ``max_validation_lps`` of them), the given input_sequence inside the input set,
+   the DP grid sizes, the worker memory the computation needs
+   (:mod:`worker.engine.sizes`, against ``worker_memory_mb``) and the response size.
 """
 
 from __future__ import annotations
 
 import math
-import re
 from typing import Any
 
-from worker.engine.problem import disturbance_from_spec
-from worker.engine.sets import Box, Polytope
-from worker.entry import Query, build
+import numpy as np
 
-from .models import BoxSet, PolytopeSet, SystemSpec, UnderapproxRequest
+from worker.engine.disturbances import DISTURBANCES, disturbance_from_spec
+from worker.engine.dp import plan
+from worker.engine.errors import InvalidProblem
+from worker.engine.sets import Polytope
+from worker.engine.sizes import needs, result_bytes
+from worker.entry import Query, build
+from worker.reach_tasks import check_reach
+
+from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
 from .settings import Settings
 
-__all__ = ["InvalidRequest", "check_system", "field_path", "prepare"]
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
 
 Loc = tuple[str | int, ...]
 
@@ -46,25 +53,9 @@ class InvalidRequest(Exception):
         self.errors = errors
 
     @classmethod
-    def from_message(cls, message: str) -> InvalidRequest:
-        """From a worker ``ValueError`` whose message starts with the field, e.g. ``"system.B: ..."``."""
-        return cls([{"loc": _loc_of(message), "msg": message, "type": "value_error"}])
-
-
-_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\.\w+|\[\d+\])*): ")
-_ROOTS = {"disturbance": ("system", "disturbance")}
-
-
-def _loc_of(message: str) -> Loc:
-    m = _FIELD.match(message)
-    if not m:
-        return ()
-    loc: list[str | int] = []
-    for name, index in re.findall(r"(\w+)|\[(\d+)\]", m.group(1)):
-        loc.append(int(index) if index else name)
-    if loc and isinstance(loc[0], str) and loc[0] in _ROOTS:
-        loc[:1] = _ROOTS[loc[0]]
-    return tuple(loc)
+    def from_problem(cls, exc: InvalidProblem) -> InvalidRequest:
+        """From the engine's :class:`InvalidProblem` (its ``loc`` is the request field)."""
+        return cls([{"loc": exc.path, "msg": str(exc), "type": "value_error"}])
 
 
 class _Errors:
@@ -78,11 +69,11 @@ class _Errors:
         self.add(loc, msg, "limit_exceeded")
 
 
-def _is_per_step(value: list) -> bool:
+def _is_per_step(value: list[Any]) -> bool:
     return isinstance(value[0][0], list)
 
 
-def _shape(e: _Errors, loc: Loc, value: list, horizon: int | None, rows: int | None) -> tuple[int, int] | None:
+def _shape(e: _Errors, loc: Loc, value: list[Any], horizon: int | None, rows: int | None) -> tuple[int, int] | None:
     """Rows and columns of a matrix or of every matrix of a time-varying list (all equal).
 
     ``horizon=None`` (a system registered on its own) leaves the list's length unchecked.
@@ -133,7 +124,9 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
     if N > lim.max_horizon:
         e.limit(("horizon",), f"at most {lim.max_horizon} steps (server limit max_horizon), got {N}")
         return e.items
-    dims = _check_system(e, req.system, N, lim)
+    system = req.system
+    assert isinstance(system, SystemSpec), "a registered system is resolved before validation"
+    dims = _check_system(e, system, N, lim)
     if dims is None:
         return e.items
     n, m = dims
@@ -163,12 +156,15 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
         if len(x) != n:
             e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
             break
-    if req.method == "chance" and req.system.disturbance.type != "gaussian":
+    if req.method == "chance" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
-              f"{req.system.disturbance.type!r}; use ftbu")
+              f"{system.disturbance.type!r}; use ftbu")
+    if req.method == "affine" and system.disturbance.type != "gaussian":
+        e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
+              f"{system.disturbance.type!r}; use ftbu for an open-loop plan")
     if req.input_sequence is not None:
-        if req.method == "dp":
-            e.add(("input_sequence",), "only for methods ftbu and chance (dp computes a policy)")
+        if req.method in ("dp", "affine"):
+            e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
         elif len(req.input_sequence) != N:
             e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
         elif m is not None:
@@ -207,43 +203,38 @@ def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) ->
 
 
 def _check_disturbance(e: _Errors, dist: Any, p: int, src: str) -> None:
-    """Every vector of the disturbance has p entries and every matrix is p x p."""
+    """Every field of the disturbance has the size its ``FIELDS`` shape asks for (p entries, p x p, ...)."""
     loc = ("system", "disturbance")
 
-    def vector(name: str, v: list, where: Loc = ()) -> None:
+    def vector(name: str, v: list[float], where: Loc = ()) -> None:
         if len(v) != p:
             e.add(loc + (name, *where), f"expected {p} entries ({src}), got {len(v)}")
 
-    def square(name: str, M: list, where: Loc = ()) -> None:
+    def square(name: str, M: list[list[float]], where: Loc = ()) -> None:
         if len(M) != p or any(len(r) != p for r in M):
             e.add(loc + (name, *where), f"expected a {p} x {p} matrix ({src})")
 
-    match dist.type:
-        case "gaussian":
-            vector("mean", dist.mean)
-            square("cov", dist.cov)
-        case "student_t":
-            vector("mean", dist.mean)
-            square("scale", dist.scale)
-        case "laplace":
-            vector("mean", dist.mean)
-            vector("scale", dist.scale)
-        case "uniform":
-            vector("lower", dist.lower)
-            vector("upper", dist.upper)
-        case "gaussian_mixture":
-            k = len(dist.weights)
-            if len(dist.means) != k or len(dist.covs) != k:
-                e.add(loc + ("weights",), f"means and covs need one entry per weight ({k}), got "
-                      f"{len(dist.means)} and {len(dist.covs)}")
-            for i, mean in enumerate(dist.means):
-                vector("means", mean, (i,))
-            for i, cov in enumerate(dist.covs):
-                square("covs", cov, (i,))
-        case "samples":
-            for i, row in enumerate(dist.samples):
+    fields = DISTURBANCES[dist.type].FIELDS
+    per_component = [name for name, shape in fields.items() if shape in ("vectors", "squares")]
+    for name, shape in fields.items():
+        value = getattr(dist, name)
+        if shape == "weights" and any(len(getattr(dist, other)) != len(value) for other in per_component):
+            e.add(loc + (name,), f"{' and '.join(per_component)} need one entry per weight ({len(value)}), got "
+                  f"{' and '.join(str(len(getattr(dist, other))) for other in per_component)}")
+        elif shape == "vector":
+            vector(name, value)
+        elif shape == "square":
+            square(name, value)
+        elif shape == "vectors":
+            for i, v in enumerate(value):
+                vector(name, v, (i,))
+        elif shape == "squares":
+            for i, M in enumerate(value):
+                square(name, M, (i,))
+        elif shape == "rows":
+            for i, row in enumerate(value):
                 if len(row) != p:
-                    e.add(loc + ("samples", i), f"expected {p} entries ({src}), got {len(row)}")
+                    e.add(loc + (name, i), f"expected {p} entries ({src}), got {len(row)}")
                     break
 
 
@@ -255,8 +246,8 @@ def check_system(sysm: SystemSpec, limits: Settings) -> None:
         raise InvalidRequest(e.items)
     try:
         disturbance_from_spec(sysm.disturbance.model_dump())
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
 
 
 def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
@@ -275,59 +266,77 @@ def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m
             e.add(("options", name), f"expected one spacing or a list of {dim}, got {len(value)}")
 
 
-def _grid_points(lo: list[float], hi: list[float], spacing: float | list[float]) -> float:
-    h = spacing if isinstance(spacing, list) else [spacing] * len(lo)
-    return math.prod(math.floor((b - a) / s) + 1 for a, b, s in zip(lo, hi, h, strict=True))
-
-
 def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
     e = _Errors()
     p = q.problem
     named = [("input_set",), *([("tube", k) for k in range(len(p.tube))] if req.tube is not None
                               else [("safe_set",), ("target_set",)])]
     sets = [p.input_set, *(p.tube if req.tube is not None else (p.initial_set, p.tube[-1]))]
-    empty: dict[bytes, bool] = {}
-    for loc, s in zip(named, sets, strict=True):
-        if isinstance(s, Polytope):
-            if s.key() not in empty:
-                empty[s.key()] = s.is_empty()
-            if empty[s.key()]:
-                e.add(loc, "the polytope H x <= g is empty")
+    polytopes = {s.key(): (loc, s) for loc, s in zip(named, sets, strict=True) if isinstance(s, Polytope)}
+    lps = len(polytopes) * (1 + (4 * p.n if req.method == "dp" else 0))   # emptiness; DP bounding boxes
+    if lps > lim.max_validation_lps:
+        e.limit(named[1][:1], f"{len(polytopes)} distinct polytopes need {lps} linear programs to check, over "
+                f"the server limit max_validation_lps = {lim.max_validation_lps}; use boxes or fewer distinct sets")
+        return e.items
+    for loc, s in polytopes.values():
+        if s.is_empty():
+            e.add(loc, "the polytope H x <= g is empty")
     if e.items:
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
     if req.method == "dp":
-        _check_dp(e, sets[1:], named[1:], p.input_set, req, lim)
+        for loc, s in zip(named, sets, strict=True):
+            box = s.bounding_box()
+            if not (np.isfinite(box.lower).all() and np.isfinite(box.upper).all()):
+                e.add(loc, "method dp needs bounded sets")
+                return e.items
+        _check_dp(e, p, q.options, lim)
+    if not e.items:
+        _check_sizes(e, q, lim)
     return e.items
 
 
-def _check_dp(e: _Errors, sets: list, named: list[Loc], input_set: Box | Polytope,
-              req: UnderapproxRequest, lim: Settings) -> None:
-    boxes = []
-    bounding: dict[bytes, Box] = {}
-    for loc, s in zip(named, sets, strict=True):
-        if s.key() not in bounding:
-            bounding[s.key()] = s.bounding_box()
-        box = bounding[s.key()]
-        if not (all(map(math.isfinite, box.lower)) and all(map(math.isfinite, box.upper))):
-            e.add(loc, "method dp needs bounded sets")
-            return
-        boxes.append(box)
-    lo = [min(b.lower[i] for b in boxes) for i in range(boxes[0].dim)]
-    hi = [max(b.upper[i] for b in boxes) for i in range(boxes[0].dim)]
-    cells = _grid_points(lo, hi, req.options.grid_spacing)
-    if cells > lim.max_dp_cells:
-        e.limit(("options", "grid_spacing"), f"the DP grid would have {cells:,.0f} cells, over the server limit "
-                f"max_dp_cells = {lim.max_dp_cells:,}; use a coarser spacing")
-    ubox = input_set.bounding_box()
-    if not (all(map(math.isfinite, ubox.lower)) and all(map(math.isfinite, ubox.upper))):
-        e.add(("input_set",), "method dp needs a bounded input set")
+def _loc(dotted: str) -> Loc:
+    return tuple(dotted.split("."))
+
+
+def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
+    """The DP's grids as the engine will build them (:func:`worker.engine.dp.plan`) against the limits."""
+    try:
+        pl = plan(problem, options)
+    except InvalidProblem as exc:
+        e.items.extend(InvalidRequest.from_problem(exc).errors)
         return
-    inputs = _grid_points(list(ubox.lower), list(ubox.upper), req.options.input_spacing)
+    if pl.grid.cells > lim.max_dp_cells:
+        e.limit(("options", "grid_spacing"), f"the DP grid would have {pl.grid.cells:,} cells (padded by the "
+                f"disturbance kernel), over the server limit max_dp_cells = {lim.max_dp_cells:,}; "
+                "use a coarser spacing")
+    inputs = math.prod(pl.ucounts)
     if inputs > lim.max_dp_inputs:
-        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,.0f} points, over the "
+        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,} points, over the "
                 f"server limit max_dp_inputs = {lim.max_dp_inputs:,}; use a coarser spacing")
+
+
+def _mb(n: float) -> str:
+    return f"{n / 2**20:,.1f} MB"
+
+
+def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
+    """The memory a worker would need and the size of the answer, against the budget and the limit."""
+    batch = q.x0.shape[0]
+    memory = needs(q.problem, q.method, q.options, batch)
+    total = sum(nd.bytes for nd in memory)
+    if total > lim.worker_memory_mb * 2**20:
+        parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
+        e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
+                f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
+    answer = result_bytes(q.problem, q.method, q.options, batch)
+    size = sum(nd.bytes for nd in answer)
+    if size > lim.max_result_mb * 2**20:
+        big = max(answer, key=lambda nd: nd.bytes)
+        e.limit(_loc(big.loc), f"the response would be about {_mb(size)}, over the server limit max_result_mb = "
+                f"{lim.max_result_mb:g} ({big.what}: {_mb(big.bytes)})")
 
 
 def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
@@ -336,11 +345,50 @@ def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
     if errors:
         raise InvalidRequest(errors)
     payload = req.model_dump(mode="python")
+    payload["options"]["memory_mb"] = limits.worker_memory_mb
     try:
         query = build(payload)
-    except ValueError as exc:
-        raise InvalidRequest.from_message(str(exc)) from None
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)
+    return payload
+
+
+def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for a reach set; :class:`InvalidRequest` naming every field at fault.
+
+    The problem is checked as the one-point query (same method and options) every ray
+    evaluation is, then the slice and the directions: shapes here, consistency (E x0 = f
+    solvable, directions nonzero and in the slice) by the engine.
+    """
+    A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
+    first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
+    n = len(first_row)
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
+    payload = prepare(probe, limits)
+    e = _Errors()
+    if req.slice is not None:
+        for i, row in enumerate(req.slice.E):
+            if len(row) != n:
+                e.add(("slice", "E", i), f"expected {n} entries (n), got {len(row)}")
+                break
+        if len(req.slice.f) != len(req.slice.E):
+            e.add(("slice", "f"), f"expected {len(req.slice.E)} entries (the rows of E), got {len(req.slice.f)}")
+    if isinstance(req.directions, list):
+        for i, d in enumerate(req.directions):
+            if len(d) != n:
+                e.add(("directions", i), f"expected {n} entries (n), got {len(d)}")
+                break
+    if e.items:
+        raise InvalidRequest(e.items)
+    del payload["x0"], payload["input_sequence"]
+    payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
+                   slice=None if req.slice is None else req.slice.model_dump())
+    try:
+        check_reach(payload)
+    except InvalidProblem as exc:
+        raise InvalidRequest.from_problem(exc) from None
     return payload

@@ -93,6 +93,9 @@ class InlineExecutor:
     def in_flight(self) -> int:
         return 0
 
+    def task_pid(self, task_id: str) -> int | None:
+        return None
+
     def submit(self, fn: Callable, payload: Any, *, timeout: float | None = None, task_id: str | None = None,
                on_start: Callable | None = None, on_progress: Callable | None = None) -> Task:
         task = Task(task_id or "inline")
@@ -193,3 +196,17 @@ class ServerProcess:
                 os.killpg(self.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def cwh_request(**fields: Any) -> dict[str, Any]:
+    """The CWH rendezvous problem (:func:`worker.engine.reference.cwh`) as a request body, plus ``fields``."""
+    from worker.engine.reference import cwh
+
+    p = cwh()
+    S, T = p.initial_set, p.tube[-1]
+    cov = p.system.disturbance.cov.tolist()
+    return {"system": {"A": p.As[0].tolist(), "B": p.Bs[0].tolist(),
+                       "disturbance": {"type": "gaussian", "mean": [0.0] * 4, "cov": cov}},
+            "horizon": p.horizon, "input_set": {"lower": [-0.1, -0.1], "upper": [0.1, 0.1]},
+            "safe_set": {"H": S.H.tolist(), "g": S.g.tolist()},
+            "target_set": {"lower": T.lower.tolist(), "upper": T.upper.tolist()}, **fields}

@@ -29,7 +29,7 @@ from .gaussian import Estimate, PointSet
 from .kernel import FAST, _ndtr, _ndtri, _pdf
 from .precompute import Precomputed
 
-__all__ = ["MAX_ROWS", "Factor", "row_covariance", "prioritized", "shifted", "weights", "weights_grad",
+__all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
            "estimate_dense"]
 
 MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
@@ -60,7 +60,8 @@ def row_covariance(pre: Precomputed) -> np.ndarray | None:
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _factor(cov, lo, hi):
+def _factor(cov: np.ndarray, lo: np.ndarray,
+            hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
     """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, perm, scale, ok).
 
     Row k of the result is original row ``perm[k]``, its bounds are the original
@@ -181,8 +182,13 @@ def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Factor | Non
     r = pre.rows
     Uf = np.asarray(U, float).ravel()
     mean = r.x0_map @ np.asarray(x0, float) + r.U_map @ Uf + r.const
-    L, lo, hi, perm, scale, ok = _factor(cov, r.lo - mean, r.hi - mean)
-    return Factor(L, lo, hi, perm, scale, Uf.copy()) if ok else None
+    return factor_rows(cov, r.lo - mean, r.hi - mean, Uf)
+
+
+def factor_rows(cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, U: np.ndarray) -> Factor | None:
+    """The prioritized factorization of ``lo <= Y <= hi``, Y ~ N(0, cov), or None when ``cov`` is singular."""
+    L, a, b, perm, scale, ok = _factor(cov, lo, hi)
+    return Factor(L, a, b, perm, scale, np.asarray(U, float).ravel().copy()) if ok else None
 
 
 def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,7 +199,8 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights_grad(L, lo, hi, G, pts):
+def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
+                  pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns)."""
     M = pts.shape[0]
     n = L.shape[0]

@@ -1,8 +1,11 @@
-"""Non-Gaussian disturbance types (DESIGN section 5): plain validated dataclasses.
+"""Every disturbance type, the :class:`Disturbance` protocol they share, and the registry of their names.
 
-Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
+:data:`DISTURBANCES` maps each request ``type`` tag to its class; the service's
+models and validation derive the list of types and the shape of every field
+from it (``FIELDS``).  Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
 input), ``mean_vector()`` and ``covariance()`` (the moments; the moment-matched
-Gaussian warm-starts the sampled FTBU) and, for grid DP, ``kernel_extent`` and
+Gaussian warm-starts the sampled FTBU); every type but :class:`Gaussian` (whose DP
+kernel is Gaussian quadrature in :mod:`worker.engine.dp`) has, for grid DP, ``kernel_extent`` and
 ``grid_masses``: the cell masses of ``F (w - mean_vector())`` on grid offsets.
 Cell masses are exact CDF differences where a closed form exists (Laplace and
 Uniform coordinates mapped by a diagonal F: a separable kernel), otherwise a
@@ -15,14 +18,15 @@ Gaussian kernel is.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
 import numpy as np
-from scipy.special import ndtr
-from scipy.stats import t as student_t
 
-__all__ = ["PSD_TOL", "KERNEL_DRAWS", "MIN_SAMPLES", "StudentT", "Laplace", "Uniform", "GaussianMixture",
-           "Samples", "psd_sqrt"]
+from .errors import InvalidProblem
+
+__all__ = ["DISTURBANCES", "KERNEL_DRAWS", "MIN_SAMPLES", "PSD_TOL", "Disturbance", "FieldShape", "Gaussian",
+           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "disturbance_from_spec",
+           "psd_sqrt"]
 
 PSD_TOL = 1e-9
 """Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
@@ -39,38 +43,39 @@ _KERNEL_SEED = 20240601      # fixed: a DP kernel is a deterministic function of
 def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.ndim != 2:
-        raise ValueError(f"{name}: expected a matrix, got an array with {a.ndim} dimensions")
+        raise InvalidProblem(name, f"expected a matrix, got an array with {a.ndim} dimensions")
     for want, got, what in zip(shape, a.shape, ("rows", "columns"), strict=True):
         if want is not None and want != got:
-            raise ValueError(f"{name}: expected {want} {what}, got {got}")
+            raise InvalidProblem(name, f"expected {want} {what}, got {got}")
     if not np.isfinite(a).all():
-        raise ValueError(f"{name}: entries must be finite")
+        raise InvalidProblem(name, "entries must be finite")
     return a
 
 
 def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     v = np.asarray(value, dtype=float)
     if v.ndim != 1 or v.size == 0:
-        raise ValueError(f"{name}: expected a non-empty list of numbers")
+        raise InvalidProblem(name, "expected a non-empty list of numbers")
     if size is not None and v.size != size:
-        raise ValueError(f"{name}: expected {size} entries, got {v.size}")
+        raise InvalidProblem(name, f"expected {size} entries, got {v.size}")
     if not np.isfinite(v).all():
-        raise ValueError(f"{name}: entries must be finite")
+        raise InvalidProblem(name, "entries must be finite")
     return v
 
 
 def _psd(name: str, value: Any, p: int) -> np.ndarray:
+    """The one PSD check: a symmetric p x p matrix whose eigenvalues are >= ``-PSD_TOL * max|eig|``."""
     a = _matrix(name, value, (p, p))
     if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
-        raise ValueError(f"{name}: must be symmetric")
+        raise InvalidProblem(name, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
-    if eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
-        raise ValueError(f"{name}: not positive semidefinite (min eigenvalue {eig.min():.3g})")
-    return 0.5 * (a + a.T)
+    if eig.size and eig.min() < -PSD_TOL * max(1.0, np.abs(eig).max()):
+        raise InvalidProblem(name, f"not positive semidefinite (min eigenvalue {eig.min():.3g})")
+    return 0.5 * a + 0.5 * a.T          # halves first: no overflow for entries near the float limit
 
 
 def psd_sqrt(a: np.ndarray) -> np.ndarray:
-    """A p x r square root ``L L^T = a`` (r = numerical rank; singular allowed)."""
+    """The one PSD square root: p x r ``L`` with ``L L^T = a``, r = the rank at ``PSD_TOL`` (singular allowed)."""
     vals, vecs = np.linalg.eigh(a)
     top = vals.max() if vals.size else 0.0
     keep = vals > PSD_TOL * top if top > 0 else np.zeros(vals.size, bool)
@@ -79,6 +84,8 @@ def psd_sqrt(a: np.ndarray) -> np.ndarray:
 
 def _tail(sigmas: float) -> float:
     """Two-sided tail mass a Gaussian kernel drops at ``sigmas`` standard deviations."""
+    from scipy.special import ndtr  # here, not at the top: the service's models import this module
+
     return float(2.0 * ndtr(-sigmas))
 
 
@@ -94,7 +101,8 @@ def _histogram(points: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> n
     counts = np.bincount(np.ravel_multi_index(idx[inside].T, shape), minlength=int(np.prod(shape)))
     total = counts.sum()
     if total == 0:
-        raise ValueError("grid_spacing: the disturbance kernel has no mass on the grid; use a finer spacing")
+        raise InvalidProblem("options.grid_spacing",
+                             "the disturbance kernel has no mass on the grid; use a finer spacing")
     return (counts / total).reshape(shape)
 
 
@@ -122,6 +130,92 @@ def _mc_masses(sample: Any, mean: np.ndarray, F: np.ndarray, spacing: np.ndarray
     return _histogram((w - mean) @ F.T, spacing, radius)
 
 
+FieldShape = Literal["vector", "square", "positive", "weights", "vectors", "squares", "rows"]
+"""How a field's size relates to p, the disturbance dimension: ``vector`` p numbers, ``square`` a p x p
+matrix, ``positive`` one number; ``weights`` k numbers, one per mixture component, with ``vectors`` /
+``squares`` one p-vector / p x p matrix per component; ``rows`` any number of p-vectors."""
+
+
+@runtime_checkable
+class Disturbance(Protocol):
+    """What the engine needs from a disturbance type (the request's ``system.disturbance``)."""
+
+    type: ClassVar[str]                       # the request's ``type`` tag
+    FIELDS: ClassVar[dict[str, FieldShape]]   # constructor fields, in order, with their shapes
+
+    @property
+    def dim(self) -> int:
+        """p, the dimension of w."""
+        ...
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """``size`` iid draws, shape (size, p)."""
+        ...
+
+    def key(self) -> bytes:
+        """Bytes identifying the distribution (part of the precomputation's content hash)."""
+        ...
+
+    def mean_vector(self) -> np.ndarray:
+        """E[w] (the location for a Student t)."""
+        ...
+
+    def covariance(self) -> np.ndarray:
+        """Cov[w]; :class:`InvalidProblem` when it is infinite."""
+        ...
+
+
+@runtime_checkable
+class GridKernel(Disturbance, Protocol):
+    """A disturbance that supplies its own grid-DP kernel (every type but :class:`Gaussian`)."""
+
+    def kernel_extent(self, F: np.ndarray, sigmas: float) -> np.ndarray:
+        """Per state coordinate: how far the kernel of ``F (w - mean)`` reaches."""
+        ...
+
+    def grid_masses(self, F: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> list[np.ndarray] | np.ndarray:
+        """Cell masses of ``F (w - mean)`` on offsets ``|j_i| <= radius_i`` (per axis when separable)."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class Gaussian:
+    """Disturbance ``w ~ N(mean, cov)``; ``cov`` symmetric PSD, singular allowed."""
+
+    type: ClassVar[str] = "gaussian"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "cov": "square"}
+
+    mean: np.ndarray
+    cov: np.ndarray
+
+    def __post_init__(self) -> None:
+        mean = _vector("system.disturbance.mean", np.asarray(self.mean, dtype=float).reshape(-1))
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", _psd("system.disturbance.cov", self.cov, mean.size))
+
+    @property
+    def dim(self) -> int:
+        return self.mean.size
+
+    def sqrt(self) -> np.ndarray:
+        """A p x r square root ``L`` with ``L L^T = cov`` and r = numerical rank."""
+        return psd_sqrt(self.cov)
+
+    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """``size`` draws, shape (size, p)."""
+        L = self.sqrt()
+        return self.mean + rng.standard_normal((size, L.shape[1])) @ L.T
+
+    def key(self) -> bytes:
+        return b"gauss" + self.mean.tobytes() + self.cov.tobytes()
+
+    def mean_vector(self) -> np.ndarray:
+        return self.mean
+
+    def covariance(self) -> np.ndarray:
+        return self.cov
+
+
 @dataclass(frozen=True, eq=False)
 class StudentT:
     """Multivariate t: ``w = mean + L z / sqrt(chi2_dof / dof)``, ``L L^T = scale``, z ~ N(0, I).
@@ -130,16 +224,19 @@ class StudentT:
     ``dof / (dof - 2) * scale`` and exists only for dof > 2.
     """
 
+    type: ClassVar[str] = "student_t"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "scale": "square", "dof": "positive"}
+
     mean: np.ndarray
     scale: np.ndarray
     dof: float
 
     def __post_init__(self) -> None:
-        mean = _vector("disturbance.mean", self.mean)
-        scale = _psd("disturbance.scale", self.scale, mean.size)
+        mean = _vector("system.disturbance.mean", self.mean)
+        scale = _psd("system.disturbance.scale", self.scale, mean.size)
         dof = float(self.dof)
         if not (np.isfinite(dof) and dof > 0):
-            raise ValueError("disturbance.dof: must be positive and finite")
+            raise InvalidProblem("system.disturbance.dof", "must be positive and finite")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "dof", dof)
@@ -161,11 +258,14 @@ class StudentT:
 
     def covariance(self) -> np.ndarray:
         if self.dof <= 2.0:
-            raise ValueError(f"disturbance.dof: the covariance is infinite for dof <= 2 (got {self.dof:g})")
+            raise InvalidProblem("system.disturbance.dof",
+                                 f"the covariance is infinite for dof <= 2 (got {self.dof:g})")
         return self.dof / (self.dof - 2.0) * self.scale
 
     def kernel_extent(self, F: np.ndarray, sigmas: float) -> np.ndarray:
         """Per state coordinate: the marginal t quantile keeping the Gaussian's mass at ``sigmas``."""
+        from scipy.stats import t as student_t
+
         q = float(student_t.ppf(1.0 - 0.5 * _tail(sigmas), self.dof))
         return q * np.sqrt(np.clip(np.diag(F @ self.scale @ F.T), 0.0, None))
 
@@ -177,14 +277,17 @@ class StudentT:
 class Laplace:
     """Independent coordinates ``w_i ~ Laplace(mean_i, scale_i)`` (density exp(-|x - mean|/scale) / 2 scale)."""
 
+    type: ClassVar[str] = "laplace"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"mean": "vector", "scale": "vector"}
+
     mean: np.ndarray
     scale: np.ndarray
 
     def __post_init__(self) -> None:
-        mean = _vector("disturbance.mean", self.mean)
-        scale = _vector("disturbance.scale", self.scale, mean.size)
+        mean = _vector("system.disturbance.mean", self.mean)
+        scale = _vector("system.disturbance.scale", self.scale, mean.size)
         if np.any(scale <= 0):
-            raise ValueError("disturbance.scale: entries must be positive")
+            raise InvalidProblem("system.disturbance.scale", "entries must be positive")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "scale", scale)
 
@@ -227,14 +330,17 @@ class Uniform:
     ``lower_i == upper_i`` is allowed: that coordinate is the constant ``lower_i``.
     """
 
+    type: ClassVar[str] = "uniform"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"lower": "vector", "upper": "vector"}
+
     lower: np.ndarray
     upper: np.ndarray
 
     def __post_init__(self) -> None:
-        lo = _vector("disturbance.lower", self.lower)
-        hi = _vector("disturbance.upper", self.upper, lo.size)
+        lo = _vector("system.disturbance.lower", self.lower)
+        hi = _vector("system.disturbance.upper", self.upper, lo.size)
         if np.any(lo > hi):
-            raise ValueError("disturbance.upper: must be >= lower in every coordinate")
+            raise InvalidProblem("system.disturbance.upper", "must be >= lower in every coordinate")
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
 
@@ -274,20 +380,24 @@ class Uniform:
 class GaussianMixture:
     """``w ~ sum_c weights_c N(means_c, covs_c)``; weights >= 0 summing to 1 (within 1e-9)."""
 
+    type: ClassVar[str] = "gaussian_mixture"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"weights": "weights", "means": "vectors", "covs": "squares"}
+
     weights: np.ndarray
     means: np.ndarray
     covs: np.ndarray
 
     def __post_init__(self) -> None:
-        wts = _vector("disturbance.weights", self.weights)
+        wts = _vector("system.disturbance.weights", self.weights)
         if np.any(wts < 0) or abs(wts.sum() - 1.0) > 1e-9:
-            raise ValueError("disturbance.weights: must be >= 0 and sum to 1")
-        means = _matrix("disturbance.means", self.means, (wts.size, None))
+            raise InvalidProblem("system.disturbance.weights", "must be >= 0 and sum to 1")
+        means = _matrix("system.disturbance.means", self.means, (wts.size, None))
         covs = np.asarray(self.covs, dtype=float)
         p = means.shape[1]
         if covs.shape != (wts.size, p, p):
-            raise ValueError(f"disturbance.covs: expected {wts.size} matrices of {p} x {p}, got shape {covs.shape}")
-        covs = np.stack([_psd(f"disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
+            raise InvalidProblem("system.disturbance.covs",
+                                 f"expected {wts.size} matrices of {p} x {p}, got shape {covs.shape}")
+        covs = np.stack([_psd(f"system.disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
         object.__setattr__(self, "weights", wts)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covs", covs)
@@ -332,12 +442,16 @@ class Samples:
     on held-out rows (see :mod:`worker.engine.sampled`).
     """
 
+    type: ClassVar[str] = "samples"
+    FIELDS: ClassVar[dict[str, FieldShape]] = {"samples": "rows"}
+
     samples: np.ndarray
 
     def __post_init__(self) -> None:
-        s = _matrix("disturbance.samples", self.samples, (None, None))
+        s = _matrix("system.disturbance.samples", self.samples, (None, None))
         if s.shape[0] < MIN_SAMPLES or s.shape[1] == 0:
-            raise ValueError(f"disturbance.samples: need at least {MIN_SAMPLES} rows of at least one entry, "
+            raise InvalidProblem("system.disturbance.samples",
+                                 f"need at least {MIN_SAMPLES} rows of at least one entry, "
                              f"got {s.shape[0]}")
         object.__setattr__(self, "samples", s)
 
@@ -367,3 +481,20 @@ class Samples:
 
     def grid_masses(self, F: np.ndarray, spacing: np.ndarray, radius: np.ndarray) -> np.ndarray:
         return _histogram((self.samples - self.mean_vector()) @ F.T, spacing, radius)
+
+
+DISTURBANCES: dict[str, type[Disturbance]] = {
+    cls.type: cls for cls in (Gaussian, StudentT, Laplace, Uniform, GaussianMixture, Samples)}
+"""Every disturbance type by its request ``type`` tag: the one list the service's models and validation use."""
+
+
+def disturbance_from_spec(spec: dict[str, Any]) -> Disturbance:
+    """The disturbance of a JSON object ``{"type": ..., <fields>}`` (:class:`InvalidProblem` naming the field)."""
+    kind = spec.get("type")
+    if kind not in DISTURBANCES:
+        raise InvalidProblem("system.disturbance.type", f"must be one of {', '.join(DISTURBANCES)}, got {kind!r}")
+    cls = DISTURBANCES[kind]
+    missing = [f for f in cls.FIELDS if f not in spec]
+    if missing:
+        raise InvalidProblem(f"system.disturbance.{missing[0]}", f"required for type {kind!r}")
+    return cls(*(spec[f] for f in cls.FIELDS))

@@ -24,20 +24,23 @@ Per initial state:
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
 
 from .batch import run_batch
+from .cache import CACHE, nbytes
 from .chance import boole_bound, max_margin_plan, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
+from .disturbances import Gaussian
+from .errors import InvalidProblem
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import Precomputed, cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult
+from .problem import Options, Problem, QueryResult
+from .sizes import point_set_bytes
 
-__all__ = ["solve_open_loop", "certify"]
+__all__ = ["solve_open_loop", "certify", "certify_estimator"]
 
 _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
@@ -58,30 +61,18 @@ class _Points:
 
     Streams keep the optimizer's points independent of the certification points;
     reusing a stream across queries is harmless (each bound is valid on its own).
-    The cache is bounded in bytes.
+    They live in the worker's byte-bounded cache (:mod:`worker.engine.cache`).
     """
-
-    _cache: OrderedDict[tuple, PointSet] = OrderedDict()
-    _bytes = 0
-    MAX_BYTES = 512 << 20
 
     def __init__(self, options: Options) -> None:
         self.options = options
 
     def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
         o = self.options
-        key = (dim, o.seed, o.randomizations, stream, per_randomization)
-        cache = _Points._cache
-        if key in cache:
-            cache.move_to_end(key)
-            return cache[key]
+        key = ("points", dim, o.seed, o.randomizations, stream, per_randomization)
         seed = np.random.SeedSequence([o.seed, stream, per_randomization])
-        ps = point_set(dim, per_randomization, o.randomizations, seed)
-        cache[key] = ps
-        _Points._bytes += ps.points.nbytes
-        while _Points._bytes > _Points.MAX_BYTES and len(cache) > 1:
-            _, old = cache.popitem(last=False)
-            _Points._bytes -= old.points.nbytes
+        ps, _ = CACHE.get_or_build(key, lambda: point_set(dim, per_randomization, o.randomizations, seed),
+                                   lambda p: p.points.nbytes)
         return ps
 
 
@@ -109,10 +100,18 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     size can beat ``floor`` (an exact bound already in hand) by the tolerance,
     the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
     """
+    est, factors = _estimator(pre, x0, U, points)
+    return certify_estimator(est, factors, options, deadline, nbytes(pre), floor)
+
+
+def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
+                      reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, bool]:
+    """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
+    multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too);
+    ``reserved_bytes`` of the memory budget are taken already (the precomputation)."""
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
     target = _SIZE_SAFETY * options.tolerance
-    est, factors = _estimator(pre, x0, U, points)
     # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
     # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
     rounding = factors * _ROUNDING
@@ -122,7 +121,7 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     if pilot.std_error == 0.0:
         return pilot, max(0.0, pilot.value - rounding), False
     need = m0 * (tq * pilot.std_error / target) ** 2       # at the slowest plausible rate
-    if need > _MEASURE_RATE_ABOVE * m0:                    # worth measuring the actual rate
+    if need > _MEASURE_RATE_ABOVE * m0 and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline:
         small = pilot
         pilot = est(_PILOT2_STREAM, 4 * m0)
         rate = 1.0 if pilot.std_error == 0.0 else float(
@@ -135,6 +134,9 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     want = max(m0, min(_pow2(need), _pow2(options.max_points)))
     size = min(want, max(m0, _pow2(budget) // 2))
     timed_out = size < want
+    # and within the worker's memory budget (what the precomputation and its derived data leave)
+    room = options.memory_mb * 2**20 - reserved_bytes
+    size = max(m0, min(size, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2))
     final = est(_FINAL_STREAM, size)
     return final, max(0.0, final.value - tq * final.std_error - rounding), timed_out
 
@@ -157,7 +159,9 @@ def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options
         ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
 
         def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return genz(pre, x0, Ux, ps.points, gradient=True)
+            w, grad = genz(pre, x0, Ux, ps.points, gradient=True)
+            assert grad is not None
+            return w, grad
 
     def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
         w, dlogw = weights_and_grad(Ux)
@@ -177,6 +181,15 @@ def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
                        iterations=0, message="x0 is outside the safe set: the probability is 0 for every input")
 
 
+def _boole_result(x0: np.ndarray, U: np.ndarray, bound: float, chance: float, iterations: int, status: str,
+                  before_sampling: bool) -> QueryResult:
+    """The answer certified by Boole's exact bound alone (method chance, or no time left to sample)."""
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=bound, estimate=bound, std_error=0.0,
+                       input_sequence=U.tolist(), bound_source="boole", chance_bound=chance, samples=0,
+                       iterations=iterations, message="time limit reached before sampling: Boole's analytic "
+                       "bound is returned" if before_sampling else None)
+
+
 def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, options: Options,
          given: np.ndarray | None, points: _Points, deadline: float) -> QueryResult:
     t_start = time.perf_counter()
@@ -193,13 +206,8 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         out, chance = maximize_boole(problem, pre, x0, deadline, options.max_iterations)
         U_c, iterations, converged, timed_out = out.U, out.iterations, out.converged, out.timed_out
     if method == "chance" or timed_out:
-        res = QueryResult(x0=x0.tolist(), status="time_limit" if timed_out else ("checked" if given is not None
-                                                                                  else "optimal"),
-                          lower_bound=chance, estimate=chance, std_error=0.0, input_sequence=U_c.tolist(),
-                          bound_source="boole", chance_bound=chance, samples=0, iterations=iterations)
-        if timed_out and method != "chance":
-            res.message = "time limit reached before sampling: Boole's analytic bound is returned"
-        return res
+        return _boole_result(x0, U_c, chance, chance, iterations, "time_limit" if timed_out else (
+            "checked" if given is not None else "optimal"), timed_out and method != "chance")
 
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
@@ -224,6 +232,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         iterations += max(out.iterations, 0)
         converged = converged and out.converged
     boole_U = boole_bound(pre, x0, U)
+    if time.perf_counter() >= deadline:     # no time left to sample: the better exact Boole bound
+        U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
+        return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
     est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
     timed_out = timed_out or cert_timed_out
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
@@ -253,11 +264,11 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
         from .sampled import solve_sampled
         return solve_sampled(problem, x0s, method, options, given, progress)
     start = time.perf_counter()
-    pre, hit = cached_precompute(problem)
+    pre, hit = cached_precompute(problem, start + options.time_limit_s)
     pre_s = 0.0 if hit else pre.seconds
     with np.errstate(over="ignore", invalid="ignore"):
         if not np.isfinite(x0s @ pre.rows.x0_map.T).all():
-            raise ValueError("x0: propagating these initial states overflows double precision; rescale the state")
+            raise InvalidProblem("x0", "propagating these initial states overflows double precision; rescale the state")
     points = _Points(options)
     results = run_batch(problem, x0s, options, start,
                         lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),

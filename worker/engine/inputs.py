@@ -12,10 +12,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linprog, minimize
 
+from .errors import InvalidProblem
 from .problem import Problem
 from .sets import Box, Polytope
 
@@ -63,7 +65,7 @@ def make_feasible(problem: Problem, U: np.ndarray) -> np.ndarray:
         return U
     centre = interior_point(problem)
     if not problem.input_feasible(centre[None, :]):
-        raise ValueError("input_set: could not find a strictly feasible input")
+        raise InvalidProblem("input_set", "could not find a strictly feasible input")
     lo, hi = 0.0, 1.0                        # largest step from the centre that stays feasible
     for _ in range(60):
         mid = 0.5 * (lo + hi)
@@ -143,13 +145,13 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
     round gains nothing worth having or ``max_iter`` iterations are spent.
     """
     N, m = problem.horizon, problem.m
-    best: dict = {"f": -np.inf, "x": make_feasible(problem, U0).ravel(), "g": None}
+    best: dict[str, Any] = {"f": -np.inf, "x": make_feasible(problem, U0).ravel(), "g": None}
     check_each = negligible is not None and isinstance(problem.input_set, Box)   # the gap is free for a box
 
     def keep(f: float, xf: np.ndarray, g: np.ndarray) -> None:
         if np.isfinite(f) and f > best["f"] and problem.input_feasible(xf.reshape(N, m)):
             best["f"], best["x"], best["g"] = f, xf.copy(), g.copy()
-            if check_each and negligible(f, frank_wolfe_gap(problem, xf.reshape(N, m), g)):
+            if check_each and negligible is not None and negligible(f, frank_wolfe_gap(problem, xf.reshape(N, m), g)):
                 raise _Converged
 
     def neg(xf: np.ndarray) -> tuple[float, np.ndarray]:

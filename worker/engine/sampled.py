@@ -5,7 +5,7 @@ Stack the interval rows ``lo <= C_k x_k <= hi`` of every step into Q rows.  With
 ``x_k = Phi_k x0 + Psi_k U + e_k`` where Phi_k, Psi_k are the noise-free maps
 (no constant term).  So the row values are ``Y = Cx0 x0 + CU U + C e``: the
 noise part ``C e`` (S x Q) is drawn once per problem and reused for every U and
-x0 (common random numbers, cached per problem key in the process).
+x0 (common random numbers, kept in the worker's cache per problem key).
 
 Per initial state:
 
@@ -32,9 +32,7 @@ floor(held_out / N) trajectories of N distinct rows (no replacement, no bootstra
 
 from __future__ import annotations
 
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -43,11 +41,13 @@ from scipy.special import expit, logsumexp
 from scipy.stats import beta, norm
 
 from .batch import run_batch
+from .cache import CACHE
 from .chance import maximize_boole
-from .disturbances import Samples
+from .disturbances import Gaussian, Samples
+from .errors import InvalidProblem
 from .inputs import interior_point, make_feasible, maximize
 from .precompute import cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult, System
+from .problem import Options, Problem, QueryResult, System
 from .sets import intervals_of, stack_intervals
 
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
@@ -59,7 +59,6 @@ _HOLDOUT = 0.75              # share of Samples rows kept for the certificate
 _BANDWIDTHS = (0.3, 0.1, 0.03)
 _POLISH_HALVINGS = 6
 _OPT_STREAM, _CERT_STREAM = 10, 11
-_CACHE_SIZE = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,17 +119,12 @@ class _Draws:
     seconds_per_sample: float
 
 
-_cache: OrderedDict[tuple, _Draws] = OrderedDict()
-_lock = threading.Lock()
-
-
 def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
     """Optimizer trajectories (and, for Samples, the held-out rows), cached per (problem, seed)."""
-    key = (problem.key(), options.seed)
-    with _lock:
-        if key in _cache:
-            _cache.move_to_end(key)
-            return _cache[key], True
+    return CACHE.get_or_build(("sampled", problem.key(), options.seed), lambda: _new_draws(problem, options))
+
+
+def _new_draws(problem: Problem, options: Options) -> _Draws:
     t0 = time.perf_counter()
     d = problem.system.disturbance
     N, p = problem.horizon, problem.p
@@ -141,18 +135,14 @@ def _draws(problem: Problem, options: Options) -> tuple[_Draws, bool]:
         data = d.samples[rng.permutation(d.count)]
         n_opt = d.count - int(np.floor(_HOLDOUT * d.count))
         if (d.count - n_opt) // N < 1:
-            raise ValueError(f"disturbance.samples: {d.count} rows leave no held-out trajectory of {N} draws")
+            raise InvalidProblem("system.disturbance.samples",
+                                 f"{d.count} rows leave no held-out trajectory of {N} draws")
         held = data[n_opt:]
         W = data[:n_opt][rng.integers(0, n_opt, OPT_SAMPLES * N)].reshape(OPT_SAMPLES, N, p)
     else:
         W = d.sample(rng, OPT_SAMPLES * N).reshape(OPT_SAMPLES, N, p)
     noise = _noise_rows(problem, rows, W)
-    out = _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
-    with _lock:
-        _cache[key] = out
-        while len(_cache) > _CACHE_SIZE:
-            _cache.popitem(last=False)
-    return out, False
+    return _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
 
 
 def _moment_gaussian(problem: Problem) -> Problem | None:
@@ -160,7 +150,7 @@ def _moment_gaussian(problem: Problem) -> Problem | None:
     d = problem.system.disturbance
     try:
         g = Gaussian(d.mean_vector(), d.covariance())
-    except ValueError:
+    except InvalidProblem:
         return None
     return Problem(System(problem.As, problem.Bs, g, F=problem.Fs), problem.horizon, problem.input_set,
                    problem.tube, problem.initial_set)
@@ -240,6 +230,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     N, p = problem.horizon, problem.p
     if isinstance(d, Samples):
         data = d.samples if all_rows else draws.held_out
+        assert data is not None       # Samples disturbances always hold rows out
         n = data.shape[0] // N
         W = data[:n * N].reshape(n, N, p)
         return hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U), n, False
@@ -297,7 +288,7 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
     disturbance type (the Gaussian one included, for comparison with its exact estimator).
     """
     if method == "chance":
-        raise ValueError("method: 'chance' needs a Gaussian disturbance")
+        raise InvalidProblem("method", "'chance' needs a Gaussian disturbance")
     start = time.perf_counter()
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start

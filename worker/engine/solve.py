@@ -7,9 +7,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .errors import InvalidProblem
 from .problem import Options, Problem, SolveResult, Timing
 
-METHODS = ("ftbu", "chance", "dp")
+METHODS = ("ftbu", "chance", "dp", "affine")
 
 Progress = Callable[[float], None]
 
@@ -19,29 +20,37 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
     """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
 
     ``method`` is ``"ftbu"`` (certified Fourier-transform-based underapproximation),
-    ``"chance"`` (Boole's analytic bound) or ``"dp"`` (grid dynamic programming).
+    ``"chance"`` (Boole's analytic bound), ``"dp"`` (grid dynamic programming) or ``"affine"``
+    (a certified affine disturbance-feedback policy, Gaussian disturbances).
     With ``input_sequence`` (N x m) the given plan is certified instead of optimized.
     ``progress`` is called with the fraction of initial states done.
     """
     options = options or Options()
     if method not in METHODS:
-        raise ValueError(f"method: must be one of {', '.join(METHODS)}")
+        raise InvalidProblem("method", f"must be one of {', '.join(METHODS)}")
     x0s = np.atleast_2d(np.asarray(x0, dtype=float))
     if x0s.ndim != 2 or x0s.shape[1] != problem.n:
-        raise ValueError(f"x0: expected vectors of length {problem.n}")
+        raise InvalidProblem("x0", f"expected vectors of length {problem.n}")
     if not np.isfinite(x0s).all():
-        raise ValueError("x0: entries must be finite")
+        raise InvalidProblem("x0", "entries must be finite")
     if input_sequence is not None:
         U = np.asarray(input_sequence, dtype=float)
         if U.shape != (problem.horizon, problem.m):
-            raise ValueError(f"input_sequence: expected {problem.horizon} rows of {problem.m} inputs")
+            raise InvalidProblem("input_sequence", f"expected {problem.horizon} rows of {problem.m} inputs")
         if not problem.input_feasible(U):
-            raise ValueError("input_sequence: violates the input set")
+            raise InvalidProblem("input_sequence", "violates the input set")
         input_sequence = U
     t0 = time.perf_counter()
     if method == "dp":
         from .dp import solve_dp
         results, grid, hit, pre_s = solve_dp(problem, x0s, options, progress)
+        timing = Timing(precompute_s=pre_s)
+    elif method == "affine":
+        if input_sequence is not None:
+            raise InvalidProblem("input_sequence", "only for methods ftbu and chance (affine computes a policy)")
+        from .affine import solve_affine
+        results, hit, pre_s = solve_affine(problem, x0s, options, progress)
+        grid = None
         timing = Timing(precompute_s=pre_s)
     else:
         from .ftbu import solve_open_loop
