@@ -1,9 +1,12 @@
 """Grid DP (``method="dp"``) against independent computations.
 
 References are closed forms (scipy.special.ndtr), quadrature (scipy.integrate.quad),
-scipy's multivariate normal CDF, plain Monte Carlo of the DP policy, and the
-converged double-integrator value of DESIGN section 6 (0.479, confirmed there by
-simulation); none of them calls the DP code.
+scipy's multivariate normal CDF, exact Gauss-Legendre density propagation
+(tests/exact.py), a value iteration written in this module, and the converged
+double-integrator value of DESIGN section 6 (0.479, confirmed there by
+simulation); none of them calls the DP code.  Tests whose docstring says
+"consistency check" compare the engine with itself (another path, its own
+policy or matrices) and are not counted as truths.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from scipy.special import ndtr
 from scipy.stats import multivariate_normal
 
 from tests.cases import X1, X2, chain, chain_problem, double_integrator
+from tests.exact import gaussian, tube_probability
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.dp import clear_cache, dp_policy, solve_dp
 from worker.engine.errors import InvalidProblem
@@ -85,6 +89,74 @@ def test_two_step_time_varying_matches_quadrature() -> None:
         assert v == pytest.approx(v0(x0), abs=2e-3)
 
 
+# --------------------------------------------------------------------------- 1-D truths that resolve 1e-4
+# The scheme (cell averages, multilinear interpolation) is second order: against the truths below the
+# error measured 0.59 h^2 (one input) and 1.2 h^2 (21 inputs) for h = 0.01 ... 0.00125.  So the
+# tolerance is 2 h^2 (1.25e-5 at h = 0.0025), far inside a DP error of 1e-4.  The kernel is truncated
+# at 8 standard deviations: at the default 4 the truncated tails alone move these values by ~1.5e-4.
+
+H_FINE = 0.0025
+SIGMAS = 8.0
+STD, GAIN, STEPS = 0.3, 0.5, 6
+SAFE, TARGET = (-1.0, 1.0), (0.1, 0.7)
+
+
+def _chain_1d(input_set: Box) -> Problem:
+    """x_{k+1} = x_k + 0.5 u_k + w_k, w ~ N(0, 0.3^2): S = [-1, 1] for k < 6, T = [0.1, 0.7] at k = 6."""
+    system = System([[1.0]], [[GAIN]], Gaussian([0.0], [[STD**2]]))
+    tube = (Box([SAFE[0]], [SAFE[1]]),) * (STEPS - 1) + (Box([TARGET[0]], [TARGET[1]]),)
+    return Problem(system, STEPS, input_set, tube, initial_set=Box([SAFE[0]], [SAFE[1]]))
+
+
+def test_single_input_value_is_the_exact_open_loop_probability() -> None:
+    """U = {u}: every policy is the constant plan, so V*(x0) is its probability, computed exactly by
+    Gauss-Legendre density propagation (tests/exact.py, ~1e-15); the intermediate safe sets matter."""
+    u = 0.3
+    x0s = np.array([-0.7, 0.0, 0.8])
+    truth = [tube_probability(1.0, GAIN, x0, [u] * STEPS, gaussian(0.0, STD), [SAFE] * (STEPS - 1) + [TARGET],
+                              nodes=40) for x0 in x0s]
+    got = _values(_chain_1d(Box([u], [u])), x0s[:, None], grid_spacing=H_FINE, disturbance_sigmas=SIGMAS)
+    assert np.abs(np.subtract(got, truth)).max() <= 2 * H_FINE**2, (got, truth)
+
+
+def _value_iteration(x0s: np.ndarray, per_unit: int) -> np.ndarray:
+    """V*(x0) over the 21-point input grid by value iteration on a grid of S with spacing 1 / per_unit.
+
+    V_{N-1} is exact (normal CDFs); earlier steps integrate V_{k+1} (zero off S: the safe-set mask)
+    against the Gaussian density by the trapezoid rule.  With a = 1 and b u a multiple of the
+    spacing, every next-state mean is a grid point, so there is no interpolation; a discrete
+    correlation gives the integral at every mean at once.
+    """
+    h = 1.0 / per_unit
+    y = np.linspace(SAFE[0], SAFE[1], int(round((SAFE[1] - SAFE[0]) * per_unit)) + 1)
+    w = np.full(y.size, h)
+    w[0] = w[-1] = h / 2
+    shifts = np.rint(GAIN * U21 / h).astype(int)
+    assert np.allclose(shifts * h, GAIN * U21)
+    V = np.max([_interval_prob(*TARGET, y + GAIN * u, STD) for u in U21], axis=0)
+    K = int(np.ceil(10 * STD / h)) + y.size          # offsets reached from any grid mean
+    kernel = np.exp(-0.5 * (np.arange(-K, K + 1) * h / STD) ** 2) / (STD * np.sqrt(2 * np.pi))
+    index = np.arange(y.size)
+    for _ in range(STEPS - 2):
+        # G[i + K] = sum_j w_j V_j phi(y_j - y_i): the expectation from mean y_i (i may leave the grid)
+        G = np.convolve(w * V, kernel, mode="full")
+        V = np.max([G[index + s + K] for s in shifts], axis=0)
+    G = np.convolve(w * V, kernel, mode="full")
+    start = np.rint((x0s - y[0]) / h).astype(int)
+    assert np.allclose(y[0] + start * h, x0s)
+    return np.max([G[start + s + K] for s in shifts], axis=0)
+
+
+def test_value_matches_an_independent_value_iteration() -> None:
+    """A real input set: the DP against a numpy value iteration written here (no engine code)."""
+    x0s = np.array([-0.7, 0.0, 0.35, 0.8])
+    truth = _value_iteration(x0s, 2000)
+    assert np.abs(truth - _value_iteration(x0s, 1000)).max() < 1e-6       # the reference has converged
+    got = _values(_chain_1d(Box([-1.0], [1.0])), x0s[:, None], grid_spacing=H_FINE, input_spacing=0.1,
+                  disturbance_sigmas=SIGMAS)
+    assert np.abs(np.subtract(got, truth)).max() <= 2 * H_FINE**2, (got, truth)
+
+
 # --------------------------------------------------------------------------- double integrator
 
 def test_symmetric_and_converged(fine: tuple[float, float]) -> None:
@@ -102,7 +174,8 @@ def test_coarse_grids_converge_to_fine_value(fine: tuple[float, float]) -> None:
 
 
 def test_simulated_policy_achieves_dp_value() -> None:
-    """Closed-loop Monte Carlo: at each visited state take the grid argmax of E[V_{k+1}]."""
+    """Consistency check: closed-loop Monte Carlo of the DP's own policy (the engine's per-step
+    matrices) achieves the DP value; the truth here is the converged value 0.479."""
     problem = double_integrator()
     policy = dp_policy(problem, Options(grid_spacing=0.01, input_spacing=0.1))
     value = policy.value(X1)
@@ -182,6 +255,7 @@ def test_oblique_polytope_target_matches_rotated_box() -> None:
 
 
 def test_polytopes_equal_to_boxes_give_the_box_values() -> None:
+    """Consistency check: a polytope equal to a box takes the polytope path to the box path's values."""
     box = double_integrator()
     target = Polytope([[2, 0], [0, 1], [-1, 0], [0, -3]], [1.0, 0.5, 0.5, 1.5])   # [-0.5, 0.5]^2, scaled rows
     inputs = Polytope([[1.0], [-1.0]], [1.0, 1.0])
@@ -216,6 +290,7 @@ def test_errors_name_the_problem() -> None:
 
 
 def test_cache_reuse_infeasible_and_grid_info() -> None:
+    """Consistency check of the contract: cache reuse, infeasible x0, the grid actually used, V_0 on the grid."""
     clear_cache()
     problem = double_integrator()
     opts = Options(grid_spacing=[0.05, 0.04], input_spacing=0.3, return_value_function=True)
