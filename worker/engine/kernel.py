@@ -118,10 +118,9 @@ def _ndtri(p: float) -> float:
             (((((-5.447609879822406e+01 * t + 1.615858368580409e+02) * t - 1.556989798598866e+02) * t
                + 6.680131188771972e+01) * t - 1.328068155288572e+01) * t + 1.0)
     if p < 0.5:
-        e = 0.5 * math.erfc(-x / _SQRT2) - p
+        e = 0.5 * math.erfc(-x / _SQRT2) - p               # Phi(x) - p
     else:
-        e = (1.0 - p) - 0.5 * math.erfc(x / _SQRT2)
-        e = -e
+        e = (1.0 - p) - 0.5 * math.erfc(x / _SQRT2)        # the same, Phi(x) - p = (1 - p) - Q(x), without cancellation
     u = e * _SQRT2PI * math.exp(0.5 * x * x)
     return x - u / (1.0 + 0.5 * x * u)
 
