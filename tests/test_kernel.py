@@ -1,0 +1,56 @@
+"""worker.engine.kernel: the compiled normal functions against scipy, the weights of a one-variable
+problem against the exact mass, and the compiled forward-mode gradient against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+from worker.engine.disturbances import Gaussian
+from worker.engine.gaussian import point_set
+from worker.engine.kernel import _ndtr, _ndtri, _pdf, packed, run
+from worker.engine.precompute import precompute
+from worker.engine.problem import Problem, System
+from worker.engine.reference import X1, double_integrator
+from worker.engine.sets import Box
+
+
+def test_compiled_normal_functions_match_scipy() -> None:
+    for x in np.linspace(-12.0, 12.0, 97):
+        assert abs(_ndtr(x) - ndtr(x)) <= 1e-14 + 1e-12 * ndtr(x)
+        assert abs(_pdf(x) - np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)) <= 1e-15
+    for q in [1e-300, 1e-12, 1e-6, 0.01, 0.3, 0.5, 0.77, 0.999, 1 - 1e-12]:
+        assert abs(_ndtri(q) - ndtri(q)) <= 1e-13 * max(1.0, abs(ndtri(q)))   # Acklam + one correct Halley step
+
+
+def test_one_step_weights_are_the_exact_interval_mass() -> None:
+    # x_1 = x0 + u + w, w ~ N(0, 0.04), K_1 = [-1, 0.5]: every sample's weight is the mass itself
+    problem = Problem(System([[1.0]], [[1.0]], Gaussian([0.0], [[0.04]])), 1, Box([-1.0], [1.0]),
+                      (Box([-1.0], [0.5]),))
+    pre = precompute(problem)
+    pts = point_set(pre.dim, 64, 2, 0).points
+    for x0, u in ((0.0, 0.0), (0.3, -0.1), (-0.9, 0.4)):
+        w, g = run(packed(pre), np.array([x0]), np.array([[u]]), pts, True)
+        m = x0 + u
+        mass = ndtr((0.5 - m) / 0.2) - ndtr((-1.0 - m) / 0.2)
+        assert np.allclose(w, mass, rtol=1e-12)
+        dlog = (np.exp(-0.5 * ((-1.0 - m) / 0.2) ** 2) - np.exp(-0.5 * ((0.5 - m) / 0.2) ** 2)) / (
+            0.2 * np.sqrt(2 * np.pi) * mass)
+        assert g is not None and np.allclose(g, dlog, rtol=1e-9)
+
+
+def test_gradient_matches_central_differences_on_the_double_integrator() -> None:
+    di = double_integrator()
+    pre = precompute(di)
+    pts = point_set(pre.dim, 16, 2, 3).points
+    U = np.r_[-np.ones(8), -0.5, 0.7][:, None] * 0.9
+    w, g = run(packed(pre), X1, U, pts, True)
+    assert g is not None and np.all(w > 0)
+    h = 1e-6
+    for j in range(U.size):
+        e = np.zeros(U.size)
+        e[j] = h
+        up = run(packed(pre), X1, U + e.reshape(U.shape), pts, False)[0]
+        down = run(packed(pre), X1, U - e.reshape(U.shape), pts, False)[0]
+        fd = (np.log(up) - np.log(down)) / (2 * h)
+        assert np.allclose(g[j], fd, rtol=1e-4, atol=1e-6), j
