@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-import uvicorn
 from pydantic import ValidationError
 
 from .app import create_app
 from .logs import configure_logging
+from .server import Server, config
 from .settings import Settings
 
 
@@ -22,7 +22,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scheduler", help="run on the Dask cluster of this scheduler, e.g. tcp://host:8786 "
                         "(default: a local process pool)")
     parser.add_argument("--data-dir", help="directory of the SQLite job store (default ./data)")
-    parser.add_argument("--token", help="require this bearer token on /v1/* and /underapprox (default: off)")
+    parser.add_argument("--token-file", help="require the bearer token in this file on /v1/* and /underapprox "
+                        "(default: off; or set REACHAVOID_TOKEN; a token on the command line would show in ps)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="default info")
     args = parser.parse_args(argv)
     try:
@@ -30,8 +31,8 @@ def main(argv: list[str] | None = None) -> None:
     except ValidationError as exc:
         parser.error("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()))
     configure_logging(settings.log_level, settings.log_format)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
-                access_log=False, log_level=settings.log_level, server_header=False)
+    app = create_app(settings)
+    Server(config(app, settings), app).run()
 
 
 if __name__ == "__main__":

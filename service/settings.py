@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -28,6 +28,8 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("./data"), description="Directory of the SQLite job store `jobs.sqlite3`.")
     token: SecretStr | None = Field(None, description="Bearer token required on /v1/* and /underapprox; "
                                     "unset (the default) turns authentication off.")
+    token_file: Path | None = Field(None, description="A file holding the bearer token (its surrounding "
+                                    "whitespace ignored); overrides `token`.")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS; empty (the default) "
         "turns CORS off.")
@@ -37,6 +39,9 @@ class Settings(BaseSettings):
     mp_context: Literal["forkserver", "spawn"] = Field("forkserver", description="Worker start method.")
     queue_size: int = Field(128, ge=0, description="Tasks that may wait for a worker beyond the ones running; "
                             "past that requests get 503 with Retry-After.")
+    max_queue_wait_s: float = Field(60.0, gt=0, description="A synchronous request whose computation has not "
+                                    "started on a worker this long after it was queued is cancelled with 503 "
+                                    "and Retry-After (jobs wait as long as they need).")
     retry_after_s: int = Field(1, ge=1, description="Retry-After seconds sent with a 503.")
     timeout_grace_s: float = Field(10.0, ge=0, description="A computation running this long past its "
                                    "time_limit_s is killed (its worker replaced); a synchronous request "
@@ -55,6 +60,13 @@ class Settings(BaseSettings):
                               "box of the tube, padded by the disturbance kernel as the engine builds it).")
     max_dp_inputs: int = Field(10_000, ge=1, description="Largest DP input grid (points over the input "
                                "set's bounding box).")
+    job_retention_s: float = Field(7 * 86400.0, gt=0, description="Finished jobs are deleted this long after "
+                                   "they finished (default 7 days).")
+    max_jobs: int = Field(10_000, ge=1, description="Most jobs stored; past it the oldest finished jobs are "
+                          "deleted, and a new job gets 503 when all are unfinished.")
+    system_retention_s: float = Field(30 * 86400.0, gt=0, description="Registered systems are deleted this long "
+                                      "after registration (default 30 days).")
+    max_systems: int = Field(1000, ge=1, description="Most registered systems (507 past it; DELETE frees one).")
     worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
                                   "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
                                   "is refused with 422, and the worker's cache is bounded by it.")
@@ -62,6 +74,15 @@ class Settings(BaseSettings):
                                  "value function); larger requests are refused with 422.")
     max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "
                                     "request (emptiness and DP bounding boxes of its polytopes).")
+    header_timeout_s: float = Field(10.0, gt=0, description="A connection must complete its request head "
+                                    "(request line and headers) within this many seconds, or it is closed.")
+    max_connections: int = Field(2048, ge=16, description="Open connections at most (lowered to fit the "
+                                 "open-file limit); past it the oldest connection still waiting for its request "
+                                 "head is closed to admit the new one.")
+    max_header_bytes: int = Field(16384, ge=1024, description="Largest request head in bytes (400 above).")
+    max_headers: int = Field(100, ge=8, description="Most request headers (431 above).")
+    request_threads: int = Field(2, ge=1, description="Threads that parse, validate and serialize request and "
+                                 "response bodies off the event loop (more requests wait for one).")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
     log_format: Literal["json", "text"] = Field("json", description="`json` (one object per line) or `text`.")
 
@@ -72,10 +93,22 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
-    @field_validator("token", "scheduler", mode="before")
+    @field_validator("token", "token_file", "scheduler", mode="before")
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         return None if value == "" else value
+
+    @model_validator(mode="after")
+    def _read_token_file(self) -> Settings:
+        if self.token_file is not None:
+            try:
+                token = self.token_file.read_text().strip()
+            except OSError as exc:
+                raise ValueError(f"token_file: cannot read {self.token_file}: {exc.strerror}") from None
+            if not token:
+                raise ValueError(f"token_file: {self.token_file} is empty")
+            self.token = SecretStr(token)
+        return self
 
     @property
     def jobs_path(self) -> Path:

@@ -13,12 +13,12 @@ from numpy.polynomial.legendre import leggauss
 from scipy.optimize import linprog
 from scipy.stats import norm
 
-from tests.cases import X1, X2, double_integrator
+from tests.exact import allowed
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.affine import Policy, joint_bound
 from worker.engine.errors import InvalidProblem
 from worker.engine.precompute import cached_precompute
-from worker.engine.reference import CWH_X0, cwh
+from worker.engine.reference import CWH_X0, X1, X2, cwh, double_integrator
 
 FAST = {"time_limit_s": 5.0, "tolerance": 0.01}
 
@@ -96,7 +96,7 @@ def _random_problem(seed: int, polytopes: bool, ltv: bool) -> tuple[Problem, np.
     return problem, rng.uniform(-0.8, 0.8, n)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), polytopes=st.booleans(), ltv=st.booleans())
 def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv: bool) -> None:
     problem, x0 = _random_problem(seed, polytopes, ltv)
@@ -109,6 +109,8 @@ def test_saturated_monte_carlo_covers_the_bound(seed: int, polytopes: bool, ltv:
     p, se = _closed_loop_mc(problem, x0, offsets, K, 40_000, seed + 1)
     assert res.bound_source in ("joint", "saturated_mc")
     assert res.lower_bound <= p + 4 * se, (res.lower_bound, p, res.bound_source)
+    open_loop = solve(problem, x0, "ftbu", Options(**FAST)).results[0].lower_bound
+    assert res.lower_bound >= open_loop - FAST["tolerance"], (res.lower_bound, open_loop)
 
 
 def test_cwh_feedback_beats_open_loop_by_far() -> None:
@@ -200,7 +202,8 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
 
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
-    at most about 10% of the time (with no margin they would about half the time); feedback helps."""
+    at most about 10% of the time (with no margin they would about half the time); feedback helps.
+    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`_exact_1d`.)"""
     problem = _one_d()
     x0 = np.array([X0_1D])
     seeds = range(24)
@@ -223,7 +226,8 @@ def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
         exceed_joint += jb[0] > _exact_1d(gentle.offsets, gentle.feedback, True)
     open_loop = solve(problem, x0, "ftbu", Options(confidence=confidence)).results[0].lower_bound
     assert min(gains) > open_loop + 0.02
-    assert exceed_sat <= 6 and exceed_joint <= 6, (exceed_sat, exceed_joint)
+    limit = allowed(len(seeds), confidence)      # what the nominal 10% rate allows (P(Bin >= k) > 1e-3)
+    assert exceed_sat <= limit and exceed_joint <= limit, (exceed_sat, exceed_joint, limit)
     assert estimate_above >= 5          # the margin, not a biased estimate, keeps the bounds below
 
 
@@ -298,3 +302,14 @@ def test_api_end_to_end(tmp_path) -> None:
         with pytest.raises(InvalidRequestError) as err:
             client.underapprox(given)
         assert err.value.detail[0]["field"] == "input_sequence"
+
+
+def test_time_limit_returns_a_certified_policy() -> None:
+    """A budget far too short for the search: still a policy, a bound below its Monte Carlo, time_limit."""
+    from worker.engine.reference import chain_problem
+    problem = chain_problem(10, 1.5, 0.6)
+    x0 = np.zeros(10)
+    res = solve(problem, x0, "affine", Options(time_limit_s=0.3)).results[0]
+    assert res.status == "time_limit" and res.policy is not None
+    p, se = _closed_loop_mc(problem, x0, *_policy(res), 40_000, 9)
+    assert 0.0 < res.lower_bound <= p + 4 * se

@@ -15,12 +15,12 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 from scipy.special import log_ndtr
 
-from tests.cases import chain
 from tests.exact import Decoupled, gaussian
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.chance import max_margin_plan
 from worker.engine.inputs import frank_wolfe_gap, maximize
 from worker.engine.precompute import cached_precompute
+from worker.engine.reference import chain
 
 # --------------------------------------------------------------------------- the 4-D chain where it stopped short
 

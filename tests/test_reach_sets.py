@@ -15,13 +15,15 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from service.client import Client, blend_plan
-from tests.service_support import DI, LiveServer, cwh_request
+from tests.service_support import LiveServer
 from worker import Box, Options, Polytope, Problem, solve
 from worker.engine import reach
 from worker.engine.errors import InvalidProblem
-from worker.engine.reference import cwh, double_integrator
+from worker.engine.reference import as_request, cwh, double_integrator
 from worker.reach_tasks import response
 
 THETA_CWH = 0.8
@@ -123,7 +125,7 @@ def test_double_integrator_set_lies_in_the_dp_super_level_set(di_ftbu: reach.Rea
     points = np.vstack([[v.x0 for v in di_ftbu.vertices], _random_hull_points(di_ftbu, 20)])
     dp = solve(problem, points, "dp", Options(grid_spacing=0.01, input_spacing=0.05))
     V = np.array([r.value for r in dp.results])
-    assert np.all(V >= THETA_DI - 0.01), V.min()             # grid DP error about 0.005 (DESIGN section 6)
+    assert np.all(V >= THETA_DI - 0.01), V.min()             # grid DP error about 0.005
     bounds = np.array([v.lower_bound for v in di_ftbu.vertices])
     assert np.all(bounds <= V[:len(bounds)] + 0.01)          # open loop <= closed loop
 
@@ -199,6 +201,23 @@ def test_degenerate_hull_has_volume_zero_and_keeps_its_segment() -> None:
     assert not np.all(np.array([0.6, 0.3]) @ H.T <= g + 1e-9)  # past its end
 
 
+@given(st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1)), min_size=3, max_size=30),
+       st.floats(0.0, 2 * np.pi))
+@settings(max_examples=60, deadline=None)
+def test_hull_contains_its_points_and_has_the_monotone_chain_area(points: list, angle: float) -> None:
+    """Any planar point cloud, embedded in the CWH slice vx = vy = 0 (rotated by ``angle``)."""
+    fr = reach.frame(cwh(), *SLICE)
+    P = np.array(points)
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    X = np.hstack([P @ R.T, np.zeros((len(P), 2))])
+    H, g, vol = reach.hull(fr, X)
+    assert np.all(X @ H.T <= g + 1e-9)
+    area = _monotone_chain_area(P) if len({tuple(p) for p in points}) >= 3 else 0.0
+    assert vol == pytest.approx(area, abs=1e-9)
+    far = np.hstack([3.0 * R[:, :1].T, np.zeros((1, 2))])       # beyond every point of [-1, 1]^2
+    assert not np.all(far @ H.T <= g + 1e-9)
+
+
 def test_square_hull_area() -> None:
     fr = reach.frame(double_integrator())
     _, _, vol = reach.hull(fr, np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float))
@@ -239,7 +258,7 @@ def test_inconsistent_slice_is_refused() -> None:
 
 # --- the service: the endpoint, jobs, the blended plan certified, batches split, Dask -------------
 
-DI_REACH = {k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")}
+DI_REACH = as_request(double_integrator())
 
 
 @pytest.fixture(scope="module")
@@ -327,8 +346,8 @@ def test_rays_run_on_a_dask_cluster() -> None:
 
 def test_time_limit_over_http_returns_a_smaller_certified_hull(server: LiveServer) -> None:
     problem = cwh()
-    body = cwh_request(threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()}, directions=64,
-                       options={"time_limit_s": 1.0, "tolerance": 5e-3})
+    body = as_request(problem, threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()},
+                      directions=64, options={"time_limit_s": 1.0, "tolerance": 5e-3})
     r = httpx.post(server.url + "/v1/reach_sets", json=body, timeout=60)
     assert r.status_code == 200, r.text
     out = r.json()

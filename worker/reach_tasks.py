@@ -7,7 +7,7 @@ fields of :func:`worker.entry.build_problem` plus ``threshold``, ``slice``
 
     start(payload)                      -> {"anchor", "directions", "timing", "worker"}
                                            or {"response", "worker"} (an empty set)
-    rays({..payload, "anchor", "rays"}) -> {"vertices": [vertex or None per ray]}   (any grouping)
+    rays({..payload, "anchor", "rays"}) -> {"vertices": [vertex or None per ray], "cpu_s"}   (any grouping)
     finish({..payload, "anchor", "vertices", "timed_out", "timing"}) -> the response body
 
 :func:`run` does all three in one process (rays in turn).
@@ -62,7 +62,7 @@ def _vertex_from(d: Mapping[str, Any]) -> reach.Vertex:
 
 
 def response(rs: reach.ReachSet) -> dict[str, Any]:
-    """The response body (DESIGN section 5) of a reach set, JSON-ready."""
+    """The response body of a reach set (docs/reach_sets.md), JSON-ready."""
     polytope = None if rs.H is None else {"H": rs.H, "g": rs.g, "E": rs.E, "f": rs.f}
     return plain({"status": rs.status, "message": rs.message, "method": rs.method, "threshold": rs.threshold,
                   "confidence": rs.confidence,
@@ -105,6 +105,7 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     anchor = _anchor_from(payload["anchor"])
     D = np.asarray(payload["directions"], float)
     deadline = time.perf_counter() + options.time_limit_s
+    cpu = time.process_time()
     out: list[Any] = []
     for j, i in enumerate(payload["rays"]):
         if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
@@ -114,7 +115,7 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
         out.append(None if v is None else _vertex_dict(v))
         if progress is not None:
             progress((j + 1) / len(payload["rays"]))
-    return plain({"vertices": out})
+    return plain({"vertices": out, "cpu_s": time.process_time() - cpu})
 
 
 def finish(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:

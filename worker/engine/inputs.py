@@ -126,7 +126,8 @@ def _solver_run(problem: Problem, neg: Callable[[np.ndarray], tuple[float, np.nd
         cons = {"type": "ineq", "fun": lambda x: g - H @ x, "jac": lambda x: -H}
         res = minimize(neg, x0, jac=True, method="SLSQP", constraints=[cons],
                        options={"maxiter": max_iter, "ftol": ftol})
-    return res.x, int(res.nit), bool(res.success)
+    # nit is absent when every variable is fixed (lower == upper): nothing to iterate on
+    return res.x, int(res.get("nit", 0)), bool(res.success)
 
 
 _TIGHT_FTOL = 1e-13   # with a stopping rule, scipy's own relative-reduction test must not stop first
