@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import norm
 
-from worker import Problem
+from worker import Box, Gaussian, Polytope, Problem
 
 
 def tube_probability_1d(a: float, b: float, x0: float, us: list[float], mean: float, std: float,
@@ -24,21 +24,37 @@ def tube_probability_1d(a: float, b: float, x0: float, us: list[float], mean: fl
     return float(np.trapezoid(dens, grid))
 
 
+def _matrix(value: object, k: int, default_dim: int) -> np.ndarray:
+    """Step k's matrix as the user wrote it: one matrix, a list of N, or None (the identity)."""
+    if value is None:
+        return np.eye(default_dim)
+    a = np.asarray(value, dtype=float)
+    return a if a.ndim == 2 else a[k]
+
+
+def _inside(s: Box | Polytope, x: np.ndarray) -> np.ndarray:
+    if isinstance(s, Box):
+        return np.all((x >= s.lower) & (x <= s.upper), axis=-1)
+    return np.all(x @ s.H.T <= s.g, axis=-1)
+
+
 def brute_monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, seed: int) -> tuple[float, float]:
-    """Plain simulation with a Cholesky-free eigen square root drawn here, not by the package."""
+    """Plain simulation from the system as given (A, B, F, the disturbance's mean and covariance:
+    not the per-step matrices the package derives), with an eigen square root drawn here."""
     rng = np.random.default_rng(seed)
-    d = problem.system.disturbance
+    sys_ = problem.system
+    d = sys_.disturbance
+    assert isinstance(d, Gaussian)
     vals, vecs = np.linalg.eigh(d.cov)
     root = vecs * np.sqrt(np.clip(vals, 0.0, None))
     x = np.tile(np.asarray(x0, float), (samples, 1))
+    n = x.shape[1]
+    if problem.initial_set is not None and not bool(_inside(problem.initial_set, x[0])):
+        return 0.0, 0.0
     ok = np.ones(samples, dtype=bool)
     for k in range(problem.horizon):
         w = d.mean + rng.standard_normal((samples, d.dim)) @ root.T
-        x = x @ problem.As[k].T + U[k] @ problem.Bs[k].T + w @ problem.Fs[k].T
-        s = problem.tube[k]
-        if hasattr(s, "lower"):
-            ok &= np.all((x >= s.lower) & (x <= s.upper), axis=1)
-        else:
-            ok &= np.all(x @ s.H.T <= s.g, axis=1)
+        x = x @ _matrix(sys_.A, k, n).T + U[k] @ _matrix(sys_.B, k, n).T + w @ _matrix(sys_.F, k, n).T
+        ok &= _inside(problem.tube[k], x)
     p = ok.mean()
     return float(p), float(np.sqrt(max(p * (1 - p), 1e-12) / samples))

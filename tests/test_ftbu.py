@@ -100,6 +100,8 @@ def test_exact_one_without_noise():
 
 
 def test_monte_carlo_check_option():
+    """Consistency check: ``mc_samples`` reports the engine's own Monte Carlo (the truths are the
+    test-written simulations of the other tests here)."""
     r = solve(double_integrator(), X1, "chance", Options(mc_samples=20_000)).results[0]
     assert r.mc_estimate is not None and r.mc_std_error > 0
     assert r.lower_bound <= r.mc_estimate + 4 * r.mc_std_error

@@ -26,8 +26,8 @@ from scipy.stats import norm
 
 from service.app import create_app
 from service.settings import Settings
+from tests.independent import brute_monte_carlo
 from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_request, timed_request, with_value
-from worker.engine.montecarlo import monte_carlo
 from worker.entry import build
 
 
@@ -163,11 +163,11 @@ def _results(api: TestClient, body: dict) -> list[dict[str, Any]]:
 
 
 def _mc(body: dict, res: dict, samples: int = 200_000) -> tuple[float, float]:
+    """Plain Monte Carlo written in the tests (not the engine's) of the returned plan."""
     payload = copy.deepcopy(body)
     payload.setdefault("options", {})
     q = build(payload)
-    mc = monte_carlo(q.problem, np.asarray(res["x0"]), np.asarray(res["input_sequence"]), samples, seed=1)
-    return mc.probability, mc.std_error
+    return brute_monte_carlo(q.problem, np.asarray(res["x0"]), np.asarray(res["input_sequence"]), samples, 1)
 
 
 def _honest(body: dict, res: dict) -> None:
