@@ -33,7 +33,7 @@ def _post(url: str, body: dict[str, Any]) -> tuple[dict[str, Any], float]:
 
 
 def cache(url: str, repeats: int) -> None:
-    body = timed_request(5.0, x0=[0.0] * N40) | {"method": "chance"}
+    body = timed_request(5.0, x0=[0.0] * N40) | {"method": "chance", "options": {"time_limit_s": 5.0}}
     body["system"]["disturbance"]["cov"] = [[0.02 if i == j else 0.0 for j in range(N40)] for i in range(N40)]
     answers = [_post(url, body)[0] for _ in range(repeats)]
     work = [(a["cache"]["hit"], a["timing"]["precompute_s"] + a["timing"]["solve_s"]) for a in answers]

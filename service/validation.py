@@ -24,6 +24,7 @@ import numpy as np
 from worker.engine.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.dp import plan
 from worker.engine.errors import InvalidProblem
+from worker.engine.options import METHOD_OPTIONS, inapplicable
 from worker.engine.sets import Polytope
 from worker.engine.sizes import needs, result_bytes
 from worker.entry import Query, build
@@ -339,9 +340,24 @@ def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
                 f"{lim.max_result_mb:g} ({big.what}: {_mb(big.bytes)})")
 
 
-def prepare(req: UnderapproxRequest, limits: Settings) -> dict[str, Any]:
-    """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault."""
-    errors = _check_shapes(req, limits)
+def _check_applicable(e: _Errors, method: str, given: set[str], what: str) -> None:
+    """An option given for a method that does not read it is an error, not silently ignored."""
+    for name in inapplicable(method, given):
+        users = [m for m, names in METHOD_OPTIONS.items() if name in names]
+        e.add(("options", name), f"does not apply to {what} (it is read by {', '.join(users) or 'no method'})",
+              "extra_forbidden")
+
+
+def prepare(req: UnderapproxRequest, limits: Settings, *, options_of: str | None = None) -> dict[str, Any]:
+    """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault.
+
+    ``options_of``: the method whose options ``req.options`` may set (default ``req.method``).
+    """
+    e = _Errors()
+    method = options_of or req.method
+    _check_applicable(e, method, req.options.model_fields_set, f"method {req.method!r}" if options_of is None
+                      else "a reach set")
+    errors = e.items + _check_shapes(req, limits)
     if errors:
         raise InvalidRequest(errors)
     payload = req.model_dump(mode="python")
@@ -368,7 +384,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     n = len(first_row)
     fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
-    payload = prepare(probe, limits)
+    probe.options = req.options.model_copy()        # keeps which options the client set
+    payload = prepare(probe, limits, options_of="ftbu")      # a reach set reads FTBU's options, whatever its method
     e = _Errors()
     if req.slice is not None:
         for i, row in enumerate(req.slice.E):

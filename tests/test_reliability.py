@@ -30,6 +30,8 @@ from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_reques
 from worker.engine.montecarlo import monte_carlo
 from worker.entry import build
 
+_LOOSE = {"ftbu": {"tolerance": 5e-3}, "chance": {}}     # chance (Boole's bound) has no sampling tolerance
+
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
@@ -144,7 +146,7 @@ def test_unbounded_polytopes_are_valid_for_ftbu_and_chance_not_dp(api: TestClien
     slab = {"H": [[1.0, 0.0], [-1.0, 0.0]], "g": [1.0, 1.0]}           # |x1| <= 1, x2 free
     half_open = {"lower": [-0.5, None], "upper": [0.5, None]}
     for method in ("chance", "ftbu"):
-        body = di_request(method, tolerance=5e-3) | {"safe_set": slab, "target_set": half_open}
+        body = di_request(method, **_LOOSE[method]) | {"safe_set": slab, "target_set": half_open}
         response = _post(api, body)
         assert response.status_code == 200, response.text
         (res,) = _strict(response.text)["results"]
@@ -196,7 +198,7 @@ def test_probability_zero(api: TestClient, method: str) -> None:
 
 @pytest.mark.parametrize("method", ["chance", "ftbu"])
 def test_nearly_singular_covariance(api: TestClient, method: str) -> None:
-    body = di_request(method, tolerance=5e-3)
+    body = di_request(method, **_LOOSE[method])
     body["system"]["disturbance"]["cov"] = [[0.01, 0.01 * (1 - 1e-9)], [0.01 * (1 - 1e-9), 0.01]]
     (res,) = _results(api, body)
     assert 0.0 <= res["lower_bound"] <= 1.0
@@ -221,14 +223,14 @@ def test_tiny_probability_is_not_overstated(api: TestClient) -> None:
 def test_huge_state_magnitudes(api: TestClient, method: str) -> None:
     """The double integrator in units a million times smaller: the same probability (~0.43)."""
     s = 1e6
-    body = di_request(method, tolerance=5e-3)
+    body = di_request(method, **_LOOSE[method])
     body["system"]["B"] = [[0.005 * s], [0.1 * s]]
     body["system"]["disturbance"]["cov"] = [[0.01 * s * s, 0.0], [0.0, 0.01 * s * s]]
     for name in ("safe_set", "target_set"):
         body[name] = {k: [v * s for v in body[name][k]] for k in ("lower", "upper")}
     body["x0"] = [0.1 * s, 0.9 * s]
     (res,) = _results(api, body)
-    (ref,) = _results(api, di_request(method, tolerance=5e-3))
+    (ref,) = _results(api, di_request(method, **_LOOSE[method]))
     assert abs(res["lower_bound"] - ref["lower_bound"]) < 0.02, (res, ref)
     _honest(body, res)
 

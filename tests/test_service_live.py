@@ -91,7 +91,7 @@ def test_dp(client: Client) -> None:
 
 
 def test_repeated_system_hits_the_cache(client: Client) -> None:
-    body = timed_request(5.0, x0=[0.0] * N40) | {"method": "chance"}
+    body = timed_request(5.0, x0=[0.0] * N40) | {"method": "chance", "options": {"time_limit_s": 5.0}}
     body["system"]["disturbance"]["cov"] = (0.02 * np.eye(N40)).tolist()     # a system no other test uses
     answers = [client.underapprox(body) for _ in range(8)]
     assert len({a.cache.key for a in answers}) == 1

@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service import models
 from service.app import create_app
 from service.settings import Settings
-from tests.service_support import DI, InlineExecutor, di_request
+from tests.service_support import DI, InlineExecutor, di_request, with_value
+from worker.engine.options import METHOD_OPTIONS
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +147,7 @@ def test_invalid_request_names_the_field(client: TestClient, name: str, change: 
 
 @pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e999"])
 def test_non_finite_numbers_are_refused(client: TestClient, literal: str) -> None:
-    text = json.dumps(di_request("chance")).replace("0.005", literal, 1)
+    text = json.dumps(with_value(di_request("chance"), ("system", "B", 0, 0), "@")).replace('"@"', literal, 1)
     response = client.post("/v1/underapprox", content=text, headers={"content-type": "application/json"})
     assert _fields(response) == ["system.B[0][0]"]
     assert "finite" in response.json()["detail"][0]["msg"]
@@ -224,3 +226,36 @@ def test_non_gaussian_disturbances_are_served(client: TestClient, disturbance: d
     assert response.status_code == 200, response.text
     (dp,) = response.json()["results"]
     assert dp["value"] >= res["lower_bound"] - 0.02          # FTBU <= DP, up to the coarse grid
+
+
+@pytest.mark.parametrize(("method", "options", "field"), [
+    ("ftbu", {"grid_spacing": 0.1}, "options.grid_spacing"),             # DP only
+    ("affine", {"return_value_function": True}, "options.return_value_function"),
+    ("chance", {"tolerance": 1e-3}, "options.tolerance"),                 # Boole's bound is exact
+    ("chance", {"confidence": 0.9}, "options.confidence"),
+    ("dp", {"randomizations": 4}, "options.randomizations"),             # DP does not sample
+])
+def test_an_option_the_method_does_not_read_is_a_422(client: TestClient, method: str, options: dict,
+                                                     field: str) -> None:
+    response = client.post("/v1/underapprox", json=di_request(method, **options))
+    assert _fields(response) == [field]
+    assert f"method {method!r}" in response.json()["detail"][0]["msg"]
+
+
+def test_every_option_is_read_by_some_method_and_defaults_are_never_refused(client: TestClient) -> None:
+    request_options = set(models.Options.model_fields)
+    assert set().union(*METHOD_OPTIONS.values()) == request_options     # the table names real options, all of them
+    for method, names in METHOD_OPTIONS.items():
+        assert "time_limit_s" in names
+        explicit = {k: v for k, v in models.Options().model_dump().items() if k in names}   # defaults, spelled out
+        response = client.post("/v1/underapprox", json=di_request(method, **explicit))
+        assert response.status_code == 200, response.text
+
+
+def test_a_reach_set_refuses_dp_options_and_keeps_confidence_for_chance(client: TestClient) -> None:
+    body = {k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")} | {
+        "threshold": 0.4, "directions": 4, "method": "chance"}
+    response = client.post("/v1/reach_sets", json=body | {"options": {"grid_spacing": 0.1}})
+    assert _fields(response) == ["options.grid_spacing"] and "a reach set" in response.json()["detail"][0]["msg"]
+    ok = client.post("/v1/reach_sets", json=body | {"options": {"confidence": 0.95, "time_limit_s": 5.0}})
+    assert ok.status_code != 422, ok.text

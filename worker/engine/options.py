@@ -3,14 +3,15 @@ without importing the engine's numerical libraries."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
-__all__ = ["Options"]
+__all__ = ["METHOD_OPTIONS", "Options", "inapplicable"]
 
 
 @dataclass
 class Options:
-    """Solver options shared by all methods (unknown ones are ignored by a method)."""
+    """Solver options; :data:`METHOD_OPTIONS` says which of them each method reads."""
 
     confidence: float = 0.99
     time_limit_s: float = 30.0
@@ -27,3 +28,21 @@ class Options:
     disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
     memory_mb: float = 2048.0        # working memory of one solve (point sets, DP grids): the worker's budget
     return_value_function: bool = False  # DP only
+
+
+_SAMPLING = frozenset({"confidence", "seed", "tolerance", "randomizations", "optimizer_points", "min_points",
+                       "max_points", "max_iterations", "mc_samples"})
+METHOD_OPTIONS: dict[str, frozenset[str]] = {
+    "ftbu": frozenset({"time_limit_s"}) | _SAMPLING,
+    "affine": frozenset({"time_limit_s"}) | _SAMPLING,      # its open-loop start is an FTBU solve
+    "chance": frozenset({"time_limit_s", "max_iterations", "mc_samples", "seed"}),   # Boole's bound is exact
+    "dp": frozenset({"time_limit_s", "grid_spacing", "input_spacing", "disturbance_sigmas", "return_value_function"}),
+}
+"""The options each method reads (``memory_mb`` is the server's, not a request's).  Giving any other
+one is an error, not silently ignored (python-control's convention for keywords)."""
+
+
+def inapplicable(method: str, given: Iterable[str]) -> list[str]:
+    """The options among ``given`` that ``method`` does not read, sorted (empty for an unknown method)."""
+    allowed = METHOD_OPTIONS.get(method)
+    return [] if allowed is None else sorted(set(given) - allowed)
