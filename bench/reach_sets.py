@@ -133,7 +133,8 @@ def di_section(plt: Any) -> None:
     problem = double_integrator()
     dp = solve(problem, np.zeros((1, 2)), "dp", Options(grid_spacing=0.01, input_spacing=0.05,
                                                          return_value_function=True))
-    vf = dp.grid["value_function"]
+    assert dp.grid is not None
+    vf = dp.grid.value_function
     ax1, ax2 = (np.array(a) for a in vf["axes"])
     Vg = np.array(vf["values"])
     fig, ax = (plt.subplots(figsize=(5.6, 5.2)) if plt is not None else (None, None))

@@ -28,7 +28,7 @@ from worker.engine.disturbances import DISTURBANCES
 from worker.engine.options import Options as _EngineOptions
 
 __all__ = [
-    "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
+    "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
     "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
     "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
@@ -362,12 +362,33 @@ class Cache(BaseModel):
     key: str
 
 
+class DPGrid(BaseModel):
+    """The grid a `dp` solve used: state axes padded beyond the tube, the input grid, the kernel."""
+
+    lower: list[float] = Field(description="Per state axis: the first grid point (padded below the tube).")
+    upper: list[float] = Field(description="Per state axis: the last grid point (padded above the tube).")
+    spacing: list[float]
+    counts: list[int] = Field(description="Grid points per state axis.")
+    cells: int
+    input_lower: list[float]
+    input_upper: list[float]
+    input_spacing: list[float] = Field(description="As used: both input bounds are grid inputs.")
+    input_counts: list[int]
+    input_points: int = Field(description="Grid inputs inside the input set.")
+    disturbance_sigmas: float
+    kernel: str = Field(description="`separable` (per-axis filters) or `general` (an n-D kernel).")
+    memory_mb: float = Field(description="The estimated working memory of the solve.")
+    value_function: dict[str, Any] | None = Field(
+        None, description="With `options.return_value_function`: `axes` and `values` of V_0 on the grid "
+        "(n <= 2), or on the slice over x_1, x_2 through the first x0 (`fixed` names the other coordinates).")
+
+
 class UnderapproxResponse(BaseModel):
     method: str
     results: list[QueryResult]
     timing: Timing
     cache: Cache
-    grid: dict[str, Any] | None = Field(None, description="DP only: the grid actually used.")
+    grid: DPGrid | None = Field(None, description="DP only: the grid actually used.")
 
 
 class UnderapproxJob(UnderapproxRequest):

@@ -230,7 +230,7 @@ def test_dp_exact_and_monte_carlo_kernels_agree():
         return solve(p, X1, "dp", opts)
 
     exact, mc = dp(np.eye(2)), dp(np.array([[1.0, 1e-12], [0.0, 1.0]]))
-    assert exact.grid["kernel"] == "separable" and mc.grid["kernel"] == "general"
+    assert exact.grid.kernel == "separable" and mc.grid.kernel == "general"
     assert mc.results[0].value == pytest.approx(exact.results[0].value, abs=5e-3)
 
 

@@ -302,13 +302,13 @@ def test_cache_reuse_infeasible_and_grid_info() -> None:
     bad = first.results[1]
     assert bad.status == "infeasible" and bad.value == 0.0
     grid = first.grid
-    assert grid["spacing"] == [0.05, 0.04]
-    assert grid["input_counts"] == [8] and grid["input_spacing"][0] == pytest.approx(2 / 7)   # ceil(2 / 0.3) + 1
-    assert grid["lower"][0] < -1.0 and grid["upper"][1] > 1.0                                 # padded beyond S
-    assert grid["cells"] == np.prod(grid["counts"]) and grid["memory_mb"] > 0
-    vf = grid["value_function"]
+    assert grid.spacing == [0.05, 0.04]
+    assert grid.input_counts == [8] and grid.input_spacing[0] == pytest.approx(2 / 7)   # ceil(2 / 0.3) + 1
+    assert grid.lower[0] < -1.0 and grid.upper[1] > 1.0                                 # padded beyond S
+    assert grid.cells == np.prod(grid.counts) and grid.memory_mb > 0
+    vf = grid.value_function
     values = np.array(vf["values"])
-    assert values.shape == tuple(grid["counts"])
+    assert values.shape == tuple(grid.counts)
     assert values.max() <= 1.0 and values.min() >= 0.0
     i = int(np.argmin(np.abs(np.array(vf["axes"][0]) - X1[0])))
     j = int(np.argmin(np.abs(np.array(vf["axes"][1]) - X1[1])))
@@ -320,8 +320,8 @@ def test_value_function_slice_in_three_dimensions() -> None:
     problem = chain_problem(3, 1.0, 0.5, horizon=3)
     x0 = np.array([0.1, 0.2, -0.3])
     results, grid, _, _ = solve_dp(problem, x0[None], Options(grid_spacing=0.1, return_value_function=True), None)
-    vf = grid["value_function"]
-    assert np.array(vf["values"]).shape == (grid["counts"][0], grid["counts"][1])
+    vf = grid.value_function
+    assert np.array(vf["values"]).shape == (grid.counts[0], grid.counts[1])
     assert vf["fixed"] == {"dims": [2], "values": [-0.3]}
     assert 0.0 < results[0].value <= 1.0
 

@@ -87,7 +87,7 @@ def test_dp(client: Client) -> None:
     (res,) = answer.results
     assert abs(res.value - 0.479) < 0.03          # reference values (docs/method.md): converged V*(x1) ~ 0.479
     assert len(res.first_input) == 1 and -1 <= res.first_input[0] <= 1
-    assert answer.grid is not None and answer.grid["cells"] > 1000
+    assert answer.grid is not None and answer.grid.cells > 1000
 
 
 def test_repeated_system_hits_the_cache(client: Client) -> None:

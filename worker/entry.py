@@ -124,7 +124,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
         "results": [dataclasses.asdict(r) for r in res.results],
         "timing": dataclasses.asdict(res.timing),
         "cache": {"hit": res.cache_hit, "key": res.cache_key},
-        "grid": res.grid,
+        "grid": None if res.grid is None else dataclasses.asdict(res.grid),
     }
     return {"response": plain(response), "worker": {"pid": os.getpid(), "started_at": started}}
 

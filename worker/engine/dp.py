@@ -33,10 +33,12 @@ interpolation of V_0): a grid approximation of V*(x0), not a certified bound.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -49,7 +51,8 @@ from .errors import InvalidProblem
 from .problem import Options, Problem, QueryResult, TimeLimitExceeded
 from .sets import Box, ConvexSet, Polytope, intervals_of
 
-__all__ = ["MAX_STATE_DIM", "DPPolicy", "Plan", "clear_cache", "dp_policy", "grid_counts", "plan", "solve_dp"]
+__all__ = ["MAX_STATE_DIM", "DPPolicy", "GridInfo", "Plan", "clear_cache", "dp_policy", "grid_counts", "plan",
+           "solve_dp"]
 
 MAX_STATE_DIM = 4
 _MAX_AXIS_POINTS = 2.0**40   # grid points per axis beyond which a count is refused outright
@@ -81,6 +84,36 @@ class _Grid:
         return (y - self.origin) / self.spacing
 
 
+@dataclass(frozen=True)
+class GridInfo:
+    """The grid a DP solve actually used (returned with its results as ``SolveResult.grid``).
+
+    Per state axis ``lower``, ``upper`` (padded beyond the tube), ``spacing``, ``counts``;
+    ``cells``; per input axis ``input_lower``, ``input_upper``, ``input_spacing`` (as used:
+    the bounds are grid inputs) and ``input_counts``; ``input_points`` (inside the input set);
+    ``disturbance_sigmas``; ``kernel`` ("separable" or "general"); ``memory_mb`` (the estimate
+    checked against ``options.memory_mb``).  ``value_function`` (with
+    ``options.return_value_function``): ``axes`` and ``values`` of V_0 on the whole grid for
+    n <= 2; for n = 3, 4 the 2-D slice over the first two axes through the first x0 (``fixed``
+    names the other coordinates and their values).
+    """
+
+    lower: list[float]
+    upper: list[float]
+    spacing: list[float]
+    counts: list[int]
+    cells: int
+    input_lower: list[float]
+    input_upper: list[float]
+    input_spacing: list[float]
+    input_counts: list[int]
+    input_points: int
+    disturbance_sigmas: float
+    kernel: str
+    memory_mb: float
+    value_function: dict[str, Any] | None = None
+
+
 @dataclass(eq=False)
 class _Solution:
     """A solved DP: ``blurred[k]`` is y -> E[V_{k+1}(y + F_k (w - mu))] on the grid (None if not kept)."""
@@ -88,7 +121,7 @@ class _Solution:
     grid: _Grid
     inputs: np.ndarray           # (M, m) grid inputs inside the input set
     blurred: list[np.ndarray | None]
-    info: dict
+    info: GridInfo
     seconds: float
 
     @property
@@ -444,21 +477,21 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
             V = _step(Vb, weight, grid, problem.As[k], problem.Bs[k], shifts[k], inputs)
         if progress is not None:
             progress(0.9 * (N - k) / N)
-    info = {
-        "lower": grid.origin.tolist(),
-        "upper": (grid.origin + (np.array(counts) - 1) * h).tolist(),
-        "spacing": h.tolist(),
-        "counts": list(counts),
-        "cells": grid.cells,
-        "input_lower": ubox.lower.tolist(),
-        "input_upper": ubox.upper.tolist(),
-        "input_spacing": used_hu.tolist(),
-        "input_counts": ucounts,
-        "input_points": int(inputs.shape[0]),
-        "disturbance_sigmas": sigmas,
-        "kernel": "general" if general else "separable",
-        "memory_mb": round(mb, 3),
-    }
+    info = GridInfo(
+        lower=grid.origin.tolist(),
+        upper=(grid.origin + (np.array(counts) - 1) * h).tolist(),
+        spacing=h.tolist(),
+        counts=list(counts),
+        cells=grid.cells,
+        input_lower=ubox.lower.tolist(),
+        input_upper=ubox.upper.tolist(),
+        input_spacing=used_hu.tolist(),
+        input_counts=ucounts,
+        input_points=int(inputs.shape[0]),
+        disturbance_sigmas=sigmas,
+        kernel="general" if general else "separable",
+        memory_mb=round(mb, 3),
+    )
     return _Solution(grid, inputs, blurred, info, time.perf_counter() - t0)
 
 
@@ -499,7 +532,7 @@ class DPPolicy:
 
     problem: Problem
     inputs: np.ndarray
-    grid: dict
+    grid: GridInfo
     _sol: _Solution
 
     def q_values(self, k: int, x: np.ndarray) -> np.ndarray:
@@ -528,10 +561,10 @@ class DPPolicy:
 def dp_policy(problem: Problem, options: Options | None = None) -> DPPolicy:
     """Solve (or fetch from the cache) the DP keeping every step's blurred value function."""
     sol, _ = _cached(problem, options or Options(), True, None)
-    return DPPolicy(problem, sol.inputs, dict(sol.info), sol)
+    return DPPolicy(problem, sol.inputs, sol.info, sol)
 
 
-def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict:
+def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict[str, Any]:
     """V_0 on the grid for n <= 2; for n = 3, 4 the 2-D slice over x_1, x_2 with the rest fixed at x0[2:]."""
     g = sol.grid
     A, B = problem.As[0], problem.Bs[0]
@@ -556,19 +589,12 @@ def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict:
 
 
 def solve_dp(problem: Problem, x0s: np.ndarray, options: Options,
-             progress: Progress | None) -> tuple[list[QueryResult], dict, bool, float]:
+             progress: Progress | None) -> tuple[list[QueryResult], GridInfo, bool, float]:
     """Grid DP values and first inputs for each row of ``x0s`` (shape (B, n)).
 
-    Returns (results, grid_info, cache_hit, precompute_seconds); the DP solve is the
-    precomputation (0 on a cache hit).  grid_info holds the grid actually used: per
-    state axis ``lower``, ``upper`` (padded beyond the tube), ``spacing``, ``counts``;
-    ``cells``; per input axis ``input_lower``, ``input_upper``, ``input_spacing`` (as
-    used: the bounds are grid inputs) and ``input_counts``; ``input_points`` (inside the
-    input set); ``disturbance_sigmas``, ``kernel`` ("separable" or "general") and
-    ``memory_mb`` (the estimate checked against ``options.memory_mb``).  With
-    ``options.return_value_function`` it also carries ``value_function``: ``axes`` and
-    ``values`` of V_0 on the whole grid for n <= 2; for n = 3, 4 the 2-D slice over the
-    first two axes through x0s[0] (``fixed`` names the other coordinates and values).
+    Returns (results, grid, cache_hit, precompute_seconds); the DP solve is the
+    precomputation (0 on a cache hit).  ``grid`` (:class:`GridInfo`) is the grid actually
+    used, with the value function when ``options.return_value_function``.
     ``progress`` goes to 0.9 over the DP steps and to 1 over the initial states.
     """
     sol, hit = _cached(problem, options, False, progress)
@@ -588,7 +614,7 @@ def solve_dp(problem: Problem, x0s: np.ndarray, options: Options,
                                        first_input=sol.inputs[j].tolist(), solve_s=time.perf_counter() - t))
         if progress is not None:
             progress(0.9 + 0.1 * (i + 1) / len(x0s))
-    info = dict(sol.info)
+    info = sol.info
     if options.return_value_function:
-        info["value_function"] = _value_function(problem, sol, x0s[0])
+        info = dataclasses.replace(info, value_function=_value_function(problem, sol, x0s[0]))
     return results, info, hit, 0.0 if hit else sol.seconds

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from .disturbances import PSD_TOL, Disturbance, Gaussian, _matrix, disturbance_f
 from .errors import InvalidProblem
 from .options import Options
 from .sets import Box, ConvexSet, Polytope
+
+if TYPE_CHECKING:
+    from .dp import GridInfo
 
 __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
            "SolveResult", "Timing", "PSD_TOL", "TimeLimitExceeded"]
@@ -183,4 +186,4 @@ class SolveResult:
     timing: Timing
     cache_hit: bool
     cache_key: str
-    grid: dict[str, Any] | None = None     # DP only: the grid actually used
+    grid: GridInfo | None = None           # DP only: the grid actually used (worker.engine.dp.GridInfo)
