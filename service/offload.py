@@ -32,13 +32,18 @@ class Offload:
     """``await offload.run(fn, *args)``: ``fn(*args)`` in one of ``threads`` worker threads."""
 
     def __init__(self, threads: int) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="request-cpu")
+        self._threads = threads
+        self._pool: ThreadPoolExecutor | None = None
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        if self._pool is None:        # started on first use (again after a shutdown: an app restarted)
+            self._pool = ThreadPoolExecutor(max_workers=self._threads, thread_name_prefix="request-cpu")
         return await asyncio.get_running_loop().run_in_executor(self._pool, functools.partial(fn, *args))
 
     def shutdown(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
 
 
 def json_response(content: Any, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:

@@ -15,6 +15,7 @@ import worker.engine.ftbu as ftbu
 import worker.engine.sampled as sampled
 from tests import exact
 from worker import Options, solve
+from worker.engine.cache import CACHE
 
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
           "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}
@@ -151,10 +152,10 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
         return e
     monkeypatch.setattr(ftbu._Points, "get", spy_get)
     monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
-    ftbu._Points._cache.clear()
+    CACHE.clear("points")
     case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
-    ftbu._Points._cache.clear()
+    CACHE.clear("points")
     assert r.bound_source == "sampled" and r.iterations > 0
     optimizer = [p for s, p in handed if s == ftbu._OPT_STREAM]
     assert optimizer, "the optimizer's point set was not drawn through the point cache"
@@ -178,12 +179,12 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
         calls.append((noise, k))
         return k
     monkeypatch.setattr(sampled, "hit_count", spy)
-    sampled._cache.clear()
+    CACHE.clear("sampled")
     case, x0, _ = exact.scalar_case(NOISES["laplace"], a=0.9)
     problem = case.problem()
     r = solve(problem, x0, "ftbu", Options(seed=4, confidence=0.9, tolerance=1e-2)).results[0]
     draws, _ = sampled._draws(problem, Options(seed=4))
-    sampled._cache.clear()
+    CACHE.clear("sampled")
     opt_rows = {row.tobytes() for row in draws.noise}
     fresh = [(noise, k) for noise, k in calls if not np.shares_memory(noise, draws.noise)]
     assert sum(len(n) for n, _ in fresh) >= r.samples
