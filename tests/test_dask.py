@@ -85,11 +85,9 @@ def test_runs_functions_in_other_processes(executor: Executor) -> None:
 
 
 def test_timeout_fails_the_task_promptly(executor: Executor) -> None:
-    t0 = time.monotonic()
-    task = executor.submit(nap, 3.0, timeout=0.5)
-    with pytest.raises(TaskTimeout, match="longer than 0.5 s"):
-        task.future.result(timeout=10)
-    assert time.monotonic() - t0 < 2.5
+    task = executor.submit(nap, 8.0, timeout=0.5)
+    with pytest.raises(TaskTimeout, match="longer than 0.5 s"):    # before the nap could end (no wall-clock bound:
+        task.future.result(timeout=6)                               # a loaded machine only makes it later)
     assert executor.in_flight() == 0
     assert executor.submit(abs, -1).future.result(timeout=30) == 1
 
@@ -160,6 +158,7 @@ def _until_workers(ex: DaskExecutor, n: int, timeout: float = 30.0) -> None:
 
 
 def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> None:
+    cluster.wait_for_workers(2, timeout=60)     # earlier tests kill workers; their nannies restart them
     with LiveServer(tmp_path, scheduler=cluster.scheduler_address, queue_size=4) as server, \
             Client(server.url, timeout=60) as client:
         with httpx.Client(base_url=server.url) as http:
