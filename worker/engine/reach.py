@@ -414,7 +414,6 @@ def _bracket(ray: _Ray, threshold: float, method: str) -> tuple[float, str]:
         if (ray.boole(t) if method == "chance" else ray.ftbu(t)).score < threshold:
             return t, "boundary"
         t *= 2.0
-    ray.plan = np.asarray(ray.plan)
     return t, "unbounded"
 
 
