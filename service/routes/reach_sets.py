@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Request, Response
 
-from ..deps import ComputeDep, bearer
+from ..deps import ComputeDep, OffloadDep
 from ..errors import ERROR_RESPONSES
 from ..models import ErrorResponse, ReachSetRequest, ReachSetResponse
+from ..offload import JSONBodyRoute, json_response
+from .underapprox import disconnected
 
-router = APIRouter(tags=["reach sets"], dependencies=[Depends(bearer)])
+router = APIRouter(tags=["reach sets"], route_class=JSONBodyRoute)
 
 _RESPONSES: dict[int | str, dict[str, Any]] = {
     **ERROR_RESPONSES,
@@ -31,5 +33,7 @@ status `time_limit` (still certified)."""
 
 @router.post("/v1/reach_sets", response_model=ReachSetResponse, responses=_RESPONSES, operation_id="reach_set",
              summary="Reach set now", description=_DESCRIPTION)
-async def reach_set(body: ReachSetRequest, compute: ComputeDep) -> dict[str, Any]:
-    return await compute.run(compute.prepare(body))
+async def reach_set(body: ReachSetRequest, compute: ComputeDep, offload: OffloadDep, request: Request
+                    ) -> Response:
+    payload = await offload.run(compute.prepare, body)
+    return await offload.run(json_response, await compute.run(payload, lambda: disconnected(request)))
