@@ -117,15 +117,8 @@ def cwh_section(plt: Any) -> None:
         path_a = np.array(path)
         ax.plot(path_a[:, 0], path_a[:, 1], color="0.4", lw=0.7)
     ax.plot([], [], color="0.4", lw=0.7, label="Monte Carlo runs from a vertex")
-    ax.set_xlim(-1.6, 1.6)
-    ax.set_ylim(-2.05, 0.1)
-    ax.set_xlabel("x (km)")
-    ax.set_ylabel("y (km)")
-    ax.set_title("CWH: initial states with P >= 0.8 (vx = vy = 0)")
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(OUT / "reach_cwh.png", dpi=110)
-    print(f"  wrote {OUT / 'reach_cwh.png'}")
+    _finish(fig, ax, (-1.6, 1.6), (-2.05, 0.1), ("x (km)", "y (km)"),
+            "CWH: initial states with P >= 0.8 (vx = vy = 0)", "lower right", "reach_cwh.png")
 
 
 def di_section(plt: Any) -> None:
@@ -160,15 +153,22 @@ def di_section(plt: Any) -> None:
     if ax is None:
         return
     ax.plot([], [], "k--", label="DP {V* >= theta}")
-    ax.set_xlim(-1, 1)
-    ax.set_ylim(-1, 1)
-    ax.set_xlabel("x_1")
-    ax.set_ylabel("x_2")
-    ax.set_title("Double integrator: reach sets inside the DP level sets")
-    ax.legend(loc="lower left", fontsize=8)
+    _finish(fig, ax, (-1, 1), (-1, 1), ("x_1", "x_2"), "Double integrator: reach sets inside the DP level sets",
+            "lower left", "reach_di.png")
+
+
+def _finish(fig: Any, ax: Any, xlim: tuple, ylim: tuple, labels: tuple[str, str], title: str, legend: str,
+            name: str) -> None:
+    """Limits, labels, legend; write bench/figures/<name>."""
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.set_title(title)
+    ax.legend(loc=legend, fontsize=8)
     fig.tight_layout()
-    fig.savefig(OUT / "reach_di.png", dpi=110)
-    print(f"  wrote {OUT / 'reach_di.png'}")
+    fig.savefig(OUT / name, dpi=110)
+    print(f"  wrote {OUT / name}")
 
 
 def _ftbu(x0s: np.ndarray) -> list:
