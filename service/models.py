@@ -192,8 +192,9 @@ class Options(_Model):
         "`time_limit`. At most the server's max_time_limit_s (default 600).")
     seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = _engine_default(
         "seed", "Seed of the randomized quasi-Monte Carlo point sets.")
-    tolerance: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = _engine_default(
-        "tolerance", "Target certified margin (t-quantile times the standard error).")
+    # below 1e-5 a margin needs > ln(1/(1-confidence)) / tolerance ~ 1e6-1e7 points per query (docs/certificates.md)
+    tolerance: Annotated[float, Strict(), Field(ge=1e-5, le=1, allow_inf_nan=False)] = _engine_default(
+        "tolerance", "Target certified margin (the estimate minus the bound), at least 1e-5.")
     randomizations: Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer)] = _engine_default(
         "randomizations", "Independent RQMC randomizations.")
     optimizer_points: Annotated[int, Field(ge=1, le=2**20), BeforeValidator(_integer)] = _engine_default(

@@ -62,7 +62,7 @@ def timed_request(seconds: float, x0: list | None = None) -> dict[str, Any]:
         "target_set": {"lower": [-8.0] * N40, "upper": [8.0] * N40},
         "x0": X40_SLOW if x0 is None else x0,
         "method": "ftbu",
-        "options": {"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20},
+        "options": {"time_limit_s": seconds, "tolerance": 1e-5, "max_points": 1 << 20},
     }
 
 

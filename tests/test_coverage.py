@@ -70,7 +70,6 @@ def _check(c: exact.Coverage) -> None:
     assert c.passed, f"{c.violations} of {c.seeds} bounds above the exact truth (at most {c.limit} allowed)"
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
 def test_coverage_prioritized_tiny_standard_error() -> None:
     """n = 10, 100 stacked rows, r ~ 0.91, std_error ~ 1e-9: the issue's failure (17 of 20 above before)."""
     case, x0, U = exact.gaussian_case(10, (0.05, 0.1), 0.5)
@@ -79,7 +78,6 @@ def test_coverage_prioritized_tiny_standard_error() -> None:
     _check(c)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
 def test_coverage_prioritized_moderate() -> None:
     case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     _check(exact.coverage(case, x0, U, 0.9, 40))
@@ -106,17 +104,16 @@ def test_coverage_sampled_laplace() -> None:
 
 # --- the margin is the documented one (a halved or missing margin fails here) ------------------------------
 
-@pytest.mark.xfail(strict=True, reason="issue 9: undercovers before the margin floor")
 @pytest.mark.parametrize("coupled", [False, True])
-def test_rqmc_margin_is_at_least_t_times_se_plus_floor(coupled: bool) -> None:
+def test_rqmc_margin_is_t_times_se_plus_unseen_share(coupled: bool) -> None:
     case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=coupled)
     for conf in (0.9, 0.99):
         o = Options(seed=3, confidence=conf)
         r = solve(case.problem(), x0, "ftbu", o, input_sequence=U).results[0]
         assert r.bound_source == "sampled"
         t = stats.t.ppf(conf, o.randomizations - 1)
-        floor = np.log(1.0 / (1.0 - conf)) / r.samples
-        assert r.lower_bound <= r.estimate - t * r.std_error - floor
+        unseen = np.log(1.0 / (1.0 - conf)) / r.samples     # the share of the estimate no point can vouch for
+        assert r.lower_bound <= r.estimate * (1.0 - unseen) - t * r.std_error
         assert r.lower_bound > 0.0
 
 
@@ -151,10 +148,8 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
         return e
     monkeypatch.setattr(ftbu._Points, "get", spy_get)
     monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
-    ftbu._Points._cache.clear()
     case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
-    ftbu._Points._cache.clear()
     assert r.bound_source == "sampled" and r.iterations > 0
     optimizer = [p for s, p in handed if s == ftbu._OPT_STREAM]
     assert optimizer, "the optimizer's point set was not drawn through the point cache"
@@ -178,12 +173,10 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
         calls.append((noise, k))
         return k
     monkeypatch.setattr(sampled, "hit_count", spy)
-    sampled._cache.clear()
     case, x0, _ = exact.scalar_case(NOISES["laplace"], a=0.9)
     problem = case.problem()
     r = solve(problem, x0, "ftbu", Options(seed=4, confidence=0.9, tolerance=1e-2)).results[0]
     draws, _ = sampled._draws(problem, Options(seed=4))
-    sampled._cache.clear()
     opt_rows = {row.tobytes() for row in draws.noise}
     fresh = [(noise, k) for noise, k in calls if not np.shares_memory(noise, draws.noise)]
     assert sum(len(n) for n, _ in fresh) >= r.samples
@@ -191,3 +184,27 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
     assert sum(len(n) for n, _ in cert) == r.samples
     assert sum(k for _, k in cert) == round(r.estimate * r.samples)
     assert not any(row.tobytes() in opt_rows for noise, _ in cert for row in noise)
+
+
+# --- sizing: meets the tolerance, never overflows ----------------------------------------------------------
+
+def test_margin_meets_the_tolerance() -> None:
+    """The final set is sized for t * se + the unseen share <= tolerance (no time limit in the way)."""
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5)
+    for tol in (1e-3, 1e-4):
+        r = solve(case.problem(), x0, "ftbu", Options(seed=2, confidence=0.99, tolerance=tol),
+                  input_sequence=U).results[0]
+        assert r.status == "checked" and r.bound_source == "sampled"
+        assert r.estimate - r.lower_bound <= tol
+
+
+@pytest.mark.parametrize("tolerance", [1e-160, 1e-300])
+def test_tiny_tolerance_runs_to_the_time_limit_without_overflow(tolerance: float) -> None:
+    case, x0, U = exact.gaussian_case(2, (0.1, 0.15), 0.5)
+    o = Options(seed=1, confidence=0.999999, tolerance=tolerance, time_limit_s=0.5, max_points=1 << 12)
+    for plan in (U, None):
+        r = solve(case.problem(), x0, "ftbu", o, input_sequence=plan).results[0]
+        assert 0.0 <= r.lower_bound <= r.estimate
+    s_case, s_x0, s_U = exact.scalar_case(NOISES["laplace"], a=0.9)
+    r = solve(s_case.problem(), s_x0, "ftbu", o, input_sequence=s_U).results[0]
+    assert r.status == "time_limit" and 0.0 <= r.lower_bound <= r.estimate

@@ -105,6 +105,7 @@ CASES: list[tuple[str, Callable[[dict], Any], str, str]] = [
                                                                          "upper": [0.5, 0.5]}),
      "target_set", "bounded"),
     ("confidence range", _set("options", {"confidence": 0.3}), "options.confidence", "greater than"),
+    ("tolerance below 1e-5", _set("options", {"tolerance": 1e-6}), "options.tolerance", "greater than or equal"),
     ("time limit", _set("options", {"time_limit_s": 10_000.0}), "options.time_limit_s", "max_time_limit_s"),
     ("negative spacing", _set("options", {"grid_spacing": -0.1}), "options.grid_spacing", "greater than 0"),
     ("bool option as bool only", _set("options", {"return_value_function": 1}), "options.return_value_function",

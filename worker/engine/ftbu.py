@@ -11,7 +11,9 @@ Per initial state:
 4. Certify the final U on independent point sets (prioritized estimator where
    it applies): pilots size the final set, the final set alone gives
    ``estimate``, ``std_error`` and ``lower_bound = max(0, estimate - t_{R-1,
-   conf} * std_error - rounding)``.  Boole's bound is exact, so the larger of
+   conf} * std_error - estimate * s - rounding)`` with s ~ ln(1/(1-conf)) / samples
+   the share of the estimate that a region none of the points visited can hide
+   (:func:`unseen_share`).  Boole's bound is exact, so the larger of
    the two certificates (and of Boole's bound at U_c with U_c returned) is
    still a valid bound at the same confidence.
 """
@@ -35,7 +37,7 @@ from .precompute import Precomputed, cached_precompute
 from .problem import Options, Problem, QueryResult
 from .sizes import point_set_bytes
 
-__all__ = ["solve_open_loop", "certify", "certify_estimator"]
+__all__ = ["solve_open_loop", "certify", "certify_estimator", "unseen_share"]
 
 _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
@@ -86,8 +88,11 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
 
     Pilot sets size the final set; the final set alone gives the bound, so the
-    sizing never biases it.  A small pilot (m points per randomization) sizes
-    the final set at the slowest plausible rate (1/sqrt(M)); when that asks for
+    sizing never biases it.  The final set is the smallest whose predicted margin
+    (t times the standard error plus :func:`unseen_share`) meets 0.8 times the
+    tolerance, within ``max_points``, the time left and the memory budget.  A small
+    pilot (m points per randomization) predicts the standard error at the slowest
+    plausible rate (1/sqrt(M)); when that asks for
     more than 8m, a second pilot of 4m first measures how fast the standard
     error really falls (QMC beats 1/sqrt(M) by an integrand-dependent
     amount; the measured rate is clamped).  When the pilots show that no sample
@@ -98,41 +103,75 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     return certify_estimator(est, factors, options, deadline, nbytes(pre), floor)
 
 
+def unseen_share(confidence: float, samples: int) -> float:
+    """``ln(1 / (1 - confidence)) / samples``: the share of the estimate that no spread of the samples can show.
+
+    Every point is uniform on the unit cube.  A region of measure v is missed by all
+    N points with probability at least 1 - N v, and then no statistic of the points
+    sees it (so no N-point certificate, of any kind, can have a margin much below
+    ~1/N for every integrand).  For independent points a region of measure
+    v >= ln(1/alpha) / N is missed with probability (1 - v)^N <= alpha; a missed
+    region smaller than that leaves the estimate at about the mean weight w over the
+    rest of the cube, while the probability is at least (1 - v) w (the weights are
+    >= 0): the estimate overstates it by at most the share v of itself.  So the bound subtracts ``estimate * unseen_share`` on top of the t
+    margin, which covers what the points did see.  (Measured: without it 27 of 30
+    bounds of a 100-row query with std_error ~1e-9 lay above the exact truth at
+    confidence 0.9; docs/certificates.md.)
+    """
+    return min(1.0, float(-np.log1p(-confidence) / samples))
+
+
+def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, target: float,
+                m0: int, cap: int) -> int:
+    """Smallest power of two M in [m0, cap] whose predicted margin, t * se * (m_pilot / M)^rate plus
+    the unseen share of R M points, meets ``target`` (else ``cap``); comparisons only, no overflow."""
+    M = m0
+    value = min(max(pilot.value, 0.0), 1.0)
+    while M < cap and tq * pilot.std_error * (m_pilot / M) ** rate + value * unseen_share(
+            options.confidence, M * options.randomizations) > target:
+        M *= 2
+    return M
+
+
 def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
                       reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, bool]:
     """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
     multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too);
-    ``reserved_bytes`` of the memory budget are taken already (the precomputation)."""
+    ``reserved_bytes`` of the memory budget are taken already (the precomputation).
+
+    The bound is ``estimate * (1 - unseen_share(conf, samples)) - t_{R-1, conf} * std_error - rounding``.
+    """
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
+    cap = max(m0, _pow2(options.max_points))
     target = _SIZE_SAFETY * options.tolerance
     # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
     # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
     rounding = factors * _ROUNDING
     t0 = time.perf_counter()
-    pilot = est(_PILOT_STREAM, m0)
+    pilot, m_pilot = est(_PILOT_STREAM, m0), m0
     per_point = (time.perf_counter() - t0) / pilot.samples
-    if pilot.std_error == 0.0:
-        return pilot, max(0.0, pilot.value - rounding), False
-    need = m0 * (tq * pilot.std_error / target) ** 2       # at the slowest plausible rate
-    if need > _MEASURE_RATE_ABOVE * m0 and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline:
+    rate = 0.5                                              # the slowest plausible rate (plain Monte Carlo)
+    need = _final_size(pilot, m0, rate, tq, options, target, m0, cap)
+    if (pilot.std_error > 0.0 and need > _MEASURE_RATE_ABOVE * m0
+            and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline):   # worth measuring the rate
         small = pilot
-        pilot = est(_PILOT2_STREAM, 4 * m0)
-        rate = 1.0 if pilot.std_error == 0.0 else float(
+        pilot, m_pilot = est(_PILOT2_STREAM, 4 * m0), 4 * m0
+        rate = _MAX_RATE if pilot.std_error == 0.0 else float(
             np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
-        need = 4 * m0 * (tq * pilot.std_error / target) ** (1.0 / rate)
+        need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, False
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
     # never below the small pilot's size: the t margin assumes roughly normal randomization means
-    want = max(m0, min(_pow2(need), _pow2(options.max_points)))
-    size = min(want, max(m0, _pow2(budget) // 2))
-    timed_out = size < want
+    size = min(need, max(m0, _pow2(budget) // 2))
+    timed_out = size < need
     # and within the worker's memory budget (what the precomputation and its derived data leave)
     room = options.memory_mb * 2**20 - reserved_bytes
     size = max(m0, min(size, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2))
     final = est(_FINAL_STREAM, size)
-    return final, max(0.0, final.value - tq * final.std_error - rounding), timed_out
+    margin = tq * final.std_error + final.value * unseen_share(options.confidence, final.samples) + rounding
+    return final, max(0.0, final.value - margin), timed_out
 
 
 def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:

@@ -15,11 +15,11 @@ class Options:
     confidence: float = 0.99
     time_limit_s: float = 30.0
     seed: int = 0
-    tolerance: float = 1e-3          # target certified margin (t * std_error)
+    tolerance: float = 1e-3          # target certified margin (at least 1e-5: see docs/certificates.md)
     randomizations: int = 8          # independent RQMC randomizations
     optimizer_points: int = 32       # points per randomization while optimizing
     min_points: int = 64             # points per randomization to start certifying
-    max_points: int = 1 << 14        # cap on points per randomization when certifying
+    max_points: int = 1 << 18        # cap on points per randomization when certifying (tolerance 1e-5 fits)
     max_iterations: int = 200
     mc_samples: int = 0              # > 0: also report a plain Monte Carlo check
     grid_spacing: float | list[float] = 0.05   # DP only

@@ -21,7 +21,7 @@ Per initial state:
    Clopper-Pearson bound ``beta.ppf(1 - confidence, k, n - k + 1)``.  n is sized so
    the normal-approximation margin z sqrt(p (1-p) / n) meets ``options.tolerance``
    at the optimizer's estimate p (and n >= log(1/alpha) / tolerance, the count an
-   all-hit sample needs), clipped to [_MIN_CERT, _MAX_CERT] and to the time left.
+   all-hit sample needs), at least _MIN_CERT, and cut short only by the time left (status ``time_limit``).
 
 ``Samples`` disturbances: the rows are shuffled (seeded by ``options.seed``, never
 by the data) and split; the optimizer resamples trajectories from the first
@@ -53,7 +53,7 @@ from .sets import intervals_of, stack_intervals
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
 
 OPT_SAMPLES = 20_000         # common-random-number trajectories for the optimizer
-_MIN_CERT, _MAX_CERT = 2_000, 4_000_000
+_MIN_CERT, _MAX_CERT = 2_000, 1 << 40   # the time left, not a count, bounds a certificate (chunks bound memory)
 _CHUNK = 1 << 15             # certification trajectories per batch
 _HOLDOUT = 0.75              # share of Samples rows kept for the certificate
 _BANDWIDTHS = (0.3, 0.1, 0.03)
@@ -237,7 +237,9 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     alpha = 1.0 - options.confidence
     z = float(norm.ppf(options.confidence))
     tol = options.tolerance
-    need = max(z * z * p_hat * (1.0 - p_hat) / tol**2, np.log(1.0 / alpha) / tol)
+    # each term capped at _MAX_CERT before it is squared or rounded: no tolerance > 0 overflows
+    cap = float(_MAX_CERT)
+    need = max(min(z * np.sqrt(p_hat * (1.0 - p_hat)) / tol, np.sqrt(cap)) ** 2, min(np.log(1.0 / alpha) / tol, cap))
     need = int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
     budget = max(deadline - time.perf_counter(), 0.0) / max(2.0 * draws.seconds_per_sample, 1e-9)
     n = int(min(need, max(_MIN_CERT, budget)))

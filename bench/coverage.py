@@ -1,0 +1,83 @@
+"""Coverage of the certified bounds against exact truths, every estimator path (issue 9).
+
+    python bench/coverage.py [--seeds 200] [--jobs 2] [--only NAME ...] [--confidence 0.9 0.99]
+
+A violation is a returned ``lower_bound`` above the exact probability of the
+*returned* plan (tests/exact.py: Gauss-Legendre density propagation, products
+over decoupled coordinates).  A configuration passes when its violations are
+consistent with the nominal rate 1 - confidence: at most the binomial 99.9%
+upper limit (34 of 200 at 0.9, 8 of 200 at 0.99).  Sampled configurations use
+``tolerance = 1e-2`` (Clopper-Pearson needs ~z^2 p (1-p) / tolerance^2 trajectories).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+# this file's directory first on sys.path would make it shadow the `coverage` package numba imports
+sys.path[:] = [str(Path(__file__).resolve().parents[1])] + [
+    p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from tests import exact  # noqa: E402
+from worker.execution.threads import limit_blas_threads  # noqa: E402
+
+Case = tuple[exact.Decoupled, np.ndarray, np.ndarray]
+
+# name -> (case builder, plan given?, method, extra options)
+CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float]]] = {}
+
+
+def _add(name: str, build: Callable[[], Case], method: str = "ftbu", optimized: bool = True,
+         **options: float) -> None:
+    CONFIGS[f"{name} given"] = (build, True, method, options)
+    if optimized:
+        CONFIGS[f"{name} optimized"] = (build, False, method, options)
+
+
+_add("prioritized n=10 (se~1e-9)", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5))
+_add("prioritized n=3", lambda: exact.gaussian_case(3, (0.1, 0.15), 0.5))
+_add("prioritized n=40", lambda: exact.gaussian_case(40, (0.05, 0.1), 0.6), optimized=False)
+_add("time-ordered n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True))
+_add("boole n=10", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5), method="chance")
+_add("sampled laplace", lambda: exact.scalar_case(exact.laplace(0.05, 0.2), a=0.9), tolerance=1e-2)
+_add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tolerance=1e-2)
+_add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3.0), a=0.9), tolerance=1e-2)
+
+
+def _run(job: tuple[str, float, int]) -> str:
+    name, conf, seeds = job
+    limit_blas_threads()
+    build, given, method, options = CONFIGS[name]
+    case, x0, U = build()
+    c = exact.coverage(case, x0, U if given else None, conf, seeds, method=method, **options)
+    return (f"{name:<38} {conf:>5} {c.violations:>5}/{c.seeds:<5} {c.limit:>6} {'pass' if c.passed else 'FAIL':>6} "
+            f"{c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=200)
+    ap.add_argument("--confidence", type=float, nargs="+", default=[0.9, 0.99])
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (one BLAS thread each)")
+    ap.add_argument("--only", nargs="+", help="substrings of configuration names")
+    args = ap.parse_args()
+    names = [n for n in CONFIGS if not args.only or any(s in n for s in args.only)]
+    print(f"{'configuration':<38} {'conf':>5} {'violations':>11} {'limit':>6} {'result':>6} "
+          f"{'median/query':>13}  sources", flush=True)
+    start = time.perf_counter()
+    jobs = [(n, conf, args.seeds) for n in names for conf in args.confidence]
+    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        lines = [print(line, flush=True) or line for line in pool.imap(_run, jobs)]
+    failed = sum("FAIL" in line for line in lines)
+    print(f"{failed} configuration(s) failed; {time.perf_counter() - start:.0f} s in all ({args.jobs} processes)")
+
+
+if __name__ == "__main__":
+    main()
