@@ -56,7 +56,7 @@ def _run(job: tuple[str, float, int]) -> str:
     limit_blas_threads()
     build, given, method, options = CONFIGS[name]
     case, x0, U = build()
-    c = exact.coverage(case, x0, U if given else None, conf, seeds, method=method, **options)
+    c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options)
     return (f"{name:<38} {conf:>5} {c.violations:>5}/{c.seeds:<5} {c.limit:>6} {'pass' if c.passed else 'FAIL':>6} "
             f"{c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
 

@@ -272,7 +272,7 @@ class Coverage:
 
 
 def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: float, seeds: int,
-             method: str = "ftbu", first_seed: int = 0, **options: float) -> Coverage:
+             method: str = "ftbu", options: dict[str, float] | None = None) -> Coverage:
     """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds."""
     import time
 
@@ -280,14 +280,17 @@ def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: 
     problem = case.problem()
     truths: dict[bytes, float] = {}
     violations, times, sources = 0, [], set()
-    for s in range(first_seed, first_seed + seeds):
+    for s in range(seeds):
         t0 = time.perf_counter()
-        r = solve(problem, x0, method, Options(seed=s, confidence=confidence, **options), input_sequence=U).results[0]
+        o = Options(seed=s, confidence=confidence)
+        for k, v in (options or {}).items():
+            setattr(o, k, v)
+        r = solve(problem, x0, method, o, input_sequence=U).results[0]
         times.append(time.perf_counter() - t0)
         plan = np.asarray(r.input_sequence, float)
         key = plan.tobytes()
         if key not in truths:
             truths[key] = case.truth(x0, plan)
-        violations += int(r.lower_bound > truths[key])
+        violations += int(float(r.lower_bound or 0.0) > truths[key])
         sources.add(str(r.bound_source))
     return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources)

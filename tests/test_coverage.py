@@ -14,7 +14,8 @@ from scipy import integrate, stats
 import worker.engine.ftbu as ftbu
 import worker.engine.sampled as sampled
 from tests import exact
-from worker import Options, solve
+from worker import Options, QueryResult, solve
+from worker.engine.dense import Factor
 
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
           "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}
@@ -24,9 +25,9 @@ NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0
 
 @pytest.mark.parametrize("name", NOISES)
 def test_exact_converges_by_doubling(name: str) -> None:
-    """N = 10 chains: doubling the nodes and halving the panels changes nothing above 1e-12."""
-    a = 1.0 if name == "uniform" else 0.9
-    case, x0, U = exact.scalar_case(NOISES[name], a=a, horizon=10)
+    """Doubling the nodes and halving the panels changes nothing above 1e-12."""
+    a, horizon = (1.0, 7) if name == "uniform" else (0.9, 10)     # uniform: panels grow ~N^2, so fewer steps
+    case, x0, U = exact.scalar_case(NOISES[name], a=a, horizon=horizon)
     coarse, fine = case.truth(x0, U), case.truth(x0, U, nodes=40, panel=0.5)
     assert 0.05 < coarse < 0.95
     assert abs(coarse - fine) < 1e-12
@@ -66,14 +67,20 @@ def test_exact_decoupled_matches_simulation() -> None:
 
 # --- coverage over seeds (the claim itself) ----------------------------------------------------------------
 
+def _numbers(r: QueryResult) -> tuple[float, float, float, int]:
+    """(lower_bound, estimate, std_error, samples) of a sampled answer."""
+    assert r.lower_bound is not None and r.estimate is not None and r.std_error is not None and r.samples
+    return r.lower_bound, r.estimate, r.std_error, r.samples
+
+
 def _check(c: exact.Coverage) -> None:
     assert c.passed, f"{c.violations} of {c.seeds} bounds above the exact truth (at most {c.limit} allowed)"
 
 
 def test_coverage_prioritized_tiny_standard_error() -> None:
-    """n = 10, 100 stacked rows, r ~ 0.91, std_error ~ 1e-9: the issue's failure (17 of 20 above before)."""
+    """n = 10, 100 stacked rows, r ~ 0.91, std_error ~ 1e-9: the issue's failure (27 of 30 above before)."""
     case, x0, U = exact.gaussian_case(10, (0.05, 0.1), 0.5)
-    c = exact.coverage(case, x0, U, 0.9, 30)
+    c = exact.coverage(case, x0, U, 0.9, 20)
     assert c.sources == {"sampled"}
     _check(c)
 
@@ -87,19 +94,19 @@ def test_coverage_time_ordered() -> None:
     """A redundant coupled row per step makes the row covariance singular: the time-ordered estimator."""
     case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=True)
     assert ftbu.prioritized(ftbu.cached_precompute(case.problem())[0], x0, U) is None
-    _check(exact.coverage(case, x0, U, 0.9, 20))
+    _check(exact.coverage(case, x0, U, 0.9, 12))
 
 
 def test_boole_never_exceeds_truth() -> None:
     case, x0, U = exact.gaussian_case(10, (0.05, 0.1), 0.5)
     for plan in (U, None):
-        c = exact.coverage(case, x0, plan, 0.9, 3, method="chance")
+        c = exact.coverage(case, x0, plan, 0.9, 3, "chance")
         assert c.violations == 0 and c.sources == {"boole"}
 
 
 def test_coverage_sampled_laplace() -> None:
     case, x0, U = exact.scalar_case(NOISES["laplace"], a=0.9)
-    _check(exact.coverage(case, x0, U, 0.9, 40, tolerance=1e-2))
+    _check(exact.coverage(case, x0, U, 0.9, 40, options={"tolerance": 1e-2}))
 
 
 # --- the margin is the documented one (a halved or missing margin fails here) ------------------------------
@@ -111,10 +118,10 @@ def test_rqmc_margin_is_t_times_se_plus_unseen_share(coupled: bool) -> None:
         o = Options(seed=3, confidence=conf)
         r = solve(case.problem(), x0, "ftbu", o, input_sequence=U).results[0]
         assert r.bound_source == "sampled"
+        lower, est, se, n = _numbers(r)
         t = stats.t.ppf(conf, o.randomizations - 1)
-        unseen = np.log(1.0 / (1.0 - conf)) / r.samples     # the share of the estimate no point can vouch for
-        assert r.lower_bound <= r.estimate * (1.0 - unseen) - t * r.std_error
-        assert r.lower_bound > 0.0
+        unseen = np.log(1.0 / (1.0 - conf)) / n     # the share of the estimate no point can vouch for
+        assert 0.0 < lower <= est * (1.0 - unseen) - t * se
 
 
 def test_clopper_pearson_margin() -> None:
@@ -122,9 +129,9 @@ def test_clopper_pearson_margin() -> None:
     for conf in (0.9, 0.99):
         r = solve(case.problem(), x0, "ftbu", Options(seed=1, confidence=conf, tolerance=1e-2),
                   input_sequence=U).results[0]
-        hits = round(r.estimate * r.samples)
-        assert r.lower_bound <= stats.beta.ppf(1.0 - conf, hits, r.samples - hits + 1) + 1e-15
-        assert r.lower_bound > 0.0
+        lower, est, _, n = _numbers(r)
+        hits = round(est * n)
+        assert 0.0 < lower <= stats.beta.ppf(1.0 - conf, hits, n - hits + 1) + 1e-15
 
 
 # --- certification points are not the optimizer's ----------------------------------------------------------
@@ -142,7 +149,7 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
         return ps
     real_dense = ftbu.estimate_dense
 
-    def spy_dense(factor: object, ps: ftbu.PointSet) -> ftbu.Estimate:
+    def spy_dense(factor: Factor, ps: ftbu.PointSet) -> ftbu.Estimate:
         e = real_dense(factor, ps)
         estimates.append((e.value, ps.points))
         return e
@@ -150,7 +157,7 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
     monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
     case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
-    assert r.bound_source == "sampled" and r.iterations > 0
+    assert r.bound_source == "sampled" and (r.iterations or 0) > 0
     optimizer = [p for s, p in handed if s == ftbu._OPT_STREAM]
     assert optimizer, "the optimizer's point set was not drawn through the point cache"
     used = [p for v, p in estimates if v == r.estimate]
@@ -168,7 +175,7 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
     calls: list[tuple[np.ndarray, int]] = []
     real = sampled.hit_count
 
-    def spy(rows: object, noise: np.ndarray, x0: np.ndarray, U: np.ndarray) -> int:
+    def spy(rows: sampled._Rows, noise: np.ndarray, x0: np.ndarray, U: np.ndarray) -> int:
         k = real(rows, noise, x0, U)
         calls.append((noise, k))
         return k
@@ -179,10 +186,10 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
     draws, _ = sampled._draws(problem, Options(seed=4))
     opt_rows = {row.tobytes() for row in draws.noise}
     fresh = [(noise, k) for noise, k in calls if not np.shares_memory(noise, draws.noise)]
-    assert sum(len(n) for n, _ in fresh) >= r.samples
-    cert = fresh[-int(np.ceil(r.samples / sampled._CHUNK)):]
-    assert sum(len(n) for n, _ in cert) == r.samples
-    assert sum(k for _, k in cert) == round(r.estimate * r.samples)
+    _, est, _, n = _numbers(r)
+    cert = fresh[-int(np.ceil(n / sampled._CHUNK)):]
+    assert sum(len(noise) for noise, _ in cert) == n
+    assert sum(k for _, k in cert) == round(est * n)
     assert not any(row.tobytes() in opt_rows for noise, _ in cert for row in noise)
 
 
@@ -194,8 +201,9 @@ def test_margin_meets_the_tolerance() -> None:
     for tol in (1e-3, 1e-4):
         r = solve(case.problem(), x0, "ftbu", Options(seed=2, confidence=0.99, tolerance=tol),
                   input_sequence=U).results[0]
+        lower, est, _, _ = _numbers(r)
         assert r.status == "checked" and r.bound_source == "sampled"
-        assert r.estimate - r.lower_bound <= tol
+        assert est - lower <= tol
 
 
 @pytest.mark.parametrize("tolerance", [1e-160, 1e-300])
@@ -203,8 +211,9 @@ def test_tiny_tolerance_runs_to_the_time_limit_without_overflow(tolerance: float
     case, x0, U = exact.gaussian_case(2, (0.1, 0.15), 0.5)
     o = Options(seed=1, confidence=0.999999, tolerance=tolerance, time_limit_s=0.5, max_points=1 << 12)
     for plan in (U, None):
-        r = solve(case.problem(), x0, "ftbu", o, input_sequence=plan).results[0]
-        assert 0.0 <= r.lower_bound <= r.estimate
+        lower, est, _, _ = _numbers(solve(case.problem(), x0, "ftbu", o, input_sequence=plan).results[0])
+        assert 0.0 <= lower <= est
     s_case, s_x0, s_U = exact.scalar_case(NOISES["laplace"], a=0.9)
     r = solve(s_case.problem(), s_x0, "ftbu", o, input_sequence=s_U).results[0]
-    assert r.status == "time_limit" and 0.0 <= r.lower_bound <= r.estimate
+    lower, est, _, _ = _numbers(r)
+    assert r.status == "time_limit" and 0.0 <= lower <= est

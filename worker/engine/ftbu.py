@@ -113,7 +113,8 @@ def unseen_share(confidence: float, samples: int) -> float:
     v >= ln(1/alpha) / N is missed with probability (1 - v)^N <= alpha; a missed
     region smaller than that leaves the estimate at about the mean weight w over the
     rest of the cube, while the probability is at least (1 - v) w (the weights are
-    >= 0): the estimate overstates it by at most the share v of itself.  So the bound subtracts ``estimate * unseen_share`` on top of the t
+    >= 0): the estimate overstates it by at most the share v of itself.  So the bound
+    subtracts ``estimate * unseen_share`` on top of the t
     margin, which covers what the points did see.  (Measured: without it 27 of 30
     bounds of a 100-row query with std_error ~1e-9 lay above the exact truth at
     confidence 0.9; docs/certificates.md.)
