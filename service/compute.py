@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
+import uuid
+from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
 from typing import Any
 
@@ -13,12 +16,13 @@ from worker.engine.errors import InvalidProblem
 from worker.engine.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
+from . import fanout
 from .errors import ApiError
 from .metrics import Metrics
-from .models import UnderapproxRequest
+from .models import ReachSetRequest, UnderapproxRequest
 from .settings import Settings
 from .systems import SystemStore
-from .validation import InvalidRequest, prepare
+from .validation import InvalidRequest, prepare, prepare_reach
 
 __all__ = ["Compute"]
 
@@ -34,7 +38,7 @@ class Compute:
         self.metrics = metrics
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest) -> dict[str, Any]:
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest) -> dict[str, Any]:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -42,15 +46,25 @@ class Compute:
                 raise InvalidRequest([{"loc": ("system",), "type": "not_found",
                                        "msg": f"system: no registered system {req.system!r} (POST /v1/systems)"}])
             req = req.model_copy(update={"system": spec})
+        if isinstance(req, ReachSetRequest):
+            return prepare_reach(req, self.settings)
         return prepare(req, self.settings)
 
     def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
                on_progress: OnProgress | None = None) -> tuple[Task, float]:
         """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
         timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
+        grace = self.settings.timeout_grace_s
+        task_id = task_id or uuid.uuid4().hex
         try:
-            task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
-                                        on_start=on_start, on_progress=on_progress)
+            if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
+                task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
+            elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
+                    and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
+                task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
+            else:
+                task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
+                                            on_start=on_start, on_progress=on_progress)
         except QueueFull as exc:
             raise ApiError(503, "queue_full", f"{exc}; retry later",
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
@@ -66,6 +80,10 @@ class Compute:
         now = time.time()
         timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
         timing["total_s"] = max(0.0, now - submitted_at)
+        if "cache" not in response:      # a reach set
+            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"],
+                                        False)
+            return response
         self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
                                     timing["queue_s"], response["cache"]["hit"])
         return response
@@ -92,16 +110,50 @@ class Compute:
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
-    async def run(self, payload: dict[str, Any]) -> dict[str, Any]:
-        """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`."""
-        task, submitted = self.submit(payload)
+    async def run(self, payload: dict[str, Any],
+                  disconnected: Callable[[], Awaitable[Any]] | None = None) -> dict[str, Any]:
+        """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`.
+
+        The computation is cancelled (its worker stopped) when ``disconnected()`` returns (the
+        client went away), when it is still queued ``max_queue_wait_s`` after submission (503),
+        or when this coroutine is cancelled (the server stops).
+        """
+        started = threading.Event()
+        task, submitted = self.submit(payload, on_start=lambda _pid: started.set())
+        result = asyncio.ensure_future(asyncio.wrap_future(task.future))
+        watch = asyncio.ensure_future(disconnected()) if disconnected is not None else None
+        waits = {result} | ({watch} if watch is not None else set())
+        deadline = time.monotonic() + self.settings.max_queue_wait_s
         try:
-            raw = await asyncio.wrap_future(task.future)
+            while not result.done():
+                timeout = None if started.is_set() else max(deadline - time.monotonic(), 0.0)
+                done, _ = await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+                if result in done:
+                    break
+                if watch is not None and watch in done:
+                    task.cancel()
+                    self.metrics.failures.labels("client_gone").inc()
+                    raise ApiError(499, "client_closed", "the client closed the connection; the computation "
+                                   "was cancelled")
+                if not started.is_set() and time.monotonic() >= deadline:
+                    task.cancel()
+                    self.metrics.failures.labels("queue_wait").inc()
+                    raise ApiError(503, "queue_wait", f"no worker became free within max_queue_wait_s = "
+                                   f"{self.settings.max_queue_wait_s:g} s; retry later",
+                                   headers={"Retry-After": str(self.settings.retry_after_s)})
         except asyncio.CancelledError:
+            task.cancel()          # the server is stopping this request: stop its computation too
             current = asyncio.current_task()
             if task.future.cancelled() and current is not None and not current.cancelling():
                 raise self.failure(CancelledError()) from None
             raise
+        finally:
+            if watch is not None:
+                watch.cancel()
+        try:
+            raw = result.result()
+        except (CancelledError, asyncio.CancelledError):
+            raise self.failure(CancelledError()) from None
         except Exception as exc:
             raise self.failure(exc) from None
         return self.finish(raw, submitted)

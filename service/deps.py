@@ -10,9 +10,10 @@ from fastapi.security import HTTPBearer
 from .compute import Compute
 from .jobs import JobManager
 from .metrics import Metrics
+from .offload import Offload
 from .systems import SystemStore
 
-__all__ = ["ComputeDep", "JobsDep", "MetricsDep", "SystemsDep", "bearer"]
+__all__ = ["ComputeDep", "JobsDep", "MetricsDep", "OffloadDep", "SystemsDep", "bearer"]
 
 bearer = HTTPBearer(auto_error=False, description="Required when the service runs with a token "
                     "(`--token` / `REACHAVOID_TOKEN`); off by default.")
@@ -34,6 +35,11 @@ async def _metrics(request: Request) -> Metrics:
     return metrics
 
 
+async def _offload(request: Request) -> Offload:
+    offload: Offload = request.app.state.offload
+    return offload
+
+
 async def _systems(request: Request) -> SystemStore:
     systems: SystemStore | None = request.app.state.compute.systems
     assert systems is not None, "the lifespan opened the system store"
@@ -43,4 +49,5 @@ async def _systems(request: Request) -> SystemStore:
 ComputeDep = Annotated[Compute, Depends(_compute)]
 JobsDep = Annotated[JobManager, Depends(_jobs)]
 MetricsDep = Annotated[Metrics, Depends(_metrics)]
+OffloadDep = Annotated[Offload, Depends(_offload)]
 SystemsDep = Annotated[SystemStore, Depends(_systems)]

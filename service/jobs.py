@@ -7,6 +7,9 @@ so an accepted job is never lost.  Statuses::
     queued | running  -> cancelled      (DELETE /v1/jobs/{id})
     queued | running  -> interrupted    (the service stopped before it finished;
                                          set at shutdown, or at the next start after a crash)
+
+Finished jobs are kept ``job_retention_s`` and at most ``max_jobs`` jobs are stored (the oldest
+finished ones are deleted first; when all are unfinished a new job gets 503).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     status      TEXT NOT NULL,
     progress    REAL NOT NULL DEFAULT 0,
     method      TEXT NOT NULL,
+    kind        TEXT NOT NULL DEFAULT 'underapprox',
     request_id  TEXT,
     created_at  REAL NOT NULL,
     started_at  REAL,
@@ -61,14 +65,17 @@ class JobStore:
         self._lock = threading.Lock()
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
+        self._db.execute("CREATE INDEX IF NOT EXISTS jobs_finished ON jobs (finished_at)")
+        if "kind" not in {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}:   # a store from before
+            self._db.execute("ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'underapprox'")
 
     def _exec(self, sql: str, args: tuple[Any, ...] = ()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
 
-    def create(self, job_id: str, method: str, rid: str | None) -> None:
-        self._exec("INSERT INTO jobs (id, status, method, request_id, created_at) VALUES (?, 'queued', ?, ?, ?)",
-                   (job_id, method, rid, time.time()))
+    def create(self, job_id: str, method: str, rid: str | None, kind: str = "underapprox") -> None:
+        self._exec("INSERT INTO jobs (id, status, method, kind, request_id, created_at) "
+                   "VALUES (?, 'queued', ?, ?, ?, ?)", (job_id, method, kind, rid, time.time()))
 
     def delete(self, job_id: str) -> None:
         self._exec("DELETE FROM jobs WHERE id = ?", (job_id,))
@@ -93,6 +100,19 @@ class JobStore:
              None if error is None else json.dumps(error), started_at, status, job_id))
         return cur.rowcount > 0
 
+    def prune(self, older_than_s: float, keep: int) -> int:
+        """Delete finished jobs that finished more than ``older_than_s`` ago, and the oldest finished ones
+        beyond ``keep`` jobs in all; how many were deleted."""
+        cur = self._exec(f"DELETE FROM jobs WHERE status NOT IN {_UNFINISHED} AND finished_at < ?",
+                         (time.time() - older_than_s,))
+        deleted = cur.rowcount
+        cur = self._exec(f"DELETE FROM jobs WHERE id IN (SELECT id FROM jobs WHERE status NOT IN {_UNFINISHED} "
+                         f"ORDER BY finished_at LIMIT MAX(0, (SELECT COUNT(*) FROM jobs) - ?))", (keep,))
+        return deleted + cur.rowcount
+
+    def count(self) -> int:
+        return int(self._exec("SELECT COUNT(*) FROM jobs").fetchone()[0])
+
     def interrupt_unfinished(self, message: str) -> int:
         """Mark every queued or running job interrupted; how many there were."""
         cur = self._exec(f"UPDATE jobs SET status = 'interrupted', finished_at = ?, error = ? "
@@ -102,12 +122,13 @@ class JobStore:
 
     def get(self, job_id: str) -> dict[str, Any] | None:
         """The job as the API shows it, or None."""
-        row = self._exec("SELECT id, status, progress, method, created_at, started_at, finished_at, result, error "
-                         "FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        row = self._exec("SELECT id, status, progress, method, kind, created_at, started_at, finished_at, result, "
+                         "error FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None:
             return None
-        jid, status, progress, method, created, started, finished, result, error = row
-        return {"id": jid, "status": status, "progress": progress, "method": method, "created_at": _iso(created),
+        jid, status, progress, method, kind, created, started, finished, result, error = row
+        return {"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
+                "created_at": _iso(created),
                 "started_at": _iso(started), "finished_at": _iso(finished),
                 "result": None if result is None else json.loads(result),
                 "error": None if error is None else json.loads(error)}
@@ -128,8 +149,13 @@ class JobManager:
 
     def submit(self, payload: dict[str, Any]) -> str:
         """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full (nothing stored)."""
+        settings = self.compute.settings
+        self.store.prune(settings.job_retention_s, settings.max_jobs - 1)
+        if self.store.count() >= settings.max_jobs:
+            raise ApiError(503, "jobs_full", f"{settings.max_jobs} unfinished jobs are stored (max_jobs); retry "
+                           "later", headers={"Retry-After": str(settings.retry_after_s)})
         job_id = uuid.uuid4().hex
-        self.store.create(job_id, payload["method"], request_id.get())
+        self.store.create(job_id, payload["method"], request_id.get(), payload.get("kind", "underapprox"))
         try:
             task, submitted = self.compute.submit(
                 payload, task_id=job_id, on_start=lambda pid: self.store.start(job_id),

@@ -28,11 +28,13 @@ from worker.engine.disturbances import DISTURBANCES
 from worker.engine.options import Options as _EngineOptions
 
 __all__ = [
-    "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
+    "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
     "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
     "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
+    "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
+    "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
 ]
 
 
@@ -44,8 +46,9 @@ def _integer(value: Any) -> Any:
 
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Bound = Finite | None
-Vector = Annotated[list[Finite], Field(min_length=1)]
-Matrix = Annotated[list[Vector], Field(min_length=1)]
+Vector = Annotated[list[Finite], Field(min_length=1, fail_fast=True)]
+Matrix = Annotated[list[Vector], Field(min_length=1, fail_fast=True)]
+# fail_fast: a list reports its first bad entry only, so a huge malformed array costs one error, not millions
 PositiveSpacing = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
 
 
@@ -71,7 +74,8 @@ def _spacing_kind(value: Any) -> str:
 
 
 MatrixOrList = Annotated[
-    Annotated[Matrix, Tag("matrix")] | Annotated[Annotated[list[Matrix], Field(min_length=1)], Tag("per_step")],
+    Annotated[Matrix, Tag("matrix")]
+    | Annotated[Annotated[list[Matrix], Field(min_length=1, fail_fast=True)], Tag("per_step")],
     Discriminator(_matrix_or_list),
     Field(description="A matrix (time-invariant) or a list of `horizon` matrices (time-varying), row-major."),
 ]
@@ -89,8 +93,8 @@ class _Model(BaseModel):
 class BoxSet(_Model):
     """The box `lower <= x <= upper`; `null` on a side means unbounded there (JSON has no infinity)."""
 
-    lower: Annotated[list[Bound], Field(min_length=1)]
-    upper: Annotated[list[Bound], Field(min_length=1)]
+    lower: Annotated[list[Bound], Field(min_length=1, fail_fast=True)]
+    upper: Annotated[list[Bound], Field(min_length=1, fail_fast=True)]
 
 
 class PolytopeSet(_Model):
@@ -146,7 +150,7 @@ class GaussianMixtureDisturbance(_Model):
     type: Literal["gaussian_mixture"]
     weights: Vector
     means: Matrix
-    covs: Annotated[list[Matrix], Field(min_length=1)]
+    covs: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)]
 
 
 class SamplesDisturbance(_Model):
@@ -217,6 +221,10 @@ class Options(_Model):
                                                         "function on the grid in `grid`.")
 
 
+def _count_or_vectors(value: Any) -> str:
+    return "vectors" if isinstance(value, list) else "count"
+
+
 def _system_kind(value: Any) -> str:
     return "ref" if isinstance(value, str) else "spec"
 
@@ -232,8 +240,8 @@ class RegisteredSystem(BaseModel):
     system: SystemSpec
 
 
-class UnderapproxRequest(_Model):
-    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+class ProblemSpec(_Model):
+    """What every computation is about: a system, a horizon and the sets (the fields requests share)."""
 
     system: Annotated[
         Annotated[SystemSpec, Tag("spec")] | Annotated[SystemId, Tag("ref")],
@@ -246,10 +254,16 @@ class UnderapproxRequest(_Model):
     safe_set: ConvexSet | None = Field(None, description="S: x_1..x_{N-1} (and x0) must lie in it. "
                                        "Give safe_set and target_set, or tube.")
     target_set: ConvexSet | None = Field(None, description="T: x_N must lie in it.")
-    tube: Annotated[list[ConvexSet], Field(min_length=1)] | None = Field(
+    tube: Annotated[list[ConvexSet], Field(min_length=1, fail_fast=True)] | None = Field(
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
+
+
+class UnderapproxRequest(ProblemSpec):
+    """One query: a system, a horizon, the sets, one or more initial states, a method."""
+
     x0: Annotated[
-        Annotated[Vector, Tag("point")] | Annotated[Annotated[list[Vector], Field(min_length=1)], Tag("batch")],
+        Annotated[Vector, Tag("point")]
+        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
         Discriminator(_point_or_batch),
         Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
     ]
@@ -262,7 +276,35 @@ class UnderapproxRequest(_Model):
     options: Options = Field(default_factory=Options)
 
 
+class SliceSpec(_Model):
+    """The initial states with `E x0 = f` (e.g. fixed initial velocities): q rows of n entries."""
+
+    E: Matrix
+    f: Vector
+
+
+class ReachSetRequest(ProblemSpec):
+    """A stochastic reach set: the initial states (in a slice) that succeed with probability >= threshold."""
+
+    threshold: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] = Field(
+        description="theta: the set's initial states succeed with probability at least this.")
+    slice: SliceSpec | None = Field(None, description="Only initial states with E x0 = f (default: all of R^n).")
+    directions: Annotated[
+        Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer), Tag("count")]
+        | Annotated[Annotated[list[Vector], Field(min_length=1, max_length=1024)], Tag("vectors")],
+        Discriminator(_count_or_vectors),
+        Field(description="How many ray directions, spread evenly over the slice (in two dimensions evenly "
+              "spaced angles; in one, +-1), or the directions themselves (nonzero vectors with E d = 0)."),
+    ] = 20
+    method: Literal["ftbu", "chance"] = Field(
+        "ftbu", description="`ftbu`: vertices with sampled certificates (at least as large as chance's); "
+        "`chance`: vertices with Boole's analytic bound (no sampling error).")
+    options: Options = Field(default_factory=Options, description="As for `/v1/underapprox`; `confidence` "
+                             "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
+
+
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
+                        "count", "vectors", "underapprox", "reach_set",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -321,12 +363,120 @@ class Cache(BaseModel):
     key: str
 
 
+class DPGrid(BaseModel):
+    """The grid a `dp` solve used: state axes padded beyond the tube, the input grid, the kernel."""
+
+    lower: list[float] = Field(description="Per state axis: the first grid point (padded below the tube).")
+    upper: list[float] = Field(description="Per state axis: the last grid point (padded above the tube).")
+    spacing: list[float]
+    counts: list[int] = Field(description="Grid points per state axis.")
+    cells: int
+    input_lower: list[float]
+    input_upper: list[float]
+    input_spacing: list[float] = Field(description="As used: both input bounds are grid inputs.")
+    input_counts: list[int]
+    input_points: int = Field(description="Grid inputs inside the input set.")
+    disturbance_sigmas: float
+    kernel: str = Field(description="`separable` (per-axis filters) or `general` (an n-D kernel).")
+    memory_mb: float = Field(description="The estimated working memory of the solve.")
+    value_function: dict[str, Any] | None = Field(
+        None, description="With `options.return_value_function`: `axes` and `values` of V_0 on the grid "
+        "(n <= 2), or on the slice over x_1, x_2 through the first x0 (`fixed` names the other coordinates).")
+
+
 class UnderapproxResponse(BaseModel):
     method: str
     results: list[QueryResult]
     timing: Timing
     cache: Cache
-    grid: dict[str, Any] | None = Field(None, description="DP only: the grid actually used.")
+    grid: DPGrid | None = Field(None, description="DP only: the grid actually used.")
+
+
+class UnderapproxJob(UnderapproxRequest):
+    """`POST /v1/jobs` body for an underapprox computation (`kind` may be omitted)."""
+
+    kind: Literal["underapprox"] = "underapprox"
+
+
+class ReachSetJob(ReachSetRequest):
+    """`POST /v1/jobs` body for a reach set."""
+
+    kind: Literal["reach_set"]
+
+
+def _job_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "reach_set" if value.get("kind") == "reach_set" else "underapprox"
+    return "reach_set" if isinstance(value, ReachSetRequest) else "underapprox"
+
+
+JobRequest = Annotated[
+    Annotated[UnderapproxJob, Tag("underapprox")] | Annotated[ReachSetJob, Tag("reach_set")],
+    Discriminator(_job_kind),
+    Field(description='An `/v1/underapprox` body, or a `/v1/reach_sets` body with `"kind": "reach_set"`.'),
+]
+
+
+class ReachAnchor(BaseModel):
+    """The slice's initial state with the largest certified probability (not a vertex of the hull)."""
+
+    x0: list[float]
+    lower_bound: float = Field(description="Certified at `confidence`.")
+    input_sequence: list[list[float]]
+    bound_source: str | None = None
+    status: str
+
+
+class ReachVertex(BaseModel):
+    """The end of one ray: its plan succeeds with probability >= lower_bound >= threshold."""
+
+    x0: list[float]
+    direction: list[float]
+    step: float = Field(description="t: x0 = anchor + t * direction.")
+    lower_bound: float = Field(description="Certified at `vertex_confidence` (`boole`: exact).")
+    input_sequence: list[list[float]]
+    bound_source: str | None = Field(None, description="`sampled` (fresh RQMC points) or `boole` (analytic).")
+    status: str = Field(description="`boundary`, `safe_set_edge`, `unbounded`, `boole_fallback` (the sampled "
+                        "certificate fell short: the Boole vertex is used) or `time_limit`.")
+    evaluations: int
+
+
+class ReachPolytope(BaseModel):
+    """The hull: `H x <= g` within `E x = f`."""
+
+    H: list[list[float]]
+    g: list[float]
+    E: list[list[float]]
+    f: list[float]
+
+
+class ReachTiming(BaseModel):
+    """Seconds: waiting, the anchor, the rays (wall clock over all workers, and their CPU time), the hull, the
+    whole request."""
+
+    queue_s: float = 0.0
+    anchor_s: float = 0.0
+    rays_s: float = 0.0
+    rays_cpu_s: float = Field(0.0, description="CPU seconds the workers spent on the rays (over rays_s: how "
+                              "many workers were busy on average).")
+    hull_s: float = 0.0
+    total_s: float = 0.0
+
+
+class ReachSetResponse(BaseModel):
+    status: str = Field(description="`ok`, `empty` (nothing reaches the threshold, or the slice misses S) or "
+                        "`time_limit` (the vertices found in time: a smaller hull, still certified).")
+    message: str | None = None
+    method: str
+    threshold: float
+    confidence: float = Field(description="The whole hull holds at this confidence (union bound over vertices).")
+    vertex_confidence: float
+    directions: int
+    anchor: ReachAnchor | None
+    vertices: list[ReachVertex]
+    polytope: ReachPolytope | None
+    volume: float = Field(description="Measure of the hull within the slice (an area in two dimensions).")
+    timing: ReachTiming
 
 
 class JobStatus(StrEnum):
@@ -353,12 +503,13 @@ class Job(BaseModel):
 
     id: str
     status: JobStatus
-    progress: float = Field(description="Fraction of the initial states done, 0..1.")
+    progress: float = Field(description="Fraction of the initial states (a reach set: of its rays) done, 0..1.")
     method: str
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None
-    result: UnderapproxResponse | None = None
+    kind: Literal["underapprox", "reach_set"] = "underapprox"
+    result: UnderapproxResponse | ReachSetResponse | None = None
     error: JobError | None = None
 
 

@@ -35,7 +35,8 @@ from .engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp", "worker.engine.affine")
+ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp", "worker.engine.affine",
+                  "worker.reach_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 
@@ -123,7 +124,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
         "results": [dataclasses.asdict(r) for r in res.results],
         "timing": dataclasses.asdict(res.timing),
         "cache": {"hit": res.cache_hit, "key": res.cache_key},
-        "grid": res.grid,
+        "grid": None if res.grid is None else dataclasses.asdict(res.grid),
     }
     return {"response": plain(response), "worker": {"pid": os.getpid(), "started_at": started}}
 

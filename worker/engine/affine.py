@@ -6,23 +6,26 @@ identity on the input set U that maps everything into U (clipping for a box, a r
 pull toward the Chebyshev centre for a polytope).  Per initial state:
 
 1. The open-loop FTBU plan and its certificate (:mod:`worker.engine.ftbu`): K = 0.
-2. A structured search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once):
-   finite-horizon LQR gains on the deviation from the nominal trajectory, with state
-   weights from the tube's interval rows and an input weight ``rho`` on a log grid,
-   converted *exactly* to innovation form (:func:`innovation_form`); for the best gains
-   a pattern search on the offsets ``d`` (which may leave U: the saturation makes any
-   offset implementable).  The score is the saturated loop's hit count.
-3. If the best policy beats K = 0 on those draws by more than their noise, it is certified
-   on fresh draws: by plain simulation of the saturated loop with an exact one-sided
-   Clopper-Pearson bound (``saturated_mc``), and/or by the Gaussian polytope probability of
-   the joint event "every state in its tube set and every *unsaturated* input in U"
-   (``joint``), a lower bound for the saturated loop since saturation is then inactive.
-   The joint event's rows are affine in the whitened noise; they go through the same
-   prioritized RQMC estimator and certificate sizing as FTBU.  Which certificates run is
-   decided from the optimizer's draws alone; when both run each gets half the risk
-   (union bound).  Otherwise the open-loop result is returned unchanged (K = 0).
+2. A search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once): finite-horizon
+   LQR gains on the deviation from the nominal trajectory (state weights from the tube's
+   interval rows, an input weight ``rho`` on a log grid), converted *exactly* to innovation
+   form (:func:`innovation_form`) and scored by the saturated loop's hit count; from the
+   best, L-BFGS over the full (d, K) on a smoothed saturated-loop objective (box input
+   sets; a polytope gets a pattern search on the offsets instead).  Offsets may leave U:
+   the saturation makes any offset implementable.
+3. On fresh validation draws (still the optimizer's side), the policy is kept only if its
+   predicted certified value beats the open loop's success rate by more than the noise.
+   Then it is certified on fresh draws: by plain simulation of the saturated loop with an
+   exact one-sided Clopper-Pearson bound (``saturated_mc``), and/or by the Gaussian
+   polytope probability of the joint event "every state in its tube set and every
+   *unsaturated* input in U" (``joint``), a lower bound for the saturated loop since
+   saturation is then inactive.  The joint event's rows are affine in the whitened noise;
+   they go through the same prioritized RQMC estimator and certificate sizing as FTBU.
+   Which certificates run is decided from the validation draws alone; when both run each
+   gets half the risk (union bound).  Otherwise the open-loop result is returned unchanged
+   (K = 0, FTBU's certificate).
 
-The search space (LQR-shaped gains) is a measured choice: see ``docs/affine.md``.
+The search space and its stages are measured choices: see ``docs/affine.md``.
 """
 
 from __future__ import annotations
@@ -49,8 +52,9 @@ from .problem import Gaussian, Options, Problem, QueryResult
 from .sampled import clopper_pearson_lower
 from .sets import Box, Intervals, Polytope, intervals_of
 
-__all__ = ["Policy", "saturate", "simulate", "closed_loop_monte_carlo", "lqr_gains", "innovation_form",
-           "joint_bound", "solve_affine"]
+__all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
+           "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
+           "solve_affine"]
 
 _OPT_SAMPLES = 2048             # common-random-number trajectories for the search
 VAL_SAMPLES = 8192              # fresh optimizer-side trajectories deciding feedback vs open loop
@@ -59,7 +63,7 @@ _RHOS = 10.0 ** np.arange(-3.0, 3.25, 0.5)   # LQR input weights tried
 _OFFSET_RANGE = 5.0             # offsets searched within the input box's centre +- this many half-widths
 _SOFT_INPUT, _SOFT_ROWS = 0.05, 0.1   # smoothing widths: input half-widths, row noise scales
 _HALVINGS = 5                   # pattern-search step halvings
-_MIN_CERT, _MAX_CERT = 4_000, 1 << 19
+_MIN_CERT, _MAX_CERT = 4_000, 1 << 18
 CHUNK = 1 << 15                 # simulated trajectories per batch
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
 _JITTERS = (1e-4, 1e-3)         # joint event: added noise, in row standard deviations (the larger if needed)
@@ -114,7 +118,7 @@ def _centre(problem: Problem) -> np.ndarray:
     return c
 
 
-def _input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half-widths of the input set's bounding box (unbounded sides: width 1)."""
     b = problem.input_set if isinstance(problem.input_set, Box) else problem.input_set.bounding_box()
     c = interior_point(problem)
@@ -122,7 +126,7 @@ def _input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return c, np.maximum(half, 1e-12)
 
 
-def _draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
+def draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
     """Innovations e_k = F_k w_k of ``samples`` trajectories: shape (S, N, n)."""
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
@@ -182,7 +186,7 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
         return 0
     hits = 0
     for start in range(0, samples, CHUNK):
-        E = _draw_innovations(problem, rng, min(CHUNK, samples - start))
+        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
         hits += int(simulate(problem, x0, policy, E)[0].sum())
     return hits
 
@@ -190,7 +194,7 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
 # --- the structured gain family ---------------------------------------------------------------
 
 
-def _nominal(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
+def nominal_trajectory(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
     """Mean states x_1..x_N under the open-loop plan U: (N, n)."""
     xs, x = [], np.asarray(x0, float)
     for k in range(problem.horizon):
@@ -199,7 +203,7 @@ def _nominal(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray
     return np.array(xs)
 
 
-def _state_weights(problem: Problem, nominal: np.ndarray) -> list[np.ndarray]:
+def state_weights(problem: Problem, nominal: np.ndarray) -> list[np.ndarray]:
     """Q_k = sum_i c_i c_i^T / w_i^2 over the interval rows of K_k, w_i the half-width of a
     two-sided row or the nominal margin of a one-sided one (the deviations that matter)."""
     Qs = []
@@ -381,8 +385,8 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
     search = _Search(problem, tube, x0, E, base, 0)
     ol_hits = search.score(base.offsets, np.zeros(E.shape[:2] + (problem.m,)))
     search.hits = ol_hits
-    centre, half = _input_box(problem)
-    Qs = _state_weights(problem, _nominal(problem, x0, U, e_mean))
+    centre, half = input_box(problem)
+    Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
     R = np.diag(1.0 / half ** 2)
     scored = []
     for rho in _RHOS:
@@ -525,11 +529,11 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
     e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
-    E = _draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
                           _OPT_SAMPLES)
     search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
-    E = _draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
                           VAL_SAMPLES)
     t0 = time.perf_counter()
     hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
@@ -539,18 +543,22 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
     noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
-    if p_sat - p_ol <= noise:
+    # predicted certified values (the saturated certificate's margin at the sample size it will get);
+    # the open loop's own certificate is about p_ol, so feedback must beat that, not just p_ol's noise
+    alpha = 1.0 - options.confidence
+    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
+    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
+    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
+    if max(pred_sat, pred_joint) - p_ol <= noise:
         ol.iterations = search.evaluations
-        ol.message += "; no feedback gain beat it on the optimizer's draws"
+        ol.message += (f"; feedback did not beat it by enough on the optimizer's draws "
+                       f"({p_sat:.4f} vs {p_ol:.4f})")
         if timed_out:
             ol.status = "time_limit"
         ol.solve_s = time.perf_counter() - t_start
         return ol
     policy = search.best
-    alpha = 1.0 - options.confidence
-    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(p_sat * (1.0 - p_sat)
-                                                         / _cert_samples(p_sat, options, 1.0 - alpha / 2))
-    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
     use_sat = pred_sat + noise >= pred_joint
     use_joint = pred_joint + noise >= pred_sat
     conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence
