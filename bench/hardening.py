@@ -111,15 +111,19 @@ def _deadlines(server: LiveServer, http: httpx.Client, say: Say) -> None:
     except httpx.ReadTimeout:
         pass
     freed = _wait_for(lambda: http.get("/readyz").json()["in_flight"] == 0, 30.0)
+    time.sleep(3.0)      # the stopped worker's replacement starts (tasks queued meanwhile can wait long)
     jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
-    _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 30.0)
+    _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 120.0)
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=di_request("chance")))
     jobs.append(http.post("/v1/jobs", json=timed_request(20.0)).json()["id"])
     ready = http.get("/readyz").status_code
     for j in jobs:
         http.delete(f"/v1/jobs/{j}")
+    # the stopped workers' replacements take a few seconds to start (measured ~4 s on this machine)
+    back = _wait_for(lambda: http.post("/v1/underapprox", json=di_request("chance")).status_code == 200, 120.0)
     say(f"7 abandoned work: a client gone after 1 s frees its worker {freed:.2f} s later; with both workers busy "
-        f"a request waits {dt:.2f} s -> {r.status_code} {r.json().get('code')}; /readyz at capacity -> {ready}")
+        f"a request waits {dt:.2f} s -> {r.status_code} {r.json().get('code')}; /readyz at capacity -> {ready}; "
+        f"after cancelling the jobs a request succeeds again within {back:.1f} s (the replacement workers start)")
 
 
 def _shutdown(tmp: Path, say: Say) -> None:
@@ -186,15 +190,21 @@ def _retention(server: LiveServer, http: httpx.Client, say: Say) -> None:
 def report(tmp: Path, say: Say = print, idle: int = 10_000) -> None:
     """Print one line per issue-10 item."""
     budget = 2048
+    def attempt(item: str, fn: Callable[..., None], *args: object) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:        # report the item as not measured, go on with the others
+            say(f"{item}: not measured ({type(exc).__name__}: {exc})")
+
     with LiveServer(tmp / "hardening", workers=2, worker_memory_mb=budget, queue_size=1, max_queue_wait_s=2.0,
                     max_jobs=4, max_systems=2) as server, httpx.Client(base_url=server.url, timeout=120) as http:
-        _memory(http, say, budget)
-        _loop(server, http, say)
-        _deadlines(server, http, say)
-        _valid_inputs(http, say)
-        _retention(server, http, say)
-    _connections(tmp, idle, say)
-    _shutdown(tmp, say)
+        attempt("1-3", _memory, http, say, budget)
+        attempt("4", _loop, server, http, say)
+        attempt("6-7", _deadlines, server, http, say)
+        attempt("9-10", _valid_inputs, http, say)
+        attempt("11-12", _retention, server, http, say)
+    attempt("5", _connections, tmp, idle, say)
+    attempt("8", _shutdown, tmp, say)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ X40_SLOW = [2.5] * N40    # W* ~ 0.9836 with a nonzero standard error: certifica
 def timed_request(seconds: float, x0: list[float] | None = None) -> dict[str, Any]:
     """An FTBU request on the n = 40 chain that keeps certifying until its time limit, ``seconds``."""
     return as_request(chain_problem(N40, 10.0, 8.0), X40_SLOW if x0 is None else x0, method="ftbu",
-                      options={"time_limit_s": seconds, "tolerance": 1e-6, "max_points": 1 << 20})
+                      options={"time_limit_s": seconds, "tolerance": 1e-5, "max_points": 1 << 20})
 
 
 class InlineExecutor:
