@@ -277,7 +277,9 @@ def test_9_valid_inputs_that_answered_500(http: httpx.Client) -> None:
         r = http.post("/v1/underapprox", json=di_request(method) | fixed)
         assert r.status_code == 200 and r.json()["results"][0]["input_sequence"] == [[0.0]] * 10
     r = http.post("/v1/underapprox", json=di_request("ftbu", tolerance=1e-160, time_limit_s=3.0))
-    assert r.status_code == 200 and 0.0 < r.json()["results"][0]["lower_bound"] < 1.0
+    # the schema now bounds the tolerance (422); the engine's sizing no longer overflows either way
+    assert (r.status_code == 200 and 0.0 < r.json()["results"][0]["lower_bound"] < 1.0) or \
+        _fields(r) == ["options.tolerance"]
     huge = {"lower": [-1.7e308, -1.7e308], "upper": [1.7e308, 1.7e308]}
     for body, field in [(di_request("dp", grid_spacing=1e-320), "options.grid_spacing"),
                         (di_request("dp", input_spacing=1e-320), "options.input_spacing"),
