@@ -196,8 +196,9 @@ def test_6_a_batch_past_its_time_limit_answers_what_is_done(http: httpx.Client) 
     results = r.json()["results"]
     assert len(results) == 32 and elapsed < 2.0 + 4.0
     done = [q for q in results if q["lower_bound"] is not None]
-    # finished answers are kept with their Monte Carlo check (cut at the deadline, so few samples)
-    assert done and all(0.0 < q["lower_bound"] <= 1.0 and q["mc_estimate"] is not None for q in done)
+    # finished answers are kept with their Monte Carlo check (cut at the deadline, so few samples);
+    # one reached with no time left has Boole's bound at the warm start, which may be 0
+    assert done and all(0.0 <= q["lower_bound"] <= 1.0 and q["mc_estimate"] is not None for q in done)
     skipped = [q for q in results if q["lower_bound"] is None]
     assert all(q["status"] == "time_limit" and "not started" in q["message"] for q in skipped)
 
