@@ -18,10 +18,10 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
-from .inputs import Outcome, interior_point, make_feasible, maximize
+from .inputs import Outcome, box_bounds, interior_point, make_feasible, maximize
 from .precompute import Precomputed
 from .problem import Problem
-from .sets import Box, Polytope
+from .sets import Polytope
 
 __all__ = ["boole_bound", "maximize_boole", "max_margin_plan"]
 
@@ -115,14 +115,13 @@ def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray) -> tuple
         blocks.append(np.hstack([sign * r.U_map / s[:, None], t_col])[finite])
         rhs.append((sign * (side - base) / s)[finite])
     ins = problem.input_set
+    bounds: list[tuple[float | None, float | None]]
     if isinstance(ins, Polytope):
         blocks.append(np.hstack([np.kron(np.eye(N), ins.H), np.zeros((N * ins.H.shape[0], 1))]))
         rhs.append(np.tile(ins.g, N))
         bounds = [(None, None)] * (N * m)
     else:
-        assert isinstance(ins, Box)
-        bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
-                  for lo, hi in zip(np.tile(ins.lower, N), np.tile(ins.upper, N), strict=True)]
+        bounds = box_bounds(problem)
     cost = np.zeros(N * m + 1)
     cost[-1] = -1.0
     with np.errstate(invalid="ignore"):

@@ -21,7 +21,7 @@ from .errors import InvalidProblem
 from .problem import Problem
 from .sets import Box, Polytope
 
-__all__ = ["Outcome", "Negligible", "maximize", "frank_wolfe_gap", "make_feasible", "interior_point"]
+__all__ = ["Outcome", "Negligible", "maximize", "frank_wolfe_gap", "box_bounds", "make_feasible", "interior_point"]
 
 Objective = Callable[[np.ndarray], tuple[float, np.ndarray]]
 
@@ -110,15 +110,22 @@ def frank_wolfe_gap(problem: Problem, U: np.ndarray, grad: np.ndarray) -> float:
     return float(max(-res.fun - float(g.ravel() @ U.ravel()), 0.0))
 
 
+def box_bounds(problem: Problem) -> list[tuple[float | None, float | None]]:
+    """A box input set over the horizon as scipy's bounds, U flattened row-major (None: unbounded)."""
+    s = problem.input_set
+    assert isinstance(s, Box)
+    N = problem.horizon
+    return [(float(lo) if np.isfinite(lo) else None, float(hi) if np.isfinite(hi) else None)
+            for lo, hi in zip(np.tile(s.lower, N), np.tile(s.upper, N), strict=True)]
+
+
 def _solver_run(problem: Problem, neg: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray,
                 max_iter: int, ftol: float) -> tuple[np.ndarray, int, bool]:
     """One run of L-BFGS-B (box) or SLSQP (polytope): (x, iterations, scipy's success flag)."""
     N = problem.horizon
     s = problem.input_set
     if isinstance(s, Box):
-        bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
-                  for lo, hi in zip(np.tile(s.lower, N), np.tile(s.upper, N), strict=True)]
-        res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+        res = minimize(neg, x0, jac=True, method="L-BFGS-B", bounds=box_bounds(problem),
                        options={"maxiter": max_iter, "ftol": ftol, "gtol": 1e-7})
     else:
         H = np.kron(np.eye(N), s.H)
