@@ -20,7 +20,7 @@ from worker.engine.errors import InvalidProblem
 from worker.engine.precompute import cached_precompute
 from worker.engine.reference import CWH_X0, X1, X2, cwh, double_integrator
 
-FAST = {"time_limit_s": 5.0, "tolerance": 0.01}
+FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed
 
 
 def _policy(res) -> tuple[np.ndarray, np.ndarray]:

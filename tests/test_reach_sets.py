@@ -347,11 +347,11 @@ def test_rays_run_on_a_dask_cluster() -> None:
 def test_time_limit_over_http_returns_a_smaller_certified_hull(server: LiveServer) -> None:
     problem = cwh()
     body = as_request(problem, threshold=THETA_CWH, slice={"E": SLICE[0].tolist(), "f": SLICE[1].tolist()},
-                      directions=64, options={"time_limit_s": 1.0, "tolerance": 5e-3})
+                      directions=1024, options={"time_limit_s": 0.5, "tolerance": 5e-3})   # ~150 s of rays
     r = httpx.post(server.url + "/v1/reach_sets", json=body, timeout=60)
     assert r.status_code == 200, r.text
     out = r.json()
-    assert out["status"] == "time_limit" and len(out["vertices"]) < 64
+    assert out["status"] == "time_limit" and len(out["vertices"]) < 1024
     for v in out["vertices"]:
         p, se = mc(problem, v["x0"], v["input_sequence"], samples=5000)
         assert v["lower_bound"] >= THETA_CWH and p >= THETA_CWH - 4 * se
