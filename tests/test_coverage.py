@@ -1,6 +1,6 @@
 """Certificates against exact truths (tests/exact.py): coverage over seeds, the margin, independence.
 
-The full runs (every path, both confidences, 200+ seeds) are ``bench/coverage.py``;
+The full runs (every path, both confidences, 200+ seeds) are ``python -m bench.certificate_coverage``;
 these are the CI subset, chosen among the configurations that failed before the
 margin floor (docs/certificates.md has the before/after table).
 """

@@ -1,6 +1,6 @@
 """Coverage of the certified bounds against exact truths, every estimator path (issue 9).
 
-    python bench/coverage.py [--seeds 200] [--jobs 2] [--only NAME ...] [--confidence 0.9 0.99]
+    python -m bench.certificate_coverage [--seeds 200] [--jobs 2] [--only NAME ...] [--confidence 0.9 0.99]
 
 A violation is a returned ``lower_bound`` above the exact probability of the
 *returned* plan (tests/exact.py: Gauss-Legendre density propagation, products
@@ -14,19 +14,13 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-# this file's directory first on sys.path would make it shadow the `coverage` package numba imports
-sys.path[:] = [str(Path(__file__).resolve().parents[1])] + [
-    p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
-from tests import exact  # noqa: E402
-from worker.execution.threads import limit_blas_threads  # noqa: E402
+from tests import exact
+from worker.execution.threads import limit_blas_threads
 
 Case = tuple[exact.Decoupled, np.ndarray, np.ndarray]
 
