@@ -230,7 +230,7 @@ class Decoupled:
         return float(np.prod([self.coordinate(i, x0, U, nodes, panel) for i in range(self.n)]))
 
 
-# --- coverage runs: the catalogue shared by tests/test_coverage.py and bench/certificate_coverage.py ---------------------
+# --- coverage runs: the catalogue shared by tests/test_coverage.py and bench/certificate_coverage.py ---
 
 def gaussian_case(n: int, std: tuple[float, float], target: float, coupled_row: bool = False,
                   seed: int = 5) -> tuple[Decoupled, np.ndarray, np.ndarray]:
