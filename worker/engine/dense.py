@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from .gaussian import Estimate, PointSet
-from .kernel import FAST, _ndtr, _ndtri, _pdf
+from .kernel import FAST, _ndtr, _pdf, truncated_draw
 from .precompute import Precomputed
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
@@ -226,14 +226,7 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
             a = lo[k] - acc
             b = hi[k] - acc
             u = pts[s, k]
-            if a > 0.0:
-                pa = _ndtr(-b)
-                mass = _ndtr(-a) - pa
-                z = -_ndtri(pa + (1.0 - u) * mass)
-            else:
-                pa = _ndtr(a)
-                mass = _ndtr(b) - pa
-                z = _ndtri(pa + u * mass)
+            z, mass = truncated_draw(a, b, u)
             if not mass > 0.0:
                 w = 0.0
                 break

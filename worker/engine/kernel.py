@@ -132,6 +132,21 @@ def _pdf(x: float) -> float:
     return math.exp(-0.5 * x * x) / _SQRT2PI
 
 
+@numba.njit(cache=True)
+def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
+    """``(z, mass)``: the inverse-CDF draw at ``u`` of a standard normal restricted to ``[a, b]``, and ``P(a < Z < b)``.
+
+    Both ends in the upper tail are mirrored into the lower one, where ``ndtr`` keeps its precision.
+    """
+    if a > 0.0:
+        pa = _ndtr(-b)
+        mass = _ndtr(-a) - pa
+        return -_ndtri(pa + (1.0 - u) * mass), mass
+    pa = _ndtr(a)
+    mass = _ndtr(b) - pa
+    return _ndtri(pa + u * mass), mass
+
+
 @numba.njit(cache=True, fastmath=FAST)
 def _run(x0: np.ndarray, U: np.ndarray, pts: np.ndarray, grad: bool, A: np.ndarray, B: np.ndarray, c: np.ndarray,
          GQ: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: np.ndarray, T: np.ndarray, ptr: np.ndarray,
@@ -233,14 +248,7 @@ def _run(x0: np.ndarray, U: np.ndarray, pts: np.ndarray, grad: bool, A: np.ndarr
                     if not a < b:
                         alive = False
                         break
-                    if a > 0.0:       # both ends in the upper tail: mirror for precision
-                        pa = _ndtr(-b)
-                        mass = _ndtr(-a) - pa
-                        zz = -_ndtri(pa + (1.0 - u) * mass)
-                    else:
-                        pa = _ndtr(a)
-                        mass = _ndtr(b) - pa
-                        zz = _ndtri(pa + u * mass)
+                    zz, mass = truncated_draw(a, b, u)
                     if not mass > 0.0:
                         alive = False
                         break
