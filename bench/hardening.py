@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import socket
+import sqlite3
 import threading
 import time
 from collections.abc import Callable
@@ -37,7 +38,7 @@ def _timed(fn: Callable[[], httpx.Response]) -> tuple[httpx.Response, float]:
     return r, time.monotonic() - t0
 
 
-def _memory(http: httpx.Client, say: Say, budget_mb: int) -> None:
+def _memory(server: LiveServer, http: httpx.Client, say: Say, budget_mb: int) -> None:
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=di_request("ftbu", min_points=1 << 24,
                                                                         max_points=1 << 24)))
     say(f"1 point sets: min_points 2^24 on the double integrator -> {r.status_code} "
@@ -52,15 +53,30 @@ def _memory(http: httpx.Client, say: Say, budget_mb: int) -> None:
     r, dt = _timed(lambda: http.post("/v1/jobs", json=body))
     say(f"3 result size: DP value function at grid_spacing 0.002 -> {r.status_code} "
         f"({r.json()['detail'][0]['field']}): {r.json()['message'].split('(')[0].strip()}")
+    body["options"]["grid_spacing"] = 0.0025
+    job = http.post("/v1/jobs", json=body).json()["id"]
+    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] not in ("queued", "running"), 300.0)
+    got, dt = _timed(lambda: http.get(f"/v1/jobs/{job}"))
+    with sqlite3.connect(server.settings.jobs_path) as db:
+        stored = db.execute("SELECT length(result) FROM jobs WHERE id = ?", (job,)).fetchone()[0]
+    worst, _ = _healthz_worst(server.url, lambda: httpx.get(f"{server.url}/v1/jobs/{job}", timeout=120))
+    say(f"3 result storage: the same at grid_spacing 0.0025 as a job: {len(got.content) / 2**20:.1f} MB of JSON "
+        f"stored in {stored / 2**20:.1f} MB; one GET {dt:.2f} s; worst /healthz during 3 concurrent GETs "
+        f"{worst:.3f} s (was 0.70 s and 0.54 s, stored as text, decoded and re-encoded per GET)")
 
 
-def _loop(server: LiveServer, http: httpx.Client, say: Say) -> None:
-    body = json.dumps(di_request("chance") | {"x0": [["a", "b"]] * 200_000})
-
-    def post() -> httpx.Response:
-        return httpx.post(server.url + "/v1/underapprox", content=body, headers={"content-type": "application/json"},
-                          timeout=120)
-    worst, answers = _healthz_worst(server.url, post)
+def _loop(tmp: Path, http: httpx.Client, say: Say) -> None:
+    bodies = {"x0 [['a','b']] * 200000": json.dumps(di_request("chance") | {"x0": [["a", "b"]] * 200_000}),
+              "x0 [[0]] * 750000": json.dumps(di_request("chance") | {"x0": [[0]] * 750_000}, separators=(",", ":"))}
+    seen = []
+    with ServerProcess(tmp / "loop", "--workers", "1") as s:        # its clients in this process, not the server's
+        for name, body in bodies.items():
+            def post(body: str = body) -> httpx.Response:
+                return httpx.post(s.url + "/v1/underapprox", content=body,
+                                  headers={"content-type": "application/json"}, timeout=120)
+            worst, answers = _healthz_worst(s.url, post)
+            seen.append(f"3 x {name} ({len(body) / 2**20:.1f} MB) -> {[a.status_code for a in answers]}, "
+                        f"{max(len(a.content) for a in answers):,} bytes each at most, worst /healthz {worst:.3f} s")
     H = np.vstack([np.eye(4), -np.eye(4)])
     tube = {"system": {"A": np.eye(4).tolist(), "B": [[0.1]] * 4,
                        "disturbance": {"type": "gaussian", "mean": [0.0] * 4, "cov": (0.01 * np.eye(4)).tolist()}},
@@ -68,9 +84,9 @@ def _loop(server: LiveServer, http: httpx.Client, say: Say) -> None:
             "tube": [{"H": H.tolist(), "g": [1.0 + 1e-3 * k] * 8} for k in range(1000)], "x0": [0.0] * 4,
             "method": "dp", "options": {"grid_spacing": 0.5}}
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=tube))
-    say(f"4 event loop: 3 x 2.4 MB malformed bodies -> {[a.status_code for a in answers]}, "
-        f"{max(len(a.content) for a in answers):,} bytes each at most, worst /healthz {worst:.3f} s "
-        f"(was 11.6 s, 51 MB, 19.8 s); 1000-polytope DP tube -> {r.status_code} in {dt:.2f} s (was 13.4 s)")
+    say(f"4 event loop: {'; '.join(seen)} (was 11.6 s, 51 MB, 19.8 s for the first; 2.1-2.6 s for the second "
+        f"before the collector was paused while parsing); 1000-polytope DP tube -> {r.status_code} in {dt:.2f} s "
+        f"(was 13.4 s)")
 
 
 def _connections(tmp: Path, idle: int, say: Say) -> None:
@@ -127,13 +143,17 @@ def _deadlines(server: LiveServer, http: httpx.Client, say: Say) -> None:
 
 
 def _shutdown(tmp: Path, say: Say) -> None:
+    answers: list[httpx.Response] = []
     with ServerProcess(tmp / "term", "--workers", "1", env={"REACHAVOID_SHUTDOWN_GRACE_S": "5"}) as s:
-        threading.Thread(target=lambda: httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90),
-                         daemon=True).start()
+        client = threading.Thread(target=lambda: answers.append(
+            httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90)), daemon=True)
+        client.start()
         _wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 20.0)
         t0 = time.monotonic()
         s.terminate()
         term = time.monotonic() - t0
+        client.join(10)
+    got = " ".join(f"{r.status_code} {r.json().get('code')}" for r in answers) or "no answer"
     with ServerProcess(tmp / "kill", "--workers", "2") as s:
         assert s.proc is not None
         job = httpx.post(s.url + "/v1/jobs", json=timed_request(60.0)).json()["id"]
@@ -143,7 +163,8 @@ def _shutdown(tmp: Path, say: Say) -> None:
         os.kill(s.proc.pid, signal.SIGKILL)
         _, alive = psutil.wait_procs(children, timeout=30)
         gone = time.monotonic() - t0
-    say(f"8 shutdown: SIGTERM with a 60 s request in flight exits in {term:.2f} s (shutdown_grace_s 5; was > 70 s); "
+    say(f"8 shutdown: SIGTERM with a 60 s request in flight exits in {term:.2f} s (shutdown_grace_s 5; was > 70 s, "
+        f"then 6.2-8.3 s), the request answered {got}; "
         f"after SIGKILL of the main process its {len(children)} helpers are gone in {gone:.2f} s "
         f"({len(alive)} left; was up to 610 s)")
 
@@ -198,8 +219,8 @@ def report(tmp: Path, say: Say = print, idle: int = 10_000) -> None:
 
     with LiveServer(tmp / "hardening", workers=2, worker_memory_mb=budget, queue_size=1, max_queue_wait_s=2.0,
                     max_jobs=4, max_systems=2) as server, httpx.Client(base_url=server.url, timeout=120) as http:
-        attempt("1-3", _memory, http, say, budget)
-        attempt("4", _loop, server, http, say)
+        attempt("1-3", _memory, server, http, say, budget)
+        attempt("4", _loop, tmp, http, say)
         attempt("6-7", _deadlines, server, http, say)
         attempt("9-10", _valid_inputs, http, say)
         attempt("11-12", _retention, server, http, say)

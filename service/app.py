@@ -65,6 +65,12 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
         await run_in_threadpool(pool.start)
         manager = JobManager(store, compute)
         app.state.jobs = manager
+
+        def stop_work() -> None:
+            """The grace is over: running jobs end interrupted, waiting requests answer 503."""
+            manager.begin_shutdown()
+            pool.cancel_all()
+        app.state.stop_work = stop_work
         log.info("ready", extra={"workers": pool.workers, "capacity": pool.capacity,
                                  "data_dir": str(settings.data_dir)})
         try:
@@ -79,7 +85,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             store.close()
             compute.systems.close()
             offload.shutdown()
-            app.state.jobs = None
+            app.state.jobs = app.state.stop_work = None
 
     app = FastAPI(title="Reach-avoid verification service", version=version("reachavoid"),
                   description=DESCRIPTION, lifespan=lifespan, docs_url=None, redoc_url=None,
@@ -87,7 +93,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.settings = settings
     app.state.compute = compute
     app.state.metrics = metrics
-    app.state.jobs = None
+    app.state.jobs = app.state.stop_work = None
     app.state.offload = offload
     install_handlers(app)
     token = settings.token.get_secret_value() if settings.token else None

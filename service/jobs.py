@@ -10,6 +10,10 @@ so an accepted job is never lost.  Statuses::
 
 Finished jobs are kept ``job_retention_s`` and at most ``max_jobs`` jobs are stored (the oldest
 finished ones are deleted first; when all are unfinished a new job gets 503).
+
+A result is stored as its JSON compressed with zlib (a DP value function's digits shrink about 3x)
+and served by splicing that JSON into the job's, never decoded: ``GET /v1/jobs/{id}`` of a large
+result costs a decompression, not a parse and a re-encoding with its Python objects.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import sqlite3
 import threading
 import time
 import uuid
+import zlib
 from concurrent.futures import Future
 from datetime import UTC, datetime
 from pathlib import Path
@@ -56,6 +61,17 @@ _UNFINISHED = "('queued', 'running')"
 
 def _iso(t: float | None) -> str | None:
     return None if t is None else datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds")
+
+
+def _compress(result: dict[str, Any]) -> bytes:
+    return zlib.compress(json.dumps(result, allow_nan=False).encode(), 1)   # level 1: 6x faster than 6, 10% larger
+
+
+def _json(stored: bytes | str | None) -> bytes:
+    """A stored result or error as JSON: compressed (bytes), text (errors; results of a store from before)."""
+    if stored is None:
+        return b"null"
+    return zlib.decompress(stored) if isinstance(stored, bytes) else stored.encode()
 
 
 class JobStore:
@@ -96,7 +112,7 @@ class JobStore:
             f"started_at = COALESCE(started_at, ?), "
             f"progress = CASE WHEN ? = 'succeeded' THEN 1 ELSE progress END "
             f"WHERE id = ? AND status IN {_UNFINISHED}",
-            (status, time.time(), None if result is None else json.dumps(result),
+            (status, time.time(), None if result is None else _compress(result),
              None if error is None else json.dumps(error), started_at, status, job_id))
         return cur.rowcount > 0
 
@@ -122,16 +138,20 @@ class JobStore:
 
     def get(self, job_id: str) -> dict[str, Any] | None:
         """The job as the API shows it, or None."""
+        raw = self.render(job_id)
+        return None if raw is None else json.loads(raw)
+
+    def render(self, job_id: str) -> bytes | None:
+        """The job as the API's JSON, its stored result spliced in undecoded; None if there is none."""
         row = self._exec("SELECT id, status, progress, method, kind, created_at, started_at, finished_at, result, "
                          "error FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None:
             return None
         jid, status, progress, method, kind, created, started, finished, result, error = row
-        return {"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
-                "created_at": _iso(created),
-                "started_at": _iso(started), "finished_at": _iso(finished),
-                "result": None if result is None else json.loads(result),
-                "error": None if error is None else json.loads(error)}
+        head = json.dumps({"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
+                           "created_at": _iso(created), "started_at": _iso(started),
+                           "finished_at": _iso(finished)}).encode()
+        return b"".join((head[:-1], b', "result": ', _json(result), b', "error": ', _json(error), b"}"))
 
     def close(self) -> None:
         with self._lock:
@@ -192,15 +212,15 @@ class JobManager:
         except Exception:
             log.exception("could not record the outcome of job %s", job_id)
 
-    def get(self, job_id: str) -> dict[str, Any] | None:
-        return self.store.get(job_id)
+    def render(self, job_id: str) -> bytes | None:
+        """The job as the API's JSON, or None."""
+        return self.store.render(job_id)
 
-    def cancel(self, job_id: str) -> dict[str, Any] | None:
-        """Cancel a queued or running job (a running one has its worker killed); the job, or None."""
+    def cancel(self, job_id: str) -> None:
+        """Cancel a queued or running job (a running one has its worker killed)."""
         task = self._tasks.get(job_id)
         if task is not None:
             task.cancel()
-        return self.store.get(job_id)
 
     def task_pid(self, job_id: str) -> int | None:
         """The worker pid running a job, once it started (for operators and tests)."""

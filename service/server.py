@@ -104,7 +104,14 @@ _WAITING: dict[int, OrderedDict[int, GuardedH11]] = {}
 
 
 class Server(uvicorn.Server):
-    """uvicorn's server, noting when shutdown was asked for (so the app can split its grace period)."""
+    """uvicorn's server, with a shutdown that ends within ``shutdown_grace_s``.
+
+    It notes when shutdown was asked for and, ``stop_reserve_s`` before the grace ends, calls the
+    app's ``state.stop_work`` (set by its lifespan): running work is cancelled, so waiting requests
+    answer 503 instead of being cut off, and what is left (the pool, the database) fits in the reserve.
+    """
+
+    stop_reserve_s = 1.0
 
     def __init__(self, config: uvicorn.Config, app: FastAPI) -> None:
         super().__init__(config)
@@ -114,6 +121,19 @@ class Server(uvicorn.Server):
         if getattr(self.fastapi.state, "shutdown_asked", None) is None:
             self.fastapi.state.shutdown_asked = time.monotonic()
         super().handle_exit(sig, frame)
+
+    async def shutdown(self, sockets: list[Any] | None = None) -> None:
+        state = self.fastapi.state
+        asked = getattr(state, "shutdown_asked", None) or time.monotonic()
+        grace = self.config.timeout_graceful_shutdown or 0.0
+        when = asked + max(grace - self.stop_reserve_s, grace / 2) - time.monotonic()
+        stop = getattr(state, "stop_work", None)
+        timer = asyncio.get_running_loop().call_later(max(0.0, when), stop) if stop is not None else None
+        try:
+            await super().shutdown(sockets)
+        finally:
+            if timer is not None:
+                timer.cancel()
 
 
 def config(app: FastAPI, settings: Settings, **overrides: Any) -> uvicorn.Config:

@@ -4,10 +4,12 @@ server (uvicorn on loopback, the real process pool), and checks it is now refuse
 from __future__ import annotations
 
 import copy
+import gc
 import json
 import os
 import signal
 import socket
+import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +21,7 @@ import numpy as np
 import psutil
 import pytest
 
+from service import offload
 from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
 from worker.engine.cache import ByteCache
 
@@ -96,6 +99,22 @@ def test_3_a_dp_value_function_beyond_the_result_limit_is_refused(http: httpx.Cl
     assert http.post("/v1/underapprox", json=small).status_code == 200
 
 
+def test_3_a_large_job_result_is_stored_compactly_and_served_whole(server: LiveServer, http: httpx.Client) -> None:
+    """The 92 MB result row was stored as JSON text and decoded and re-encoded on every GET."""
+    body = di_request("dp", grid_spacing=0.01, input_spacing=0.5, return_value_function=True)
+    job = http.post("/v1/jobs", json=body).json()["id"]
+    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "queued", 30.0)
+    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "running", 60.0)
+    got = http.get(f"/v1/jobs/{job}")
+    assert got.json()["status"] == "succeeded", got.text[:300]
+    now = http.post("/v1/underapprox", json=body).json()          # the same grid DP, answered directly
+    value, direct = got.json()["result"]["grid"]["value_function"], now["grid"]["value_function"]
+    assert np.size(value["values"]) > 10_000 and value == direct
+    with sqlite3.connect(server.settings.jobs_path) as db:
+        stored = db.execute("SELECT length(result) FROM jobs WHERE id = ?", (job,)).fetchone()[0]
+    assert stored < len(got.content) / 2, (stored, len(got.content))
+
+
 # --- 4-5: the event loop and connections -----------------------------------------------------
 
 def _healthz_worst(url: str, busy: Callable[[], Any], probes: float = 3.0) -> tuple[float, list[Any]]:
@@ -116,17 +135,37 @@ def _healthz_worst(url: str, busy: Callable[[], Any], probes: float = 3.0) -> tu
     return worst, out
 
 
-def test_4_a_huge_malformed_body_neither_blocks_the_loop_nor_answers_megabytes(server: LiveServer) -> None:
-    """x0 = [["a","b"]] * 200000 (2.4 MB) took 11.6 s and returned 51 MB; three at once stalled /healthz 19.8 s."""
-    body = json.dumps(di_request("chance") | {"x0": [["a", "b"]] * 200_000})
+def test_4_huge_malformed_bodies_neither_block_the_loop_nor_answer_megabytes(tmp_path: Path) -> None:
+    """x0 = [["a","b"]] * 200000 (2.4 MB) took 11.6 s and returned 51 MB; three at once stalled /healthz
+    19.8 s.  Three x0 = [[0]] * 750000 (3 MB) still stalled it 2.1-2.6 s (garbage collection in the decoder)."""
+    bodies = [json.dumps(di_request("chance") | {"x0": [["a", "b"]] * 200_000}),
+              json.dumps(di_request("chance") | {"x0": [[0]] * 750_000}, separators=(",", ":"))]
+    with ServerProcess(tmp_path, "--workers", "1") as s:      # the clients in another process than the server
+        for body in bodies:
+            def post(body: str = body) -> httpx.Response:
+                return httpx.post(s.url + "/v1/underapprox", content=body,
+                                  headers={"content-type": "application/json"}, timeout=60)
+            worst, answers = _healthz_worst(s.url, post)
+            assert worst < 1.0, worst          # 0.05-0.55 s on an idle machine (bench/hardening.py)
+            for r in answers:
+                assert r.status_code == 422 and len(r.content) < 20_000 and len(r.json()["detail"]) <= 50
 
-    def post() -> httpx.Response:
-        return httpx.post(server.url + "/v1/underapprox", content=body, headers={"content-type": "application/json"},
-                          timeout=60)
-    worst, answers = _healthz_worst(server.url, post)
-    assert worst < 2.0          # was 19.8 s; ~0.2 s on an idle machine (bench/reliability.py)
-    for r in answers:
-        assert r.status_code == 422 and len(r.content) < 20_000 and len(r.json()["detail"]) <= 50
+
+def test_4_the_collector_pauses_while_any_body_is_parsed_and_then_resumes() -> None:
+    pause = offload._GCPause()
+    assert gc.isenabled()
+    with pause:
+        with pause:
+            assert not gc.isenabled()
+        assert not gc.isenabled()                 # another parser still runs
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with pause:
+            pass
+        assert not gc.isenabled()                 # it was off before: left off
+    finally:
+        gc.enable()
 
 
 def test_4_validation_linear_programs_are_bounded(http: httpx.Client) -> None:
@@ -245,15 +284,20 @@ def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> Non
 # --- 8: shutdown and crashes -----------------------------------------------------------------
 
 def test_8_sigterm_with_requests_in_flight_exits_within_the_grace(tmp_path: Path) -> None:
-    """SIGTERM with synchronous requests in flight: the process was still up 70 s later."""
+    """SIGTERM with synchronous requests in flight: the process was still up 70 s later (then 6-8 s with a
+    5 s grace: pebble waited 3 s for a busy worker to honour SIGTERM).  Now the request answers 503."""
+    answers: list[httpx.Response] = []
     with ServerProcess(tmp_path, "--workers", "1", env={"REACHAVOID_SHUTDOWN_GRACE_S": "2"}) as s:
-        threading.Thread(target=lambda: httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90),
-                         daemon=True).start()
+        client = threading.Thread(target=lambda: answers.append(
+            httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90)), daemon=True)
+        client.start()
         _wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 10.0)
         time.sleep(0.5)
         t0 = time.monotonic()
         s.terminate()
-        assert time.monotonic() - t0 < 2.0 + 4.0
+        assert time.monotonic() - t0 < 2.0
+        client.join(10)
+    assert [r.status_code for r in answers] == [503] and answers[0].json()["code"] == "cancelled"
 
 
 def test_8_workers_exit_when_the_service_is_killed(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ from ..deps import ComputeDep, JobsDep, OffloadDep
 from ..errors import ERROR_RESPONSES, ApiError
 from ..jobs import JobManager
 from ..models import ErrorResponse, Job, JobCreated, JobRequest
-from ..offload import JSONBodyRoute, json_response
+from ..offload import JSONBodyRoute
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
 
@@ -18,15 +18,14 @@ _NOT_FOUND: dict[int | str, dict[str, Any]] = {
     401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id."}}
 
 
-def _found(job: dict[str, Any] | None, job_id: str) -> dict[str, Any]:
-    if job is None:
-        raise ApiError(404, "not_found", f"no job with id {job_id!r}")
-    return job
-
-
 def _job_response(jobs: JobManager, job_id: str, cancel: bool) -> Response:
-    """The job as JSON (its stored result decoded and encoded again: run it off the loop)."""
-    return json_response(_found(jobs.cancel(job_id) if cancel else jobs.get(job_id), job_id))
+    """The job as JSON (its stored result decompressed: run it off the loop)."""
+    if cancel:
+        jobs.cancel(job_id)
+    body = jobs.render(job_id)
+    if body is None:
+        raise ApiError(404, "not_found", f"no job with id {job_id!r}")
+    return Response(body, media_type="application/json")
 
 
 @router.post("", status_code=202, response_model=JobCreated, responses=ERROR_RESPONSES, operation_id="create_job",

@@ -99,6 +99,10 @@ class Executor(Protocol):
 
     def ready(self) -> bool: ...
 
+    def cancel_all(self) -> None:
+        """Cancel every task in flight (running ones have their workers stopped)."""
+        ...
+
     def task_pid(self, task_id: str) -> int | None:
         """The pid of the process running a task submitted with a listener, once known (None if not)."""
         ...
@@ -154,8 +158,8 @@ class TaskBook:
         self._listeners.pop(task_id, None)
         self._pids.pop(task_id, None)
 
-    def _cancel_all(self) -> None:
-        """Cancel every task still in flight (at the end of a shutdown)."""
+    def cancel_all(self) -> None:
+        """Cancel every task in flight (running ones have their workers stopped): a shutdown's end."""
         with self._lock:
             leftover = list(self._tasks.values())
         for task in leftover:

@@ -116,7 +116,7 @@ class DaskExecutor(TaskBook):
             pending = [t.future for t in self._tasks.values()]
         if pending and grace_s > 0:
             wait(pending, timeout=grace_s)
-        self._cancel_all()
+        self.cancel_all()
         if self._client is not None:
             try:
                 self._client.unsubscribe_topic(_TOPIC)

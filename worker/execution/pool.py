@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
@@ -33,9 +34,15 @@ _LIMITS: Any = None      # keeps the threadpoolctl limits alive
 
 
 def _worker_init(events: Any, initializer: Callable[[], None] | None, service_pid: int) -> None:
-    """Runs once in every worker process: exit with the service, one BLAS thread, the event queue,
-    the user initializer."""
+    """Runs once in every worker process: exit with the service, at once on SIGTERM, one BLAS thread,
+    the event queue, the user initializer.
+
+    pebble's worker handles SIGTERM in Python, which runs only between bytecodes: a worker inside
+    a long numpy or numba call ignored it, and pebble waited 3 s before its SIGKILL on every
+    cancel, timeout and shutdown.  A worker holds nothing to clean up, so the default action is right.
+    """
     global _EVENTS, _LIMITS
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with(service_pid)
     _LIMITS = limit_blas_threads()
     _EVENTS = events
@@ -122,7 +129,7 @@ class PoolExecutor(TaskBook):
             except TimeoutError:
                 pool.stop()
                 pool.join()
-        self._cancel_all()
+        self.cancel_all()
         if self._events is not None:
             try:
                 self._events.put(None)
