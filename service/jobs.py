@@ -64,7 +64,8 @@ def _iso(t: float | None) -> str | None:
 
 
 def _compress(result: dict[str, Any]) -> bytes:
-    return zlib.compress(json.dumps(result, allow_nan=False).encode(), 1)   # level 1: 6x faster than 6, 10% larger
+    text = json.dumps(result, allow_nan=False, separators=(",", ":"))
+    return zlib.compress(text.encode(), 1)      # level 1: 5x faster than 6, 10% larger
 
 
 def _json(stored: bytes | str | None) -> bytes:
@@ -150,8 +151,8 @@ class JobStore:
         jid, status, progress, method, kind, created, started, finished, result, error = row
         head = json.dumps({"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
                            "created_at": _iso(created), "started_at": _iso(started),
-                           "finished_at": _iso(finished)}).encode()
-        return b"".join((head[:-1], b', "result": ', _json(result), b', "error": ', _json(error), b"}"))
+                           "finished_at": _iso(finished)}, separators=(",", ":")).encode()
+        return b"".join((head[:-1], b',"result":', _json(result), b',"error":', _json(error), b"}"))
 
     def close(self) -> None:
         with self._lock:

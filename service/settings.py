@@ -47,7 +47,8 @@ class Settings(BaseSettings):
                                    "time_limit_s is killed (its worker replaced); a synchronous request "
                                    "then gets 504.")
     shutdown_grace_s: float = Field(5.0, ge=0, description="On shutdown, running work gets this long to "
-                                    "finish; jobs still unfinished are marked interrupted.")
+                                    "finish and the process exits within it: what still runs 1 s before its "
+                                    "end is cancelled (requests get 503, jobs are marked interrupted).")
     max_body_bytes: int = Field(4 * 2**20, ge=1024, description="Largest request body in bytes (413 above).")
     max_dim: int = Field(100, ge=1, description="Largest state, input or disturbance dimension (n, m, p).")
     max_horizon: int = Field(1000, ge=1, description="Largest horizon N.")
