@@ -121,3 +121,17 @@ def test_boole_bound_never_rounds_up_to_one_under_noise():
                                   Box([-40, -40], [40, 40]))
     r = solve(problem, [0.0, 0.0], "chance").results[0]
     assert r.lower_bound < 1.0 and r.lower_bound > 1.0 - 1e-12
+
+
+@pytest.mark.parametrize(("cap", "reason"), [({"max_points": 256}, "options.max_points"),
+                                             ({"memory_mb": 0.5}, "worker memory budget")])
+def test_a_capped_final_set_says_why_its_margin_misses_the_tolerance(cap, reason):
+    """max_points or the memory budget can keep the final set below what the tolerance asks: the margin is then
+    over the tolerance, the bound still honest, and the result says which cap did it."""
+    problem = double_integrator()
+    U = np.asarray(solve(problem, X1, "ftbu", Options(seed=0)).results[0].input_sequence)     # P about 0.43
+    r = solve(problem, X1, "ftbu", Options(seed=1, tolerance=1e-4, **cap), input_sequence=U).results[0]
+    assert r.estimate - r.lower_bound > 1e-4 and r.status == "checked"
+    assert reason in r.message and f"{r.samples:,} points" in r.message
+    full = solve(problem, X1, "ftbu", Options(seed=1, tolerance=1e-3), input_sequence=U).results[0]
+    assert full.estimate - full.lower_bound <= 1e-3 and full.message is None

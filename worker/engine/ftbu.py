@@ -90,8 +90,8 @@ def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
 
 
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
-            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, bool]:
-    """Certified (estimate, lower bound, timed_out) for the plan ``U`` on fresh point sets.
+            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
+    """Certified (estimate, lower bound, limit) for the plan ``U`` on fresh point sets.
 
     Pilot sets size the final set; the final set alone gives the bound, so the
     sizing never biases it.  The final set is the smallest whose predicted margin
@@ -104,6 +104,8 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     amount; the measured rate is clamped).  When the pilots show that no sample
     size can beat ``floor`` (an exact bound already in hand) by the tolerance,
     the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
+    ``limit`` says what kept the final set below the size the tolerance asks for:
+    ``"time_limit"``, ``"max_points"``, ``"memory"`` (the worker's budget), or None.
     """
     est, factors = _estimator(pre, x0, U, points)
     return certify_estimator(est, factors, options, deadline, nbytes(pre), floor)
@@ -141,7 +143,7 @@ def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: 
 
 
 def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
-                      reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, bool]:
+                      reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
     """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
     multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too);
     ``reserved_bytes`` of the memory budget are taken already (the precomputation).
@@ -168,17 +170,22 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
             np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
         need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
     if pilot.value - floor < 2.0 * options.tolerance:
-        return pilot, 0.0, False
+        return pilot, 0.0, None
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
     # never below the small pilot's size: the t margin assumes roughly normal randomization means
-    size = min(need, max(m0, _pow2(budget) // 2))
-    timed_out = size < need
+    by_time = max(m0, _pow2(budget) // 2)
     # and within the worker's memory budget (what the precomputation and its derived data leave)
     room = options.memory_mb * 2**20 - reserved_bytes
-    size = max(m0, min(size, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2))
+    by_memory = max(m0, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2)
+    size = min(need, by_time, by_memory)
+    limit = None
+    if size < need:
+        limit = "time_limit" if by_time <= by_memory else "memory"
+    elif need == cap and _final_size(pilot, m_pilot, rate, tq, options, target, m0, 2 * cap) > cap:
+        limit = "max_points"
     final = est(_FINAL_STREAM, size)
     margin = tq * final.std_error + final.value * unseen_share(options.confidence, final.samples) + rounding
-    return final, max(0.0, final.value - margin), timed_out
+    return final, max(0.0, final.value - margin), limit
 
 
 def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options,
@@ -275,10 +282,14 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
     if time.perf_counter() >= deadline:     # no time left to sample: the better exact Boole bound
         U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
         return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
-    est, sampled, cert_timed_out = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
-    timed_out = timed_out or cert_timed_out
+    est, sampled, limit = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+    timed_out = timed_out or limit == "time_limit"
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
     message = None
+    if source == "sampled" and limit in ("max_points", "memory") and est.value - lower > options.tolerance:
+        message = (f"the certificate's margin {est.value - lower:.3g} is over the tolerance {options.tolerance:g}: "
+                   + ("options.max_points" if limit == "max_points" else "the worker memory budget")
+                   + f" capped the final point set at {est.samples:,} points")
     if chance > lower:
         # Boole's exact bound at the warm start beats the sampled certificate of the optimum
         # (near-certain events, where Boole is tight): return the warm start with its bound.
