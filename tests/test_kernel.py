@@ -19,8 +19,11 @@ def test_compiled_normal_functions_match_scipy() -> None:
     for x in np.linspace(-12.0, 12.0, 97):
         assert abs(_ndtr(x) - ndtr(x)) <= 1e-14 + 1e-12 * ndtr(x)
         assert abs(_pdf(x) - np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)) <= 1e-15
-    for q in [1e-300, 1e-12, 1e-6, 0.01, 0.3, 0.5, 0.77, 0.999, 1 - 1e-12]:
-        assert abs(_ndtri(q) - ndtri(q)) <= 1e-13 * max(1.0, abs(ndtri(q)))   # Acklam + one correct Halley step
+    qs = [1e-300, 1e-12, 1e-6, 0.01, 0.3, 0.5, 0.77, 0.999, 1 - 1e-12]
+    for q in qs:        # scipy's own ndtri called from compiled code: the binding passes its argument through
+        assert _ndtri(q) == ndtri(q)
+        assert abs(_ndtr(_ndtri(q)) - q) <= 1e-14 * q + 1e-300             # and it inverts the compiled CDF
+    assert _ndtri(0.0) == -np.inf and _ndtri(1.0) == np.inf
 
 
 def test_one_step_weights_are_the_exact_interval_mass() -> None:

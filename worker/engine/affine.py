@@ -41,13 +41,12 @@ from scipy.special import expit, logsumexp
 from scipy.stats import norm
 
 from .batch import run_batch
-from .cache import nbytes
 from .dense import MAX_ROWS, estimate_dense, factor_rows
 from .errors import InvalidProblem
 from .ftbu import _Points, certify_estimator, solve_open_loop
 from .inputs import interior_point
 from .montecarlo import MonteCarlo
-from .precompute import Precomputed, cached_precompute
+from .precompute import Precomputed, cached_precompute, held_bytes
 from .problem import Gaussian, Options, Problem, QueryResult
 from .sampled import clopper_pearson_lower
 from .sets import Box, Intervals, Polytope, intervals_of
@@ -486,7 +485,7 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
         return None
     points = _Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
     est, bound, _ = certify_estimator(lambda stream, size: estimate_dense(factor, points.get(R, stream, size)),
-                                      R, options, deadline, nbytes(pre))
+                                      R, options, deadline, held_bytes(pre))
     slack = 2.0 * R * float(norm.sf(_SHRINK_RATIO))
     return max(0.0, bound - slack), est.value, est.std_error, est.samples
 

@@ -31,14 +31,14 @@ from collections.abc import Callable
 import numpy as np
 
 from .batch import run_batch
-from .cache import CACHE, nbytes
+from .cache import CACHE
 from .chance import boole_bound, max_margin_plan, maximize_boole
 from .dense import estimate_dense, prioritized, weights_grad
 from .disturbances import Gaussian
 from .errors import InvalidProblem
 from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from .inputs import interior_point, make_feasible, maximize
-from .precompute import Precomputed, cached_precompute
+from .precompute import Precomputed, cached_precompute, held_bytes
 from .problem import Options, Problem, QueryResult
 from .sizes import point_set_bytes
 
@@ -108,7 +108,7 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     ``"time_limit"``, ``"max_points"``, ``"memory"`` (the worker's budget), or None.
     """
     est, factors = _estimator(pre, x0, U, points)
-    return certify_estimator(est, factors, options, deadline, nbytes(pre), floor)
+    return certify_estimator(est, factors, options, deadline, held_bytes(pre), floor)
 
 
 def unseen_share(confidence: float, samples: int) -> float:

@@ -12,13 +12,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
+import llvmlite.binding as llvm
 import numba
 import numpy as np
+from numba.extending import get_cython_function_address
 
 from .precompute import Precomputed
 
 __all__ = ["Packed", "packed", "run"]
+
+llvm.add_symbol("reachavoid_cephes_ndtri", get_cython_function_address("scipy.special.cython_special", "ndtri"))
+_cephes_ndtri: Any = numba.types.ExternalFunction("reachavoid_cephes_ndtri",
+                                                  numba.types.float64(numba.types.float64, numba.types.intc))
+"""scipy.special's ndtri as a C function (its second argument is Cython's skip-dispatch flag)."""
 
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -97,32 +105,12 @@ def _ndtr(x: float) -> float:
 
 @numba.njit(cache=True)
 def _ndtri(p: float) -> float:
-    """Inverse normal CDF: Acklam's rational approximation refined by one Halley step."""
-    if p <= 0.0:
-        return -math.inf
-    if p >= 1.0:
-        return math.inf
-    if p < 0.02425 or p > 0.97575:
-        t = math.sqrt(-2.0 * math.log(p if p < 0.5 else 1.0 - p))
-        x = (((((-7.784894002430293e-03 * t - 3.223964580411365e-01) * t - 2.400758277161838e+00) * t
-               - 2.549732539343734e+00) * t + 4.374664141464968e+00) * t + 2.938163982698783e+00) / \
-            ((((7.784695709041462e-03 * t + 3.224671290700398e-01) * t + 2.445134137142996e+00) * t
-              + 3.754408661907416e+00) * t + 1.0)
-        if p >= 0.5:
-            x = -x
-    else:
-        q = p - 0.5
-        t = q * q
-        x = (((((-3.969683028665376e+01 * t + 2.209460984245205e+02) * t - 2.759285104469687e+02) * t
-               + 1.383577518672690e+02) * t - 3.066479806614716e+01) * t + 2.506628277459239e+00) * q / \
-            (((((-5.447609879822406e+01 * t + 1.615858368580409e+02) * t - 1.556989798598866e+02) * t
-               + 6.680131188771972e+01) * t - 1.328068155288572e+01) * t + 1.0)
-    if p < 0.5:
-        e = 0.5 * math.erfc(-x / _SQRT2) - p               # Phi(x) - p
-    else:
-        e = (1.0 - p) - 0.5 * math.erfc(x / _SQRT2)        # the same, Phi(x) - p = (1 - p) - Q(x), without cancellation
-    u = e * _SQRT2PI * math.exp(0.5 * x * x)
-    return x - u / (1.0 + 0.5 * x * u)
+    """Inverse normal CDF: scipy's own (Cephes ``ndtri``, accurate to a few ulps), called from compiled code.
+
+    A third of the time of the rational approximation with a Halley step it replaces
+    (11 against 32 ns a call), and one less hand-written special function.
+    """
+    return _cephes_ndtri(p, 0)
 
 
 @numba.njit(cache=True)

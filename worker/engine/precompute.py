@@ -21,14 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from .cache import CACHE
+from .cache import CACHE, nbytes
 from .disturbances import Gaussian
 from .errors import InvalidProblem
 from .problem import Problem, TimeLimitExceeded
 from .sets import Intervals, intervals_of
 from .sizes import precompute_bytes
 
-__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute"]
+__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "held_bytes"]
 
 _ZERO_TOL = 1e-10  # |T_ij| below this times the row norm counts as zero
 
@@ -176,3 +176,9 @@ def cached_precompute(problem: Problem, deadline: float | None = None) -> tuple[
     """
     return CACHE.get_or_build(("precompute", problem.key()), lambda: precompute(problem, deadline),
                               lambda _: precompute_bytes(problem))
+
+
+def held_bytes(pre: Precomputed) -> int:
+    """The memory ``pre`` takes: its cache entry's size (the estimate, counting derived data), or measured
+    when it is not cached (walking its arrays costs ~0.6 ms, a twentieth of a small query)."""
+    return CACHE.size_of(("precompute", pre.key)) or nbytes(pre)
