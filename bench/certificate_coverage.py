@@ -19,26 +19,29 @@ from collections.abc import Callable
 
 import numpy as np
 
+import worker.engine.ftbu as ftbu
 from tests import exact
 from worker.execution.threads import limit_blas_threads
 
 Case = tuple[exact.Decoupled, np.ndarray, np.ndarray]
 
-# name -> (case builder, plan given?, method, extra options)
-CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float]]] = {}
+# name -> (case builder, plan given?, method, extra options, time-ordered estimator forced?)
+CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float], bool]] = {}
 
 
 def _add(name: str, build: Callable[[], Case], method: str = "ftbu", optimized: bool = True,
-         **options: float) -> None:
-    CONFIGS[f"{name} given"] = (build, True, method, options)
+         time_ordered: bool = False, **options: float) -> None:
+    CONFIGS[f"{name} given"] = (build, True, method, options, time_ordered)
     if optimized:
-        CONFIGS[f"{name} optimized"] = (build, False, method, options)
+        CONFIGS[f"{name} optimized"] = (build, False, method, options, time_ordered)
 
 
 _add("prioritized n=10 (se~1e-9)", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5))
 _add("prioritized n=3", lambda: exact.gaussian_case(3, (0.1, 0.15), 0.5))
 _add("prioritized n=40", lambda: exact.gaussian_case(40, (0.05, 0.1), 0.6), optimized=False)
-_add("time-ordered n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True))
+_add("prioritized singular n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True))
+_add("prioritized noise-free coordinate", exact.noise_free_case)
+_add("time-ordered n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True), time_ordered=True)
 _add("boole n=10", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5), method="chance")
 _add("sampled laplace", lambda: exact.scalar_case(exact.laplace(0.05, 0.2), a=0.9), tolerance=1e-2)
 _add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tolerance=1e-2)
@@ -48,9 +51,15 @@ _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3
 def _run(job: tuple[str, float, int]) -> str:
     name, conf, seeds = job
     limit_blas_threads()
-    build, given, method, options = CONFIGS[name]
+    build, given, method, options, time_ordered = CONFIGS[name]
     case, x0, U = build()
-    c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options)
+    prioritized = ftbu.prioritized
+    if time_ordered:          # the fallback past MAX_ROWS rows, on a problem small enough to run
+        ftbu.prioritized = lambda *args: None     # type: ignore[assignment]
+    try:
+        c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options)
+    finally:
+        ftbu.prioritized = prioritized            # type: ignore[assignment]
     return (f"{name:<38} {conf:>5} {c.violations:>5}/{c.seeds:<5} {c.limit:>6} {'pass' if c.passed else 'FAIL':>6} "
             f"{c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
 

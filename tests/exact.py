@@ -41,7 +41,9 @@ class Noise:
 
 
 def gaussian(mean: float, std: float) -> Noise:
-    return Noise(stats.norm(mean, std).pdf, (), std, ("gaussian", (mean, std)))
+    """N(mean, std^2); std = 0 is a noise-free coordinate (a constant shift, :meth:`Decoupled.coordinate`)."""
+    pdf = stats.norm(mean, std).pdf if std > 0 else (lambda x: np.zeros_like(x))
+    return Noise(pdf, (), std, ("gaussian", (mean, std)))
 
 
 def laplace(mean: float, scale: float) -> Noise:
@@ -219,6 +221,13 @@ class Decoupled:
 
     def coordinate(self, i: int, x0: np.ndarray, U: np.ndarray, nodes: int = 20, panel: float = 1.0) -> float:
         tube = [tuple(self.safe[i])] * (self.horizon - 1) + [tuple(self.target[i])]
+        if self.noises[i].scale == 0.0:          # a noise-free coordinate: its one trajectory stays in or not
+            x, shift = float(x0[i]), self.noises[i].spec[1][0]
+            for k, (lo, hi) in enumerate(tube):
+                x = float(self.a[i]) * x + float(self.b[i]) * float(np.asarray(U)[k, i]) + shift
+                if not lo <= x <= hi:
+                    return 0.0
+            return 1.0
         return tube_probability(float(self.a[i]), float(self.b[i]), float(x0[i]), list(np.asarray(U)[:, i]),
                                 self.noises[i], tube, nodes, panel)
 
@@ -240,6 +249,15 @@ def gaussian_case(n: int, std: tuple[float, float], target: float, coupled_row: 
                      tuple(gaussian(0.0, s) for s in rng.uniform(*std, n)), np.tile([-1.0, 1.0], (n, 1)),
                      np.tile([-target, target], (n, 1)), 10, coupled_row=coupled_row)
     return case, rng.uniform(-0.3, 0.3, n), rng.uniform(-0.1, 0.1, (10, n))
+
+
+def noise_free_case(seed: int = 5) -> tuple[Decoupled, np.ndarray, np.ndarray]:
+    """A decoupled 3-D Gaussian system whose last coordinate has no noise (its rows are exact checks that
+    the given plan passes), an x0 and the plan."""
+    case, x0, U = gaussian_case(3, (0.1, 0.15), 0.5, seed=seed)
+    case = Decoupled(case.a, case.b, case.noises[:2] + (gaussian(0.0, 0.0),), case.safe, case.target,
+                     case.horizon)
+    return case, x0, U
 
 
 def scalar_case(noise: Noise, a: float = 1.0, horizon: int = 6) -> tuple[Decoupled, np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from scipy import integrate, stats
 import worker.engine.ftbu as ftbu
 import worker.engine.sampled as sampled
 from tests import exact
-from worker import Options, QueryResult, solve
+from worker import Box, Gaussian, Options, Polytope, Problem, QueryResult, System, solve
 from worker.engine.dense import Factor
 
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
@@ -90,11 +90,30 @@ def test_coverage_prioritized_moderate() -> None:
     _check(exact.coverage(case, x0, U, 0.9, 40))
 
 
-def test_coverage_time_ordered() -> None:
-    """A redundant coupled row per step makes the row covariance singular: the time-ordered estimator."""
+def test_coverage_time_ordered(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The time-ordered estimator (the prioritized one's fallback past MAX_ROWS rows), forced here."""
     case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=True)
-    assert ftbu.prioritized(ftbu.cached_precompute(case.problem())[0], x0, U) is None
+    monkeypatch.setattr(ftbu, "prioritized", lambda *args: None)
     _check(exact.coverage(case, x0, U, 0.9, 12))
+
+
+def test_coverage_prioritized_singular() -> None:
+    """A redundant coupled row per step makes the row covariance singular: rows past the rank are exact
+    checks on bounds shrunk by their residual spread."""
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5, coupled_row=True)
+    f = ftbu.prioritized(ftbu.cached_precompute(case.problem())[0], x0, U)
+    assert f is not None and f.rank == 30 < f.rows
+    _check(exact.coverage(case, x0, U, 0.9, 40))
+
+
+def test_coverage_noise_free_coordinate() -> None:
+    """A coordinate without noise: its rows have no variance at all and are checked exactly."""
+    case, x0, U = exact.noise_free_case()
+    truth = case.truth(x0, U)
+    assert 0.05 < truth < 0.95 and case.coordinate(2, x0, U) == 1.0
+    f = ftbu.prioritized(ftbu.cached_precompute(case.problem())[0], x0, U)
+    assert f is not None and f.rank == 20 < f.rows
+    _check(exact.coverage(case, x0, U, 0.9, 40))
 
 
 def test_boole_never_exceeds_truth() -> None:
@@ -217,3 +236,33 @@ def test_tiny_tolerance_runs_to_the_time_limit_without_overflow(tolerance: float
     r = solve(s_case.problem(), s_x0, "ftbu", o, input_sequence=s_U).results[0]
     lower, est, _, _ = _numbers(r)
     assert r.status == "time_limit" and 0.0 <= lower <= est
+
+
+def test_a_dependent_row_that_binds_is_checked_exactly() -> None:
+    """x = (p, q), noise on p only: the row p + q depends on the same noise as p (a singular covariance) and
+    cuts the interval of p.  Prioritized, p's row is drawn and p + q's is a check; the truth is one interval."""
+    system = System(np.eye(2), np.zeros((2, 1)), Gaussian(np.zeros(2), np.diag([0.09, 0.0])))
+    H = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [-1.0, -1.0], [0.0, 1.0], [0.0, -1.0]])
+    target = Polytope(H, np.array([0.2, 1.0, 0.5, 0.5, 1.0, 1.0]))
+    problem = Problem(system, 1, Box([-1.0], [1.0]), (target,))
+    x0, U = np.array([0.0, 0.1]), np.zeros((1, 1))
+    lo, hi = max(-1.0, -0.5 - 0.1), min(0.2, 0.5 - 0.1)        # p in [-1, 0.2] and p + 0.1 in [-0.5, 0.5]
+    truth = float(stats.norm.cdf(hi / 0.3) - stats.norm.cdf(lo / 0.3))
+    f = ftbu.prioritized(ftbu.cached_precompute(problem)[0], x0, U)
+    assert f is not None and f.rank == 1 < f.rows
+    r = solve(problem, x0, "ftbu", Options(seed=0), input_sequence=U).results[0]
+    lower, est, _, _ = _numbers(r)
+    # one variable: scrambled Sobol counts the check's share to about a point (se can be 0; the unseen
+    # share covers that); without the check the estimate would be P(p in [-1, 0.2]) ~ 0.747
+    assert abs(est - truth) < 1e-3 and lower <= truth
+
+
+def test_a_noise_free_row_that_fails_makes_the_bound_zero() -> None:
+    """Full input on the noise-free coordinate drives its one trajectory out of its safe interval: probability 0
+    (the other coordinates alone have probability ~0.4)."""
+    case, x0, U = exact.noise_free_case()
+    U = U.copy()
+    U[:, 2] = 1.0
+    assert case.coordinate(2, x0, U) == 0.0 < case.coordinate(0, x0, U) * case.coordinate(1, x0, U)
+    r = solve(case.problem(), x0, "ftbu", Options(seed=0), input_sequence=U).results[0]
+    assert r.lower_bound == 0.0 and r.estimate == 0.0

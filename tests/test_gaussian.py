@@ -26,7 +26,7 @@ def _estimate(problem: Problem, x0, U, per: int = 1024, seed: int = 11, randomiz
     factor = prioritized(pre, x0, U) if order == "prioritized" else None
     if factor is None:
         return estimate(pre, x0, U, point_set(pre.dim, per, randomizations, seed))
-    return estimate_dense(factor, point_set(factor.rows, per, randomizations, seed))
+    return estimate_dense(factor, point_set(factor.dims, per, randomizations, seed))
 
 
 @pytest.mark.parametrize("order", ORDERS)
@@ -155,12 +155,18 @@ def test_invalid_covariance_is_rejected(bad):
         Gaussian(np.zeros(2), bad)
 
 
-def test_prioritized_applies_exactly_when_the_row_covariance_is_regular():
-    """Boxes with full-rank noise: prioritized; more rows than noise dimensions: time order."""
+def test_prioritized_turns_rows_beyond_the_noise_rank_into_exact_checks():
+    """Boxes with full-rank noise: one variable per row; 5 rows per step on 3 noise dimensions: the rows
+    beyond the rank become checks, and the estimate agrees with the time-ordered recursion's."""
     box, x0, U = _random_problem(1, True, False, False, False)
-    assert prioritized(precompute(box), x0, U) is not None
-    poly, x0, U = _random_problem(1, True, True, False, False)     # 5 rows per step, 3 noise dimensions
-    assert prioritized(precompute(poly), x0, U) is None
+    f = prioritized(precompute(box), x0, U)
+    assert f is not None and f.rank == f.rows
+    poly, x0, U = _random_problem(1, True, True, False, False)
+    f = prioritized(precompute(poly), x0, U)
+    assert f is not None and f.rank == 3 * poly.horizon < f.rows
+    t = _estimate(poly, x0, U, per=4096, order="time")
+    p = _estimate(poly, x0, U, per=4096, order="prioritized")
+    assert abs(p.value - t.value) <= 4 * np.hypot(p.std_error, t.std_error) + 1e-9
 
 
 def test_prioritized_has_far_lower_variance_on_the_double_integrator():
@@ -184,7 +190,7 @@ def test_prioritized_gradient_matches_finite_differences_in_a_fixed_ordering():
 
     def logp(V):
         lo, hi, _ = shifted(pre, factor, V)
-        return np.log(weights(Factor(factor.L, lo, hi, factor.perm, factor.scale, V.ravel()), pts).mean())
+        return np.log(weights(Factor(factor.L, lo, hi, factor.perm, factor.scale, factor.rank, V.ravel()), pts).mean())
 
     w, dlogw = weights_grad(pre, factor, U1, pts)
     grad = (dlogw @ w) / w.sum()

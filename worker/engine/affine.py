@@ -44,6 +44,7 @@ from .batch import run_batch
 from .dense import MAX_ROWS, estimate_dense, factor_rows
 from .errors import InvalidProblem
 from .ftbu import _Points, certify_estimator, solve_open_loop
+from .gaussian import Estimate
 from .inputs import interior_point
 from .montecarlo import MonteCarlo
 from .precompute import Precomputed, cached_precompute, held_bytes
@@ -65,8 +66,6 @@ _HALVINGS = 5                   # pattern-search step halvings
 _MIN_CERT, _MAX_CERT = 4_000, 1 << 18
 CHUNK = 1 << 15                 # simulated trajectories per batch
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
-_JITTERS = (1e-4, 1e-3)         # joint event: added noise, in row standard deviations (the larger if needed)
-_SHRINK_RATIO = 7.0             # bound shrinkage / added noise: 2 R Phi(-7) ~ 2.6e-12 R is subtracted
 _OPT_STREAM, _VAL_STREAM, _SAT_STREAM = 20, 23, 21
 _JOINT_SEED = 0x5AFF1E          # joint-event point sets: a seed apart from FTBU's own certificate points
 
@@ -451,12 +450,9 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
     """Certified P(tube kept and no input saturated): (lower bound, estimate, std error, samples),
     or None when there are too many rows for the prioritized estimator.
 
-    Rows with zero variance are checked exactly.  The rest usually have a singular covariance
-    (more rows than noise dimensions), so the estimator integrates Y' = Y + eps s eta (eta ~ N(0, I)
-    independent, s the row standard deviations, eps in ``_JITTERS``) over the box shrunk by
-    delta s on each finite side (delta = 7 eps): whenever Y' is in the shrunk box and every
-    |eps eta_i| <= delta, Y is in the box, so P(Y in box) >= P(Y' in shrunk box) - 2 R Phi(-delta/eps),
-    and the last term is subtracted from the certified value.
+    Rows with zero variance are checked exactly here; the rest usually have a singular covariance
+    (more rows than noise dimensions), which the prioritized factorization turns into exact
+    checks on the rows that depend on earlier ones (:func:`worker.engine.dense.factor_rows`).
     """
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
@@ -471,23 +467,13 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
         return 1.0, 1.0, 0.0, 0
     if R > MAX_ROWS:
         return None
-    mean, L, lo, hi, sd = mean[keep], L[keep], lo[keep], hi[keep], sd[keep]
-    for eps in _JITTERS:
-        delta = _SHRINK_RATIO * eps
-        a = lo - mean + delta * sd
-        b = hi - mean - delta * sd
-        if np.any(a >= b):
-            return 0.0, 0.0, 0.0, 0
-        factor = factor_rows(L @ L.T + np.diag((eps * sd) ** 2), a, b, np.zeros(0))
-        if factor is not None:
-            break
-    else:
-        return None
+    mean, L, lo, hi = mean[keep], L[keep], lo[keep], hi[keep]
+    factor = factor_rows(L @ L.T, lo - mean, hi - mean, np.zeros(0))
     points = _Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
-    est, bound, _ = certify_estimator(lambda stream, size: estimate_dense(factor, points.get(R, stream, size)),
-                                      R, options, deadline, held_bytes(pre))
-    slack = 2.0 * R * float(norm.sf(_SHRINK_RATIO))
-    return max(0.0, bound - slack), est.value, est.std_error, est.samples
+    def estimator(stream: int, size: int) -> Estimate:
+        return estimate_dense(factor, points.get(factor.dims, stream, size))
+    est, bound, _ = certify_estimator(estimator, R, options, deadline, held_bytes(pre))
+    return bound, est.value, est.std_error, est.samples
 
 
 def _cert_samples(p_hat: float, options: Options, confidence: float) -> int:

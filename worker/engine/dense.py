@@ -13,8 +13,13 @@ a fixed ordering.
 
 The ordering depends on (x0, U), so the permuted Cholesky factor is rebuilt
 per certified plan (O(R^3), compiled).  A singular row covariance (more rows
-than noise dimensions, or noise-free directions) is left to the time-ordered
-estimator, which handles it exactly.
+than noise dimensions, or rows without noise, as when the noise enters only the
+velocities) gives fewer variables than rows: the rows left once the noise
+dimensions are used up are linear in the earlier variables and become exact
+checks, on bounds shrunk by nine times their residual spread so that a passed
+check is a row that holds (measured on a double integrator with noise on the
+velocity only: 1.2 s and an optimizer stalled on the time-ordered estimator,
+16 ms with the checks).
 """
 
 from __future__ import annotations
@@ -33,7 +38,10 @@ __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized",
            "estimate_dense"]
 
 MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
-_SINGULAR_TOL = 1e-10
+_SINGULAR_TOL = 1e-10        # a residual variance (correlation units) below this times the stage: no new variable
+_SHRINK_SD = 9.0             # exact checks hold except with probability 2 Phi(-9) ~ 2e-19 per row
+_RESIDUAL_FLOOR = 1e-12      # the smallest residual variance assumed (rounding of the elimination)
+_DETERMINISTIC_SLACK = 1e-9  # relative slack of a noise-free row's check (rounding of its mean)
 
 
 
@@ -61,11 +69,17 @@ def row_covariance(pre: Precomputed) -> np.ndarray | None:
 
 @numba.njit(cache=True, fastmath=FAST)
 def _factor(cov: np.ndarray, lo: np.ndarray,
-            hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-    """Prioritized, scaled Cholesky: (L with unit diagonal, lo, hi, perm, scale, ok).
+            hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Prioritized, scaled Cholesky: (L, lo, hi, perm, scale, rank).
 
     Row k of the result is original row ``perm[k]``, its bounds are the original
-    ones times ``scale[k]``; ``ok`` is False for a singular covariance.
+    ones times ``scale[k]``.  Rows ``k < rank`` have a unit diagonal and one standard
+    normal each; the rows after them are linear in those (a singular covariance:
+    more rows than noise dimensions, or rows without noise) and become exact checks
+    ``lo[k] <= sum_j L[k, j] y_j <= hi[k]`` on bounds shrunk by ``_SHRINK_SD`` times
+    the residual standard deviation the elimination leaves them (at least the
+    rounding floor), so that passing the check implies the row holds except with
+    probability 2 Phi(-_SHRINK_SD) ~ 1e-19, under the rounding margin of a factor.
     """
     n = cov.shape[0]
     c = cov.copy()
@@ -73,18 +87,18 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
     b = hi.copy()
     perm = np.arange(n)
     scale = np.ones(n)
+    d = np.empty(n)
     for i in range(n):
-        d = math.sqrt(max(cov[i, i], 0.0))
-        if d == 0.0:
-            return c, a, b, perm, scale, False
-        a[i] /= d
-        b[i] /= d
-        scale[i] = 1.0 / d
+        d[i] = math.sqrt(max(cov[i, i], 0.0))
+        if d[i] > 0.0:
+            a[i] /= d[i]
+            b[i] /= d[i]
+            scale[i] = 1.0 / d[i]
     for i in range(n):
-        di = math.sqrt(cov[i, i])
         for j in range(n):
-            c[i, j] /= di * math.sqrt(cov[j, j])
+            c[i, j] = cov[i, j] / (d[i] * d[j]) if d[i] > 0.0 and d[j] > 0.0 else 0.0
     y = np.zeros(n)
+    rank = n
     for k in range(n):
         best = -1
         best_mass = math.inf
@@ -101,29 +115,11 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
             if mass < best_mass:
                 best_mass = mass
                 best = i
-        if best < 0:
-            return c, a, b, perm, scale, False
+        if best < 0:           # every row left is (numerically) a combination of the first k
+            rank = k
+            break
         if best != k:          # swap variables k and best: whole rows and columns of the working matrix
-            for j in range(n):
-                t = c[k, j]
-                c[k, j] = c[best, j]
-                c[best, j] = t
-            for j in range(n):
-                t = c[j, k]
-                c[j, k] = c[j, best]
-                c[j, best] = t
-            t = a[k]
-            a[k] = a[best]
-            a[best] = t
-            t = b[k]
-            b[k] = b[best]
-            b[best] = t
-            t = scale[k]
-            scale[k] = scale[best]
-            scale[best] = t
-            ti = perm[k]
-            perm[k] = perm[best]
-            perm[best] = ti
+            _swap(c, a, b, scale, perm, d, k, best)
         ck = math.sqrt(c[k, k])
         s = 0.0
         for j in range(k):
@@ -151,7 +147,33 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
         a[k] /= ck
         b[k] /= ck
         scale[k] /= ck
-    return c, a, b, perm, scale, True
+    for k in range(rank, n):   # the exact checks: shrink by the residual spread (none for noise-free rows)
+        if d[k] > 0.0:
+            slack = _SHRINK_SD * math.sqrt(max(c[k, k], _RESIDUAL_FLOOR))
+        else:
+            nearest = min(abs(a[k]), abs(b[k]))
+            slack = _DETERMINISTIC_SLACK * (1.0 + nearest) if math.isfinite(nearest) else 0.0
+        a[k] += slack
+        b[k] -= slack
+        for j in range(rank, n):
+            c[k, j] = 0.0
+    return c, a, b, perm, scale, rank
+
+
+@numba.njit(cache=True)
+def _swap(c: np.ndarray, a: np.ndarray, b: np.ndarray, scale: np.ndarray, perm: np.ndarray, d: np.ndarray,
+          k: int, i: int) -> None:
+    """Exchange rows (and columns) ``k`` and ``i`` of the working factorization."""
+    n = c.shape[0]
+    for j in range(n):
+        c[k, j], c[i, j] = c[i, j], c[k, j]
+    for j in range(n):
+        c[j, k], c[j, i] = c[j, i], c[j, k]
+    a[k], a[i] = a[i], a[k]
+    b[k], b[i] = b[i], b[k]
+    scale[k], scale[i] = scale[i], scale[k]
+    perm[k], perm[i] = perm[i], perm[k]
+    d[k], d[i] = d[i], d[k]
 
 
 @dataclass(frozen=True)
@@ -159,7 +181,8 @@ class Factor:
     """A prioritized factorization for one plan: ``lo <= L y <= hi`` row by row, y ~ N(0, I).
 
     Row k is stacked row ``perm[k]`` scaled by ``scale[k]``; only the bounds depend
-    on the plan, so the same factor (same ordering) serves nearby plans too.
+    on the plan, so the same factor (same ordering) serves nearby plans too.  The
+    first ``rank`` rows carry one variable each; the rest are exact checks.
     """
 
     L: np.ndarray
@@ -167,15 +190,21 @@ class Factor:
     hi: np.ndarray
     perm: np.ndarray
     scale: np.ndarray
+    rank: int
     U: np.ndarray          # the plan the bounds are for (N*m, flattened)
 
     @property
     def rows(self) -> int:
         return self.L.shape[0]
 
+    @property
+    def dims(self) -> int:
+        """The dimension of its point sets (one unused coordinate when every row is a check)."""
+        return max(self.rank, 1)
+
 
 def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Factor | None:
-    """The prioritized factorization for the plan, or None (use the time-ordered estimator)."""
+    """The prioritized factorization for the plan, or None when there are too many rows (time-ordered)."""
     cov = row_covariance(pre)
     if cov is None:
         return None
@@ -185,10 +214,10 @@ def prioritized(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Factor | Non
     return factor_rows(cov, r.lo - mean, r.hi - mean, Uf)
 
 
-def factor_rows(cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, U: np.ndarray) -> Factor | None:
-    """The prioritized factorization of ``lo <= Y <= hi``, Y ~ N(0, cov), or None when ``cov`` is singular."""
-    L, a, b, perm, scale, ok = _factor(cov, lo, hi)
-    return Factor(L, a, b, perm, scale, np.asarray(U, float).ravel().copy()) if ok else None
+def factor_rows(cov: np.ndarray, lo: np.ndarray, hi: np.ndarray, U: np.ndarray) -> Factor:
+    """The prioritized factorization of ``lo <= Y <= hi``, Y ~ N(0, cov) (``cov`` PSD, singular allowed)."""
+    L, a, b, perm, scale, rank = _factor(cov, lo, hi)
+    return Factor(L, a, b, perm, scale, int(rank), np.asarray(U, float).ravel().copy())
 
 
 def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -199,9 +228,12 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
+def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray,
                   pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns)."""
+    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns).
+
+    ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
+    """
     M = pts.shape[0]
     n = L.shape[0]
     P = G.shape[1]
@@ -217,6 +249,13 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
             dlogw[p] = 0.0
         for k in range(n):
             acc = 0.0
+            if k >= rank:
+                for j in range(rank):
+                    acc += L[k, j] * y[j]
+                if not (lo[k] <= acc <= hi[k]):
+                    w = 0.0
+                    break
+                continue
             for p in range(P):
                 dacc[p] = 0.0
             for j in range(k):
@@ -252,14 +291,14 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray,
 def weights(factor: Factor, points: np.ndarray) -> np.ndarray:
     """Weights (M,) at the factor's own plan."""
     no_gradient = np.zeros((factor.rows, 0))
-    return _weights_grad(factor.L, factor.lo, factor.hi, no_gradient, np.ascontiguousarray(points))[0]
+    return _weights_grad(factor.L, factor.lo, factor.hi, factor.rank, no_gradient, np.ascontiguousarray(points))[0]
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
                  points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weights (M,) and d log w / dU (N*m, M) at plan ``U`` in ``factor``'s fixed ordering."""
     lo, hi, G = shifted(pre, factor, U)
-    w, g = _weights_grad(factor.L, lo, hi, np.ascontiguousarray(G), np.ascontiguousarray(points))
+    w, g = _weights_grad(factor.L, lo, hi, factor.rank, np.ascontiguousarray(G), np.ascontiguousarray(points))
     return w, g.T
 
 

@@ -86,7 +86,7 @@ def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
     factor = prioritized(pre, x0, U)
     if factor is None:
         return (lambda stream, size: estimate(pre, x0, U, points.get(pre.dim, stream, size))), pre.dim
-    return (lambda stream, size: estimate_dense(factor, points.get(factor.rows, stream, size))), factor.rows
+    return (lambda stream, size: estimate_dense(factor, points.get(factor.dims, stream, size))), factor.rows
 
 
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: _Points,
@@ -198,7 +198,7 @@ def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options
     """
     factor = prioritized(pre, x0, U)
     if factor is not None:
-        ps = points.get(factor.rows, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
+        ps = points.get(factor.dims, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
 
         def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return weights_grad(pre, factor, Ux, ps.points)
