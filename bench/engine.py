@@ -20,10 +20,10 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
 
-from worker import Options, Problem, solve
+from worker import Box, Gaussian, Options, Problem, System, solve
 from worker.engine.montecarlo import monte_carlo
 from worker.engine.precompute import precompute
-from worker.engine.reference import X1, X2, chain_problem
+from worker.engine.reference import X1, X2, chain, chain_problem
 from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"
@@ -93,6 +93,17 @@ def double_integrator(args) -> None:
                 (p, U), tb = timed(partial(scipy_baseline, problem, x0), 1)
                 print(f"{'  scipy baseline ' + name:<28} value {p:.4f} (uncertified) {tb:8.2f} s   "
                       f"speed-up x{tb / t:,.0f}", flush=True)
+
+
+def velocity_noise(args) -> None:
+    print("== Double integrator with noise on the velocity only (F = [0; 1], var 0.01): singular rows ==")
+    A, B = chain(2)
+    system = System(A, B, Gaussian(np.zeros(1), 0.01 * np.eye(1)), F=np.array([[0.0], [1.0]]))
+    problem = Problem.reach_avoid(system, 10, Box(-np.ones(1), np.ones(1)), Box(-np.ones(2), np.ones(2)),
+                                  Box(-0.5 * np.ones(2), 0.5 * np.ones(2)))
+    for name, x0 in (("x1", X1), ("x = (-0.6, 0.2)", np.array([-0.6, 0.2]))):
+        r, t = timed(partial(ours, problem, x0, 0), args.repeats)
+        row(f"FTBU {name} ({r.status})", r, t, check(problem, x0, r))
 
 
 def table1(args) -> None:
@@ -175,9 +186,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--skip-baseline", action="store_true")
-    ap.add_argument("--only", choices=["di", "table1", "moderate", "figure1"])
+    ap.add_argument("--only", choices=["di", "velocity", "table1", "moderate", "figure1"])
     args = ap.parse_args()
-    for name, fn in (("di", double_integrator), ("table1", table1), ("moderate", moderate), ("figure1", figure1)):
+    for name, fn in (("di", double_integrator), ("velocity", velocity_noise), ("table1", table1),
+                     ("moderate", moderate), ("figure1", figure1)):
         if args.only in (None, name):
             fn(args)
 
