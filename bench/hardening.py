@@ -24,6 +24,7 @@ import psutil
 
 from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
 from tests.test_hardening import _healthz_worst, _LimitedServer, _wait_for, big_system
+from worker.engine.reference import as_request, chain_problem
 from worker.engine.sizes import precompute_bytes
 from worker.entry import build
 
@@ -53,6 +54,11 @@ def _memory(server: LiveServer, http: httpx.Client, say: Say, budget_mb: int) ->
     r, dt = _timed(lambda: http.post("/v1/jobs", json=body))
     say(f"3 result size: DP value function at grid_spacing 0.002 -> {r.status_code} "
         f"({r.json()['detail'][0]['field']}): {r.json()['message'].split('(')[0].strip()}")
+    reach = as_request(chain_problem(8, 1.5, 1.0), [0.0] * 8, method="chance")
+    del reach["x0"]
+    r, dt = _timed(lambda: http.post("/v1/reach_sets", json=reach | {"threshold": 0.3, "directions": 1024}))
+    say(f"3 reach-set hull: 1024 directions in an 8-D slice -> {r.status_code} ({r.json()['detail'][0]['field']}) "
+        f"in {dt:.2f} s (qhull alone took 94 s for its 3.5 million facets)")
     body["options"]["grid_spacing"] = 0.0025
     job = http.post("/v1/jobs", json=body).json()["id"]
     _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] not in ("queued", "running"), 300.0)

@@ -26,7 +26,7 @@ from worker.engine.dp import plan
 from worker.engine.errors import InvalidProblem
 from worker.engine.options import METHOD_OPTIONS, inapplicable
 from worker.engine.sets import Polytope
-from worker.engine.sizes import needs, result_bytes
+from worker.engine.sizes import Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
@@ -332,7 +332,11 @@ def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
         parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
         e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
                 f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
-    answer = result_bytes(q.problem, q.method, q.options, batch)
+    _check_answer(e, result_bytes(q.problem, q.method, q.options, batch), lim)
+
+
+def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:
+    """The estimated size of the response against ``max_result_mb``, naming its largest part's field."""
     size = sum(nd.bytes for nd in answer)
     if size > lim.max_result_mb * 2**20:
         big = max(answer, key=lambda nd: nd.bytes)
@@ -405,7 +409,10 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
                    slice=None if req.slice is None else req.slice.model_dump())
     try:
-        check_reach(payload)
+        answer = check_reach(payload)
     except InvalidProblem as exc:
         raise InvalidRequest.from_problem(exc) from None
+    _check_answer(e, answer, limits)
+    if e.items:
+        raise InvalidRequest(e.items)
     return payload

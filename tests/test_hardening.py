@@ -24,6 +24,7 @@ import pytest
 from service import offload
 from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
 from worker.engine.cache import ByteCache
+from worker.engine.reference import as_request, chain_problem
 
 MEMORY_MB = 512
 
@@ -113,6 +114,20 @@ def test_3_a_large_job_result_is_stored_compactly_and_served_whole(server: LiveS
     with sqlite3.connect(server.settings.jobs_path) as db:
         stored = db.execute("SELECT length(result) FROM jobs WHERE id = ?", (job,)).fetchone()[0]
     assert stored < len(got.content) / 2, (stored, len(got.content))
+
+
+def test_3_a_reach_set_whose_hull_cannot_be_answered_is_refused_at_once(http: httpx.Client) -> None:
+    """1024 directions in an 8-D slice: qhull alone took 94 s for the 3.5 million facets (241 MB of rows, a
+    ~700 MB answer).  Refused in validation; a 4-D slice with 64 directions still runs."""
+    def body(n: int, directions: int) -> dict[str, Any]:
+        b = as_request(chain_problem(n, 1.5, 1.0), [0.0] * n, method="chance")
+        del b["x0"]
+        return b | {"threshold": 0.3, "directions": directions}
+    t0 = time.monotonic()
+    r = http.post("/v1/reach_sets", json=body(8, 1024))
+    assert _fields(r) == ["directions"] and "facets" in r.json()["message"] and time.monotonic() - t0 < 5.0
+    ok = http.post("/v1/reach_sets", json=body(4, 64))
+    assert ok.status_code == 200 and len(ok.json()["vertices"]) == 64
 
 
 # --- 4-5: the event loop and connections -----------------------------------------------------

@@ -24,6 +24,7 @@ import numpy as np
 
 from .engine import reach
 from .engine.problem import Options, Problem
+from .engine.sizes import Need, reach_result_bytes
 from .entry import build_problem, plain
 
 __all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
@@ -73,11 +74,13 @@ def response(rs: reach.ReachSet) -> dict[str, Any]:
                   "volume": rs.volume, "timing": rs.timing})
 
 
-def check_reach(payload: Mapping[str, Any]) -> None:
+def check_reach(payload: Mapping[str, Any]) -> list[Need]:
     """What validation asks of the engine: the problem, threshold, method, slice and directions are usable
-    (:class:`~worker.engine.errors.InvalidProblem` naming the field otherwise); cheap, no solve."""
-    _, fr, _, _, _ = _parts(payload)
-    reach.directions_for(fr, payload.get("directions", 20))
+    (:class:`~worker.engine.errors.InvalidProblem` naming the field otherwise); cheap, no solve.
+    Returns the response's estimated size (its hull grows steeply with the slice's dimension)."""
+    problem, fr, _, _, _ = _parts(payload)
+    D = reach.directions_for(fr, payload.get("directions", 20))
+    return reach_result_bytes(problem, fr.dim, len(D))
 
 
 def start(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from .problem import Options, Problem
 from .sets import intervals_of
 
-__all__ = ["ESTIMATORS", "JSON_NUMBER_BYTES", "Need", "estimator", "needs", "point_set_bytes", "pow2",
-           "precompute_bytes", "result_bytes", "tube_rows"]
+__all__ = ["ESTIMATORS", "JSON_NUMBER_BYTES", "Need", "estimator", "hull_facets", "needs", "point_set_bytes",
+           "pow2", "precompute_bytes", "reach_result_bytes", "result_bytes", "tube_rows"]
 
 FLOAT = 8
 JSON_NUMBER_BYTES = 24
@@ -162,3 +162,45 @@ def result_bytes(problem: Problem, method: str, options: Options, batch: int) ->
         out.append(Need("options.return_value_function", f"the value function on {cells:,} grid points",
                         JSON_NUMBER_BYTES * (cells + sum(counts))))
     return out
+
+
+_HULL_K = (64, 256, 1024)
+_HULL_FACETS = {4: (350, 1598, 6768), 5: (1094, 6028, 28012), 6: (3511, 24618, 133520),
+                7: (10858, 103508, 675380), 8: (32808, 445905, 3514123), 9: (95570, 1298847, 10241000)}
+"""Facets of qhull's hull of K directions spread over the unit sphere of a d-dimensional slice (the
+reach set's ray ends all at the same distance: the most facets; unequal rays give fewer), measured
+for K = 64, 256, 1024 (d = 8 at 1024: random directions, 94 s; d = 9 past 64: d = 8's growth in K)."""
+
+
+def hull_facets(d: int, K: int) -> int:
+    """An estimate of the facets of a reach set's hull (K vertices in a d-dimensional slice), interpolated
+    in log K from measured hulls, and at most the upper bound theorem's count (the cyclic polytope's)."""
+    import math
+
+    if d <= 1 or K <= d + 1:
+        return max(K, 2)
+    if d == 2:
+        return K
+    if d == 3:
+        return 2 * K
+    table = _HULL_FACETS.get(min(d, 9))
+    assert table is not None
+    x = math.log(K)
+    xs = [math.log(k) for k in _HULL_K]
+    ys = [math.log(f) for f in table]
+    i = 0 if x <= xs[1] else 1
+    y = ys[i] + (ys[i + 1] - ys[i]) * (x - xs[i]) / (xs[i + 1] - xs[i]) if x >= xs[0] else ys[0] + x - xs[0]
+    facets = math.exp(y) * 7.0 ** max(d - 9, 0)
+    k = d // 2
+    ubt = K / (K - k) * math.comb(K - k, k) if d % 2 == 0 else 2 * math.comb(K - k - 1, k)
+    return int(min(facets, ubt)) + 1
+
+
+def reach_result_bytes(problem: Problem, d: int, K: int) -> list[Need]:
+    """A reach set's response as JSON: the vertices with their plans, and the hull's rows ``H x <= g``."""
+    vertex = _RESULT_FIXED + JSON_NUMBER_BYTES * (2 * problem.n + problem.horizon * problem.m)
+    facets = hull_facets(d, K)
+    return [Need("directions", f"{K} vertices with their input sequences", K * vertex),
+            Need("directions", f"the hull of {K} vertices in a {d}-dimensional slice: about {facets:,} facets "
+                 f"of {problem.n + 1} numbers (fewer directions, or a slice of lower dimension, shrink it)",
+                 JSON_NUMBER_BYTES * facets * (problem.n + 1))]
