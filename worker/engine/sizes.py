@@ -122,7 +122,9 @@ def _affine(problem: Problem, options: Options, batch: int) -> list[Need]:
     from .affine import CHUNK, VAL_SAMPLES
     N, n, m, p = problem.horizon, problem.n, problem.m, problem.p
     R = sum(tube_rows(problem)) + N * m
-    policy = 6 * (N * m) * (N * n)                       # K, its gradient and L-BFGS copies
+    # the lower-triangular K (half of (N m) x (N n)) as L-BFGS-B's variables: its 10 correction pairs and
+    # workspace (~25 copies of the variables), plus K, its gradient and the best policy in full
+    policy = 16 * (N * m) * (N * n)
     trajectories = 4 * max(VAL_SAMPLES, CHUNK) * N * (n + m + p)
     joint = 3 * R * R + 2 * R * N * (n + p) + (N * n) ** 2 if R <= 800 else 0
     return [*_ftbu(problem, options, batch),
