@@ -2,6 +2,7 @@
 
 - the precomputation cache: solve time of repeated ``chance`` queries on one n = 40 system, hits
   against misses (the tests check only that hits happen and skip the precomputation);
+- the first time-limited query of a fresh worker: how much of its limit it uses;
 - the anytime bound: what FTBU certifies on the n = 40 chain from x0 = 2.5 * ones (W* about 0.9836)
   and from the alternating state (W* about 0.9992) within a 1 s time limit, and how long the answer
   took, on the local pool and on a Dask ``LocalCluster`` (the tests check only that the answers are
@@ -43,6 +44,15 @@ def cache(url: str, repeats: int) -> None:
           f"median {1e3 * statistics.median(hits):.1f} ms; ratio {statistics.median(hits) / min(misses):.2f}")
 
 
+def first(url: str, label: str) -> None:
+    """The first time-limited query a fresh worker runs: it used to stop after a fifth of its limit (the
+    pilot's first run also paid one-time costs, so the final set was sized for far less time)."""
+    answer, wall = _post(url, timed_request(5.0))
+    res = answer["results"][0]
+    print(f"{label}: first query of a fresh worker, 5 s limit: answered in {wall:.2f} s ({res['status']}, "
+          f"{res['samples']:,} points, bound {res['lower_bound']:.4f})")
+
+
 def anytime(url: str, label: str) -> None:
     for name, x0 in (("2.5 * ones", X40_SLOW), ("alternating", X40)):
         answer, wall = _post(url, timed_request(1.0, x0=x0))
@@ -58,6 +68,7 @@ def main() -> None:
     print(f"# time limits: python {platform.python_version()} on {platform.machine()}")
     with tempfile.TemporaryDirectory() as tmp:
         with LiveServer(Path(tmp) / "pool") as server:
+            first(server.url, "pool")
             cache(server.url, args.repeats)
             anytime(server.url, "pool")
         from distributed import LocalCluster

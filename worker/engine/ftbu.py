@@ -159,11 +159,12 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
     rounding = factors * _ROUNDING
     t0 = time.perf_counter()
     pilot, m_pilot = est(_PILOT_STREAM, m0), m0
-    per_point = (time.perf_counter() - t0) / pilot.samples
+    first_s = time.perf_counter() - t0
+    per_point = first_s / pilot.samples
     rate = 0.5                                              # the slowest plausible rate (plain Monte Carlo)
     need = _final_size(pilot, m0, rate, tq, options, target, m0, cap)
     if (pilot.std_error > 0.0 and need > _MEASURE_RATE_ABOVE * m0
-            and time.perf_counter() + 4.0 * (time.perf_counter() - t0) < deadline):   # worth measuring the rate
+            and time.perf_counter() + 4.0 * first_s < deadline):   # worth measuring the rate
         small = pilot
         pilot, m_pilot = est(_PILOT2_STREAM, 4 * m0), 4 * m0
         rate = _MAX_RATE if pilot.std_error == 0.0 else float(
@@ -171,9 +172,16 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
         need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, None
-    budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
-    # never below the small pilot's size: the t margin assumes roughly normal randomization means
-    by_time = max(m0, _pow2(budget) // 2)
+    def fits(per_point: float) -> int:      # never below the small pilot's size: the t margin assumes
+        budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
+        return max(m0, _pow2(budget) // 2)  # roughly normal randomization means
+    by_time = fits(per_point)
+    if by_time < need:
+        # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
+        # pays one-time costs, imports and point generation: a 5 s query stopped after 0.96 s)
+        t1 = time.perf_counter()
+        est(_PILOT_STREAM, m0)
+        by_time = fits(min(per_point, (time.perf_counter() - t1) / (m0 * options.randomizations)))
     # and within the worker's memory budget (what the precomputation and its derived data leave)
     room = options.memory_mb * 2**20 - reserved_bytes
     by_memory = max(m0, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2)
