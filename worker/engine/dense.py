@@ -288,10 +288,59 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
     return out, grad
 
 
+_BLOCK = 16   # samples advanced together through the rows of L (each row of L read once per block)
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.ndarray) -> np.ndarray:
+    """The weights of :func:`_weights_grad` without gradients, ``_BLOCK`` samples at a time.
+
+    One sample at a time streams all of L (R^2 / 2 numbers) through the cache per sample; a block
+    takes each row of L for all its samples while the row is in the first-level cache.
+    """
+    M = pts.shape[0]
+    n = L.shape[0]
+    m = min(n, rank)
+    out = np.zeros(M)
+    y = np.zeros((_BLOCK, max(m, 1)))
+    w = np.empty(_BLOCK)
+    for start in range(0, M, _BLOCK):
+        nb = min(_BLOCK, M - start)
+        for s in range(nb):
+            w[s] = 1.0
+        for k in range(n):
+            alive = False
+            jm = min(k, rank)
+            for s in range(nb):
+                if not w[s] > 0.0:
+                    continue
+                acc = 0.0
+                for j in range(jm):
+                    acc += L[k, j] * y[s, j]
+                if k >= rank:                       # an exact check
+                    if not (lo[k] <= acc <= hi[k]):
+                        w[s] = 0.0
+                        continue
+                else:
+                    a = lo[k] - acc
+                    b = hi[k] - acc
+                    z, mass = truncated_draw(a, b, pts[start + s, k])
+                    if not mass > 0.0:
+                        w[s] = 0.0
+                        continue
+                    w[s] *= mass
+                    y[s, k] = min(max(z, a), b)
+                alive = True
+            if not alive:
+                break
+        for s in range(nb):
+            out[start + s] = w[s]
+    return out
+
+
 def weights(factor: Factor, points: np.ndarray) -> np.ndarray:
     """Weights (M,) at the factor's own plan."""
-    no_gradient = np.zeros((factor.rows, 0))
-    return _weights_grad(factor.L, factor.lo, factor.hi, factor.rank, no_gradient, np.ascontiguousarray(points))[0]
+    return _weights(factor.L, factor.lo, factor.hi, factor.rank, np.ascontiguousarray(points))
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
