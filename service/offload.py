@@ -64,7 +64,7 @@ class _GCPause:
 
     A decoded body is acyclic, yet decoding or validating one of a million small lists set off
     repeated full collections, 70-90% of the time, inside single C calls that hold the GIL (the
-    loop stalled 1.6-2.1 s for three such bodies).  Paused, nothing is missed: the next
+    loop stalled 1.0-2.6 s for three such bodies).  Paused, nothing is missed: the next
     collection runs as soon as the last parser finishes, and while parsers overlap without a
     break, the young objects are collected once every ``max_pause_s``.
     """
