@@ -57,3 +57,18 @@ def test_gradient_matches_central_differences_on_the_double_integrator() -> None
         down = run(packed(pre), X1, U - e.reshape(U.shape), pts, False)[0]
         fd = (np.log(up) - np.log(down)) / (2 * h)
         assert np.allclose(g[j], fd, rtol=1e-4, atol=1e-6), j
+
+
+def test_a_loose_interval_draws_untruncated_within_the_rounding_allowance() -> None:
+    """Past _LOOSE on both sides the mass is taken as 1: the mass left out (scipy) is under the 4 eps
+    the certificate allows per factor, and the draw is the plain inverse CDF; closer, the exact path."""
+    from worker.engine.ftbu import _ROUNDING
+    from worker.engine.kernel import _LOOSE, truncated_draw
+
+    assert 2.0 * ndtr(-_LOOSE) <= _ROUNDING
+    for u in (1e-9, 0.3, 0.5, 0.97):
+        z, mass = truncated_draw(-_LOOSE - 1e-9, _LOOSE + 1e-9, u)
+        assert mass == 1.0 and z == ndtri(u)
+        z, mass = truncated_draw(-3.0, _LOOSE + 1.0, u)
+        assert abs(mass - (ndtr(_LOOSE + 1.0) - ndtr(-3.0))) < 1e-15
+        assert abs(ndtr(z) - (ndtr(-3.0) + u * mass)) < 1e-12

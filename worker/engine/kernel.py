@@ -29,6 +29,7 @@ _cephes_ndtri: Any = numba.types.ExternalFunction("reachavoid_cephes_ndtri",
 """scipy.special's ndtri as a C function (its second argument is Cython's skip-dispatch flag)."""
 
 _SQRT2 = math.sqrt(2.0)
+_LOOSE = 8.5             # standard deviations: 2 Phi(-8.5) ~ 2e-17 < the 4 eps allowed per factor
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _CHUNK = 64
 FAST = {"reassoc", "contract", "nsz", "arcp"}
@@ -125,7 +126,12 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     """``(z, mass)``: the inverse-CDF draw at ``u`` of a standard normal restricted to ``[a, b]``, and ``P(a < Z < b)``.
 
     Both ends in the upper tail are mirrored into the lower one, where ``ndtr`` keeps its precision.
+    An interval reaching past ``_LOOSE`` on both sides (most safe-set rows of early steps) has the
+    mass 1 in double precision anyway (it is at least 1 - 2e-17, inside the rounding allowance per
+    factor) and the untruncated draw, without the two normal CDFs.
     """
+    if a < -_LOOSE and b > _LOOSE:
+        return _ndtri(u), 1.0
     if a > 0.0:
         pa = _ndtr(-b)
         mass = _ndtr(-a) - pa
