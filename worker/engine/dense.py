@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from .gaussian import Estimate, PointSet
-from .kernel import FAST, _ndtr, _pdf, truncated_draw
+from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw
 from .precompute import Precomputed
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
@@ -230,9 +230,12 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 @numba.njit(cache=True, fastmath=FAST)
 def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray,
                   pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU (G may have no columns).
+    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU.
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
+    A row whose interval reaches past ``_LOOSE`` on both sides has mass 1 and the untruncated draw
+    (:func:`~worker.engine.kernel.truncated_draw`): nothing of it depends on the plan (its terms are
+    below 1e-15), so its gradient is not formed and later rows sum only over the other rows.
     """
     M = pts.shape[0]
     n = L.shape[0]
@@ -243,10 +246,12 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
     dy = np.empty((n, P))
     dacc = np.empty(P)
     dlogw = np.empty(P)
+    active = np.empty(n, dtype=np.int64)      # the rows drawn so far whose draw depends on the plan
     for s in range(M):
         w = 1.0
         for p in range(P):
             dlogw[p] = 0.0
+        na = 0
         for k in range(n):
             acc = 0.0
             if k >= rank:
@@ -256,15 +261,21 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
                     w = 0.0
                     break
                 continue
-            for p in range(P):
-                dacc[p] = 0.0
             for j in range(k):
                 acc += L[k, j] * y[j]
-                for p in range(P):
-                    dacc[p] += L[k, j] * dy[j, p]
             a = lo[k] - acc
             b = hi[k] - acc
             u = pts[s, k]
+            if a < -_LOOSE and b > _LOOSE:
+                y[k] = min(max(_ndtri(u), a), b)
+                continue
+            for p in range(P):
+                dacc[p] = 0.0
+            for t in range(na):
+                j = active[t]
+                Lkj = L[k, j]
+                for p in range(P):
+                    dacc[p] += Lkj * dy[j, p]
             z, mass = truncated_draw(a, b, u)
             if not mass > 0.0:
                 w = 0.0
@@ -272,8 +283,6 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
             w *= mass
             z = min(max(z, a), b)
             y[k] = z
-            if P == 0:
-                continue
             fa = _pdf(a)
             fb = _pdf(b)
             fz = _pdf(z)
@@ -281,6 +290,8 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
                 d = G[k, p] - dacc[p]            # d a / dU = d b / dU
                 dlogw[p] += (fb - fa) * d / mass
                 dy[k, p] = (fa * (1.0 - u) + fb * u) * d / fz if fz > 0.0 else 0.0
+            active[na] = k
+            na += 1
         out[s] = w
         if w > 0.0:
             for p in range(P):
