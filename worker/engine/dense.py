@@ -126,12 +126,12 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
             s += c[k, j] * y[j]
         la = (a[k] - s) / ck
         lb = (b[k] - s) / ck
-        for i in range(k + 1, n):
+        for i in range(k + 1, n):      # the lower triangle only: rows are contiguous, columns are not
             c[i, k] /= ck
         for i in range(k + 1, n):
+            cik = c[i, k]
             for j in range(k + 1, i + 1):
-                c[i, j] -= c[i, k] * c[j, k]
-                c[j, i] = c[i, j]
+                c[i, j] -= cik * c[j, k]
         mass = best_mass
         if mass > 1e-300:
             y[k] = (_pdf(la) - _pdf(lb)) / mass
@@ -142,8 +142,6 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
         for j in range(k):
             c[k, j] /= ck
         c[k, k] = 1.0
-        for j in range(k + 1, n):
-            c[k, j] = 0.0
         a[k] /= ck
         b[k] /= ck
         scale[k] /= ck
@@ -155,7 +153,10 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
             slack = _DETERMINISTIC_SLACK * (1.0 + nearest) if math.isfinite(nearest) else 0.0
         a[k] += slack
         b[k] -= slack
-        for j in range(rank, n):
+        for j in range(rank, k + 1):
+            c[k, j] = 0.0
+    for k in range(n):         # the upper triangle was never kept up to date
+        for j in range(k + 1, n):
             c[k, j] = 0.0
     return c, a, b, perm, scale, rank
 
@@ -163,11 +164,15 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
 @numba.njit(cache=True)
 def _swap(c: np.ndarray, a: np.ndarray, b: np.ndarray, scale: np.ndarray, perm: np.ndarray, d: np.ndarray,
           k: int, i: int) -> None:
-    """Exchange rows (and columns) ``k`` and ``i`` of the working factorization."""
+    """Exchange variables ``k < i`` of the working factorization, whose symmetric part is kept in the
+    lower triangle: the finished columns of both rows, then the trailing block (as LAPACK's syswapr)."""
     n = c.shape[0]
-    for j in range(n):
+    for j in range(k):
         c[k, j], c[i, j] = c[i, j], c[k, j]
-    for j in range(n):
+    c[k, k], c[i, i] = c[i, i], c[k, k]
+    for j in range(k + 1, i):
+        c[j, k], c[i, j] = c[i, j], c[j, k]
+    for j in range(i + 1, n):
         c[j, k], c[j, i] = c[j, i], c[j, k]
     a[k], a[i] = a[i], a[k]
     b[k], b[i] = b[i], b[k]
