@@ -128,7 +128,9 @@ class Server(uvicorn.Server):
         grace = self.config.timeout_graceful_shutdown or 0.0
         when = asked + max(grace - self.stop_reserve_s, grace / 2) - time.monotonic()
         stop = getattr(state, "stop_work", None)
-        timer = asyncio.get_running_loop().call_later(max(0.0, when), stop) if stop is not None else None
+        loop = asyncio.get_running_loop()
+        # in a thread: each cancelled job is recorded in SQLite (a synced write), not on the loop
+        timer = loop.call_later(max(0.0, when), loop.run_in_executor, None, stop) if stop is not None else None
         try:
             await super().shutdown(sockets)
         finally:

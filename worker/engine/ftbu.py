@@ -172,9 +172,12 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
         need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, None
-    def fits(per_point: float) -> int:      # never below the small pilot's size: the t margin assumes
+
+    def fits(per_point: float) -> int:
+        """The largest power of two per randomization that fits in the time left at ``per_point`` seconds
+        a point, never below the small pilot's size (the t margin assumes roughly normal means)."""
         budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
-        return max(m0, _pow2(budget) // 2)  # roughly normal randomization means
+        return max(m0, _pow2(budget) // 2)
     by_time = fits(per_point)
     if by_time < need:
         # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
