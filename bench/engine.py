@@ -21,9 +21,9 @@ from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
 
 from worker import Box, Gaussian, Options, Problem, System, solve
-from worker.engine.montecarlo import monte_carlo
-from worker.engine.precompute import precompute
-from worker.engine.reference import X1, X2, chain, chain_problem
+from worker.engine.estimators.montecarlo import monte_carlo
+from worker.engine.model.reference import X1, X2, chain, chain_problem
+from worker.engine.support.precompute import precompute
 from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from worker import Options, solve
-from worker.engine.reference import double_integrator
+from worker.engine.model.reference import double_integrator
 from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"

@@ -24,8 +24,8 @@ import psutil
 
 from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
 from tests.test_hardening import _healthz_worst, _LimitedServer, _wait_for, big_system
-from worker.engine.reference import as_request, chain_problem
-from worker.engine.sizes import precompute_bytes
+from worker.engine.model.reference import as_request, chain_problem
+from worker.engine.support.sizes import precompute_bytes
 from worker.entry import build
 
 __all__ = ["report"]

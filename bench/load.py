@@ -36,7 +36,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from worker.engine.reference import X1, as_request, double_integrator
+from worker.engine.model.reference import X1, as_request, double_integrator
 
 ROOT = Path(__file__).resolve().parents[1]
 DI = as_request(double_integrator(), X1)

@@ -24,7 +24,7 @@ import numpy as np
 import scipy
 
 from worker import Gaussian, GaussianMixture, Laplace, Options, Problem, Samples, StudentT, System, Uniform, solve
-from worker.engine.reference import X1, double_integrator
+from worker.engine.model.reference import X1, double_integrator
 
 X0 = X1
 MIX_COV = 0.0075 * np.eye(2) - 0.0025 * np.array([[0.0, 1.0], [1.0, 0.0]])

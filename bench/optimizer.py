@@ -26,11 +26,11 @@ from scipy.optimize import minimize
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from worker import Box, Gaussian, Options, Problem, System, solve  # noqa: E402
-from worker.engine.dense import estimate_dense, prioritized, weights_grad  # noqa: E402
-from worker.engine.gaussian import point_set  # noqa: E402
-from worker.engine.montecarlo import monte_carlo  # noqa: E402
-from worker.engine.precompute import cached_precompute  # noqa: E402
-from worker.engine.reference import chain  # noqa: E402
+from worker.engine.estimators.dense import estimate_dense, prioritized, weights_grad  # noqa: E402
+from worker.engine.estimators.gaussian import point_set  # noqa: E402
+from worker.engine.estimators.montecarlo import monte_carlo  # noqa: E402
+from worker.engine.model.reference import chain  # noqa: E402
+from worker.engine.support.precompute import cached_precompute  # noqa: E402
 from worker.execution.threads import limit_blas_threads  # noqa: E402
 
 N = 12

@@ -31,8 +31,8 @@ from service.fanout import reach_set as fan_out
 from tests.service_support import LiveServer
 from worker import Options, solve
 from worker.engine import reach
-from worker.engine.montecarlo import monte_carlo
-from worker.engine.reference import as_request, cwh, double_integrator
+from worker.engine.estimators.montecarlo import monte_carlo
+from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.execution import PoolExecutor
 from worker.execution.threads import limit_blas_threads
 

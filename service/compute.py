@@ -12,8 +12,8 @@ from concurrent.futures import CancelledError
 from typing import Any
 
 from worker import entry
-from worker.engine.errors import InvalidProblem
-from worker.engine.problem import TimeLimitExceeded
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
 from . import fanout

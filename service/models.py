@@ -24,8 +24,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from worker.engine.disturbances import DISTURBANCES
-from worker.engine.options import Options as _EngineOptions
+from worker.engine.model.disturbances import DISTURBANCES
+from worker.engine.model.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",

@@ -11,7 +11,7 @@ per problem found, each naming its field.  Three passes:
 3. on the built objects: non-empty sets (an LP for a polytope, at most
    ``max_validation_lps`` of them), the given input_sequence inside the input set,
    the DP grid sizes, the worker memory the computation needs
-   (:mod:`worker.engine.sizes`, against ``worker_memory_mb``) and the response size.
+   (:mod:`worker.engine.support.sizes`, against ``worker_memory_mb``) and the response size.
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from worker.engine.disturbances import DISTURBANCES, disturbance_from_spec
-from worker.engine.dp import plan
-from worker.engine.errors import InvalidProblem
-from worker.engine.options import METHOD_OPTIONS, inapplicable
-from worker.engine.sets import Polytope
-from worker.engine.sizes import Need, needs, result_bytes
+from worker.engine.methods.dp import plan
+from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.options import METHOD_OPTIONS, inapplicable
+from worker.engine.model.sets import Polytope
+from worker.engine.support.sizes import Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
@@ -303,7 +303,7 @@ def _loc(dotted: str) -> Loc:
 
 
 def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
-    """The DP's grids as the engine will build them (:func:`worker.engine.dp.plan`) against the limits."""
+    """The DP's grids as the engine will build them (:func:`worker.engine.methods.dp.plan`) against the limits."""
     try:
         pl = plan(problem, options)
     except InvalidProblem as exc:

@@ -19,13 +19,13 @@ import httpx
 from service.app import create_app
 from service.server import Server, config
 from service.settings import Settings
-from worker.engine.reference import X1, as_request, chain_problem, double_integrator
+from worker.engine.model.reference import X1, as_request, chain_problem, double_integrator
 from worker.execution import QueueFull, Task
 
 ROOT = Path(__file__).resolve().parents[1]
 
 DI = as_request(double_integrator(), X1)
-"""The reference double integrator (:mod:`worker.engine.reference`) from x1 = (0.1, 0.9), as a request body."""
+"""The reference double integrator (:mod:`worker.engine.model.reference`) from x1 = (0.1, 0.9), as a request body."""
 
 def di_request(method: str = "chance", **options: Any) -> dict[str, Any]:
     body = copy.deepcopy(DI)

@@ -15,10 +15,10 @@ from scipy.stats import norm
 
 from tests.exact import allowed
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
-from worker.engine.affine import Policy, joint_bound
-from worker.engine.errors import InvalidProblem
-from worker.engine.precompute import cached_precompute
-from worker.engine.reference import CWH_X0, X1, X2, cwh, double_integrator
+from worker.engine.methods.affine import Policy, joint_bound
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.reference import CWH_X0, X1, X2, cwh, double_integrator
+from worker.engine.support.precompute import cached_precompute
 
 FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed
 
@@ -306,7 +306,7 @@ def test_api_end_to_end(tmp_path) -> None:
 
 def test_time_limit_returns_a_certified_policy() -> None:
     """A budget far too short for the search: still a policy, a bound below its Monte Carlo, time_limit."""
-    from worker.engine.reference import chain_problem
+    from worker.engine.model.reference import chain_problem
     problem = chain_problem(10, 1.5, 0.6)
     x0 = np.zeros(10)
     res = solve(problem, x0, "affine", Options(time_limit_s=0.3)).results[0]

@@ -1,4 +1,4 @@
-"""worker.engine.chance: Boole's bound against an independent propagation of means and variances,
+"""worker.engine.optimizers.chance: Boole's bound against an independent propagation of means and variances,
 and against plain Monte Carlo of the same plan (a lower bound must be below the truth)."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import time
 import numpy as np
 from scipy.stats import norm
 
-from worker.engine.chance import boole_bound, maximize_boole
-from worker.engine.precompute import precompute
-from worker.engine.reference import X1, double_integrator
+from worker.engine.model.reference import X1, double_integrator
+from worker.engine.optimizers.chance import boole_bound, maximize_boole
+from worker.engine.support.precompute import precompute
 
 DI = double_integrator()
 PLAN = np.r_[-np.ones(9), 0.76][:, None]        # about the optimal open-loop plan from x1

@@ -25,11 +25,11 @@ from worker import (
     Uniform,
     solve,
 )
-from worker.engine.disturbances import disturbance_from_spec
-from worker.engine.errors import InvalidProblem
-from worker.engine.ftbu import solve_open_loop
-from worker.engine.reference import X1, chain, double_integrator
-from worker.engine.sampled import clopper_pearson_lower, solve_sampled
+from worker.engine.estimators.sampled import clopper_pearson_lower, solve_sampled
+from worker.engine.methods.ftbu import solve_open_loop
+from worker.engine.model.disturbances import disturbance_from_spec
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.reference import X1, chain, double_integrator
 
 RNG_DATA = np.random.default_rng(12345)
 SAMPLE_DATA = RNG_DATA.normal(0.0, 0.1, (4000, 2))   # Samples: iid N(0, 0.01 I) rows

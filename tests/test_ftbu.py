@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from tests.independent import brute_monte_carlo
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
-from worker.engine.reference import X1, X2, double_integrator
+from worker.engine.model.reference import X1, X2, double_integrator
 
 
 def test_double_integrator_reference_points():

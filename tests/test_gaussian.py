@@ -10,10 +10,10 @@ from scipy.stats import norm
 
 from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
-from worker.engine.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
-from worker.engine.gaussian import estimate, genz, point_set
-from worker.engine.precompute import precompute
-from worker.engine.reference import X1, double_integrator
+from worker.engine.estimators.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
+from worker.engine.estimators.gaussian import estimate, genz, point_set
+from worker.engine.model.reference import X1, double_integrator
+from worker.engine.support.precompute import precompute
 
 ORDERS = ["time", "prioritized"]
 

@@ -23,8 +23,8 @@ import pytest
 
 from service import offload
 from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
-from worker.engine.cache import ByteCache
-from worker.engine.reference import as_request, chain_problem
+from worker.engine.model.reference import as_request, chain_problem
+from worker.engine.support.cache import ByteCache
 
 MEMORY_MB = 512
 

@@ -1,4 +1,4 @@
-"""worker.engine.inputs: feasible starting points, exact feasibility, and the optimizer on closed forms."""
+"""worker.engine.optimizers.inputs: feasible starting points, exact feasibility, and the optimizer on closed forms."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from worker.engine.inputs import interior_point, make_feasible, maximize
-from worker.engine.problem import Problem
-from worker.engine.reference import double_integrator
-from worker.engine.sets import Box, Polytope
+from worker.engine.model.problem import Problem
+from worker.engine.model.reference import double_integrator
+from worker.engine.model.sets import Box, Polytope
+from worker.engine.optimizers.inputs import interior_point, make_feasible, maximize
 
 DI = double_integrator()
 TRIANGLE = Polytope([[-1.0, 0.0], [0.0, -1.0], [1.0, 1.0]], [0.0, 0.0, 1.0])   # u >= 0, u_1 + u_2 <= 1

@@ -1,4 +1,4 @@
-"""worker.engine.kernel: the compiled normal functions against scipy, the weights of a one-variable
+"""worker.engine.estimators.kernel: the compiled normal functions against scipy, the weights of a one-variable
 problem against the exact mass, and the compiled forward-mode gradient against finite differences."""
 
 from __future__ import annotations
@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ndtr, ndtri
 
-from worker.engine.disturbances import Gaussian
-from worker.engine.gaussian import point_set
-from worker.engine.kernel import _ndtr, _ndtri, _pdf, packed, run
-from worker.engine.precompute import precompute
-from worker.engine.problem import Problem, System
-from worker.engine.reference import X1, double_integrator
-from worker.engine.sets import Box
+from worker.engine.estimators.gaussian import point_set
+from worker.engine.estimators.kernel import _ndtr, _ndtri, _pdf, packed, run
+from worker.engine.model.disturbances import Gaussian
+from worker.engine.model.problem import Problem, System
+from worker.engine.model.reference import X1, double_integrator
+from worker.engine.model.sets import Box
+from worker.engine.support.precompute import precompute
 
 
 def test_compiled_normal_functions_match_scipy() -> None:
@@ -62,8 +62,8 @@ def test_gradient_matches_central_differences_on_the_double_integrator() -> None
 def test_a_loose_interval_draws_untruncated_within_the_rounding_allowance() -> None:
     """Past _LOOSE on both sides the mass is taken as 1: the mass left out (scipy) is under the 4 eps
     the certificate allows per factor, and the draw is the plain inverse CDF; closer, the exact path."""
-    from worker.engine.ftbu import _ROUNDING
-    from worker.engine.kernel import _LOOSE, truncated_draw
+    from worker.engine.estimators.kernel import _LOOSE, truncated_draw
+    from worker.engine.methods.ftbu import _ROUNDING
 
     assert 2.0 * ndtr(-_LOOSE) <= _ROUNDING
     for u in (1e-9, 0.3, 0.5, 0.97):

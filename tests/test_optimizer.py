@@ -1,7 +1,7 @@
 """The FTBU optimizer: its start when Boole's bound is 0, its stopping rule, feasibility of its plans.
 
 Truths are computed here or in tests/exact.py: plain Monte Carlo simulated in this
-module from the matrices the test writes down (not worker.engine.montecarlo), exact
+module from the matrices the test writes down (not worker.engine.estimators.montecarlo), exact
 Gauss-Legendre probabilities of decoupled systems, means and covariances propagated
 here, closed forms, and linear programs posed here from those.
 """
@@ -17,10 +17,10 @@ from scipy.special import log_ndtr
 
 from tests.exact import Decoupled, gaussian
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
-from worker.engine.chance import max_margin_plan
-from worker.engine.inputs import frank_wolfe_gap, maximize
-from worker.engine.precompute import cached_precompute
-from worker.engine.reference import chain
+from worker.engine.model.reference import chain
+from worker.engine.optimizers.chance import max_margin_plan
+from worker.engine.optimizers.inputs import frank_wolfe_gap, maximize
+from worker.engine.support.precompute import cached_precompute
 
 # --------------------------------------------------------------------------- the 4-D chain where it stopped short
 

@@ -1,14 +1,14 @@
-"""worker.engine.precompute: the per-problem matrices against a dense construction written here."""
+"""worker.engine.support.precompute: the per-problem matrices against a dense construction written here."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from worker.engine.disturbances import Gaussian
-from worker.engine.precompute import cached_precompute, precompute
-from worker.engine.problem import Problem, System, TimeLimitExceeded
-from worker.engine.sets import Box, Polytope, intervals_of
+from worker.engine.model.disturbances import Gaussian
+from worker.engine.model.problem import Problem, System, TimeLimitExceeded
+from worker.engine.model.sets import Box, Polytope, intervals_of
+from worker.engine.support.precompute import cached_precompute, precompute
 
 N, n, m, p = 4, 3, 2, 2
 rng = np.random.default_rng(5)

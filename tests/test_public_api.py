@@ -13,7 +13,7 @@ import pytest
 import worker
 import worker.execution
 from service import client, models
-from worker.engine.disturbances import DISTURBANCES
+from worker.engine.model.disturbances import DISTURBANCES
 
 PUBLIC = {
     worker: ["Box", "Disturbance", "Gaussian", "GaussianMixture", "Laplace", "METHODS", "Options", "Polytope",

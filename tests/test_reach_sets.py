@@ -22,8 +22,8 @@ from service.client import Client, blend_plan
 from tests.service_support import LiveServer
 from worker import Box, Options, Polytope, Problem, solve
 from worker.engine import reach
-from worker.engine.errors import InvalidProblem
-from worker.engine.reference import as_request, cwh, double_integrator
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.reach_tasks import response
 
 THETA_CWH = 0.8

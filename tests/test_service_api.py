@@ -24,8 +24,8 @@ from service.models import Options as OptionsModel
 from service.settings import Settings
 from tests.service_support import InlineExecutor, di_request
 from worker import entry
-from worker.engine.errors import InvalidProblem
-from worker.engine.problem import Options, TimeLimitExceeded
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.problem import Options, TimeLimitExceeded
 from worker.execution import QueueFull, TaskTimeout, WorkerDied
 
 

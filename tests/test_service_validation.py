@@ -19,7 +19,7 @@ from service import models
 from service.app import create_app
 from service.settings import Settings
 from tests.service_support import DI, InlineExecutor, di_request, with_value
-from worker.engine.options import METHOD_OPTIONS
+from worker.engine.model.options import METHOD_OPTIONS
 
 
 @pytest.fixture(scope="module")

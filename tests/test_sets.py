@@ -1,4 +1,4 @@
-"""worker.engine.sets: membership, emptiness, bounding boxes and interval rows against direct computations."""
+"""worker.engine.model.sets: membership, emptiness, bounding boxes and interval rows against direct computations."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from worker.engine.errors import InvalidProblem
-from worker.engine.sets import Box, Polytope, intervals_of, stack_intervals
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.sets import Box, Polytope, intervals_of, stack_intervals
 
 # quarter-integers: exact in binary, so a point on a face is on it for every representation (the
 # polytope's membership test allows a relative 1e-12, which no other representation mimics)

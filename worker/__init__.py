@@ -2,7 +2,7 @@
 
 The front door is :func:`solve`; everything else is the problem model.  The
 names are loaded on first use (PEP 562), so importing a light submodule such as
-``worker.engine.options`` does not pull in scipy and the estimators.
+``worker.engine.model.options`` does not pull in scipy and the estimators.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .engine.disturbances import Disturbance, Gaussian, GaussianMixture, Laplace, Samples, StudentT, Uniform
-    from .engine.problem import Options, Problem, QueryResult, SolveResult, System, Timing
-    from .engine.sets import Box, Polytope
+    from .engine.model.disturbances import Disturbance, Gaussian, GaussianMixture, Laplace, Samples, StudentT, Uniform
+    from .engine.model.problem import Options, Problem, QueryResult, SolveResult, System, Timing
+    from .engine.model.sets import Box, Polytope
     from .engine.solve import METHODS, solve
 
 __all__ = ["Box", "Disturbance", "Gaussian", "GaussianMixture", "Laplace", "METHODS", "Options", "Polytope",
@@ -21,9 +21,9 @@ __all__ = ["Box", "Disturbance", "Gaussian", "GaussianMixture", "Laplace", "METH
 
 _HOME = {
     **dict.fromkeys(["Disturbance", "Gaussian", "GaussianMixture", "Laplace", "Samples", "StudentT", "Uniform"],
-                    "disturbances"),
-    **dict.fromkeys(["Options", "Problem", "QueryResult", "SolveResult", "System", "Timing"], "problem"),
-    **dict.fromkeys(["Box", "Polytope"], "sets"),
+                    "model.disturbances"),
+    **dict.fromkeys(["Options", "Problem", "QueryResult", "SolveResult", "System", "Timing"], "model.problem"),
+    **dict.fromkeys(["Box", "Polytope"], "model.sets"),
     **dict.fromkeys(["METHODS", "solve"], "solve"),
 }
 

@@ -5,10 +5,10 @@ The payload is a validated request as plain data (nested lists and numbers,
 
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
      "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
-     "input_sequence"?, "method", "options": {<worker.engine.problem.Options fields>}}
+     "input_sequence"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
-:class:`~worker.engine.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
+:class:`~worker.engine.model.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
 and returns a plain dict with no NaN or infinity anywhere.
 """
 
@@ -25,18 +25,18 @@ from typing import Any
 
 import numpy as np
 
-from .engine.cache import CACHE
-from .engine.disturbances import disturbance_from_spec
-from .engine.errors import InvalidProblem
-from .engine.problem import Options, Problem, System
-from .engine.sets import Box, ConvexSet, Polytope
-from .engine.sizes import needs
+from .engine.model.disturbances import disturbance_from_spec
+from .engine.model.errors import InvalidProblem
+from .engine.model.problem import Options, Problem, System
+from .engine.model.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
+from .engine.support.cache import CACHE
+from .engine.support.sizes import needs
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.ftbu", "worker.engine.dp", "worker.engine.affine",
-                  "worker.reach_tasks")
+ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
+                  "worker.engine.methods.affine", "worker.reach_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 
@@ -131,7 +131,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
-    evict ahead of this solve's estimated working set (:mod:`worker.engine.sizes`)."""
+    evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
     working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))

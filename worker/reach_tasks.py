@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from .engine import reach
-from .engine.problem import Options, Problem
-from .engine.sizes import Need, reach_result_bytes
+from .engine.model.problem import Options, Problem
+from .engine.support.sizes import Need, reach_result_bytes
 from .entry import build_problem, plain
 
 __all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
@@ -76,7 +76,7 @@ def response(rs: reach.ReachSet) -> dict[str, Any]:
 
 def check_reach(payload: Mapping[str, Any]) -> list[Need]:
     """What validation asks of the engine: the problem, threshold, method, slice and directions are usable
-    (:class:`~worker.engine.errors.InvalidProblem` naming the field otherwise); cheap, no solve.
+    (:class:`~worker.engine.model.errors.InvalidProblem` naming the field otherwise); cheap, no solve.
     Returns the response's estimated size (its hull grows steeply with the slice's dimension)."""
     problem, fr, _, _, _ = _parts(payload)
     D = reach.directions_for(fr, payload.get("directions", 20))

@@ -50,12 +50,12 @@ from scipy.linalg import null_space
 from scipy.spatial import ConvexHull, QhullError
 from scipy.stats import qmc
 
-from .chance import maximize_boole
-from .errors import InvalidProblem
-from .ftbu import solve_open_loop
-from .precompute import cached_precompute
-from .problem import Gaussian, Options, Problem, QueryResult, System
-from .sets import Polytope
+from .methods.ftbu import solve_open_loop
+from .model.errors import InvalidProblem
+from .model.problem import Gaussian, Options, Problem, QueryResult, System
+from .model.sets import Polytope
+from .optimizers.chance import maximize_boole
+from .support.precompute import cached_precompute
 
 __all__ = ["RESOLUTION", "Frame", "ReachSet", "Vertex", "Anchor", "directions_for", "find_anchor", "frame",
            "coordinate_slice", "hull", "reach_set", "shoot", "vertex_confidence"]
@@ -64,7 +64,7 @@ RESOLUTION = 2.0 ** -9     # ray search stops when the bracket is below this fra
 MAX_DIRECTIONS = 1024
 _RANK_TOL = 1e-9           # relative singular-value cut for slice ranks and degenerate hulls
 _SEARCH_POINTS = 256       # points per randomization for the search bounds (the final certificate has its own)
-_SIZE_SAFETY = 0.8         # the final certificate aims at a margin of 0.8 x tolerance (worker.engine.ftbu)
+_SIZE_SAFETY = 0.8         # the final certificate aims at a margin of 0.8 x tolerance (worker.engine.methods.ftbu)
 _UNBOUNDED_DOUBLINGS = 40  # a ray leaving no bounded S is doubled this often before being declared unbounded
 METHODS = ("ftbu", "chance")
 
@@ -247,7 +247,7 @@ def find_anchor(problem: Problem, fr: Frame, method: str, options: Options) -> A
 
 def _pull_inside(problem: Problem, fr: Frame, y: np.ndarray) -> np.ndarray:
     """``y`` moved towards S's Chebyshev centre in the slice until it lies in S (rounding at the edge)."""
-    from .inputs import interior_point
+    from .optimizers.inputs import interior_point
     centre = interior_point(dataclasses.replace(problem, input_set=Polytope(fr.Hy, fr.gy)))  # type: ignore[arg-type]
     lo, hi = 0.0, 1.0
     for _ in range(60):

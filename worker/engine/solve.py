@@ -7,8 +7,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .errors import InvalidProblem
-from .problem import Options, Problem, SolveResult, Timing
+from .model.errors import InvalidProblem
+from .model.problem import Options, Problem, SolveResult, Timing
 
 METHODS = ("ftbu", "chance", "dp", "affine")
 
@@ -42,18 +42,18 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
         input_sequence = U
     t0 = time.perf_counter()
     if method == "dp":
-        from .dp import solve_dp
+        from .methods.dp import solve_dp
         results, grid, hit, pre_s = solve_dp(problem, x0s, options, progress)
         timing = Timing(precompute_s=pre_s)
     elif method == "affine":
         if input_sequence is not None:
             raise InvalidProblem("input_sequence", "only for methods ftbu and chance (affine computes a policy)")
-        from .affine import solve_affine
+        from .methods.affine import solve_affine
         results, hit, pre_s = solve_affine(problem, x0s, options, progress)
         grid = None
         timing = Timing(precompute_s=pre_s)
     else:
-        from .ftbu import solve_open_loop
+        from .methods.ftbu import solve_open_loop
         results, hit, pre_s = solve_open_loop(problem, x0s, method, options, input_sequence, progress)
         grid = None
         timing = Timing(precompute_s=pre_s)

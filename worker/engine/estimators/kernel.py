@@ -19,7 +19,7 @@ import numba
 import numpy as np
 from numba.extending import get_cython_function_address
 
-from .precompute import Precomputed
+from ..support.precompute import Precomputed
 
 __all__ = ["Packed", "packed", "run"]
 

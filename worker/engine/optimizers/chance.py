@@ -18,10 +18,10 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
+from ..model.problem import Problem
+from ..model.sets import Polytope
+from ..support.precompute import Precomputed
 from .inputs import Outcome, box_bounds, interior_point, make_feasible, maximize
-from .precompute import Precomputed
-from .problem import Problem
-from .sets import Polytope
 
 __all__ = ["boole_bound", "maximize_boole", "max_margin_plan"]
 

@@ -10,7 +10,7 @@ r(x0, U); independent randomizations give its standard error.
 With a fixed point set the weight is a smooth function of U, and
 :func:`genz` also returns the exact gradient of log(mean weight) by forward
 differentiation through the recursion: the optimizer's surrogate where the
-prioritized estimator of :mod:`worker.engine.dense` does not apply.
+prioritized estimator of :mod:`worker.engine.estimators.dense` does not apply.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import numpy as np
 from scipy.stats import qmc
 from scipy.stats import t as student_t
 
+from ..support.precompute import Precomputed
 from .kernel import packed, run
-from .precompute import Precomputed
 
 __all__ = ["PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
 
@@ -58,7 +58,7 @@ def genz(pre: Precomputed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,
     """Genz weights for every point (shape (M,)) and, optionally, d log w / dU (shape (N*m, M)).
 
     ``U`` is N x m; the gradient is with respect to U flattened row-major.  The
-    recursion itself is the compiled loop of :mod:`worker.engine.kernel`.
+    recursion itself is the compiled loop of :mod:`worker.engine.estimators.kernel`.
     """
     return run(packed(pre), x0, U, points, gradient)
 

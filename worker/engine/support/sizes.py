@@ -15,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .problem import Options, Problem
-from .sets import intervals_of
+from ..model.problem import Options, Problem
+from ..model.sets import intervals_of
 
 __all__ = ["ESTIMATORS", "JSON_NUMBER_BYTES", "Need", "estimator", "hull_facets", "needs", "point_set_bytes",
            "pow2", "precompute_bytes", "reach_result_bytes", "result_bytes", "tube_rows"]
@@ -101,7 +101,7 @@ def _chance(problem: Problem, options: Options, batch: int) -> list[Need]:
 
 @estimator("ftbu")
 def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
-    from .disturbances import Gaussian
+    from ..model.disturbances import Gaussian
     if not isinstance(problem.system.disturbance, Gaussian):
         return _sampled(problem)
     dim = problem.horizon * problem.p
@@ -119,7 +119,7 @@ def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
 @estimator("affine")
 def _affine(problem: Problem, options: Options, batch: int) -> list[Need]:
     """FTBU's start plus the search's trajectories, the policy and the joint event's stacked rows."""
-    from .affine import CHUNK, VAL_SAMPLES
+    from ..methods.affine import CHUNK, VAL_SAMPLES
     N, n, m, p = problem.horizon, problem.n, problem.m, problem.p
     R = sum(tube_rows(problem)) + N * m
     # the lower-triangular K (half of (N m) x (N n)) as L-BFGS-B's variables: its 10 correction pairs and
@@ -135,7 +135,7 @@ def _affine(problem: Problem, options: Options, batch: int) -> list[Need]:
 
 def _sampled(problem: Problem) -> list[Need]:
     """Sampled FTBU: the optimizer's trajectories (draws and row values) and a certification chunk."""
-    from .sampled import _CHUNK, OPT_SAMPLES
+    from ..estimators.sampled import _CHUNK, OPT_SAMPLES
     Q, Np = sum(tube_rows(problem)), problem.horizon * problem.p
     return [Need("system", "sampled trajectories (20,000 x (tube rows + horizon x p)) and the "
                  "precomputation of the Gaussian warm start",
@@ -144,7 +144,7 @@ def _sampled(problem: Problem) -> list[Need]:
 
 @estimator("dp")
 def _dp(problem: Problem, options: Options, batch: int) -> list[Need]:
-    from .dp import plan
+    from ..methods.dp import plan
     return [Need("options.grid_spacing", "the DP grids (cells x work arrays) and its input grid",
                  plan(problem, options).nbytes)]
 
@@ -158,7 +158,7 @@ def result_bytes(problem: Problem, method: str, options: Options, batch: int) ->
         out.append(Need("horizon", "the policies (a feedback matrix of (horizon m) x (horizon n) numbers per "
                         "initial state)", batch * feedback))
     if method == "dp" and options.return_value_function:
-        from .dp import plan
+        from ..methods.dp import plan
         counts = plan(problem, options).grid.counts
         cells = counts[0] * (counts[1] if len(counts) > 1 else 1)
         out.append(Need("options.return_value_function", f"the value function on {cells:,} grid points",

@@ -20,7 +20,7 @@ from .options import Options
 from .sets import Box, ConvexSet, Polytope
 
 if TYPE_CHECKING:
-    from .dp import GridInfo
+    from ..methods.dp import GridInfo
 
 __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
            "SolveResult", "Timing", "PSD_TOL", "TimeLimitExceeded"]
@@ -186,4 +186,4 @@ class SolveResult:
     timing: Timing
     cache_hit: bool
     cache_key: str
-    grid: GridInfo | None = None           # DP only: the grid actually used (worker.engine.dp.GridInfo)
+    grid: GridInfo | None = None           # DP only: the grid actually used (worker.engine.methods.dp.GridInfo)

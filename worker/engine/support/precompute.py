@@ -1,4 +1,4 @@
-"""Per-problem precomputation, kept in the worker's byte-bounded cache (:mod:`worker.engine.cache`).
+"""Per-problem precomputation, kept in the worker's byte-bounded cache (:mod:`worker.engine.support.cache`).
 
 Everything here depends on (system, horizon, sets) only, never on x0 or U, so
 one :class:`Precomputed` serves every query on the same problem.  For step k
@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from ..model.disturbances import Gaussian
+from ..model.errors import InvalidProblem
+from ..model.problem import Problem, TimeLimitExceeded
+from ..model.sets import Intervals, intervals_of
 from .cache import CACHE, nbytes
-from .disturbances import Gaussian
-from .errors import InvalidProblem
-from .problem import Problem, TimeLimitExceeded
-from .sets import Intervals, intervals_of
 from .sizes import precompute_bytes
 
 __all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "held_bytes"]
@@ -129,7 +129,7 @@ def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
     """Build the per-problem matrices (O(N (n^3 + q n r)), no nN x nN factorization).
 
     Past ``deadline`` (a ``time.perf_counter()`` value) it stops between steps with
-    :class:`~worker.engine.problem.TimeLimitExceeded`.
+    :class:`~worker.engine.model.problem.TimeLimitExceeded`.
     """
     t0 = time.perf_counter()
     d = problem.system.disturbance
@@ -171,7 +171,7 @@ def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
 def cached_precompute(problem: Problem, deadline: float | None = None) -> tuple[Precomputed, bool]:
     """The precomputation for ``problem`` from the worker's cache, else built (by ``deadline``); (value, hit).
 
-    The entry is sized by :func:`worker.engine.sizes.precompute_bytes`, which counts the data
+    The entry is sized by :func:`worker.engine.support.sizes.precompute_bytes`, which counts the data
     derived from it later (packed kernel arrays, the row covariance).
     """
     return CACHE.get_or_build(("precompute", problem.key()), lambda: precompute(problem, deadline),

@@ -15,7 +15,7 @@ Per initial state:
 3. Maximize the log of the mean of a smoothed indicator, prod_i sigmoid(margin_i / h_i)
    over both sides of each row, with bandwidth h_i shrinking over ``_BANDWIDTHS``
    times the row's noise standard deviation (L-BFGS-B / SLSQP via
-   :func:`worker.engine.inputs.maximize`), then a pattern search on the *unsmoothed*
+   :func:`worker.engine.optimizers.inputs.maximize`), then a pattern search on the *unsmoothed*
    empirical count (the true objective on these draws is piecewise constant).
 4. Certify on fresh, independent trajectories: k hits of n give the exact one-sided
    Clopper-Pearson bound ``beta.ppf(1 - confidence, k, n - k + 1)``.  n is sized so
@@ -40,15 +40,15 @@ import numpy as np
 from scipy.special import expit, logsumexp
 from scipy.stats import beta, norm
 
-from .batch import run_batch
-from .cache import CACHE
-from .chance import maximize_boole
-from .disturbances import Gaussian, Samples
-from .errors import InvalidProblem
-from .inputs import interior_point, make_feasible, maximize
-from .precompute import cached_precompute
-from .problem import Options, Problem, QueryResult, System
-from .sets import intervals_of, stack_intervals
+from ..model.disturbances import Gaussian, Samples
+from ..model.errors import InvalidProblem
+from ..model.problem import Options, Problem, QueryResult, System
+from ..model.sets import intervals_of, stack_intervals
+from ..optimizers.chance import maximize_boole
+from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support.batch import run_batch
+from ..support.cache import CACHE
+from ..support.precompute import cached_precompute
 
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
 
@@ -286,7 +286,7 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
                   progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU by sampling for a batch of initial states sharing one set of optimizer draws.
 
-    Same signature and return as :func:`worker.engine.ftbu.solve_open_loop`; works for every
+    Same signature and return as :func:`worker.engine.methods.ftbu.solve_open_loop`; works for every
     disturbance type (the Gaussian one included, for comparison with its exact estimator).
     """
     if method == "chance":

@@ -5,7 +5,7 @@ The policy is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the observed innov
 identity on the input set U that maps everything into U (clipping for a box, a radial
 pull toward the Chebyshev centre for a polytope).  Per initial state:
 
-1. The open-loop FTBU plan and its certificate (:mod:`worker.engine.ftbu`): K = 0.
+1. The open-loop FTBU plan and its certificate (:mod:`worker.engine.methods.ftbu`): K = 0.
 2. A search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once): finite-horizon
    LQR gains on the deviation from the nominal trajectory (state weights from the tube's
    interval rows, an input weight ``rho`` on a log grid), converted *exactly* to innovation
@@ -40,17 +40,17 @@ from scipy.optimize import minimize
 from scipy.special import expit, logsumexp
 from scipy.stats import norm
 
-from .batch import run_batch
-from .dense import MAX_ROWS, estimate_dense, factor_rows
-from .errors import InvalidProblem
+from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
+from ..estimators.gaussian import Estimate
+from ..estimators.montecarlo import MonteCarlo
+from ..estimators.sampled import clopper_pearson_lower
+from ..model.errors import InvalidProblem
+from ..model.problem import Gaussian, Options, Problem, QueryResult
+from ..model.sets import Box, Intervals, Polytope, intervals_of
+from ..optimizers.inputs import interior_point
+from ..support.batch import run_batch
+from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import _Points, certify_estimator, solve_open_loop
-from .gaussian import Estimate
-from .inputs import interior_point
-from .montecarlo import MonteCarlo
-from .precompute import Precomputed, cached_precompute, held_bytes
-from .problem import Gaussian, Options, Problem, QueryResult
-from .sampled import clopper_pearson_lower
-from .sets import Box, Intervals, Polytope, intervals_of
 
 __all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
            "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
@@ -452,7 +452,7 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
 
     Rows with zero variance are checked exactly here; the rest usually have a singular covariance
     (more rows than noise dimensions), which the prioritized factorization turns into exact
-    checks on the rows that depend on earlier ones (:func:`worker.engine.dense.factor_rows`).
+    checks on the rows that depend on earlier ones (:func:`worker.engine.estimators.dense.factor_rows`).
     """
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)

@@ -19,7 +19,7 @@ The grid covers the bounding box of the tube padded by the kernel radius
 (``disturbance_sigmas`` standard deviations of F_k w per coordinate): a mean
 that leaves the sets still has mass inside them, so V_k > 0 just outside.
 
-Non-Gaussian disturbances (:mod:`worker.engine.disturbances`) supply their own kernel
+Non-Gaussian disturbances (:mod:`worker.engine.model.disturbances`) supply their own kernel
 of F_k (w - mean): exact per-axis CDF differences for Laplace and Uniform with a
 diagonal F_k (separable), otherwise a histogram of 2^20 fixed-seed Monte Carlo
 draws of F_k w (all rows for ``Samples``), truncated at the type's
@@ -45,11 +45,11 @@ from scipy import ndimage
 from scipy.signal import fftconvolve
 from scipy.special import ndtr
 
-from .cache import CACHE
-from .disturbances import Disturbance, Gaussian, GridKernel, Laplace, Uniform, psd_sqrt
-from .errors import InvalidProblem
-from .problem import Options, Problem, QueryResult, TimeLimitExceeded
-from .sets import Box, ConvexSet, Polytope, intervals_of
+from ..model.disturbances import Disturbance, Gaussian, GridKernel, Laplace, Uniform, psd_sqrt
+from ..model.errors import InvalidProblem
+from ..model.problem import Options, Problem, QueryResult, TimeLimitExceeded
+from ..model.sets import Box, ConvexSet, Polytope, intervals_of
+from ..support.cache import CACHE
 
 __all__ = ["MAX_STATE_DIM", "DPPolicy", "GridInfo", "Plan", "clear_cache", "dp_policy", "grid_counts", "plan",
            "solve_dp"]
@@ -504,7 +504,7 @@ def _cache_key(problem: Problem, options: Options) -> tuple:
 
 def _cached(problem: Problem, options: Options, keep_all: bool,
             progress: Progress | None) -> tuple[_Solution, bool]:
-    """The solution from the worker's cache (:mod:`worker.engine.cache`), else solved and kept if it fits."""
+    """The solution from the worker's cache (:mod:`worker.engine.support.cache`), else solved and kept if it fits."""
     key = ("dp", *_cache_key(problem, options))
     sol = CACHE.get(key)
     if sol is not None and (sol.complete or not keep_all):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .problem import Problem
+from ..model.problem import Problem
 
 __all__ = ["MonteCarlo", "monte_carlo"]
 

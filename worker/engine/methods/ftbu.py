@@ -9,7 +9,7 @@ Per initial state:
    within the tolerance of 1.  When Boole's bound is 0 (its maximizer then says
    little) the plan with the largest smallest normalized margin (an LP) is a
    second start, and the better of the two by the fixed-sample objective wins.
-   The surrogate is the prioritized recursion of :mod:`worker.engine.dense` in
+   The surrogate is the prioritized recursion of :mod:`worker.engine.estimators.dense` in
    the ordering chosen at the start, else the time-ordered one.  The optimizer
    stops when the Frank-Wolfe gap (for a concave objective, a bound on what is
    left to gain) can no longer move the probability by a tenth of the tolerance.
@@ -30,17 +30,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .batch import run_batch
-from .cache import CACHE
-from .chance import boole_bound, max_margin_plan, maximize_boole
-from .dense import estimate_dense, prioritized, weights_grad
-from .disturbances import Gaussian
-from .errors import InvalidProblem
-from .gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
-from .inputs import interior_point, make_feasible, maximize
-from .precompute import Precomputed, cached_precompute, held_bytes
-from .problem import Options, Problem, QueryResult
-from .sizes import point_set_bytes
+from ..estimators.dense import estimate_dense, prioritized, weights_grad
+from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
+from ..model.disturbances import Gaussian
+from ..model.errors import InvalidProblem
+from ..model.problem import Options, Problem, QueryResult
+from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
+from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support.batch import run_batch
+from ..support.cache import CACHE
+from ..support.precompute import Precomputed, cached_precompute, held_bytes
+from ..support.sizes import point_set_bytes
 
 __all__ = ["solve_open_loop", "certify", "certify_estimator", "unseen_share"]
 
@@ -63,7 +63,7 @@ class _Points:
 
     Streams keep the optimizer's points independent of the certification points;
     reusing a stream across queries is harmless (each bound is valid on its own).
-    They live in the worker's byte-bounded cache (:mod:`worker.engine.cache`).
+    They live in the worker's byte-bounded cache (:mod:`worker.engine.support.cache`).
     """
 
     def __init__(self, options: Options) -> None:
@@ -320,10 +320,10 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
                     progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU or chance for a batch of initial states sharing one precomputation and point sets.
 
-    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.sampled.solve_sampled`).
+    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.estimators.sampled.solve_sampled`).
     """
     if not isinstance(problem.system.disturbance, Gaussian):
-        from .sampled import solve_sampled
+        from ..estimators.sampled import solve_sampled
         return solve_sampled(problem, x0s, method, options, given, progress)
     start = time.perf_counter()
     pre, hit = cached_precompute(problem, start + options.time_limit_s)

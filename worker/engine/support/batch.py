@@ -7,8 +7,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .montecarlo import monte_carlo
-from .problem import Options, Problem, QueryResult
+from ..estimators.montecarlo import monte_carlo
+from ..model.problem import Options, Problem, QueryResult
 
 __all__ = ["run_batch"]
 

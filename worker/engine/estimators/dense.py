@@ -8,7 +8,7 @@ prioritization) puts the tight constraints (usually the target at step N)
 first, where they are integrated exactly, instead of last as in time order.
 Measured on the reference cases this cuts the standard error by 20-700x at the
 same number of points, which is why certification uses it; the optimizer keeps
-the time-ordered recursion (:mod:`worker.engine.kernel`), whose exact gradients need
+the time-ordered recursion (:mod:`worker.engine.estimators.kernel`), whose exact gradients need
 a fixed ordering.
 
 The ordering depends on (x0, U), so the permuted Cholesky factor is rebuilt
@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ..support.precompute import Precomputed
 from .gaussian import Estimate, PointSet
 from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw
-from .precompute import Precomputed
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
            "estimate_dense"]
@@ -239,7 +239,7 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
     A row whose interval reaches past ``_LOOSE`` on both sides has mass 1 and the untruncated draw
-    (:func:`~worker.engine.kernel.truncated_draw`): nothing of it depends on the plan (its terms are
+    (:func:`~worker.engine.estimators.kernel.truncated_draw`): nothing of it depends on the plan (its terms are
     below 1e-15), so its gradient is not formed and later rows sum only over the other rows.
     """
     M = pts.shape[0]

@@ -5,7 +5,7 @@ models and validation derive the list of types and the shape of every field
 from it (``FIELDS``).  Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
 input), ``mean_vector()`` and ``covariance()`` (the moments; the moment-matched
 Gaussian warm-starts the sampled FTBU); every type but :class:`Gaussian` (whose DP
-kernel is Gaussian quadrature in :mod:`worker.engine.dp`) has, for grid DP, ``kernel_extent`` and
+kernel is Gaussian quadrature in :mod:`worker.engine.methods.dp`) has, for grid DP, ``kernel_extent`` and
 ``grid_masses``: the cell masses of ``F (w - mean_vector())`` on grid offsets.
 Cell masses are exact CDF differences where a closed form exists (Laplace and
 Uniform coordinates mapped by a diagonal F: a separable kernel), otherwise a
@@ -439,7 +439,7 @@ class Samples:
     """The empirical distribution of ``samples`` (S x p, one row per iid draw, S >= MIN_SAMPLES).
 
     ``sample`` resamples rows with replacement; the sampled FTBU instead certifies
-    on held-out rows (see :mod:`worker.engine.sampled`).
+    on held-out rows (see :mod:`worker.engine.estimators.sampled`).
     """
 
     type: ClassVar[str] = "samples"

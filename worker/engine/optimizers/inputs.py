@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linprog, minimize
 
-from .errors import InvalidProblem
-from .problem import Problem
-from .sets import Box, Polytope
+from ..model.errors import InvalidProblem
+from ..model.problem import Problem
+from ..model.sets import Box, Polytope
 
 __all__ = ["Outcome", "Negligible", "maximize", "frank_wolfe_gap", "box_bounds", "make_feasible", "interior_point"]
 
