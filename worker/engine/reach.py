@@ -55,6 +55,7 @@ from .model.errors import InvalidProblem
 from .model.problem import Gaussian, Options, Problem, QueryResult, System
 from .model.sets import Polytope
 from .optimizers.chance import maximize_boole
+from .support import stop
 from .support.precompute import cached_precompute
 
 __all__ = ["RESOLUTION", "Frame", "ReachSet", "Vertex", "Anchor", "directions_for", "find_anchor", "frame",
@@ -294,7 +295,7 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
     evaluations = 0
     step = tol
     while gallop and lo.t + step < hi:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return lo, evaluations, True
         out = trial(lo.t + step)
         evaluations += 1
@@ -308,7 +309,7 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
         if top.score >= threshold:
             return top, evaluations, False
     while hi - lo.t > tol:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return lo, evaluations, True
         mid = trial(0.5 * (lo.t + hi))
         evaluations += 1
@@ -409,7 +410,7 @@ def _bracket(ray: _Ray, threshold: float, method: str) -> tuple[float, str]:
     the last one tried (status "unbounded": the set may go on)."""
     t = 1.0 + float(np.abs(ray.a).max())
     for _ in range(_UNBOUNDED_DOUBLINGS):
-        if time.perf_counter() > ray.deadline:
+        if stop.past(ray.deadline):
             break
         if (ray.boole(t) if method == "chance" else ray.ftbu(t)).score < threshold:
             return t, "boundary"
@@ -479,7 +480,7 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
     done = [0]
 
     def ray(i: int) -> Vertex | None:
-        if time.perf_counter() > deadline:       # out of time: no vertex on this ray
+        if stop.past(deadline):       # out of time: no vertex on this ray
             return None
         v = shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
         done[0] += 1

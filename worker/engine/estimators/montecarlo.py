@@ -7,12 +7,13 @@ tests and users can check every returned bound against it.
 
 from __future__ import annotations
 
-import time
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..model.problem import Problem
+from ..support import stop
 
 __all__ = ["MonteCarlo", "monte_carlo"]
 
@@ -42,7 +43,7 @@ def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, s
     done = 0
     d = problem.system.disturbance
     chunk = max(256, min(chunk, _CHUNK_ENTRIES // (problem.horizon * problem.n)))   # a chunk stays short
-    while done < samples and (deadline is None or done == 0 or time.perf_counter() < deadline):
+    while done < samples and (done == 0 or not stop.past(math.inf if deadline is None else deadline)):
         size = min(chunk, samples - done)
         x = np.tile(x0, (size, 1))
         ok = np.ones(size, dtype=bool)

@@ -46,6 +46,7 @@ from ..model.problem import Options, Problem, QueryResult, System
 from ..model.sets import intervals_of, stack_intervals
 from ..optimizers.chance import maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support import stop
 from ..support.batch import run_batch
 from ..support.cache import CACHE
 from ..support.precompute import cached_precompute
@@ -185,7 +186,7 @@ def _polish(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, dead
         improved = False
         for i in range(flat.size):
             for sign in (1.0, -1.0):
-                if time.perf_counter() > deadline:
+                if stop.past(deadline):
                     return flat.reshape(U.shape), True
                 trial = flat.copy()
                 trial[i] += sign * step[i]

@@ -31,6 +31,7 @@ The search space and its stages are measured choices: see ``docs/affine.md``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
 from ..model.sets import Box, Intervals, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
+from ..support import stop
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import _Points, certify_estimator, solve_open_loop
@@ -172,21 +174,26 @@ def _run(problem: Problem, tube: list[Intervals], x0: np.ndarray, offsets: np.nd
 
 
 def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, samples: int,
-                            seed: int = 0) -> MonteCarlo:
-    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
-    hits = _count(problem, x0, policy, samples, np.random.default_rng(seed))
-    p = hits / samples
-    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
+                            seed: int = 0, deadline: float = math.inf) -> MonteCarlo:
+    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check); past ``deadline`` it
+    stops after the current chunk and reports the trajectories drawn."""
+    hits, done = _count(problem, x0, policy, samples, np.random.default_rng(seed), deadline)
+    p = hits / max(done, 1)
+    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / max(done, 1))), done)
 
 
-def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator) -> int:
+def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator,
+           deadline: float = math.inf) -> tuple[int, int]:
+    """(hits, trajectories simulated): ``samples``, or fewer when stopped (past ``deadline`` or the task's
+    stop, after at least one chunk; the stopping time never depends on the hits)."""
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
-        return 0
-    hits = 0
-    for start in range(0, samples, CHUNK):
-        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
-        hits += int(simulate(problem, x0, policy, E)[0].sum())
-    return hits
+        return 0, samples
+    hits = done = 0
+    while done < samples and not (done and stop.past(deadline)):
+        size = min(CHUNK, samples - done)
+        hits += int(simulate(problem, x0, policy, draw_innovations(problem, rng, size))[0].sum())
+        done += size
+    return hits, done
 
 
 # --- the structured gain family ---------------------------------------------------------------
@@ -282,7 +289,7 @@ def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centr
             improved = False
             for i in range(flat.size):
                 for sign in (1.0, -1.0):
-                    if time.perf_counter() > deadline:
+                    if stop.past(deadline):
                         return Policy(flat.reshape(d.shape), policy.feedback), hits
                     trial = flat.copy()
                     trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
@@ -325,7 +332,7 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
         return z[:nd].reshape(N, m), K
 
     def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             raise _Stop
         d, K = unpack(z)
         V = d.ravel() + Ef @ K.T                                     # (S, N m)
@@ -392,7 +399,7 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
         hits = search.score(pol.offsets, _linear_part(pol, E))
         search.consider(pol, hits)
         scored.append((hits, float(rho), pol))
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return search, ol_hits, True
     hits, _rho, start = max(scored, key=lambda t: t[0])
     if isinstance(problem.input_set, Box):
@@ -401,7 +408,7 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
     else:
         polished, h = _pattern(search, start, hits, half, centre, deadline)
         search.consider(polished, h)
-    return search, ol_hits, time.perf_counter() > deadline
+    return search, ol_hits, stop.past(deadline)
 
 
 # --- certificates --------------------------------------------------------------------------------
@@ -491,7 +498,7 @@ def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Policy, options: 
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
     n = int(min(need, max(_MIN_CERT, budget)))
     rng = np.random.default_rng(np.random.SeedSequence([options.seed, _SAT_STREAM, index]))
-    hits = _count(problem, x0, policy, n, rng)
+    hits, n = _count(problem, x0, policy, n, rng, deadline)
     return clopper_pearson_lower(hits, n, confidence), hits / n, n, n < need
 
 
@@ -589,6 +596,10 @@ def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
             pol = res.policy
             assert pol is not None
             mc = closed_loop_monte_carlo(problem, x0, Policy(np.array(pol["offsets"]), np.array(pol["feedback"])),
-                                         options.mc_samples, seed=options.seed + 7)
+                                         options.mc_samples, seed=options.seed + 7,
+                                         deadline=start + options.time_limit_s)
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+            if mc.samples < options.mc_samples:
+                res.message = (f"{res.message or ''}; the Monte Carlo check stopped at the time limit after "
+                               f"{mc.samples} of {options.mc_samples} trajectories").lstrip("; ")
     return results, hit, pre_s

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,8 +48,9 @@ from scipy.special import ndtr
 
 from ..model.disturbances import Disturbance, Gaussian, GridKernel, Laplace, Uniform, psd_sqrt
 from ..model.errors import InvalidProblem
-from ..model.problem import Options, Problem, QueryResult, TimeLimitExceeded
+from ..model.problem import Options, Problem, QueryResult
 from ..model.sets import Box, ConvexSet, Polytope, intervals_of
+from ..support import stop
 from ..support.cache import CACHE
 
 __all__ = ["MAX_STATE_DIM", "DPPolicy", "GridInfo", "Plan", "clear_cache", "dp_policy", "grid_counts", "plan",
@@ -338,8 +340,10 @@ def _coverage(s: ConvexSet, grid: _Grid) -> np.ndarray:
 # --------------------------------------------------------------------------- the recursion
 
 def _step(Vb: np.ndarray, weight: np.ndarray, grid: _Grid, A: np.ndarray, B: np.ndarray, shift: np.ndarray,
-          inputs: np.ndarray) -> np.ndarray:
-    """``weight(x) * max_u Vb(A x + B u + shift)`` on the grid, computed on the box where weight > 0."""
+          inputs: np.ndarray, deadline: float = math.inf) -> np.ndarray | None:
+    """``weight(x) * max_u Vb(A x + B u + shift)`` on the grid, computed on the box where weight > 0;
+    None when stopped inside the step (past ``deadline`` or cancelled: checked after each input's pass
+    over the grid, one interpolation of the step's box)."""
     out = np.zeros(grid.counts)
     nz = np.nonzero(weight)
     if nz[0].size == 0:
@@ -354,6 +358,8 @@ def _step(Vb: np.ndarray, weight: np.ndarray, grid: _Grid, A: np.ndarray, B: np.
     acc = np.zeros(shape)
     tmp = np.empty(shape)
     for u in inputs:
+        if stop.past(deadline):
+            return None
         ndimage.affine_transform(Vb, matrix, offset=base + (B @ u) / h, output_shape=shape, output=tmp,
                                  order=1, mode="constant", cval=0.0, prefilter=False)
         np.maximum(acc, tmp, out=acc)
@@ -462,10 +468,12 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
     V = _coverage(problem.tube[N - 1], grid)
     weight_key, weight = None, None
     deadline = t0 + options.time_limit_s
+    def stopped(k: int) -> Exception:
+        return stop.stopped(f"the DP did not finish within time_limit_s = {options.time_limit_s:g} s "
+                            f"({N - 1 - k} of {N} steps done); use a coarser grid or a longer limit")
     for k in range(N - 1, -1, -1):
-        if time.perf_counter() > deadline:
-            raise TimeLimitExceeded(f"the DP did not finish within time_limit_s = {options.time_limit_s:g} s "
-                                    f"({N - 1 - k} of {N} steps done); use a coarser grid or a longer limit")
+        if stop.past(deadline):
+            raise stopped(k)
         Vb = step_kernels[k].blur(V)
         if keep_all or k == 0:
             blurred[k] = Vb
@@ -474,7 +482,10 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
             if s.key() != weight_key:
                 weight_key, weight = s.key(), _coverage(s, grid)
             assert weight is not None
-            V = _step(Vb, weight, grid, problem.As[k], problem.Bs[k], shifts[k], inputs)
+            stepped = _step(Vb, weight, grid, problem.As[k], problem.Bs[k], shifts[k], inputs, deadline)
+            if stepped is None:
+                raise stopped(k)
+            V = stepped
         if progress is not None:
             progress(0.9 * (N - k) / N)
     info = GridInfo(

@@ -9,7 +9,6 @@ the input constraints by rounding.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +19,7 @@ from scipy.optimize import linprog, minimize
 from ..model.errors import InvalidProblem
 from ..model.problem import Problem
 from ..model.sets import Box, Polytope
+from ..support import stop
 
 __all__ = ["Outcome", "Negligible", "maximize", "frank_wolfe_gap", "box_bounds", "make_feasible", "interior_point"]
 
@@ -163,7 +163,7 @@ def maximize(problem: Problem, fun: Objective, U0: np.ndarray, max_iter: int, de
                 raise _Converged
 
     def neg(xf: np.ndarray) -> tuple[float, np.ndarray]:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             raise _Deadline
         f, g = fun(xf.reshape(N, m))
         g = np.asarray(g, dtype=float).ravel()

@@ -14,6 +14,7 @@ one :class:`Precomputed` serves every query on the same problem.  For step k
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,8 +24,9 @@ import numpy as np
 
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
-from ..model.problem import Problem, TimeLimitExceeded
+from ..model.problem import Problem
 from ..model.sets import Intervals, intervals_of
+from . import stop
 from .cache import CACHE, nbytes
 from .sizes import precompute_bytes
 
@@ -120,16 +122,16 @@ def _step(A: np.ndarray, B: np.ndarray, F: np.ndarray, mu: np.ndarray, L: np.nda
 
 
 def _check_time(deadline: float | None, k: int, N: int) -> None:
-    if deadline is not None and time.perf_counter() > deadline:
-        raise TimeLimitExceeded(f"the precomputation did not finish within the time limit ({k} of {N} steps "
-                                "done); allow a longer time_limit_s")
+    if stop.past(math.inf if deadline is None else deadline):
+        raise stop.stopped(f"the precomputation did not finish within the time limit ({k} of {N} steps "
+                           "done); allow a longer time_limit_s")
 
 
 def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
     """Build the per-problem matrices (O(N (n^3 + q n r)), no nN x nN factorization).
 
     Past ``deadline`` (a ``time.perf_counter()`` value) it stops between steps with
-    :class:`~worker.engine.model.problem.TimeLimitExceeded`.
+    :class:`~worker.engine.model.problem.TimeLimitExceeded` (:class:`.stop.Cancelled` when cancelled).
     """
     t0 = time.perf_counter()
     d = problem.system.disturbance
