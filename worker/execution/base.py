@@ -10,8 +10,14 @@ A task's future ends in one of::
     result               what ``fn`` returned (plain data)
     TaskTimeout          it outlived its timeout; its worker was killed and replaced
     WorkerDied           the worker process died under it (signal, os._exit, OOM kill)
-    CancelledError       it was cancelled (a running task's worker is killed and replaced)
+    CancelledError       it was cancelled: a running task is told to stop (its cancel flag, which the
+                         engine checks: :mod:`worker.engine.support.stop`) and its worker lives on;
+                         only one still running ``stop_grace_s`` later has its worker killed
     any other exception  raised by ``fn`` itself (pickled back from the worker)
+
+A task's ``freed`` future is done once no worker runs it any more: with its
+outcome, or later for a cancelled task that is still stopping.  A scheduler hands
+a backend no more tasks than it has workers free (:mod:`service.scheduler`).
 
 ``submit`` itself raises :class:`QueueFull` when ``capacity`` tasks are
 already queued or running.
@@ -75,9 +81,15 @@ class Task:
         self.future: Future[Any] = Future()
         self.inner: Any = None          # the backend's own future (pebble's or Dask's), once submitted
         self.started = False
+        self.freed: Future[None] = Future()
+
+    def free(self) -> None:
+        """The backend's side: no worker runs this task any more."""
+        if not self.freed.done():
+            self.freed.set_result(None)
 
     def cancel(self) -> bool:
-        """Cancel the task (a running one has its worker killed); False if already finished."""
+        """Cancel the task (a running one is told to stop); False if already finished."""
         return self.future.cancel()
 
 
@@ -93,7 +105,8 @@ class Executor(Protocol):
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
                task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> Task: ...
+               on_progress: OnProgress | None = None, deadline_s: float | None = None,
+               priority: int = 0) -> Task: ...
 
     def in_flight(self) -> int: ...
 

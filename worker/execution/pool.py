@@ -6,6 +6,7 @@ future can end in are listed there.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
 import os
@@ -19,6 +20,7 @@ from typing import Any
 
 from pebble import ProcessExpired, ProcessPool
 
+from ..engine.support import stop
 from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied, ping
 from .lifeline import die_with
 from .threads import limit_blas_threads
@@ -31,21 +33,26 @@ log = logging.getLogger("reachavoid.executor")
 
 _EVENTS: Any = None      # a Manager queue proxy: (task_id, kind, value) events to the parent
 _LIMITS: Any = None      # keeps the threadpoolctl limits alive
+_FLAGS: Any = None       # the service's cancel flags: shared memory, one byte per task slot
 
 
-def _worker_init(events: Any, initializer: Callable[[], None] | None, service_pid: int) -> None:
-    """Runs once in every worker process: exit with the service, at once on SIGTERM, one BLAS thread,
-    the event queue, the user initializer.
+def _worker_init(events: Any, flags: Any, initializer: Callable[[], None] | None, service_pid: int,
+                 nice: int) -> None:
+    """Runs once in every worker process: exit with the service, at once on SIGTERM, the CPU priority
+    (``nice``), one BLAS thread, the event queue and cancel flags, the user initializer.
 
     pebble's worker handles SIGTERM in Python, which runs only between bytecodes: a worker inside
     a long numpy or numba call ignored it, and pebble waited 3 s before its SIGKILL on every
     cancel, timeout and shutdown.  A worker holds nothing to clean up, so the default action is right.
     """
-    global _EVENTS, _LIMITS
+    global _EVENTS, _LIMITS, _FLAGS
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with(service_pid)
+    if nice:
+        os.nice(nice)
     _LIMITS = limit_blas_threads()
     _EVENTS = events
+    _FLAGS = flags
     if initializer is not None:
         initializer()
 
@@ -57,12 +64,19 @@ def _send(task_id: str, kind: str, value: Any) -> None:
         log.debug("progress event lost", exc_info=True)
 
 
-def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) -> Any:
-    """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting."""
-    if not report:
-        return fn(payload)
-    _send(task_id, START, os.getpid())
-    return fn(payload, progress=Reporter(task_id, _send))
+def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool, slot: int,
+            deadline_s: float | None) -> Any:
+    """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting, under the
+    task's stop (its deadline, ``deadline_s`` from now, and its cancel flag)."""
+    flags = _FLAGS
+    stop.begin(deadline_s, (lambda: flags[slot] != 0) if slot >= 0 and flags is not None else None)
+    try:
+        if not report:
+            return fn(payload)
+        _send(task_id, START, os.getpid())
+        return fn(payload, progress=Reporter(task_id, _send))
+    finally:
+        stop.end()
 
 
 # --- the parent side -------------------------------------------------------------------------
@@ -78,10 +92,17 @@ class PoolExecutor(TaskBook):
     ``capacity = workers + queue_size`` tasks may be queued or running at once.
     Progress and start events travel through a ``multiprocessing`` Manager queue
     (per-process connections: a worker killed mid-message breaks nobody else).
+
+    Cancelling a running task sets its byte in a shared-memory array (one slot per task
+    in flight) that the engine checks (:mod:`worker.engine.support.stop`): the task
+    returns within a fraction of a second and its worker keeps its caches.  A task
+    still running ``stop_grace_s`` later has its worker killed and replaced.  ``nice``
+    lowers the workers' CPU priority (the bulk lane's pool runs at ``nice`` 10).
     """
 
     def __init__(self, workers: int | None = None, queue_size: int = 128, context: str = "forkserver",
-                 initializer: Callable[[], None] | None = None, preload: Sequence[str] = ()) -> None:
+                 initializer: Callable[[], None] | None = None, preload: Sequence[str] = (),
+                 nice: int = 0, stop_grace_s: float = 10.0) -> None:
         if context not in ("forkserver", "spawn"):
             raise ValueError("context: must be 'forkserver' or 'spawn'")
         super().__init__()
@@ -94,6 +115,11 @@ class PoolExecutor(TaskBook):
         self._manager: Any = None
         self._events: Any = None
         self._relay: threading.Thread | None = None
+        self.nice = nice
+        self.stop_grace_s = stop_grace_s
+        self._flags: Any = self._ctx.RawArray(ctypes.c_ubyte, self.capacity)
+        self._free_slots = list(range(self.capacity))
+        self._slots: dict[str, int] = {}
 
     # lifecycle
 
@@ -151,8 +177,10 @@ class PoolExecutor(TaskBook):
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
                task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> Task:
-        """Queue ``fn(payload)`` with a hard ``timeout`` (seconds from the start of its run).
+               on_progress: OnProgress | None = None, deadline_s: float | None = None,
+               priority: int = 0) -> Task:
+        """Queue ``fn(payload)`` with a hard ``timeout`` (seconds from the start of its run) and the
+        engine's own ``deadline_s`` (the same; ``priority`` is the scheduler's business here).
 
         With ``on_start`` or ``on_progress`` the call is ``fn(payload, progress=cb)``, and
         ``on_start(pid)`` / ``on_progress(fraction)`` run in a parent thread; events still in
@@ -163,13 +191,37 @@ class PoolExecutor(TaskBook):
         report = on_start is not None or on_progress is not None
         with self._lock:
             self._admit(task, on_start, on_progress)
+            slot = self._free_slots.pop() if self._free_slots else -1
+            if slot >= 0:
+                self._flags[slot] = 0
+                self._slots[task.id] = slot
             try:
-                self._schedule(task, (fn, payload, task.id, report), timeout, retry=True)
+                self._schedule(task, (fn, payload, task.id, report, slot, deadline_s), timeout, retry=True)
             except BaseException:
                 self._forget(task.id)
                 raise
-        task.future.add_done_callback(lambda f: task.inner.cancel() if f.cancelled() and task.inner else None)
+        task.future.add_done_callback(lambda f: self._stop(task, slot) if f.cancelled() else None)
         return task
+
+    def _stop(self, task: Task, slot: int) -> None:
+        """A cancelled task: drop it if it waits in the pool, else set its flag and arm the last resort."""
+        inner = task.inner
+        if inner is None or inner.done():
+            return
+        if slot < 0 or not inner.running():
+            inner.cancel()
+            return
+        self._flags[slot] = 1
+        timer = threading.Timer(self.stop_grace_s, lambda: None if inner.done() else inner.cancel())
+        timer.daemon = True
+        timer.start()
+
+    def _forget(self, task_id: str) -> None:
+        """Drop the task's bookkeeping and free its cancel slot (the caller holds the lock)."""
+        super()._forget(task_id)
+        slot = self._slots.pop(task_id, None)
+        if slot is not None:
+            self._free_slots.append(slot)
 
     def _running(self) -> bool:
         return self._pool is not None
@@ -196,6 +248,7 @@ class PoolExecutor(TaskBook):
                     return
         with self._lock:
             self._forget(task.id)
+        task.free()
         outer = task.future
         if outer.done():
             return
@@ -219,7 +272,7 @@ class PoolExecutor(TaskBook):
             log.warning("process pool broken (a worker died while idle); starting a new one")
             threading.Thread(target=_stop_pool, args=(pool,), daemon=True).start()
         self._pool = ProcessPool(max_workers=self.workers, initializer=_worker_init,
-                                 initargs=(self._events, self._initializer, os.getpid()),
+                                 initargs=(self._events, self._flags, self._initializer, os.getpid(), self.nice),
                                  context=self._ctx)
         return self._pool
 

@@ -31,8 +31,8 @@ __all__ = ["Cancelled", "begin", "cancelled", "end", "left", "past", "stopped"]
 class Cancelled(Exception):
     """The service asked this task to stop (a cancelled job, an abandoned request)."""
 
-    def __init__(self) -> None:
-        super().__init__("the computation was cancelled")
+    def __init__(self, message: str = "the computation was cancelled") -> None:
+        super().__init__(message)
 
 
 class _State(threading.local):
