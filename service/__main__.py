@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data-dir", help="directory of the SQLite job store (default ./data)")
     parser.add_argument("--token-file", help="require the bearer token in this file on /v1/* and /underapprox "
                         "(default: off; or set REACHAVOID_TOKEN; a token on the command line would show in ps)")
+    parser.add_argument("--keys-file", help="API keys, one 'name token' per line: each key is a client with its "
+                        "fair share and limits (or set REACHAVOID_KEYS_FILE; docs/operations.md)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="default info")
     args = parser.parse_args(argv)
     try:

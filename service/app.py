@@ -19,10 +19,12 @@ from .compute import Compute
 from .deps import bearer
 from .errors import install_handlers
 from .jobs import JobManager, JobStore
+from .keys import KeyLimits, Keyring
 from .metrics import Metrics
 from .middleware import RequestContext
 from .offload import Offload
 from .routes import docs, health, jobs, reach_sets, systems, underapprox
+from .scheduler import BULK, INTERACTIVE, Scheduler
 from .settings import Settings
 from .systems import SystemStore
 
@@ -39,20 +41,35 @@ Every response carries `X-Request-ID`. Limits (sizes, horizon, batch, DP grid, b
 server settings; see the README's configuration table."""
 
 
-def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:
-    """The service.  ``executor`` defaults to a :class:`PoolExecutor` built from ``settings``
-    (a :class:`~worker.execution.dask_cluster.DaskExecutor` when ``settings.scheduler`` is set)."""
-    settings = settings or Settings()
+def lanes(settings: Settings, executor: Executor | None = None) -> Scheduler:
+    """The scheduler and its lanes: ``executor`` for both when given; a Dask cluster for both when
+    ``settings.scheduler`` is set (its queue ordered by the tasks' priorities); else two local pools,
+    the interactive one and the bulk one at ``nice`` 10 (docs/operations.md)."""
+    capacity = settings.workers + settings.queue_size
     if executor is None and settings.scheduler:
         from worker.execution.dask_cluster import DaskExecutor
 
         executor = DaskExecutor(settings.scheduler, settings.queue_size)
-    elif executor is None:
-        executor = PoolExecutor(settings.workers, settings.queue_size, settings.mp_context,
-                                initializer=entry.initialize, preload=entry.ENGINE_MODULES)
-    pool = executor
+    if executor is not None:
+        return Scheduler({INTERACTIVE: (executor, executor.workers), BULK: (executor, executor.workers)}, capacity)
+    interactive = settings.interactive_workers or settings.workers
+
+    def pool(workers: int, nice: int) -> PoolExecutor:
+        return PoolExecutor(workers, workers, settings.mp_context, initializer=entry.initialize,
+                            preload=entry.ENGINE_MODULES, nice=nice, stop_grace_s=settings.timeout_grace_s)
+    return Scheduler({INTERACTIVE: (pool(interactive, 0), interactive), BULK: (pool(settings.workers, 10),
+                                                                               settings.workers)}, capacity)
+
+
+def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:
+    """The service.  ``executor`` (both lanes) defaults to the lanes built from ``settings``
+    (:func:`lanes`)."""
+    settings = settings or Settings()
+    pool = lanes(settings, executor)
     metrics = Metrics(pool.in_flight, lambda: pool.capacity)
-    compute = Compute(settings, pool, metrics)
+    limits = KeyLimits(Keyring(settings.keys()), settings.key_max_in_flight, settings.key_rate)
+    metrics.watch(pool.lanes, limits.in_flight)
+    compute = Compute(settings, pool, metrics, limits)
     offload = Offload(settings.request_threads)
 
     @asynccontextmanager
@@ -96,13 +113,12 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.jobs = app.state.stop_work = None
     app.state.offload = offload
     install_handlers(app)
-    token = settings.token.get_secret_value() if settings.token else None
-    auth = [Depends(bearer)] if token else []     # the OpenAPI declares bearer auth only when it is on
+    auth = [Depends(bearer)] if limits.keyring else []     # the OpenAPI declares bearer auth only when it is on
     for module in (underapprox, reach_sets, jobs, systems):
         app.include_router(module.router, dependencies=auth)
     app.include_router(health.router)
     docs.install(app)
-    app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes,
+    app.add_middleware(RequestContext, metrics=metrics, limits=limits, max_body_bytes=settings.max_body_bytes,
                        max_headers=settings.max_headers)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,

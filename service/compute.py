@@ -14,12 +14,15 @@ from typing import Any
 from worker import entry
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
-from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.execution import OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
 from . import fanout
 from .errors import ApiError
+from .keys import KeyLimits, TooMany
+from .logs import client
 from .metrics import Metrics
 from .models import ReachSetRequest, UnderapproxRequest
+from .scheduler import BULK, INTERACTIVE, Calibration, Scheduler
 from .settings import Settings
 from .systems import SystemStore
 from .validation import InvalidRequest, prepare, prepare_reach
@@ -28,14 +31,20 @@ __all__ = ["Compute"]
 
 log = logging.getLogger("reachavoid.compute")
 
+STOP_ALLOWANCE_S = 0.25
+"""The engine's task deadline: ``time_limit_s`` plus this (the methods answer at their own limit; it
+stops loops that have none)."""
+
 
 class Compute:
-    """The service's use of an :class:`~worker.execution.pool.Executor` (shared by the sync route and jobs)."""
+    """The service's use of the :class:`~service.scheduler.Scheduler` (shared by the sync route and jobs)."""
 
-    def __init__(self, settings: Settings, executor: Executor, metrics: Metrics) -> None:
+    def __init__(self, settings: Settings, executor: Scheduler, metrics: Metrics, limits: KeyLimits) -> None:
         self.settings = settings
         self.executor = executor
         self.metrics = metrics
+        self.limits = limits
+        self.calibration = Calibration()
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
     def prepare(self, req: UnderapproxRequest | ReachSetRequest) -> dict[str, Any]:
@@ -50,28 +59,60 @@ class Compute:
             return prepare_reach(req, self.settings)
         return prepare(req, self.settings)
 
+    def lane(self, payload: dict[str, Any]) -> str:
+        """The lane of a computation: its predicted seconds (the engine's model, scaled by what the workers
+        measured for its method) against ``interactive_max_s``."""
+        predicted = payload.get("cost_s", payload["options"]["time_limit_s"]) * self.calibration.scale(_kind(payload))
+        return INTERACTIVE if predicted < self.settings.interactive_max_s else BULK
+
     def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
                on_progress: OnProgress | None = None) -> tuple[Task, float]:
-        """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
-        timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
-        grace = self.settings.timeout_grace_s
+        """Queue the computation in its lane for the current client, with the engine's deadline (time limit +
+        :data:`STOP_ALLOWANCE_S`) and the hard timeout (time limit + grace); ``(task, submitted_at)``.
+
+        :class:`ApiError` 429 past the client's limit of computations in flight, 503 when the queue is full.
+        """
+        who = client.get() or "unknown"
+        route = fanout.Route(self.settings.timeout_grace_s, STOP_ALLOWANCE_S, self.lane(payload), who)
         task_id = task_id or uuid.uuid4().hex
         try:
+            self.limits.enter(who)
+        except TooMany as exc:
+            raise ApiError(429, "too_many_in_flight", f"{exc}; retry later",
+                           headers={"Retry-After": str(exc.retry_after)}) from None
+        try:
             if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
-                task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
+                task: Task = fanout.reach_set(self.executor, route, payload, task_id, on_start, on_progress)
             elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
                     and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
-                task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
+                task = fanout.split_batch(self.executor, route, payload, task_id, on_start, on_progress)
             else:
-                task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
-                                            on_start=on_start, on_progress=on_progress)
+                task = self.executor.submit(entry.run, payload, task_id=task_id, on_start=on_start,
+                                            on_progress=on_progress, **route.limits(payload))
         except QueueFull as exc:
+            self.limits.leave(who)
             raise ApiError(503, "queue_full", f"{exc}; retry later",
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
         except RuntimeError:
+            self.limits.leave(who)
             raise ApiError(503, "unavailable", "the service is shutting down",
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
-        return task, time.time()
+        submitted = time.time()
+        label = self.metrics.client_label(who)
+        self.metrics.key_computations.labels(label, route.lane).inc()
+        task.future.add_done_callback(lambda f: self._ended(f, payload, who, label, submitted))
+        return task, submitted
+
+    def _ended(self, future: Any, payload: dict[str, Any], who: str, label: str, submitted: float) -> None:
+        """A computation ended: the client's count, its seconds, and the measured time for the lanes' model."""
+        self.limits.leave(who)
+        self.metrics.key_compute_seconds.labels(label).inc(max(0.0, time.time() - submitted))
+        if future.cancelled() or future.exception() is not None or "cost_s" not in payload:
+            return
+        timing = future.result()["response"]["timing"]
+        measured = timing.get("precompute_s", 0.0) + timing.get("solve_s", 0.0) if "solve_s" in timing \
+            else timing.get("anchor_s", 0.0) + timing.get("rays_s", 0.0) + timing.get("hull_s", 0.0)
+        self.calibration.observe(_kind(payload), payload["cost_s"], measured)
 
     def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
         """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
@@ -99,6 +140,9 @@ class Compute:
         if isinstance(exc, TaskTimeout | TimeLimitExceeded):
             self.metrics.failures.labels("timeout").inc()
             return ApiError(504, "timeout", f"no result: {exc}")
+        if isinstance(exc, QueueFull):
+            return ApiError(503, "queue_full", f"{exc}; retry later",
+                            headers={"Retry-After": str(self.settings.retry_after_s)})
         if isinstance(exc, WorkerDied):
             self.metrics.failures.labels("worker_died").inc()
             return ApiError(500, "worker_died", str(exc))
@@ -157,6 +201,11 @@ class Compute:
         except Exception as exc:
             raise self.failure(exc) from None
         return self.finish(raw, submitted)
+
+
+def _kind(payload: dict[str, Any]) -> str:
+    """What the lanes' calibration tells apart: the method, and reach sets by their method."""
+    return f"reach_set_{payload['method']}" if payload.get("kind") == "reach_set" else str(payload["method"])
 
 
 def _remote_traceback(exc: BaseException) -> str:

@@ -14,18 +14,37 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, CancelledError, Future, wait
+from dataclasses import dataclass
 from typing import Any
 
 from worker import entry, reach_tasks
-from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.execution import OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
 
-__all__ = ["Composite", "split_batch", "reach_set", "SPLIT_MIN"]
+from .scheduler import Scheduler
+
+__all__ = ["Composite", "Route", "split_batch", "reach_set", "SPLIT_MIN"]
 
 log = logging.getLogger("reachavoid.fanout")
 
 SPLIT_MIN = 64           # batches of at least this many initial states are split across the workers
 _RETRY_S = 0.05          # wait between attempts to queue a part while the queue is full
-_SETTLE_S = 3.0          # how long past the deadline rays may take to return on their own
+_SETTLE_S = 0.5          # how long past the deadline rays may take to return on their own (then: told to stop)
+
+
+@dataclass(frozen=True)
+class Route:
+    """Where and how the tasks of one request run: its lane and client, and the slack on its time limit."""
+
+    grace_s: float          # the hard timeout: time limit + this (the worker is killed)
+    allowance_s: float      # the engine's own deadline: time limit + this (cooperative)
+    lane: str
+    client: str
+
+    def limits(self, payload: dict[str, Any]) -> dict[str, Any]:
+        """The scheduler's keywords for a task of ``payload`` (its ``options.time_limit_s``)."""
+        limit = payload["options"]["time_limit_s"]
+        return {"timeout": limit + self.grace_s, "deadline_s": limit + self.allowance_s, "lane": self.lane,
+                "client": self.client}
 
 
 class Composite(Task):
@@ -64,11 +83,11 @@ class Composite(Task):
 
 
 class _Runner:
-    """Submits parts for one composite, with its listeners and the service's grace on top of each limit."""
+    """Submits parts for one composite in its route (lane, client, slack on each part's time limit)."""
 
-    def __init__(self, executor: Executor, grace_s: float, composite: Composite,
+    def __init__(self, executor: Scheduler, route: Route, composite: Composite,
                  on_start: OnStart | None, on_progress: OnProgress | None) -> None:
-        self.executor, self.grace_s, self.composite = executor, grace_s, composite
+        self.executor, self.route, self.composite = executor, route, composite
         self.on_start, self.on_progress = on_start, on_progress
         self._started = False
         self._lock = threading.Lock()
@@ -100,13 +119,13 @@ class _Runner:
         with self._lock:
             self._weights[key] = weight
         report = self.on_start is not None or self.on_progress is not None
-        timeout = payload["options"]["time_limit_s"] + self.grace_s
         while True:
             try:
                 task = self.executor.submit(
-                    fn, payload, timeout=timeout, task_id=f"{self.composite.id}-{key}",
+                    fn, payload, task_id=f"{self.composite.id}-{key}",
                     on_start=self._start if report else None,
-                    on_progress=(lambda f: self._progress(key, f)) if report else None)
+                    on_progress=(lambda f: self._progress(key, f)) if report else None,
+                    **self.route.limits(payload))
                 return self.composite.add(task)
             except QueueFull:
                 if first or (deadline is not None and time.time() > deadline) or self.composite.future.done():
@@ -129,14 +148,14 @@ def _thread(target: Callable[[], None], composite: Composite) -> None:
 # --- a large batch ---------------------------------------------------------------------------------
 
 
-def split_batch(executor: Executor, grace_s: float, payload: dict[str, Any], task_id: str,
+def split_batch(executor: Scheduler, route: Route, payload: dict[str, Any], task_id: str,
                 on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> Composite:
     """``payload``'s x0 batch in one part per worker (contiguous, so the results stay in order)."""
     x0s = payload["x0"]
     parts = min(executor.workers, len(x0s))
     bounds = [round(i * len(x0s) / parts) for i in range(parts + 1)]
     composite = Composite(task_id)
-    runner = _Runner(executor, grace_s, composite, on_start, on_progress)
+    runner = _Runner(executor, route, composite, on_start, on_progress)
     spans = list(zip(bounds, bounds[1:], strict=False))
     runner.expect({i: float(b - a) for i, (a, b) in enumerate(spans)})
     # the first part is queued now (a full queue is the caller's 503), the others from the thread
@@ -169,7 +188,7 @@ def _merge(raws: list[dict[str, Any]]) -> dict[str, Any]:
 # --- a reach set ----------------------------------------------------------------------------------
 
 
-def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_id: str,
+def reach_set(executor: Scheduler, route: Route, payload: dict[str, Any], task_id: str,
               on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> Composite:
     """Anchor (one task), the rays (one task per group, on all workers), the hull (one task).
 
@@ -179,7 +198,7 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
     its timeout contributes no vertex; any other failure fails the reach set.
     """
     composite = Composite(task_id)
-    runner = _Runner(executor, grace_s, composite, on_start, on_progress)
+    runner = _Runner(executor, route, composite, on_start, on_progress)
     submitted = time.time()
     deadline = submitted + payload["options"]["time_limit_s"]
     first = runner.submit(reach_tasks.start, payload, -1, 0.0, first=True)
@@ -208,7 +227,7 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
         pending = set(tasks)
         while pending:
             # the rays stop themselves at the deadline (a final certificate may take a little longer);
-            # parts still running well past it are cancelled (for the pool: their workers are replaced)
+            # parts still running past it are cancelled (told to stop; their workers live on)
             done, pending = wait(pending, timeout=max(deadline + _SETTLE_S - time.time(), 0.0),
                                  return_when=FIRST_COMPLETED)
             if not done:            # past the deadline: keep what is there

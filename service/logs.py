@@ -10,9 +10,11 @@ import re
 import time
 from typing import Any
 
-__all__ = ["JsonFormatter", "configure_logging", "new_request_id", "request_id"]
+__all__ = ["JsonFormatter", "client", "configure_logging", "new_request_id", "request_id"]
 
 request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
+client: contextvars.ContextVar[str | None] = contextvars.ContextVar("client", default=None)
+"""Who the request is: its API key's name (never the token), or its remote address without keys."""
 
 _CLIENT_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 _STANDARD = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "color_message"}
@@ -32,11 +34,13 @@ class _RequestIdFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         if not hasattr(record, "request_id"):
             record.request_id = request_id.get()
+        if not hasattr(record, "key"):
+            record.key = client.get()
         return True
 
 
 class JsonFormatter(logging.Formatter):
-    """``{"ts", "level", "logger", "msg", "request_id", ...extra fields, "exc"?}``."""
+    """``{"ts", "level", "logger", "msg", "request_id", "key", ...extra fields, "exc"?}``."""
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
 
 __all__ = ["Metrics"]
 
+_MAX_CLIENT_LABELS = 256     # distinct clients labelled in the per-key metrics; the rest share "other"
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 300)
 
 
@@ -40,6 +44,27 @@ class Metrics:
                                 registry=r)
         self.jobs = Counter("reachavoid_jobs_finished_total", "Jobs finished, by final status.", ["status"],
                             registry=r)
+        self.key_requests = Counter("reachavoid_key_requests_total", "Requests to /v1/* by client (API key name, "
+                                    "or remote address without keys) and status (429: a per-key limit).",
+                                    ["key", "status"], registry=r)
+        self.key_computations = Counter("reachavoid_key_computations_total", "Computations queued, by client and "
+                                        "lane.", ["key", "lane"], registry=r)
+        self.key_compute_seconds = Counter("reachavoid_key_compute_seconds_total", "Seconds from queueing to the "
+                                           "end of computations, by client.", ["key"], registry=r)
+        self._labels: set[str] = set()
+        self._labels_lock = threading.Lock()
+
+    def client_label(self, name: str) -> str:
+        """``name`` as a metric label: the first 256 distinct clients by name, the others ``other``."""
+        with self._labels_lock:
+            if name in self._labels or len(self._labels) < _MAX_CLIENT_LABELS:
+                self._labels.add(name)
+                return name
+        return "other"
+
+    def watch(self, lanes: Callable[[], dict[str, dict[str, int]]], in_flight: Callable[[], dict[str, int]]) -> None:
+        """Gauges read at each scrape: the lanes' running and queued tasks, each client's computations in flight."""
+        self.registry.register(_Live(lanes, in_flight, self.client_label))
 
     def observe_result(self, method: str, compute_s: float, queue_s: float, cache_hit: bool) -> None:
         self.compute_seconds.labels(method).observe(compute_s)
@@ -48,3 +73,26 @@ class Metrics:
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+class _Live(Collector):
+    def __init__(self, lanes: Callable[[], dict[str, dict[str, int]]], in_flight: Callable[[], dict[str, int]],
+                 label: Callable[[str], str]) -> None:
+        self.lanes, self.in_flight, self.label = lanes, in_flight, label
+
+    def collect(self) -> Iterator[Metric]:
+        tasks = GaugeMetricFamily("reachavoid_lane_tasks", "Tasks of a lane, running or queued.",
+                                  labels=["lane", "state"])
+        for lane, figures in self.lanes().items():
+            tasks.add_metric([lane, "running"], figures["running"])
+            tasks.add_metric([lane, "queued"], figures["queued"])
+        yield tasks
+        per_key = GaugeMetricFamily("reachavoid_key_in_flight", "Computations of a client queued or running.",
+                                    labels=["key"])
+        totals: dict[str, int] = {}
+        for name, count in self.in_flight().items():
+            label = self.label(name)
+            totals[label] = totals.get(label, 0) + count
+        for label, count in totals.items():
+            per_key.add_metric([label], count)
+        yield per_key

@@ -1,18 +1,18 @@
-"""The outermost layer of every request (pure ASGI, cheap): request id, bearer auth, the body
-size limit, metrics, the access log, and the catch-all that turns an unexpected exception into a
-bare 500."""
+"""The outermost layer of every request (pure ASGI, cheap): request id, the client's identity (its
+API key, checked here, or its remote address) and rate limit, the body size limit, metrics, the
+access log, and the catch-all that turns an unexpected exception into a bare 500."""
 
 from __future__ import annotations
 
 import logging
-import secrets
 import time
 
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .errors import error_response
-from .logs import new_request_id, request_id
+from .keys import KeyLimits, TooMany
+from .logs import client, new_request_id, request_id
 from .metrics import Metrics
 
 __all__ = ["BodyTooLarge", "RequestContext", "is_protected"]
@@ -20,7 +20,7 @@ __all__ = ["BodyTooLarge", "RequestContext", "is_protected"]
 log = logging.getLogger("reachavoid.http")
 
 _QUIET = ("/healthz", "/readyz", "/metrics")
-_REJECTED = {401: "unauthorized", 413: "too_large", 422: "invalid", 503: "overloaded"}
+_REJECTED = {401: "unauthorized", 413: "too_large", 422: "invalid", 429: "client_limit", 503: "overloaded"}
 
 
 class BodyTooLarge(HTTPException):
@@ -35,27 +35,21 @@ def _content_length(headers: dict[bytes, bytes]) -> int:
     return int(value) if value.isdigit() else 0
 
 
-def _bearer_matches(authorization: bytes, token: bytes) -> bool:
-    """``Authorization: Bearer <token>``, the scheme case-insensitive (RFC 7235), the token compared in
-    constant time."""
-    scheme, _, credentials = authorization.strip().partition(b" ")
-    return scheme.lower() == b"bearer" and secrets.compare_digest(credentials.strip(), token)
-
-
 def is_protected(path: str) -> bool:
-    """Paths that need the bearer token when one is configured (the computing and job endpoints)."""
+    """Paths that need an API key when keys are configured (the computing and job endpoints)."""
     return path.startswith("/v1/") or path == "/underapprox"
 
 
 class RequestContext:
     """Request id (``X-Request-ID``: the client's if sane, else generated) on the response and in logs."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics, token: str | None, max_body_bytes: int,
+    def __init__(self, app: ASGIApp, metrics: Metrics, limits: KeyLimits, max_body_bytes: int,
                  max_headers: int = 100) -> None:
         self.app = app
         self.max_headers = max_headers
         self.metrics = metrics
-        self.expected = token.encode() if token else None
+        self.limits = limits
+        self.keyring = limits.keyring
         self.max_body = max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -65,6 +59,12 @@ class RequestContext:
         headers = dict(scope["headers"])
         rid = new_request_id(headers.get(b"x-request-id", b"").decode("latin-1"))
         ctx = request_id.set(rid)
+        if self.keyring:
+            key = self.keyring.identify(headers[b"authorization"]) if b"authorization" in headers else None
+            name = None if key is None else key.name
+        else:
+            name = scope["client"][0] if scope.get("client") else "unknown"
+        who = client.set(name)
         t0 = time.perf_counter()
         state = {"status": 500, "started": False}
 
@@ -94,11 +94,13 @@ class RequestContext:
             if len(scope["headers"]) > self.max_headers:
                 await error_response(431, "headers_too_large", f"more than {self.max_headers} request headers "
                                      "(max_headers)")(scope, receive, send_with_id)
-            elif self.expected is not None and is_protected(path) and not _bearer_matches(
-                    headers.get(b"authorization", b""), self.expected):
+            elif self.keyring and name is None and is_protected(path):
                 response = error_response(401, "unauthorized", "a valid bearer token is required "
                                           "(Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
                 await response(scope, receive, send_with_id)
+            elif is_protected(path) and (limited := self._limited(name or "unknown")) is not None:
+                await error_response(429, "rate_limited", f"{limited}; retry later",
+                                     headers={"Retry-After": str(limited.retry_after)})(scope, receive, send_with_id)
             elif _content_length(headers) > self.max_body:
                 await error_response(413, "payload_too_large", BodyTooLarge(self.max_body).detail
                                      )(scope, receive, send_with_id)
@@ -118,7 +120,18 @@ class RequestContext:
             self.metrics.request_seconds.labels(scope["method"], label, str(status)).observe(elapsed)
             if status in _REJECTED and path != "/readyz":
                 self.metrics.rejections.labels(_REJECTED[status]).inc()
+            if name is not None and is_protected(path):
+                self.metrics.key_requests.labels(self.metrics.client_label(name), str(status)).inc()
             log.log(logging.DEBUG if path in _QUIET else logging.INFO, "%s %s %d", scope["method"], path, status,
                     extra={"method": scope["method"], "path": path, "status": status,
                            "duration_ms": round(elapsed * 1000, 3)})
+            client.reset(who)
             request_id.reset(ctx)
+
+    def _limited(self, name: str) -> TooMany | None:
+        """The client's request-rate limit, when this request is over it."""
+        try:
+            self.limits.request(name)
+        except TooMany as exc:
+            return exc
+        return None

@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from .keys import DEFAULT_NAME, Key, read_keys
+
 __all__ = ["Settings"]
 
 
@@ -30,6 +32,23 @@ class Settings(BaseSettings):
                                     "unset (the default) turns authentication off.")
     token_file: Path | None = Field(None, description="A file holding the bearer token (its surrounding "
                                     "whitespace ignored); overrides `token`.")
+    keys_file: Path | None = Field(None, description="A file of API keys, one `name token` per line (optional "
+                                   "`in_flight=N rate=R` after them): requests authenticate with `Authorization: "
+                                   "Bearer <token>` and the key's name is the client in the fair share, the "
+                                   "per-key metrics and the logs. `token` / `token_file` is one more key, "
+                                   "named `default`.")
+    key_max_in_flight: int = Field(64, ge=0, description="Computations one client (key, or remote address "
+                                   "without keys) may have queued or running at once; past it 429 with "
+                                   "Retry-After (0: unlimited; a key's `in_flight=` overrides it).")
+    key_rate: float = Field(0.0, ge=0, description="Requests per second one client may send to /v1/* (a token "
+                            "bucket holding up to max(1, rate)); past it 429 with Retry-After (0, the default: "
+                            "unlimited; a key's `rate=` overrides it).")
+    interactive_max_s: float = Field(0.5, gt=0, description="Computations predicted to take less than this many "
+                                     "seconds run in the interactive lane, the others in the bulk lane "
+                                     "(docs/operations.md).")
+    interactive_workers: int | None = Field(None, ge=1, description="Worker processes of the interactive lane "
+                                            "(default: `workers`); the bulk lane has `workers` processes at a "
+                                            "lower CPU priority.")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS; empty (the default) "
         "turns CORS off.")
@@ -94,7 +113,7 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
-    @field_validator("token", "token_file", "scheduler", mode="before")
+    @field_validator("token", "token_file", "keys_file", "scheduler", "interactive_workers", mode="before")
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         return None if value == "" else value
@@ -109,7 +128,18 @@ class Settings(BaseSettings):
             if not token:
                 raise ValueError(f"token_file: {self.token_file} is empty")
             self.token = SecretStr(token)
+        self.keys()          # a keys file that cannot be read or parsed stops the start, naming the line
         return self
+
+    def keys(self) -> list[Key]:
+        """The API keys: the keys file's and ``token`` as the key ``default``; empty when authentication is off."""
+        keys = read_keys(self.keys_file) if self.keys_file is not None else []
+        if self.token is not None:
+            token = self.token.get_secret_value()
+            if any(k.token == token or k.name == DEFAULT_NAME for k in keys):
+                raise ValueError(f"token: the key {DEFAULT_NAME!r} or its token is also in the keys file")
+            keys.append(Key(DEFAULT_NAME, token))
+        return keys
 
     @property
     def jobs_path(self) -> Path:

@@ -24,8 +24,9 @@ import numpy as np
 from worker.engine.methods.dp import plan
 from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
-from worker.engine.model.options import METHOD_OPTIONS, inapplicable
+from worker.engine.model.options import METHOD_OPTIONS, Options, inapplicable
 from worker.engine.model.sets import Polytope
+from worker.engine.support.costs import reach_seconds, seconds
 from worker.engine.support.sizes import Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
@@ -373,6 +374,7 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, options_of: str | None
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)
+    payload["cost_s"] = seconds(query.problem, query.method, query.options, query.x0.shape[0])
     return payload
 
 
@@ -415,4 +417,6 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     _check_answer(e, answer, limits)
     if e.items:
         raise InvalidRequest(e.items)
+    count = req.directions if isinstance(req.directions, int) else len(req.directions)
+    payload["cost_s"] = reach_seconds(payload["cost_s"], count, Options(**payload["options"]))
     return payload

@@ -88,7 +88,8 @@ class InlineExecutor:
         return None
 
     def submit(self, fn: Callable, payload: Any, *, timeout: float | None = None, task_id: str | None = None,
-               on_start: Callable | None = None, on_progress: Callable | None = None) -> Task:
+               on_start: Callable | None = None, on_progress: Callable | None = None,
+               deadline_s: float | None = None, priority: int = 0) -> Task:
         task = Task(task_id or "inline")
         self.submitted.append((payload, timeout))
         try:
@@ -96,8 +97,10 @@ class InlineExecutor:
         except QueueFull:
             raise
         except BaseException as exc:  # delivered like a worker's exception
+            task.free()
             task.future.set_exception(exc)
         else:
+            task.free()
             task.future.set_result(result)
         return task
 

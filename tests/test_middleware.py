@@ -13,6 +13,7 @@ from starlette.responses import JSONResponse
 from starlette.routing import Route
 from starlette.testclient import TestClient
 
+from service.keys import Key, KeyLimits, Keyring
 from service.metrics import Metrics
 from service.middleware import RequestContext
 
@@ -30,9 +31,10 @@ async def boom(request: Request) -> JSONResponse:
 
 def _client(token: str | None = None) -> tuple[TestClient, Metrics]:
     metrics = Metrics(lambda: 0.0, lambda: 1.0)
+    limits = KeyLimits(Keyring([Key("default", token)] if token else []), 0, 0.0)
     app = Starlette(routes=[Route("/v1/echo", echo, methods=["POST"]), Route("/healthz", echo, methods=["POST"]),
                             Route("/v1/boom", boom, methods=["GET"])],
-                    middleware=[Middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=LIMIT)])
+                    middleware=[Middleware(RequestContext, metrics=metrics, limits=limits, max_body_bytes=LIMIT)])
     return TestClient(app, raise_server_exceptions=False), metrics     # placed as the service places it
 
 

@@ -26,7 +26,7 @@ from tests.service_support import InlineExecutor, di_request
 from worker import entry
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import Options, TimeLimitExceeded
-from worker.execution import QueueFull, TaskTimeout, WorkerDied
+from worker.execution import Task, TaskTimeout, WorkerDied
 
 
 def _app(tmp_path: Path, outcome: Any = None, **settings: Any) -> TestClient:
@@ -123,8 +123,17 @@ def test_worker_failures_map_to_clear_errors(tmp_path: Path, exc: BaseException,
         assert "signal 9" in body["message"]
 
 
+class _StuckExecutor(InlineExecutor):
+    """A backend whose tasks never end (each keeps its worker busy)."""
+
+    def submit(self, fn: Any, payload: Any, **kwargs: Any) -> Task:
+        return Task(kwargs.get("task_id") or "stuck")
+
+
 def test_queue_full_is_503_with_retry_after(tmp_path: Path) -> None:
-    with _app(tmp_path, _raises(QueueFull(3)), retry_after_s=2) as c:
+    settings = Settings(data_dir=tmp_path, workers=1, queue_size=0, retry_after_s=2)
+    with TestClient(create_app(settings, executor=_StuckExecutor())) as c:
+        assert c.post("/v1/jobs", json=di_request("chance")).status_code == 202     # the one slot, for good
         for path in ("/v1/underapprox", "/v1/jobs"):
             response = c.post(path, json=di_request("chance"))
             assert response.status_code == 503
@@ -135,12 +144,12 @@ def test_queue_full_is_503_with_retry_after(tmp_path: Path) -> None:
 
 
 def test_an_unexpected_exception_is_a_bare_500(tmp_path: Path) -> None:
-    ex = InlineExecutor()
+    app = create_app(Settings(data_dir=tmp_path), executor=InlineExecutor())
 
     def broken_submit(*args: Any, **kwargs: Any) -> Any:
         raise KeyError("internal detail")
-    ex.submit = broken_submit  # type: ignore[method-assign]
-    with TestClient(create_app(Settings(data_dir=tmp_path), executor=ex), raise_server_exceptions=False) as c:
+    app.state.compute.executor.submit = broken_submit      # the service's own scheduler breaks
+    with TestClient(app, raise_server_exceptions=False) as c:
         response = c.post("/v1/underapprox", json=di_request("chance"), headers={"X-Request-ID": "req-42"})
     assert response.status_code == 500
     assert response.json() == {"code": "internal_error", "request_id": "req-42",
@@ -201,7 +210,9 @@ def test_cors_off_by_default_and_configurable(tmp_path: Path) -> None:
 
 def test_health_ready_metrics(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
-    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4}
+    settings = client.app.state.settings   # type: ignore[attr-defined]
+    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0,
+                                            "capacity": settings.workers + settings.queue_size}
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json={"horizon": 0})

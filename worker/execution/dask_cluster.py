@@ -12,9 +12,13 @@ maps Dask's outcomes onto the local pool's::
 
 Differences from the local pool, all due to Dask:
 
-- Dask cannot stop a running task.  On a timeout or a cancel the task's future
-  is released and the caller gets its answer at once, but the Dask worker
-  thread stays busy until ``fn`` returns.
+- Dask cannot kill a running task.  On a timeout or a cancel the task's future
+  is released and the caller gets its answer at once; the worker then sees its
+  task in Dask's ``cancelled`` state, which is the engine's cancel flag
+  (:mod:`worker.engine.support.stop`), so the task returns within a fraction of a
+  second, except inside a native call that never returns.
+- Lanes: the service submits interactive tasks with a higher Dask priority, so
+  they run before queued bulk tasks as soon as a worker thread is free.
 - A worker lost mid-task makes the scheduler run the task again elsewhere (up
   to ``distributed.scheduler.allowed-failures`` times, default 3); only then
   does the task fail with :class:`WorkerDied`.  The timeout restarts with each run.
@@ -37,6 +41,7 @@ from typing import Any
 
 from distributed import Client, KilledWorker, get_worker
 
+from ..engine.support import stop
 from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied
 from .threads import limit_blas_threads
 
@@ -58,15 +63,22 @@ def _event(task_id: str, kind: str, value: Any) -> None:
         log.debug("task event lost", exc_info=True)
 
 
-def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool) -> Any:
-    """Runs on a Dask worker: one BLAS thread, a start event, then ``fn``."""
+def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool, deadline_s: float | None) -> Any:
+    """Runs on a Dask worker: one BLAS thread, a start event, then ``fn`` under the task's stop (its
+    deadline, and Dask's ``cancelled`` state of this task as the cancel flag)."""
     global _LIMITS
     if _LIMITS is None:
         _LIMITS = limit_blas_threads()
-    _event(task_id, START, os.getpid())
-    if not report:
-        return fn(payload)
-    return fn(payload, progress=Reporter(task_id, _event))
+    worker = get_worker()
+    state = worker.state.tasks.get(worker.get_current_task())
+    stop.begin(deadline_s, None if state is None else lambda: state.state == "cancelled")
+    try:
+        _event(task_id, START, os.getpid())
+        if not report:
+            return fn(payload)
+        return fn(payload, progress=Reporter(task_id, _event))
+    finally:
+        stop.end()
 
 
 # --- the service side ------------------------------------------------------------------------
@@ -135,10 +147,12 @@ class DaskExecutor(TaskBook):
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
                task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> Task:
+               on_progress: OnProgress | None = None, deadline_s: float | None = None,
+               priority: int = 0) -> Task:
         """Run ``fn(payload)`` (or ``fn(payload, progress=cb)`` with listeners) on the cluster.
 
-        ``timeout`` counts from the start of each run on a worker.
+        ``timeout`` (the service's) and ``deadline_s`` (the engine's) count from the start of each run
+        on a worker; a higher ``priority`` runs first.
         """
         task = self._new_task(task_id)
         report = on_start is not None or on_progress is not None
@@ -149,8 +163,8 @@ class DaskExecutor(TaskBook):
             client = self._client
             assert client is not None       # _admit refused the task otherwise
             try:
-                inner = client.submit(_invoke, fn, payload, task.id, report, pure=False,
-                                            key=f"{task.id}-{uuid.uuid4().hex[:8]}")
+                inner = client.submit(_invoke, fn, payload, task.id, report, deadline_s, pure=False,
+                                      priority=priority, key=f"{task.id}-{uuid.uuid4().hex[:8]}")
             except BaseException:
                 self._forget(task.id)
                 raise
@@ -177,6 +191,7 @@ class DaskExecutor(TaskBook):
         with self._lock:
             inner = self._inner.get(task.id)
             self._forget(task.id)
+        task.free()
         if inner is not None:
             try:
                 inner.cancel()
@@ -189,6 +204,7 @@ class DaskExecutor(TaskBook):
             if task.id not in self._inner or self._inner[task.id] is not inner:
                 return      # an outcome of an earlier, released run
             self._forget(task.id)
+        task.free()
         outer = task.future
         if outer.done():
             return

@@ -585,6 +585,8 @@ def _value_function(problem: Problem, sol: _Solution, x0: np.ndarray) -> dict[st
         pts = np.stack(np.meshgrid(*[g.axis(i) for i in range(problem.n)], indexing="ij"), axis=-1)
         weight = np.ones(g.counts) if init is None else init.contains(pts).astype(float)
         V0 = _step(sol.first, weight, g, A, B, shift, sol.inputs)
+        if V0 is None:
+            raise stop.stopped("the DP's value function was not finished within the time limit")
         return {"axes": [g.axis(i).tolist() for i in range(problem.n)], "values": V0.tolist()}
     a0, a1 = g.axis(0), g.axis(1)
     pts = np.empty((a0.size, a1.size, problem.n))
