@@ -28,7 +28,7 @@ log = logging.getLogger("reachavoid.fanout")
 
 SPLIT_MIN = 64           # batches of at least this many initial states are split across the workers
 _RETRY_S = 0.05          # wait between attempts to queue a part while the queue is full
-_SETTLE_S = 0.5          # how long past the deadline rays may take to return on their own (then: told to stop)
+_SETTLE_S = 0.75         # how long past the deadline rays may take to return on their own (then: told to stop)
 
 
 @dataclass(frozen=True)
@@ -152,6 +152,7 @@ def split_batch(executor: Scheduler, route: Route, payload: dict[str, Any], task
                 on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> Composite:
     """``payload``'s x0 batch in one part per worker (contiguous, so the results stay in order)."""
     x0s = payload["x0"]
+    payload = {**payload, "deadline_at": time.time() + payload["options"]["time_limit_s"]}   # parts may start late
     parts = min(executor.workers, len(x0s))
     bounds = [round(i * len(x0s) / parts) for i in range(parts + 1)]
     composite = Composite(task_id)
@@ -215,7 +216,7 @@ def reach_set(executor: Scheduler, route: Route, payload: dict[str, Any], task_i
         runner.expect({gi: float(len(rays)) for gi, rays in enumerate(groups)})
         t_rays = time.time()
         left = max(deadline - t_rays, 1e-3)
-        base = {**payload, "anchor": begun["anchor"], "directions": D,
+        base = {**payload, "anchor": begun["anchor"], "directions": D, "deadline_at": deadline,
                 "options": {**payload["options"], "time_limit_s": left}}
         tasks: dict[Future[Any], tuple[int, list[int]]] = {}
         for gi, rays in enumerate(groups):

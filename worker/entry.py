@@ -33,7 +33,7 @@ from .engine.solve import solve
 from .engine.support.cache import CACHE
 from .engine.support.sizes import needs
 
-__all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
+__all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "in_time", "initialize", "plain", "run"]
 
 ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
                   "worker.engine.methods.affine", "worker.reach_tasks")
@@ -109,6 +109,17 @@ def plain(value: Any) -> Any:
     return value
 
 
+def in_time(payload: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``payload`` with ``options.time_limit_s`` cut to what is left until its ``deadline_at`` (a ``time.time()``
+    the service sets on the parts of a split computation, which may start late in their lane)."""
+    at = payload.get("deadline_at")
+    if at is None:
+        return payload
+    options = payload.get("options", {})
+    left = max(min(float(options.get("time_limit_s", Options.time_limit_s)), at - time.time()), 1e-3)
+    return {**payload, "options": {**options, "time_limit_s": left}}
+
+
 def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Build and solve ``payload``; the response body plus where and when it ran.
 
@@ -116,7 +127,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     "worker": {"pid", "started_at"}}`` (``started_at`` is ``time.time()``).
     """
     started = time.time()
-    q = build(payload)
+    q = build(in_time(payload))
     _reserve_memory(q)
     res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
     response = {

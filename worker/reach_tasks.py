@@ -25,7 +25,7 @@ import numpy as np
 from .engine import reach
 from .engine.model.problem import Options, Problem
 from .engine.support.sizes import Need, reach_result_bytes
-from .entry import build_problem, plain
+from .entry import build_problem, in_time, plain
 
 __all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
 
@@ -102,9 +102,9 @@ def start(payload: Mapping[str, Any], progress: Callable[[float], None] | None =
 def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """The vertices of the rays ``payload["rays"]`` (indices into ``payload["directions"]``), in order.
 
-    ``options.time_limit_s`` is what is left of the whole construction's budget when this runs.
+    ``options.time_limit_s`` is what is left of the whole construction's budget (``deadline_at``) when this runs.
     """
-    problem, _, options, threshold, method = _parts(payload)
+    problem, _, options, threshold, method = _parts(in_time(payload))
     anchor = _anchor_from(payload["anchor"])
     D = np.asarray(payload["directions"], float)
     deadline = time.perf_counter() + options.time_limit_s

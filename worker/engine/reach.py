@@ -67,6 +67,7 @@ _RANK_TOL = 1e-9           # relative singular-value cut for slice ranks and deg
 _SEARCH_POINTS = 256       # points per randomization for the search bounds (the final certificate has its own)
 _SIZE_SAFETY = 0.8         # the final certificate aims at a margin of 0.8 x tolerance (worker.engine.methods.ftbu)
 _UNBOUNDED_DOUBLINGS = 40  # a ray leaving no bounded S is doubled this often before being declared unbounded
+_FINAL_MIN_S = 0.5         # a vertex found at the deadline still gets this long for its certificate
 METHODS = ("ftbu", "chance")
 
 
@@ -395,7 +396,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     plan = best.plan
     final_opts = dataclasses.replace(_seeded(options, 2), confidence=vertex_confidence(options.confidence, count))
     final = _evaluate(problem, anchor.x0 + best.t * d, "ftbu", final_opts,
-                      max(deadline, time.perf_counter() + 1.0), plan)
+                      max(deadline, time.perf_counter() + _FINAL_MIN_S), plan)
     evaluations += 1
     if (final.lower_bound or 0.0) >= threshold:
         return vertex(_Trial(best.t, 0.0, plan, 0.0), float(final.lower_bound or 0.0), final.bound_source,

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import qmc
 from scipy.stats import t as student_t
 
+from ..support import stop
 from ..support.precompute import Precomputed
 from .kernel import packed, run
 
@@ -42,11 +43,17 @@ class PointSet:
 
 
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
-    """Independent scrambled Sobol point sets (``per_randomization`` a power of two)."""
+    """Independent scrambled Sobol point sets (``per_randomization`` a power of two).
+
+    Scrambling costs about 0.7 s per randomization at 10,000 dimensions: the task's stop is checked
+    between randomizations (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed)."""
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
     pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
     for i, child in enumerate(ss.spawn(randomizations)):
+        if stop.past():
+            raise stop.stopped(f"the point sets ({randomizations} x {per_randomization} points in {d} dimensions) "
+                               "were not drawn within the time limit")
         block = pts[i * per_randomization:(i + 1) * per_randomization]
         block[:] = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child)).random(per_randomization)
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)

@@ -34,9 +34,10 @@ from ..estimators.dense import estimate_dense, prioritized, weights_grad
 from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
-from ..model.problem import Options, Problem, QueryResult
+from ..model.problem import Options, Problem, QueryResult, TimeLimitExceeded
 from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support import stop
 from ..support.batch import run_batch
 from ..support.cache import CACHE
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
@@ -176,7 +177,7 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
     def fits(per_point: float) -> int:
         """The largest power of two per randomization that fits in the time left at ``per_point`` seconds
         a point, never below the small pilot's size (the t margin assumes roughly normal means)."""
-        budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
+        budget = stop.left(deadline) / max(per_point, 1e-9) / options.randomizations
         return max(m0, _pow2(budget) // 2)
     by_time = fits(per_point)
     if by_time < need:
@@ -267,11 +268,22 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
         return _boole_result(x0, U_c, chance, chance, iterations, "time_limit" if timed_out else (
             "checked" if given is not None else "optimal"), timed_out and method != "chance")
 
+    try:
+        return _sampled(problem, pre, x0, options, given, points, deadline, t_start, U_c, chance, iterations,
+                        converged, timed_out)
+    except TimeLimitExceeded:      # drawing the point sets outlasted the task: Boole's exact bound stands
+        return _boole_result(x0, U_c, chance, chance, iterations, "time_limit", True)
+
+
+def _sampled(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, given: np.ndarray | None,
+             points: _Points, deadline: float, t_start: float, U_c: np.ndarray, chance: float, iterations: int,
+             converged: bool, timed_out: bool) -> QueryResult:
+    """The FTBU plan from Boole's (``U_c``, bound ``chance``) and its sampled certificate."""
     U = U_c
     if given is None and chance < 1.0 - options.tolerance:
         starts = [U_c]
         if chance == 0.0:           # Boole's bound carries no information: also start from the LP plan
-            lp = max_margin_plan(problem, pre, x0)
+            lp = max_margin_plan(problem, pre, x0, deadline)
             if lp is not None:
                 starts.append(lp[0])
         # the better start by the fixed-sample objective, each in the ordering chosen at it

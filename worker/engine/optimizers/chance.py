@@ -14,12 +14,15 @@ its interval (a linear program).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
 from ..model.problem import Problem
 from ..model.sets import Polytope
+from ..support import stop
 from ..support.precompute import Precomputed
 from .inputs import Outcome, box_bounds, interior_point, make_feasible, maximize
 
@@ -92,9 +95,10 @@ def maximize_boole(problem: Problem, pre: Precomputed, x0: np.ndarray, deadline:
     return first, b1
 
 
-def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray) -> tuple[np.ndarray, float] | None:
+def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray,
+                    deadline: float = math.inf) -> tuple[np.ndarray, float] | None:
     """The plan maximizing the smallest normalized margin and that margin, or None when no plan
-    satisfies the noise-free rows.
+    satisfies the noise-free rows (or the LP solver's time, until ``deadline``, ran out).
 
     Over U in U^N, maximize t subject to (hi_i - c_i^T m(U)) / s_i >= t and
     (c_i^T m(U) - lo_i) / s_i >= t for every interval row with s_i > 0 (noise-free
@@ -126,7 +130,8 @@ def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray) -> tuple
     cost[-1] = -1.0
     with np.errstate(invalid="ignore"):
         res = linprog(cost, A_ub=np.vstack(blocks), b_ub=np.concatenate(rhs),
-                      bounds=bounds + [(-_MAX_MARGIN, _MAX_MARGIN)], method="highs")
+                      bounds=bounds + [(-_MAX_MARGIN, _MAX_MARGIN)], method="highs",
+                      options={"time_limit": max(stop.left(deadline), 1e-3)})
     if res.status != 0:
         return None
     return make_feasible(problem, res.x[:-1].reshape(N, m)), float(res.x[-1])
