@@ -89,11 +89,22 @@ def descendants(pid: int) -> set[int]:
     return out
 
 
-def sequential(url: str, who: str, n: int, stop: threading.Event | None = None) -> tuple[list[float], int]:
+def warm(url: str, who: str) -> None:
+    """A few concurrent double-integrator queries: every interactive worker has the system cached."""
+    def one() -> None:
+        httpx.post(url + "/v1/underapprox", json=query(), headers=auth(who), timeout=60)
+    threads = [threading.Thread(target=one) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
+def sequential(url: str, who: str, n: int) -> tuple[list[float], int]:
     """``n`` double-integrator queries one after another: their seconds and the errors."""
     times, errors = [], 0
     with httpx.Client(base_url=url, headers=auth(who), timeout=60) as http:
-        http.post("/v1/underapprox", json=query())          # warm: this client's connection, the cache
+        http.post("/v1/underapprox", json=query())          # this client's connection
         for _ in range(n):
             t0 = time.perf_counter()
             r = http.post("/v1/underapprox", json=query())
@@ -186,8 +197,8 @@ def deadlines(url: str, server_pid: int) -> None:
 
 
 def cancel(url: str, server_pid: int) -> None:
+    warm(url, "planner")
     with httpx.Client(base_url=url, headers=auth("planner"), timeout=60) as http:
-        http.post("/v1/underapprox", json=query())
         before = descendants(server_pid)
         job = http.post("/v1/jobs", json=reach(1024) | {"kind": "reach_set"}).json()["id"]
         while http.get(f"/v1/jobs/{job}").json()["status"] != "running":
@@ -263,6 +274,7 @@ def main() -> None:
         keys.write_text("".join(f"{name} {token}\n" for name, token in KEYS.items()))
         with ServerProcess(data / "local", "--workers", "2", "--keys-file", str(keys)) as server:
             assert server.proc is not None
+            warm(server.url, "planner")
             if "mixed" in parts:
                 mixed(server.url, args.queries)
             if "fair" in parts:

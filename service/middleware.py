@@ -123,7 +123,7 @@ class RequestContext:
             if name is not None and is_protected(path):
                 self.metrics.key_requests.labels(self.metrics.client_label(name), str(status)).inc()
             log.log(logging.DEBUG if path in _QUIET else logging.INFO, "%s %s %d", scope["method"], path, status,
-                    extra={"method": scope["method"], "path": path, "status": status,
+                    extra={"method": scope["method"], "path": path, "status": status, "key": name,
                            "duration_ms": round(elapsed * 1000, 3)})
             client.reset(who)
             request_id.reset(ctx)

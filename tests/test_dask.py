@@ -20,6 +20,7 @@ from service.client import Client
 from service.models import UnderapproxRequest
 from tests.service_support import X40, LiveServer, di_request, timed_request
 from worker import entry
+from worker.engine.support import stop
 from worker.execution import Executor, PoolExecutor, QueueFull, TaskTimeout, WorkerDied, ping
 from worker.execution.dask_cluster import DaskExecutor
 
@@ -31,6 +32,14 @@ def nap(seconds: float, progress: Callable[[float], None] | None = None) -> int:
         if progress is not None:
             progress(step)
     return os.getpid()
+
+
+def stoppable_nap(seconds: float, progress: Callable[[float], None] | None = None) -> float:
+    """Sleep in 10 ms steps until ``seconds`` passed or the task is told to stop; the seconds slept."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds and not stop.past():
+        time.sleep(0.01)
+    return time.monotonic() - t0
 
 
 def die(code: int) -> None:
@@ -103,8 +112,40 @@ def test_bounded_queue_and_cancellation(executor: Executor) -> None:
         assert task.cancel()
         with pytest.raises(CancelledError):
             task.future.result(timeout=1)
+    for task in tasks:                      # a nap does not check its stop: the running ones end on their own
+        task.freed.result(timeout=10)
     assert executor.in_flight() == 0
     assert executor.submit(abs, -5).future.result(timeout=30) == 5
+
+
+def test_a_cancelled_task_stops_through_its_flag_and_its_worker_lives_on(executor: Executor) -> None:
+    pids: list[int] = []
+    tasks = [executor.submit(stoppable_nap, 60.0, on_start=pids.append) for _ in range(executor.workers)]
+    end = time.monotonic() + 20
+    while len(pids) < executor.workers:
+        assert time.monotonic() < end, "the naps never started"
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    for task in tasks:
+        assert task.cancel()
+    # every worker is free again at once: quick tasks run (a nap left running would hold one for a minute)
+    assert [executor.submit(abs, -k).future.result(timeout=15) for k in range(2 * executor.workers)] == \
+        list(range(2 * executor.workers))
+    assert time.monotonic() - t0 < 15
+    assert all(_alive(pid) for pid in pids)
+
+
+def test_a_task_stops_at_its_deadline(executor: Executor) -> None:
+    slept = executor.submit(stoppable_nap, 60.0, deadline_s=0.3).future.result(timeout=30)
+    assert 0.3 <= slept < 5.0
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def test_progress_and_start_are_relayed(executor: Executor) -> None:

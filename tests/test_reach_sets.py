@@ -325,19 +325,23 @@ def test_large_batch_is_split_across_the_pool_with_results_in_order(server: Live
 def test_rays_run_on_a_dask_cluster() -> None:
     from distributed import LocalCluster
 
-    from service.fanout import reach_set
+    from service.app import lanes
+    from service.fanout import Route, reach_set
+    from service.scheduler import BULK
+    from service.settings import Settings
     from worker.execution.dask_cluster import DaskExecutor
 
     payload = {**DI_REACH, "threshold": 0.4, "directions": 6, "method": "chance", "slice": None,
                "kind": "reach_set", "options": {**Options().__dict__, "time_limit_s": 60.0}}
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
-        ex = DaskExecutor(cluster.scheduler_address)
+        ex = lanes(Settings(), DaskExecutor(cluster.scheduler_address))
         ex.start()
         try:
-            got = reach_set(ex, 10.0, payload, "dask-reach").future.result(timeout=120)["response"]
+            got = reach_set(ex, Route(10.0, 0.25, BULK, "test"), payload, "dask-reach").future.result(timeout=120)
         finally:
             ex.shutdown()
+        got = got["response"]
     here = reach.reach_set(double_integrator(), 0.4, directions=6, method="chance")
     assert got["status"] == "ok" and len(got["vertices"]) == 6
     assert np.allclose([v["x0"] for v in got["vertices"]], [v.x0 for v in here.vertices], atol=1e-9)

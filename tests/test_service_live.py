@@ -132,9 +132,9 @@ def test_cancel_a_running_job(server: LiveServer, client: Client) -> None:
     t0 = time.monotonic()
     job = client.cancel_job(job_id)
     assert job.status == "cancelled" and job.error.code == "cancelled"
-    while _alive(pid):                       # its worker process is stopped, not left computing
-        assert time.monotonic() - t0 < 10
-        time.sleep(0.05)
+    time.sleep(1.0)
+    assert _alive(pid)                       # told to stop through its cancel flag: the worker lives on
+    assert time.monotonic() - t0 < 5
     assert client.get_job(job_id).status == "cancelled"
     assert client.underapprox(di_request("chance")).results[0].lower_bound > 0.1
 

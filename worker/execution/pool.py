@@ -208,7 +208,7 @@ class PoolExecutor(TaskBook):
         inner = task.inner
         if inner is None or inner.done():
             return
-        if slot < 0 or not inner.running():
+        if slot < 0 or not (task.started or inner.running()):
             inner.cancel()
             return
         self._flags[slot] = 1
