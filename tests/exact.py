@@ -312,3 +312,46 @@ def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: 
         violations += int(float(r.lower_bound or 0.0) > truths[key])
         sources.add(str(r.bound_source))
     return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources)
+
+
+# --- a 1-D closed loop: the affine policies' exact truth ---------------------------------------------
+
+LOOP_SIGMA, LOOP_SAFE, LOOP_TARGET, LOOP_X0 = 0.4, 1.0, 0.25, 0.3
+
+
+def closed_loop_problem(u_max: float = 0.5) -> Problem:
+    """``x_{k+1} = x_k + u_k + w_k``, w ~ N(0, 0.4^2), N = 3, |u| <= u_max, |x_1|, |x_2| <= 1, |x_3| <= 0.25."""
+    system = System([[1.0]], [[1.0]], Gaussian(np.zeros(1), np.array([[LOOP_SIGMA ** 2]])))
+    return Problem.reach_avoid(system, 3, Box([-u_max], [u_max]), Box([-LOOP_SAFE], [LOOP_SAFE]),
+                               Box([-LOOP_TARGET], [LOOP_TARGET]))
+
+
+def closed_loop_1d(offsets: np.ndarray, K: np.ndarray, joint: bool = False, u_max: float = 0.5,
+                   x0: float = LOOP_X0, nodes: int = 160) -> float:
+    """The exact probability of the saturated policy ``u_k = clip(d_k + sum_j K_kj e_j)`` on
+    :func:`closed_loop_problem` from ``x0``: Gauss-Legendre over (x_1, x_2) with the policy in the loop
+    (e_0, e_1 are functions of x_1, x_2) and the normal cdf for x_3.  ``joint`` also asks the
+    unsaturated inputs to lie in [-u_max, u_max] (the joint event of the affine certificate)."""
+    from numpy.polynomial.legendre import leggauss
+    norm = stats.norm
+    t, wts = leggauss(nodes)
+    x1, w1 = LOOP_SAFE * t, LOOP_SAFE * wts
+    d0 = offsets[0, 0]
+    u0 = np.clip(d0, -u_max, u_max)
+    if joint and abs(d0) > u_max:
+        return 0.0
+    e0 = x1 - x0 - u0
+    v1 = offsets[1, 0] + K[1, 0] * e0
+    u1 = np.clip(v1, -u_max, u_max)
+    X1g, X2g = np.meshgrid(x1, x1, indexing="ij")
+    e1 = X2g - X1g - u1[:, None]
+    v2 = offsets[2, 0] + K[2, 0] * e0[:, None] + K[2, 1] * e1
+    u2 = np.clip(v2, -u_max, u_max)
+    m3 = X2g + u2
+    s = LOOP_SIGMA
+    p3 = norm.cdf((LOOP_TARGET - m3) / s) - norm.cdf((-LOOP_TARGET - m3) / s)
+    dens = norm.pdf((x1 - x0 - u0) / s)[:, None] / s * norm.pdf(e1 / s) / s
+    integrand = dens * p3
+    if joint:
+        integrand = integrand * ((np.abs(v1) <= u_max)[:, None] & (np.abs(v2) <= u_max))
+    return float(w1 @ integrand @ w1)

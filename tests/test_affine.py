@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from numpy.polynomial.legendre import leggauss
 from scipy.optimize import linprog
-from scipy.stats import norm
 
-from tests.exact import allowed
+from tests.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.methods.affine import Policy, joint_bound
 from worker.engine.model.errors import InvalidProblem
@@ -156,55 +154,22 @@ def test_never_below_open_loop_when_feedback_cannot_help() -> None:
 
 # --------------------------------------------------------------------------- exact 1-D closed loop
 
-SIGMA, A_SAFE, A_TARGET, X0_1D = 0.4, 1.0, 0.25, 0.3
-NODES = 160
-
-
-def _one_d(horizon: int = 3) -> Problem:
-    system = System([[1.0]], [[1.0]], Gaussian(np.zeros(1), np.array([[SIGMA ** 2]])))
-    return Problem.reach_avoid(system, horizon, Box([-0.5], [0.5]), Box([-A_SAFE], [A_SAFE]),
-                               Box([-A_TARGET], [A_TARGET]))
-
-
-def _exact_1d(offsets: np.ndarray, K: np.ndarray, joint: bool) -> float:
-    """P(|x_1|, |x_2| <= A_SAFE, |x_3| <= A_TARGET) for x_{k+1} = x_k + u_k + w_k, N = 3, by Gauss-Legendre
-    over (x_1, x_2) with the policy in the loop (e_0, e_1 are functions of x_1, x_2) and the normal cdf
-    for x_3; ``joint`` also asks the unsaturated inputs to lie in [-0.5, 0.5]."""
-    t, wts = leggauss(NODES)
-    x1, w1 = A_SAFE * t, A_SAFE * wts
-    d0 = offsets[0, 0]
-    u0 = np.clip(d0, -0.5, 0.5)
-    if joint and abs(d0) > 0.5:
-        return 0.0
-    e0 = x1 - X0_1D - u0
-    v1 = offsets[1, 0] + K[1, 0] * e0
-    u1 = np.clip(v1, -0.5, 0.5)
-    X1g, X2g = np.meshgrid(x1, x1, indexing="ij")
-    e1 = X2g - X1g - u1[:, None]
-    v2 = offsets[2, 0] + K[2, 0] * e0[:, None] + K[2, 1] * e1
-    u2 = np.clip(v2, -0.5, 0.5)
-    m3 = X2g + u2
-    p3 = norm.cdf((A_TARGET - m3) / SIGMA) - norm.cdf((-A_TARGET - m3) / SIGMA)
-    dens = norm.pdf((x1 - X0_1D - u0) / SIGMA)[:, None] / SIGMA * norm.pdf(e1 / SIGMA) / SIGMA
-    integrand = dens * p3
-    if joint:
-        integrand = integrand * ((np.abs(v1) <= 0.5)[:, None] & (np.abs(v2) <= 0.5))
-    return float(w1 @ integrand @ w1)
+X0_1D = LOOP_X0
 
 
 def test_exact_1d_quadrature_matches_simulation() -> None:
     """The quadrature itself, against this file's Monte Carlo (guards the truth used below)."""
     offsets, K = np.array([[-0.2], [0.1], [0.0]]), np.zeros((3, 3))
     K[1, 0], K[2, 0], K[2, 1] = -0.7, -0.5, -0.9
-    p, se = _closed_loop_mc(_one_d(), np.array([X0_1D]), offsets, K, 200_000, 11)
-    assert _exact_1d(offsets, K, False) == pytest.approx(p, abs=4 * se)
+    p, se = _closed_loop_mc(closed_loop_problem(), np.array([X0_1D]), offsets, K, 200_000, 11)
+    assert closed_loop_1d(offsets, K, False) == pytest.approx(p, abs=4 * se)
 
 
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
     at most about 10% of the time (with no margin they would about half the time); feedback helps.
-    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`_exact_1d`.)"""
-    problem = _one_d()
+    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`tests.exact.closed_loop_1d`.)"""
+    problem = closed_loop_problem()
     x0 = np.array([X0_1D])
     seeds = range(24)
     confidence = 0.9
@@ -215,7 +180,7 @@ def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
         opts = Options(confidence=confidence, seed=seed, tolerance=0.004, time_limit_s=5.0)
         res = solve(problem, x0, "affine", opts).results[0]
         offsets, K = _policy(res)
-        truth = _exact_1d(offsets, K, False)
+        truth = closed_loop_1d(offsets, K, False)
         exceed_sat += res.lower_bound > truth
         estimate_above += res.estimate > truth
         gains.append(res.lower_bound)
@@ -223,7 +188,7 @@ def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
         gentle = Policy(np.clip(offsets, -0.3, 0.3), 0.5 * K)
         jb = joint_bound(pre, problem, x0, gentle, opts, time.perf_counter() + 5.0)
         assert jb is not None
-        exceed_joint += jb[0] > _exact_1d(gentle.offsets, gentle.feedback, True)
+        exceed_joint += jb[0] > closed_loop_1d(gentle.offsets, gentle.feedback, True)
     open_loop = solve(problem, x0, "ftbu", Options(confidence=confidence)).results[0].lower_bound
     assert min(gains) > open_loop + 0.02
     limit = allowed(len(seeds), confidence)      # what the nominal 10% rate allows (P(Bin >= k) > 1e-3)
@@ -237,7 +202,7 @@ def test_rejects_non_gaussian_and_input_sequences() -> None:
     with pytest.raises(InvalidProblem, match="Gaussian"):
         solve(problem, [0.0], "affine")
     with pytest.raises(InvalidProblem, match="input_sequence"):
-        solve(_one_d(), [0.0], "affine", input_sequence=np.zeros((3, 1)))
+        solve(closed_loop_problem(), [0.0], "affine", input_sequence=np.zeros((3, 1)))
 
 
 # --------------------------------------------------------------------------- the API, live

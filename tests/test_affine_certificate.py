@@ -1,0 +1,123 @@
+"""Method ``affine``: each certificate gets its share of the risk and draws its own trajectories.
+
+The numbers are recomputed here from what the result reports (estimate, samples, std_error)
+with scipy, not taken from the engine: the saturated loop's bound is the exact Clopper-Pearson
+bound of its hit count, the joint event's the RQMC margin of docs/certificates.md.  When both
+certificates run, each must be at confidence 1 - (1 - c)/2 (so that the larger of the two holds
+at c); when one runs, at c.  A spy on the innovations drawn and simulated shows that the
+saturated certificate's trajectories are fresh: none is a search or validation trajectory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from tests.exact import closed_loop_1d, closed_loop_problem
+from worker import Options, solve
+from worker.engine.methods import affine
+
+X0 = np.array([0.3])
+ROUNDING = 1e-12          # the certificates subtract a few ulps per factor; far below every gap tested
+
+
+def _risk_share(res) -> float:
+    """The confidence the returned certificate must have been computed at (the message says whether
+    both certificates ran; the union bound then halves the risk of each)."""
+    return 0.5 if "both certificates" in (res.message or "") else 1.0
+
+
+def _check_confidence(res, confidence: float) -> None:
+    c = 1.0 - (1.0 - confidence) * _risk_share(res)
+    n, est = int(res.samples), float(res.estimate)
+    if res.bound_source == "saturated_mc":
+        hits = round(est * n)
+        assert res.lower_bound == pytest.approx(stats.beta.ppf(1.0 - c, hits, n - hits + 1), abs=1e-12)
+    else:
+        assert res.bound_source == "joint"
+        R = Options().randomizations
+        bound = est * (1.0 - np.log(1.0 / (1.0 - c)) / n) - stats.t.ppf(c, R - 1) * float(res.std_error)
+        assert bound - 1e-9 <= res.lower_bound <= bound + ROUNDING, (res.lower_bound, bound, c)
+
+
+@pytest.mark.parametrize("u_max", [5.0, 0.5])
+def test_each_certificate_gets_its_share_of_the_risk(u_max: float) -> None:
+    """u_max = 5: the inputs never saturate, the joint event is the saturated loop's event, so both
+    certificates run (each at 1 - (1 - c)/2).  u_max = 0.5: saturation is frequent, the saturated
+    loop's certificate runs alone, at c."""
+    problem = closed_loop_problem(u_max)
+    both = 0
+    for seed in (1, 2):
+        res = solve(problem, X0, "affine", Options(seed=seed, confidence=0.9, tolerance=0.01,
+                                                   time_limit_s=30.0)).results[0]
+        assert res.policy is not None and np.any(res.policy["feedback"])     # feedback was chosen
+        _check_confidence(res, 0.9)
+        both += _risk_share(res) < 1.0
+    assert both == (2 if u_max == 5.0 else 0)
+
+
+def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The trajectories behind the returned estimate were drawn for it alone: never simulated before,
+    and sharing no innovation with any other draw of the solve (the search's, the validation's)."""
+    drawn: list[np.ndarray] = []
+    simulated: list[tuple[np.ndarray, int]] = []
+    draw, simulate = affine.draw_innovations, affine.simulate
+
+    def spy_draw(problem, rng, samples):  # type: ignore[no-untyped-def]
+        E = draw(problem, rng, samples)
+        drawn.append(E)
+        return E
+
+    def spy_simulate(problem, x0, policy, E, joint=False):  # type: ignore[no-untyped-def]
+        out = simulate(problem, x0, policy, E, joint)
+        simulated.append((E, int(out[0].sum())))
+        return out
+    monkeypatch.setattr(affine, "draw_innovations", spy_draw)
+    monkeypatch.setattr(affine, "simulate", spy_simulate)
+    res = solve(closed_loop_problem(0.5), X0, "affine", Options(seed=3, confidence=0.9, tolerance=0.01,
+                                                                time_limit_s=30.0)).results[0]
+    assert res.bound_source == "saturated_mc"
+    n, hits = int(res.samples), round(float(res.estimate) * int(res.samples))
+    cert, rows = [], 0
+    for E, k in reversed(simulated):         # the certificate: the last simulations, n trajectories in all
+        if rows >= n:
+            break
+        cert.append((E, k))
+        rows += len(E)
+    assert rows == n and sum(k for _, k in cert) == hits
+    ids = {id(E) for E, _ in cert}
+    assert not any(id(E) in ids for E, _ in simulated[:len(simulated) - len(cert)]), "reused trajectories"
+    assert all(any(E is D for D in drawn) for E, _ in cert)
+    others = [D for D in drawn if id(D) not in ids]
+    assert len(others) >= 2, "the certificate reused the search's or the validation's draws"
+    # one innovation vector per trajectory and step: a stream shared with another draw (even at other
+    # sample counts, which lay the same normals out over other trajectories and steps) shows up here
+    seen = {e.tobytes() for D in others for e in D.reshape(-1, D.shape[-1])}
+    assert not any(e.tobytes() in seen for E, _ in cert for e in E.reshape(-1, E.shape[-1]))
+
+
+@pytest.fixture(scope="module")
+def dp_values() -> dict[float, float]:
+    """V*(x0) by grid DP (an upper bound for every policy), per input bound."""
+    return {u: float(solve(closed_loop_problem(u), X0, "dp", Options(grid_spacing=0.005,
+                                                                    input_spacing=0.01)).results[0].value)
+            for u in (5.0, 0.5)}
+
+
+@pytest.mark.parametrize("u_max", [5.0, 0.5])
+def test_affine_estimate_never_exceeds_the_dp_value(u_max: float, dp_values: dict[float, float]) -> None:
+    """An estimate on fresh draws is unbiased for the policy's probability, which no policy pushes
+    above V*: an estimate above V* (+ the DP's grid error and 4 standard errors) comes from reused draws."""
+    res = solve(closed_loop_problem(u_max), X0, "affine", Options(seed=4, confidence=0.9, tolerance=0.01,
+                                                                  time_limit_s=30.0)).results[0]
+    assert res.estimate <= dp_values[u_max] + 2e-3 + 4.0 * float(res.std_error), (res.estimate, dp_values[u_max])
+
+
+def test_dp_value_is_the_quadrature_of_its_own_first_step() -> None:
+    """Guards the ceiling above: the 1-D DP value is at least the exact value of a good affine policy."""
+    offsets, K = np.array([[-0.3], [0.0], [0.0]]), np.zeros((3, 3))
+    K[1, 0], K[2, 0], K[2, 1] = -1.0, -1.0, -1.0
+    exact = closed_loop_1d(offsets, K, u_max=5.0)
+    dp = solve(closed_loop_problem(5.0), X0, "dp", Options(grid_spacing=0.005, input_spacing=0.01)).results[0]
+    assert exact <= dp.value + 2e-3

@@ -1,0 +1,104 @@
+"""Reach-set vertices: one fresh final certificate each, at confidence 1 - (1 - c)/K, and coverage.
+
+The system is decoupled (diagonal dynamics, independent noise, boxes), so the probability of a
+vertex's plan is the product of exact 1-D values (tests/exact.py), and the construction's
+certificates can be checked against the truth.  A spy on the FTBU solves the construction
+makes shows which certificate each vertex carries: the test recomputes the RQMC margin at the
+per-vertex confidence from that certificate's own estimate, std_error and samples, and checks
+that its points (seed) are none of the search's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from tests import exact
+from worker import Options
+from worker.engine import reach
+
+CASE = exact.Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]), (exact.gaussian(0.0, 0.1), exact.gaussian(0.0, 0.12)),
+                       np.tile([-1.0, 1.0], (2, 1)), np.tile([-0.3, 0.3], (2, 1)), 4, u_max=0.5)
+K = 4
+
+
+@dataclass
+class _Call:
+    x0: np.ndarray
+    options: Options
+    given: np.ndarray | None
+    result: Any
+
+
+def _spy(monkeypatch: pytest.MonkeyPatch) -> list[_Call]:
+    calls: list[_Call] = []
+    real = reach.solve_open_loop
+
+    def spy(problem, x0s, method, options, given=None):  # type: ignore[no-untyped-def]
+        out = real(problem, x0s, method, options, given)
+        calls.append(_Call(np.array(x0s, float).reshape(-1), options, None if given is None else np.array(given),
+                           out[0][0]))
+        return out
+    monkeypatch.setattr(reach, "solve_open_loop", spy)
+    return calls
+
+
+def _rqmc_bound(res: Any, confidence: float) -> float:
+    """The documented margin at ``confidence`` from the certificate's own numbers (docs/certificates.md)."""
+    n, est, R = int(res.samples), float(res.estimate), Options().randomizations
+    return est * (1.0 - np.log(1.0 / (1.0 - confidence)) / n) - stats.t.ppf(confidence, R - 1) * float(res.std_error)
+
+
+@pytest.mark.parametrize("confidence", [0.9, 0.99])
+def test_each_vertex_has_one_fresh_final_certificate_at_the_vertex_confidence(
+        monkeypatch: pytest.MonkeyPatch, confidence: float) -> None:
+    calls = _spy(monkeypatch)
+    rs = reach.reach_set(CASE.problem(), 0.6, directions=K, method="ftbu",
+                         options=Options(seed=1, confidence=confidence, tolerance=5e-3, time_limit_s=60.0))
+    assert rs.status == "ok" and len(rs.vertices) == K
+    per_vertex = 1.0 - (1.0 - confidence) / K
+    certified = [v for v in rs.vertices if v.bound_source != "boole"]
+    assert len(certified) >= 2, [v.bound_source for v in rs.vertices]
+    for v in certified:
+        mine = [c for c in calls if c.given is not None and np.allclose(c.x0, v.x0, atol=1e-12)
+                and np.array_equal(c.given, v.input_sequence) and c.result.lower_bound == v.lower_bound]
+        assert len(mine) == 1, "the vertex's bound is not one final certificate of its plan"
+        final = mine[0]
+        assert final.options.confidence == pytest.approx(per_vertex, abs=1e-15)
+        assert v.lower_bound <= _rqmc_bound(final.result, per_vertex) + 1e-12
+        others = {c.options.seed for c in calls if c is not final and c.options.confidence != per_vertex}
+        assert final.options.seed not in others, "the final certificate reuses the search's points"
+        assert final.options.seed != Options(seed=1).seed
+
+
+def _violations(seeds: range, confidence: float) -> tuple[int, int, int]:
+    """(reach sets with a vertex above its truth, vertices above their truth, vertices) over seeds."""
+    sets = verts = total = 0
+    problem = CASE.problem()
+    for seed in seeds:
+        rs = reach.reach_set(problem, 0.6, directions=K, method="ftbu",
+                             options=Options(seed=seed, confidence=confidence, tolerance=5e-3, time_limit_s=60.0))
+        above = [v.lower_bound > CASE.truth(v.x0, v.input_sequence) for v in rs.vertices]
+        sets += any(above)
+        verts += sum(above)
+        total += len(above)
+    return sets, verts, total
+
+
+def test_vertex_coverage_few_seeds() -> None:
+    seeds, c = range(6), 0.9
+    sets, verts, total = _violations(seeds, c)
+    assert total == K * len(seeds)
+    assert sets <= exact.allowed(len(seeds), c) and verts <= exact.allowed(total, 1.0 - (1.0 - c) / K)
+
+
+@pytest.mark.slow
+def test_vertex_coverage_over_seeds() -> None:
+    """Within the binomial 99.9% limit of the nominal rates: per set 1 - c, per vertex (1 - c)/K."""
+    seeds, c = range(40), 0.9
+    sets, verts, total = _violations(seeds, c)
+    assert sets <= exact.allowed(len(seeds), c) and verts <= exact.allowed(total, 1.0 - (1.0 - c) / K)
