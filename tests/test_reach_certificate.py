@@ -21,7 +21,8 @@ from tests import exact
 from worker import Options
 from worker.engine import reach
 
-CASE = exact.Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]), (exact.gaussian(0.0, 0.1), exact.gaussian(0.0, 0.12)),
+CASE = exact.Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]),
+                       (exact.gaussian(0.0, 0.1), exact.gaussian(0.0, 0.12)),
                        np.tile([-1.0, 1.0], (2, 1)), np.tile([-0.3, 0.3], (2, 1)), 4, u_max=0.5)
 K = 4
 
