@@ -22,8 +22,9 @@ from worker import Options, Problem, solve
 from worker.engine.methods.affine import (
     Policy,
     closed_loop_monte_carlo,
-    draw_innovations,
+    draw_normals,
     innovation_form,
+    innovations,
     input_box,
     lqr_gains,
     nominal_trajectory,
@@ -79,15 +80,15 @@ def chains(args) -> None:
         _compare(f"n={n} T=[-{t},{t}]^n", chain_problem(n, 1.5, t), np.zeros(n), 1)
 
 
-def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray) -> tuple[float, float]:
-    """Best of the LQR-shaped innovation gains on ``E`` (the search's first stage): (rho, hit rate)."""
+def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray) -> tuple[float, float]:
+    """Best of the LQR-shaped innovation gains on the normals ``Z`` (the search's first stage): (rho, hit rate)."""
     e_mean = np.zeros((problem.horizon, problem.n))
     Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
     _, half = input_box(problem)
-    best = (0.0, float(simulate(problem, x0, open_loop(U, problem.n), E)[0].mean()))
+    best = (0.0, float(simulate(problem, x0, open_loop(U, problem.n), Z)[0].mean()))
     for rho in 10.0 ** np.arange(-3.0, 3.25, 0.25):
         pol = innovation_form(problem, lqr_gains(problem, Qs, rho * np.diag(1 / half ** 2)), U, e_mean)
-        best = max(best, (float(rho), float(simulate(problem, x0, pol, E)[0].mean())), key=lambda t: t[1])
+        best = max(best, (float(rho), float(simulate(problem, x0, pol, Z)[0].mean())), key=lambda t: t[1])
     return best
 
 
@@ -97,18 +98,18 @@ def structure(args) -> None:
     for name, problem, x0 in (("CWH", cwh(), CWH_X0), ("DI x1", double_integrator(), X1),
                               ("chain n=10", chain_problem(10, 1.5, 0.6), np.zeros(10))):
         U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence)
-        E = draw_innovations(problem, np.random.default_rng(777), 200_000)      # fresh draws for both
-        rho, p_lqr = _structured(problem, x0, U, E)
+        Z = draw_normals(problem, np.random.default_rng(777), 200_000)      # fresh draws for both
+        rho, p_lqr = _structured(problem, x0, U, Z)
         full = _policy(solve(problem, x0, "affine").results[0])
-        p_full = float(simulate(problem, x0, full, E)[0].mean())
-        print(f"{name}: open loop {simulate(problem, x0, open_loop(U, problem.n), E)[0].mean():.4f} | "
+        p_full = float(simulate(problem, x0, full, Z)[0].mean())
+        print(f"{name}: open loop {simulate(problem, x0, open_loop(U, problem.n), Z)[0].mean():.4f} | "
               f"LQR-shaped (rho={rho:.3g}) {p_lqr:.4f} | full K {p_full:.4f}   (MC on 200,000 fresh draws)",
               flush=True)
 
 
 def _trajectories(problem: Problem, x0: np.ndarray, policy: Policy, runs: int, seed: int) -> np.ndarray:
     """States (runs, N + 1, n) of the saturated loop u_k = clip(d_k + sum_j K_kj e_j)."""
-    E = draw_innovations(problem, np.random.default_rng(seed), runs)
+    E = innovations(problem, draw_normals(problem, np.random.default_rng(seed), runs))
     N, m = problem.horizon, problem.m
     lo, hi = problem.input_set.lower, problem.input_set.upper
     xs = [np.tile(x0, (runs, 1))]
@@ -162,7 +163,7 @@ def figures(args) -> None:
     for ax, pol, title in ((axes[0], open_loop(np.asarray(ftbu.input_sequence), 4), "open loop (FTBU plan)"),
                            (axes[1], _policy(aff), "affine disturbance feedback")):
         X = _trajectories(problem, CWH_X0, pol, 300, 3)
-        ok = simulate(problem, CWH_X0, pol, draw_innovations(problem, np.random.default_rng(3), 300))[0]
+        ok = simulate(problem, CWH_X0, pol, draw_normals(problem, np.random.default_rng(3), 300))[0]
         for i in range(X.shape[0]):
             ax.plot(X[i, :, 0], X[i, :, 1], color="tab:blue" if ok[i] else "tab:red", alpha=0.25, lw=0.8)
         ax.plot([-1.2, 0, 1.2], [-1.2, 0, -1.2], "k-", lw=1)                  # line-of-sight cone

@@ -37,22 +37,22 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.special import expit, logsumexp
 from scipy.stats import norm
 
+from ..estimators.closedloop import Loop, hits, loop_data, smoothed
 from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
 from ..estimators.gaussian import Estimate
 from ..estimators.montecarlo import MonteCarlo
 from ..estimators.sampled import clopper_pearson_lower
 from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
-from ..model.sets import Box, Intervals, Polytope, intervals_of
+from ..model.sets import Box, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import _Points, certify_estimator, solve_open_loop
 
-__all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
+__all__ = ["Policy", "open_loop", "saturate", "draw_normals", "innovations", "simulate", "closed_loop_monte_carlo",
            "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
            "solve_affine"]
 
@@ -63,7 +63,7 @@ _RHOS = 10.0 ** np.arange(-3.0, 3.25, 0.5)   # LQR input weights tried
 _OFFSET_RANGE = 5.0             # offsets searched within the input box's centre +- this many half-widths
 _SOFT_INPUT, _SOFT_ROWS = 0.05, 0.1   # smoothing widths: input half-widths, row noise scales
 _HALVINGS = 5                   # pattern-search step halvings
-_MIN_CERT, _MAX_CERT = 4_000, 1 << 18
+_MIN_CERT, _MAX_CERT = 4_000, 1 << 17   # 2^17: a Clopper-Pearson margin <= 0.0033 at p = 1/2, c = 0.99
 CHUNK = 1 << 15                 # simulated trajectories per batch
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
 _OPT_STREAM, _VAL_STREAM, _SAT_STREAM = 20, 23, 21
@@ -124,69 +124,53 @@ def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return c, np.maximum(half, 1e-12)
 
 
-def draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
-    """Innovations e_k = F_k w_k of ``samples`` trajectories: shape (S, N, n)."""
+def draw_normals(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
+    """Standard normals z of ``samples`` trajectories, shape (S, N, r): e_k = F_k (mean + L z_k)."""
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
-    L = d.sqrt()
-    z = rng.standard_normal((problem.horizon, samples, L.shape[1]))
-    E = np.empty((samples, problem.horizon, problem.n))
-    for k in range(problem.horizon):
-        G = problem.Fs[k] @ L
-        E[:, k] = z[k] @ G.T + problem.Fs[k] @ d.mean
-    return E
+    return rng.standard_normal((samples, problem.horizon, d.sqrt().shape[1]))
 
 
-def simulate(problem: Problem, x0: np.ndarray, policy: Policy, E: np.ndarray,
-             joint: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-    """The saturated closed loop on innovations E (S, N, n): (tube kept, joint event or None).
-
-    The joint event also asks every unsaturated input to lie in U (saturation inactive).
-    """
-    return _run(problem, [intervals_of(s) for s in problem.tube], x0, policy.offsets,
-                _linear_part(policy, E), E, joint)
+def innovations(problem: Problem, Z: np.ndarray) -> np.ndarray:
+    """The innovations e_k = F_k w_k of the normals Z (S, N, r): shape (S, N, n)."""
+    loop = _loop(problem)
+    return np.einsum("knr,skr->skn", loop.G, Z) + loop.ebar
 
 
-def _linear_part(policy: Policy, E: np.ndarray) -> np.ndarray:
-    S, N, n = E.shape
-    return (E.reshape(S, N * n) @ policy.feedback.T).reshape(S, N, -1)
+def _loop(problem: Problem) -> Loop:
+    """The problem's packed closed-loop data (built once per cached precomputation)."""
+    return cached_precompute(problem)[0].derived("affine.loop", lambda: loop_data(problem, _centre(problem)))
 
 
-def _run(problem: Problem, tube: list[Intervals], x0: np.ndarray, offsets: np.ndarray, KE: np.ndarray,
-         E: np.ndarray, joint: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    S = E.shape[0]
-    x = np.broadcast_to(np.asarray(x0, float), (S, problem.n))
-    ok = np.ones(S, bool)
-    both = np.ones(S, bool) if joint else None
-    for k in range(problem.horizon):
-        v = offsets[k] + KE[:, k]
-        u = saturate(problem, v)
-        if both is not None:
-            both &= np.all(u == v, axis=1)
-        x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
-        y = x @ tube[k].C.T
-        ok &= np.all((y >= tube[k].lo) & (y <= tube[k].hi), axis=1)
-    if both is not None:
-        both &= ok
-    return ok, both
+def simulate(problem: Problem, x0: np.ndarray, policy: Policy, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The saturated closed loop on the normals Z (S, N, r) (:func:`draw_normals`), compiled
+    (:mod:`worker.engine.estimators.closedloop`): per trajectory (tube kept, joint event), the joint
+    event also asking every unsaturated input to lie in U (saturation inactive)."""
+    return hits(_loop(problem), x0, policy.offsets, policy.feedback, Z)
 
 
 def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, samples: int,
                             seed: int = 0) -> MonteCarlo:
     """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
-    hits = _count(problem, x0, policy, samples, np.random.default_rng(seed))
-    p = hits / samples
+    hits_ = _count(problem, x0, policy, samples, np.random.default_rng(seed))
+    p = hits_ / samples
     return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
 
 
 def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator) -> int:
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return 0
-    hits = 0
-    for start in range(0, samples, CHUNK):
-        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
-        hits += int(simulate(problem, x0, policy, E)[0].sum())
-    return hits
+    loop = _loop(problem)
+    # chunks of about 1 MB of normals, drawn into one reused buffer (a fresh array per chunk
+    # costs its page faults: measured 2.3x slower to fill)
+    size = int(min(CHUNK, samples, max(1024, (1 << 17) // (problem.horizon * loop.G.shape[2]))))
+    Z = np.empty((size, problem.horizon, loop.G.shape[2]))
+    total = 0
+    for start in range(0, samples, size):
+        chunk = Z[:min(size, samples - start)]
+        rng.standard_normal(out=chunk)
+        total += int(hits(loop, x0, policy.offsets, policy.feedback, chunk)[0].sum())
+    return total
 
 
 # --- the structured gain family ---------------------------------------------------------------
@@ -248,19 +232,19 @@ def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_
 
 @dataclass
 class _Search:
-    """The optimizer's common draws and the best policy found on them."""
+    """The optimizer's common draws (normals Z and their innovations E) and the best policy found on them."""
 
     problem: Problem
-    tube: list[Intervals]
     x0: np.ndarray
+    Z: np.ndarray
     E: np.ndarray
     best: Policy
     hits: int
     evaluations: int = 0
 
-    def score(self, offsets: np.ndarray, KE: np.ndarray) -> int:
+    def score(self, offsets: np.ndarray, feedback: np.ndarray) -> int:
         self.evaluations += 1
-        return int(_run(self.problem, self.tube, self.x0, offsets, KE, self.E, False)[0].sum())
+        return int(hits(_loop(self.problem), self.x0, offsets, feedback, self.Z)[0].sum())
 
     def consider(self, policy: Policy, hits: int) -> None:
         if hits > self.hits:
@@ -270,7 +254,6 @@ class _Search:
 def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centre: np.ndarray,
              deadline: float) -> tuple[Policy, int]:
     """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant)."""
-    KE = _linear_part(policy, search.E)
     d = policy.offsets.copy()
     step = np.tile(half, (d.shape[0], 1)).ravel()
     lo = np.tile(centre - _OFFSET_RANGE * half, d.shape[0])
@@ -288,7 +271,7 @@ def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centr
                     trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
                     if trial[i] == flat[i]:
                         continue
-                    c = search.score(trial.reshape(d.shape), KE)
+                    c = search.score(trial.reshape(d.shape), policy.feedback)
                     if c > hits:
                         hits, flat, improved = c, trial, True
                         break
@@ -302,21 +285,21 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
 
     log mean_s prod_i sigmoid(margin_si / h_i), with clipping replaced by the soft clip
     lo + h_u softplus((v - lo)/h_u) - h_u softplus((v - hi)/h_u); reverse-mode gradients
-    through the loop, K kept block strictly lower triangular by a mask.
+    through the loop (compiled: :func:`worker.engine.estimators.closedloop.smoothed`), K kept
+    block strictly lower triangular by a mask.
     """
     problem, E, x0 = search.problem, search.E, search.x0
-    s = problem.input_set
-    assert isinstance(s, Box)
+    assert isinstance(problem.input_set, Box)
+    loop = _loop(problem)
     N, n, m = problem.horizon, problem.n, problem.m
     S = E.shape[0]
-    Ef = E.reshape(S, N * n)
     mask = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
     hu = _SOFT_INPUT * half
-    lo_u, hi_u = s.lower, s.upper
-    tube = search.tube
     sd = np.sqrt(np.einsum("snk,snk->nk", E - E.mean(0), E - E.mean(0)) / S)   # (N, n) innovation scale
-    h_rows = [np.maximum(_SOFT_ROWS * np.sqrt((tube[k].C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
-              for k in range(N)]
+    h_rows = np.ones(loop.lo.shape)
+    for k in range(N):
+        C = loop.C[k, :loop.q[k]]
+        h_rows[k, :loop.q[k]] = np.maximum(_SOFT_ROWS * np.sqrt((C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
     nd = N * m
 
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -324,37 +307,12 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
         K[mask] = z[nd:]
         return z[:nd].reshape(N, m), K
 
-    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+    def neg(z: np.ndarray) -> tuple[float, np.ndarray]:
         if time.perf_counter() > deadline:
             raise _Stop
         d, K = unpack(z)
-        V = d.ravel() + Ef @ K.T                                     # (S, N m)
-        x = np.broadcast_to(x0, (S, n))
-        logp = np.zeros(S)
-        dsat, gy = [], []
-        for k in range(N):
-            v = V[:, k * m:(k + 1) * m]
-            a_, b_ = (v - lo_u) / hu, (v - hi_u) / hu
-            u = lo_u + hu * (np.logaddexp(0.0, a_) - np.logaddexp(0.0, b_))
-            u = np.where(np.isfinite(u), u, np.clip(v, lo_u, hi_u))
-            dsat.append(expit(a_) - expit(b_))
-            x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
-            y = x @ tube[k].C.T
-            ta, tb = (y - tube[k].lo) / h_rows[k], (tube[k].hi - y) / h_rows[k]
-            logp += np.where(np.isfinite(ta), -np.logaddexp(0.0, -ta), 0.0).sum(1)
-            logp += np.where(np.isfinite(tb), -np.logaddexp(0.0, -tb), 0.0).sum(1)
-            gy.append((np.where(np.isfinite(ta), expit(-ta), 0.0) - np.where(np.isfinite(tb), expit(-tb), 0.0))
-                      / h_rows[k])
-        value = float(logsumexp(logp) - np.log(S))
-        w = np.exp(logp - logsumexp(logp))[:, None]
-        lam = np.zeros((S, n))
-        gV = np.zeros((S, N * m))
-        for k in range(N - 1, -1, -1):
-            lam = lam + (w * gy[k]) @ tube[k].C                       # d f / d x_{k+1}
-            gV[:, k * m:(k + 1) * m] = (lam @ problem.Bs[k]) * dsat[k]
-            lam = lam @ problem.As[k]
-        grad = np.concatenate([gV.sum(0), (gV.T @ Ef)[mask]])
-        return value, grad
+        value, gd, gK = smoothed(loop, x0, d, K, E, hu, h_rows)
+        return -value, -np.concatenate([gd.ravel(), gK[mask]])
 
     z0 = np.concatenate([policy.offsets.ravel(), policy.feedback[mask]])
     bounds = ([(c - _OFFSET_RANGE * h, c + _OFFSET_RANGE * h) for c, h in zip(np.tile(centre, N), np.tile(half, N),
@@ -362,9 +320,7 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
               + [(None, None)] * int(mask.sum()))
     best = z0
     try:
-        res = minimize(lambda z: tuple(-t for t in fun(z)), z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                       options={"maxiter": max_iter})
-        best = res.x
+        best = minimize(neg, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter}).x
     except _Stop:
         pass
     d, K = unpack(best)
@@ -375,13 +331,12 @@ class _Stop(Exception):
     pass
 
 
-def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_mean: np.ndarray,
+def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_mean: np.ndarray,
               deadline: float) -> tuple[_Search, int, bool]:
     """(search state, open-loop hits on the same draws, timed out)."""
-    tube = [intervals_of(s) for s in problem.tube]
     base = open_loop(U, problem.n)
-    search = _Search(problem, tube, x0, E, base, 0)
-    ol_hits = search.score(base.offsets, np.zeros(E.shape[:2] + (problem.m,)))
+    search = _Search(problem, x0, Z, innovations(problem, Z), base, 0)
+    ol_hits = search.score(base.offsets, base.feedback)
     search.hits = ol_hits
     centre, half = input_box(problem)
     Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
@@ -389,17 +344,17 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
     scored = []
     for rho in _RHOS:
         pol = innovation_form(problem, lqr_gains(problem, Qs, rho * R), U, e_mean)
-        hits = search.score(pol.offsets, _linear_part(pol, E))
-        search.consider(pol, hits)
-        scored.append((hits, float(rho), pol))
+        hits_ = search.score(pol.offsets, pol.feedback)
+        search.consider(pol, hits_)
+        scored.append((hits_, float(rho), pol))
         if time.perf_counter() > deadline:
             return search, ol_hits, True
-    hits, _rho, start = max(scored, key=lambda t: t[0])
+    hits_, _rho, start = max(scored, key=lambda t: t[0])
     if isinstance(problem.input_set, Box):
         pol = _ascent(search, start, centre, half, deadline, _ASCENT_ITERATIONS)
-        search.consider(pol, search.score(pol.offsets, _linear_part(pol, E)))
+        search.consider(pol, search.score(pol.offsets, pol.feedback))
     else:
-        polished, h = _pattern(search, start, hits, half, centre, deadline)
+        polished, h = _pattern(search, start, hits_, half, centre, deadline)
         search.consider(polished, h)
     return search, ol_hits, time.perf_counter() > deadline
 
@@ -514,17 +469,16 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
     e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
-    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
-                          _OPT_SAMPLES)
-    search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
+                     _OPT_SAMPLES)
+    search, ol_hits, timed_out = _optimize(problem, x0, U, Z, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
-    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
-                          VAL_SAMPLES)
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
+                     VAL_SAMPLES)
+    hit_ol = simulate(problem, x0, open_loop(U, problem.n), Z)[0]
     t0 = time.perf_counter()
-    hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
+    hit_fb, hit_joint = simulate(problem, x0, search.best, Z)
     per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
-    hit_fb, hit_joint = simulate(problem, x0, search.best, E, joint=True)
-    assert hit_joint is not None
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
     noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)

@@ -1,0 +1,287 @@
+"""Compiled simulation of a saturated affine closed loop (numba): hit flags, and the smoothed objective.
+
+The loop is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)``, ``e_k = G_k z_k + ebar_k`` (z standard
+normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``, success when every x_{k+1} keeps the interval
+rows of its tube set.  In numpy every step is a dozen array passes over all trajectories;
+here one scalar loop per trajectory does the whole horizon, stops at the first violated row
+and never materializes the innovations (measured 10-30x on CWH, the double integrator and
+the 10-state chain).  Saturation is exactly :func:`worker.engine.methods.affine.saturate`:
+clipping for a box, the radial pull toward the centre for a polytope (with the same final
+check, so every input used satisfies the constraints exactly).  Single-threaded on purpose,
+like the other kernels (one worker process per core).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..model.problem import Gaussian, Problem
+from ..model.sets import Box, Polytope, intervals_of
+from .kernel import FAST
+
+__all__ = ["Loop", "loop_data", "hits", "smoothed"]
+
+_PULL = 1.0 - 1e-12      # the polytope pull lands this fraction of the way to the boundary
+
+
+@dataclass(frozen=True)
+class Loop:
+    """A problem's closed-loop data, packed for the kernels (independent of the policy)."""
+
+    A: np.ndarray        # (N, n, n)
+    B: np.ndarray        # (N, n, m)
+    G: np.ndarray        # (N, n, r): e_k = G_k z_k + ebar_k
+    ebar: np.ndarray     # (N, n)
+    C: np.ndarray        # (N, qmax, n) interval rows of the tube sets
+    lo: np.ndarray       # (N, qmax)
+    hi: np.ndarray       # (N, qmax)
+    q: np.ndarray        # (N,) rows per step
+    box: bool            # box input set (clip) or polytope (pull toward ``centre``)
+    ulo: np.ndarray      # (m,) box bounds (box only)
+    uhi: np.ndarray
+    H: np.ndarray        # (p, m) polytope rows (polytope only)
+    g: np.ndarray        # (p,)
+    centre: np.ndarray   # (m,)
+
+
+def loop_data(problem: Problem, centre: np.ndarray) -> Loop:
+    """Pack ``problem`` (Gaussian disturbance) with the saturation centre ``centre``."""
+    d = problem.system.disturbance
+    assert isinstance(d, Gaussian)
+    N, n, m = problem.horizon, problem.n, problem.m
+    L = d.sqrt()
+    G = np.stack([problem.Fs[k] @ L for k in range(N)])
+    ebar = np.stack([problem.Fs[k] @ d.mean for k in range(N)])
+    ivs = [intervals_of(s) for s in problem.tube]
+    qmax = max(1, max(iv.C.shape[0] for iv in ivs))
+    C, lo, hi = np.zeros((N, qmax, n)), np.zeros((N, qmax)), np.zeros((N, qmax))
+    for k, iv in enumerate(ivs):
+        C[k, :iv.C.shape[0]], lo[k, :iv.lo.size], hi[k, :iv.hi.size] = iv.C, iv.lo, iv.hi
+    q = np.array([iv.C.shape[0] for iv in ivs], dtype=np.int64)
+    s = problem.input_set
+    if isinstance(s, Box):
+        return Loop(np.ascontiguousarray(problem.As), np.ascontiguousarray(problem.Bs), G, ebar, C, lo, hi, q,
+                    True, s.lower.copy(), s.upper.copy(), np.zeros((0, m)), np.zeros(0), np.asarray(centre, float))
+    assert isinstance(s, Polytope)
+    return Loop(np.ascontiguousarray(problem.As), np.ascontiguousarray(problem.Bs), G, ebar, C, lo, hi, q,
+                False, np.zeros(m), np.zeros(m), s.H.copy(), s.g.copy(), np.asarray(centre, float))
+
+
+def hits(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray,
+         Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(tube kept, tube kept with no input saturated) per trajectory of the standard normals Z (S, N, r)."""
+    S = Z.shape[0]
+    ok, unsat = np.empty(S, np.bool_), np.empty(S, np.bool_)
+    _hits(loop.A, loop.B, loop.G, loop.ebar, loop.C, loop.lo, loop.hi, loop.q, loop.box, loop.ulo, loop.uhi,
+          loop.H, loop.g, loop.centre, np.asarray(x0, float), np.ascontiguousarray(offsets, dtype=float),
+          np.ascontiguousarray(feedback, dtype=float), np.ascontiguousarray(Z), ok, unsat)
+    return ok, unsat
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.ndarray, lo: np.ndarray,
+          hi: np.ndarray, q: np.ndarray, box: bool, ulo: np.ndarray, uhi: np.ndarray, H: np.ndarray, g: np.ndarray,
+          c: np.ndarray, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, Z: np.ndarray, ok: np.ndarray,
+          unsat: np.ndarray) -> None:
+    S, N, r = Z.shape
+    n, m = x0.size, offsets.shape[1]
+    p = H.shape[0]
+    slack = np.empty(p)
+    for i in range(p):
+        acc = g[i]
+        for j in range(m):
+            acc -= H[i, j] * c[j]
+        slack[i] = acc
+    e = np.zeros((N, n))
+    x, xn, v, u = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
+    for s in range(S):
+        x[:] = x0
+        good, free = True, True
+        for k in range(N):
+            for i in range(m):
+                acc = offsets[k, i]
+                row = k * m + i
+                for j in range(k):
+                    for h in range(n):
+                        acc += feedback[row, j * n + h] * e[j, h]
+                v[i] = acc
+            if box:
+                for i in range(m):
+                    u[i] = min(max(v[i], ulo[i]), uhi[i])
+                    if u[i] != v[i]:
+                        free = False
+            else:
+                t = -math.inf
+                for i in range(p):
+                    acc = 0.0
+                    for j in range(m):
+                        acc += H[i, j] * (v[j] - c[j])
+                    t = max(t, acc / slack[i])
+                if t > 1.0:
+                    free = False
+                    for j in range(m):
+                        u[j] = c[j] + (v[j] - c[j]) / t * _PULL
+                else:
+                    u[:] = v
+                for i in range(p):
+                    acc = 0.0
+                    for j in range(m):
+                        acc += H[i, j] * u[j]
+                    if acc > g[i]:
+                        free = False
+                        u[:] = c
+                        break
+            for h in range(n):
+                acc = ebar[k, h]
+                for t_ in range(r):
+                    acc += G[k, h, t_] * Z[s, k, t_]
+                e[k, h] = acc
+            for h in range(n):
+                acc = e[k, h]
+                for j in range(n):
+                    acc += A[k, h, j] * x[j]
+                for j in range(m):
+                    acc += B[k, h, j] * u[j]
+                xn[h] = acc
+            x[:] = xn
+            for i in range(q[k]):
+                y = 0.0
+                for j in range(n):
+                    y += C[k, i, j] * x[j]
+                if not (y >= lo[k, i] and y <= hi[k, i]):
+                    good = False
+                    break
+            if not good:
+                break
+        ok[s] = good
+        unsat[s] = good and free
+
+
+def smoothed(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, E: np.ndarray,
+             hu: np.ndarray, h_rows: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """``log mean_s prod_i sigmoid(margin_si / h_i)`` of the soft-clipped loop on innovations E (S, N, n),
+    and its gradients in the offsets (N, m) and the feedback (N m, N n; block strictly lower part only).
+
+    Box input sets: clipping becomes ``lo + hu softplus((v - lo)/hu) - hu softplus((v - hi)/hu)``
+    (one-sided for a half-infinite side); rows of width ``h_rows`` (N, qmax).
+    """
+    N, m = offsets.shape
+    gd, gK = np.zeros((N, m)), np.zeros_like(feedback)
+    value = _smoothed(loop.A, loop.B, loop.C, loop.lo, loop.hi, loop.q, loop.ulo, loop.uhi, hu, h_rows,
+                      np.asarray(x0, float), np.ascontiguousarray(offsets), np.ascontiguousarray(feedback),
+                      np.ascontiguousarray(E), gd, gK)
+    return value, gd, gK
+
+
+@numba.njit(cache=True)
+def _soft(t: float) -> tuple[float, float]:
+    """``(softplus(t), sigmoid(t))`` from one exponential; exact in double precision past |t| = 37."""
+    if t > 37.0:
+        return t, 1.0
+    if t < -37.0:
+        return 0.0, 0.0
+    z = math.exp(-abs(t))
+    if t >= 0.0:
+        return t + math.log1p(z), 1.0 / (1.0 + z)
+    return math.log1p(z), z / (1.0 + z)
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _smoothed(A: np.ndarray, B: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: np.ndarray, q: np.ndarray,
+              ulo: np.ndarray, uhi: np.ndarray, hu: np.ndarray, hrow: np.ndarray, x0: np.ndarray, d: np.ndarray,
+              K: np.ndarray, E: np.ndarray, gd: np.ndarray, gK: np.ndarray) -> float:
+    S, N, n = E.shape
+    m = d.shape[1]
+    qmax = C.shape[1]
+    logp = np.zeros(S)
+    dsat = np.empty((S, N, m))
+    gy = np.zeros((S, N, qmax))
+    x, xn, v, u = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
+    for s in range(S):
+        x[:] = x0
+        lp = 0.0
+        for k in range(N):
+            for i in range(m):
+                acc = d[k, i]
+                row = k * m + i
+                for j in range(k):
+                    for h in range(n):
+                        acc += K[row, j * n + h] * E[s, j, h]
+                v[i] = acc
+                lf, hf = math.isfinite(ulo[i]), math.isfinite(uhi[i])
+                a, b = (v[i] - ulo[i]) / hu[i], (v[i] - uhi[i]) / hu[i]
+                if lf and hf:
+                    spa, sga = _soft(a)
+                    spb, sgb = _soft(b)
+                    u[i] = ulo[i] + hu[i] * (spa - spb)
+                    dsat[s, k, i] = sga - sgb
+                elif hf:
+                    spb, sgb = _soft(b)
+                    u[i] = v[i] - hu[i] * spb
+                    dsat[s, k, i] = 1.0 - sgb
+                elif lf:
+                    spa, sga = _soft(-a)
+                    u[i] = v[i] + hu[i] * spa
+                    dsat[s, k, i] = 1.0 - sga
+                else:
+                    u[i] = v[i]
+                    dsat[s, k, i] = 1.0
+            for h in range(n):
+                acc = E[s, k, h]
+                for j in range(n):
+                    acc += A[k, h, j] * x[j]
+                for j in range(m):
+                    acc += B[k, h, j] * u[j]
+                xn[h] = acc
+            x[:] = xn
+            for i in range(q[k]):
+                y = 0.0
+                for j in range(n):
+                    y += C[k, i, j] * x[j]
+                w = 0.0
+                if math.isfinite(lo[k, i]):
+                    sp, sg = _soft((lo[k, i] - y) / hrow[k, i])
+                    lp -= sp
+                    w += sg
+                if math.isfinite(hi[k, i]):
+                    sp, sg = _soft((y - hi[k, i]) / hrow[k, i])
+                    lp -= sp
+                    w -= sg
+                gy[s, k, i] = w / hrow[k, i]
+        logp[s] = lp
+    top = logp.max()
+    total = 0.0
+    for s in range(S):
+        total += math.exp(logp[s] - top)
+    lam, lam2, gv = np.empty(n), np.empty(n), np.empty(m)
+    for s in range(S):
+        w = math.exp(logp[s] - top) / total
+        if w == 0.0:
+            continue
+        lam[:] = 0.0
+        for k in range(N - 1, -1, -1):
+            for i in range(q[k]):
+                c = w * gy[s, k, i]
+                for j in range(n):
+                    lam[j] += c * C[k, i, j]
+            for i in range(m):
+                acc = 0.0
+                for h in range(n):
+                    acc += lam[h] * B[k, h, i]
+                gv[i] = acc * dsat[s, k, i]
+                gd[k, i] += gv[i]
+                row = k * m + i
+                for j in range(k):
+                    for h in range(n):
+                        gK[row, j * n + h] += gv[i] * E[s, j, h]
+            for j in range(n):
+                acc = 0.0
+                for h in range(n):
+                    acc += lam[h] * A[k, h, j]
+                lam2[j] = acc
+            lam[:] = lam2
+    return top + math.log(total) - math.log(S)
