@@ -1,15 +1,20 @@
-"""``python -m service``: serve the API with uvicorn (flags override ``REACHAVOID_*`` variables)."""
+"""``python -m service``: serve the API with uvicorn (flags override ``REACHAVOID_*`` variables).
+
+The job store is checked and the socket bound before the worker pool starts: a damaged store, a data
+dir that is a file or a port in use ends the start at once with one line on stderr and exit code 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from typing import NoReturn
 
 from pydantic import ValidationError
 
-from .app import create_app
+from .db import StoreUnusable, check_db
 from .logs import configure_logging
-from .server import Server, config
+from .server import Server, bind, config, return_freed_memory
 from .settings import Settings
 
 
@@ -31,8 +36,26 @@ def main(argv: list[str] | None = None) -> None:
     except ValidationError as exc:
         parser.error("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()))
     configure_logging(settings.log_level, settings.log_format)
+    # what can stop a start is checked before the pool starts: one line naming what to fix, exit code 2
+    try:
+        check_db(settings.jobs_path)
+    except StoreUnusable as exc:
+        _fail(str(exc))
+    try:
+        sock = bind(settings)
+    except OSError as exc:
+        _fail(f"cannot listen on {settings.host}:{settings.port}: {exc.strerror or exc}; stop the process using "
+              "the port or pass another --port")
+    return_freed_memory()
+    from .app import create_app  # the engine's imports (seconds): after the checks
+
     app = create_app(settings)
-    Server(config(app, settings), app).run()
+    Server(config(app, settings), app).run(sockets=[sock])
+
+
+def _fail(message: str) -> NoReturn:
+    print(f"python -m service: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import secrets
 import time
 
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .errors import error_response
@@ -94,6 +95,9 @@ class RequestContext:
             if len(scope["headers"]) > self.max_headers:
                 await error_response(431, "headers_too_large", f"more than {self.max_headers} request headers "
                                      "(max_headers)")(scope, receive, send_with_id)
+            elif sum(name == b"authorization" for name, _ in scope["headers"]) > 1:
+                await error_response(400, "bad_request", "more than one Authorization header"
+                                     )(scope, receive, send_with_id)
             elif self.expected is not None and is_protected(path) and not _bearer_matches(
                     headers.get(b"authorization", b""), self.expected):
                 response = error_response(401, "unauthorized", "a valid bearer token is required "
@@ -104,6 +108,8 @@ class RequestContext:
                                      )(scope, receive, send_with_id)
             else:
                 await self.app(scope, receive_limited, send_with_id)
+        except ClientDisconnect:      # the client left (or the server closed a stalled body): no one to answer
+            state["status"] = 499
         except Exception:
             log.exception("unhandled error")
             if not state["started"]:

@@ -77,6 +77,14 @@ class Settings(BaseSettings):
                                     "request (emptiness and DP bounding boxes of its polytopes).")
     header_timeout_s: float = Field(10.0, gt=0, description="A connection must complete its request head "
                                     "(request line and headers) within this many seconds, or it is closed.")
+    body_timeout_s: float = Field(10.0, gt=0, description="A request body must arrive within this many seconds "
+                                  "plus its size at min_body_rate (Content-Length, or the bytes so far when "
+                                  "chunked), or the request gets 408 and its connection is closed.")
+    min_body_rate: float = Field(256 * 1024.0, gt=0, description="The slowest body upload allowed, in bytes per "
+                                 "second (see body_timeout_s): a 4 MB body has 10 + 16 s by default.")
+    max_pending_body_bytes: int = Field(128 * 2**20, ge=1024, description="Bytes all request bodies still "
+                                        "arriving may hold together (each counted at its Content-Length, at most "
+                                        "max_body_bytes); a request past it gets 503 with Retry-After.")
     max_connections: int = Field(2048, ge=16, description="Open connections at most (lowered to fit the "
                                  "open-file limit); past it the oldest connection still waiting for its request "
                                  "head is closed to admit the new one.")

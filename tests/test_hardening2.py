@@ -1,0 +1,114 @@
+"""The second hardening round (issue 20): each case against a real server, real workers and a real
+SQLite file, as an attacker (or a full disk) would meet it."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import psutil
+import pytest
+
+from tests.service_support import ROOT, ServerProcess, di_request, free_port
+
+# --- 5: stalled bodies --------------------------------------------------------------------------------
+
+
+def _stalled(port: int, size: int) -> socket.socket:
+    """A connection that sent a head announcing ``size`` bytes of body, and all of it but 5 bytes."""
+    c = socket.create_connection(("127.0.0.1", port), timeout=10)
+    c.sendall(f"POST /v1/underapprox HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+              f"Content-Length: {size}\r\n\r\n".encode())
+    c.settimeout(0.5)
+    try:
+        c.sendall(b" " * (size - 5))
+    except (TimeoutError, OSError):        # refused meanwhile (the answer is read below)
+        pass
+    return c
+
+
+def _answer(c: socket.socket, within: float) -> bytes:
+    """What the server sent before closing the connection (b"" if it closed without a word)."""
+    c.settimeout(within)
+    out = b""
+    try:
+        while chunk := c.recv(65536):
+            out += chunk
+    except ConnectionResetError:
+        pass
+    return out
+
+
+def test_5_stalled_bodies_are_capped_then_timed_out_and_a_query_still_answers(tmp_path: Path) -> None:
+    """600 stalled 4 MB bodies took 2.5 GB of the main process, never released."""
+    size = 1 << 20
+    env = {"REACHAVOID_MAX_PENDING_BODY_BYTES": str(8 * size), "REACHAVOID_BODY_TIMEOUT_S": "1",
+           "REACHAVOID_MIN_BODY_RATE": str(4 * size)}
+    with ServerProcess(tmp_path, "--workers", "1", env=env) as s:
+        assert s.proc is not None
+        server = psutil.Process(s.proc.pid)
+        rss0 = server.memory_info().rss
+        t0 = time.monotonic()
+        socks = [_stalled(s.port, size) for _ in range(20)]
+        assert httpx.post(s.url + "/v1/underapprox", json=di_request("chance"), timeout=30).status_code == 200
+        grown = server.memory_info().rss - rss0
+        answers = [_answer(c, 10.0) for c in socks]
+        elapsed = time.monotonic() - t0
+        for c in socks:
+            c.close()
+    busy = [a for a in answers if a.startswith(b"HTTP/1.1 503")]
+    slow = [a for a in answers if a.startswith(b"HTTP/1.1 408")]
+    assert len(busy) == 12 and all(b"retry-after: 1" in a.lower() for a in busy)   # 8 bodies fit the cap
+    assert len(slow) == 8 and b"body_timeout" in slow[0]
+    assert elapsed < 8.0                      # 1 s + 1 MB at 4 MB/s, plus the query
+    assert grown < 64 * 2**20
+
+
+# --- 6: startup errors ----------------------------------------------------------------------------------
+
+
+def _start(data_dir: Path, port: int) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "service", "--port", str(port), "--data-dir", str(data_dir),
+                           "--workers", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "REACHAVOID_LOG_LEVEL": "warning"})
+
+
+def _one_line(run: subprocess.CompletedProcess[str]) -> str:
+    assert run.returncode == 2, run.stderr
+    assert "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    return run.stderr
+
+
+@pytest.mark.parametrize("damage", ["random", "truncated"])
+def test_6_a_corrupt_job_store_is_one_line_naming_the_file(tmp_path: Path, damage: str) -> None:
+    path = tmp_path / "jobs.sqlite3"
+    if damage == "random":
+        path.write_bytes(os.urandom(20_000))
+    else:
+        with sqlite3.connect(path) as db:
+            db.execute("CREATE TABLE jobs (id TEXT PRIMARY KEY, result TEXT)")
+            db.executemany("INSERT INTO jobs VALUES (?, ?)", [(str(i), "x" * 500) for i in range(2000)])
+        os.truncate(path, path.stat().st_size // 2)
+    t0 = time.monotonic()
+    err = _one_line(_start(tmp_path, free_port()))
+    assert str(path) in err and "move it away" in err and time.monotonic() - t0 < 20
+
+
+def test_6_a_data_dir_that_is_a_file_and_a_port_in_use(tmp_path: Path) -> None:
+    a_file = tmp_path / "data"
+    a_file.write_text("")
+    assert str(a_file) in _one_line(_start(a_file, free_port()))
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        t0 = time.monotonic()
+        err = _one_line(_start(tmp_path / "ok", port))
+    assert f":{port}" in err and "--port" in err
+    assert time.monotonic() - t0 < 10          # before the pool starts (it was 16.8 s, after "ready")
