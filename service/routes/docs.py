@@ -1,8 +1,8 @@
 """``/docs``: Swagger UI with its JavaScript and CSS served by the service itself, not from a CDN,
 so the page works on a machine without internet access.
 
-The assets come from the ``swagger-ui-bundle`` package (Swagger UI, Apache License 2.0) and are
-mounted at :data:`ASSETS`.
+The assets come from the ``swagger-ui-bundle-v2`` package (Swagger UI 5, Apache License 2.0; 4.x
+cannot read the OpenAPI 3.1 document FastAPI generates) and are mounted at :data:`ASSETS`.
 """
 
 from __future__ import annotations
@@ -30,5 +30,5 @@ async def docs(request: Request) -> HTMLResponse:
 
 def install(app: FastAPI) -> None:
     """Serve ``/docs`` and its assets (the app must be created with ``docs_url=None, redoc_url=None``)."""
-    app.mount(ASSETS, StaticFiles(directory=swagger_ui_path), name="swagger-ui")
+    app.mount(ASSETS, StaticFiles(directory=str(swagger_ui_path)), name="swagger-ui")
     app.include_router(router)

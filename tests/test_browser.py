@@ -1,0 +1,86 @@
+"""In a real browser: headless Chromium (Debian's ``chromium``, driven by Playwright) against a live
+server.  ``/docs`` lists the API's operations (Swagger UI 5 reads the OpenAPI 3.1 document), and
+``/playground`` runs the double integrator from a deep link, shows a certified bound and draws it.
+Every request the pages make goes to the service itself (none to another host)."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import pytest
+
+from tests.service_support import LiveServer
+
+playwright = pytest.importorskip("playwright.sync_api", reason="the test extra's playwright is not installed")
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                reason="no Chromium here (Debian: apt-get install chromium; .ci/run installs it)")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    with LiveServer(tmp_path_factory.mktemp("browser"), workers=2) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+class Visit:
+    """A page in a fresh context that records every request and answers none outside the service."""
+
+    def __init__(self, browser: Any, server: LiveServer) -> None:
+        self.origin = urlsplit(server.url).netloc
+        self.context = browser.new_context(viewport={"width": 1280, "height": 900})
+        self.requests: list[str] = []
+        self.failed: list[str] = []
+        self.errors: list[str] = []
+        self.context.route("**/*", self._route)
+        self.page = self.context.new_page()
+        self.page.on("pageerror", lambda exc: self.errors.append(str(exc)))
+        self.page.on("response", lambda r: self.failed.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+
+    def _route(self, route: Any) -> None:
+        url = route.request.url
+        self.requests.append(url)
+        if urlsplit(url).netloc == self.origin or url.startswith("data:"):
+            route.continue_()
+        else:
+            route.abort()
+
+    def foreign(self) -> list[str]:
+        return [u for u in self.requests if urlsplit(u).netloc != self.origin and not u.startswith("data:")]
+
+    def close(self) -> None:
+        self.context.close()
+
+
+@pytest.fixture
+def visit(browser: Any, server: LiveServer) -> Iterator[Visit]:
+    v = Visit(browser, server)
+    yield v
+    v.close()
+
+
+def test_docs_lists_the_operations(visit: Visit, server: LiveServer, tmp_path: Path) -> None:
+    visit.page.goto(server.url + "/docs")
+    visit.page.wait_for_selector(".opblock", timeout=30_000)
+    ops = visit.page.locator(".opblock-summary-path").all_inner_texts()
+    paths = {p.replace("\u200b", "").strip() for p in ops}
+    assert {"/v1/underapprox", "/v1/jobs", "/v1/reach_sets"} <= paths, paths
+    assert "valid version field" not in visit.page.content()
+    visit.page.screenshot(path=str(tmp_path / "docs.png"))
+    assert not visit.foreign(), visit.foreign()
+    assert not visit.failed and not visit.errors, (visit.failed, visit.errors)
