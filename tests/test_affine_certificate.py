@@ -4,8 +4,8 @@ The numbers are recomputed here from what the result reports (estimate, samples,
 with scipy, not taken from the engine: the saturated loop's bound is the exact Clopper-Pearson
 bound of its hit count, the joint event's the RQMC margin of docs/certificates.md.  When both
 certificates run, each must be at confidence 1 - (1 - c)/2 (so that the larger of the two holds
-at c); when one runs, at c.  A spy on the innovations drawn and simulated shows that the
-saturated certificate's trajectories are fresh: none is a search or validation trajectory.
+at c); when one runs, at c.  A spy on the closed-loop simulations shows that the
+saturated certificate's normals are fresh: none was simulated before (search, validation).
 """
 
 from __future__ import annotations
@@ -58,43 +58,35 @@ def test_each_certificate_gets_its_share_of_the_risk(u_max: float) -> None:
 
 
 def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The trajectories behind the returned estimate were drawn for it alone: never simulated before,
-    and sharing no innovation with any other draw of the solve (the search's, the validation's)."""
-    drawn: list[np.ndarray] = []
+    """The trajectories behind the returned estimate were simulated for it alone: the last
+    simulations, n trajectories in all, whose normals appear in no earlier simulation of the solve
+    (the search's common draws, the validation draws)."""
     simulated: list[tuple[np.ndarray, int]] = []
-    draw, simulate = affine.draw_innovations, affine.simulate
+    real = affine.hits
 
-    def spy_draw(problem, rng, samples):  # type: ignore[no-untyped-def]
-        E = draw(problem, rng, samples)
-        drawn.append(E)
-        return E
-
-    def spy_simulate(problem, x0, policy, E, joint=False):  # type: ignore[no-untyped-def]
-        out = simulate(problem, x0, policy, E, joint)
-        simulated.append((E, int(out[0].sum())))
+    def spy(loop, x0, offsets, feedback, Z):  # type: ignore[no-untyped-def]
+        out = real(loop, x0, offsets, feedback, Z)
+        simulated.append((np.array(Z, copy=True), int(out[0].sum())))    # copied: buffers are reused
         return out
-    monkeypatch.setattr(affine, "draw_innovations", spy_draw)
-    monkeypatch.setattr(affine, "simulate", spy_simulate)
+    monkeypatch.setattr(affine, "hits", spy)
     res = solve(closed_loop_problem(0.5), X0, "affine", Options(seed=3, confidence=0.9, tolerance=0.01,
                                                                 time_limit_s=30.0)).results[0]
     assert res.bound_source == "saturated_mc"
     n, hits = int(res.samples), round(float(res.estimate) * int(res.samples))
     cert, rows = [], 0
-    for E, k in reversed(simulated):         # the certificate: the last simulations, n trajectories in all
+    for Z, k in reversed(simulated):         # the certificate: the last simulations, n trajectories in all
         if rows >= n:
             break
-        cert.append((E, k))
-        rows += len(E)
+        cert.append((Z, k))
+        rows += len(Z)
     assert rows == n and sum(k for _, k in cert) == hits
-    ids = {id(E) for E, _ in cert}
-    assert not any(id(E) in ids for E, _ in simulated[:len(simulated) - len(cert)]), "reused trajectories"
-    assert all(any(E is D for D in drawn) for E, _ in cert)
-    others = [D for D in drawn if id(D) not in ids]
-    assert len(others) >= 2, "the certificate reused the search's or the validation's draws"
-    # one innovation vector per trajectory and step: a stream shared with another draw (even at other
-    # sample counts, which lay the same normals out over other trajectories and steps) shows up here
-    seen = {e.tobytes() for D in others for e in D.reshape(-1, D.shape[-1])}
-    assert not any(e.tobytes() in seen for E, _ in cert for e in E.reshape(-1, E.shape[-1]))
+    earlier = simulated[:len(simulated) - len(cert)]
+    assert earlier, "no search or validation simulations seen"
+    # one normal vector per trajectory and step: a stream shared with an earlier draw (even at another
+    # sample count, which lays the same normals out differently) shows up here
+    seen = {z.tobytes() for Z, _ in earlier for z in Z.reshape(-1, Z.shape[-1])}
+    shared = sum(z.tobytes() in seen for Z, _ in cert for z in Z.reshape(-1, Z.shape[-1]))
+    assert shared == 0, f"{shared} normals of the certificate were used before it"
 
 
 @pytest.fixture(scope="module")
