@@ -22,7 +22,7 @@ from .jobs import JobManager, JobStore
 from .metrics import Metrics
 from .middleware import RequestContext
 from .offload import Offload
-from .routes import docs, health, jobs, reach_sets, systems, underapprox
+from .routes import docs, health, jobs, playground, reach_sets, systems, trajectories, underapprox
 from .settings import Settings
 from .systems import SystemStore
 
@@ -98,10 +98,11 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     install_handlers(app)
     token = settings.token.get_secret_value() if settings.token else None
     auth = [Depends(bearer)] if token else []     # the OpenAPI declares bearer auth only when it is on
-    for module in (underapprox, reach_sets, jobs, systems):
+    for module in (underapprox, reach_sets, trajectories, jobs, systems):
         app.include_router(module.router, dependencies=auth)
     app.include_router(health.router)
     docs.install(app)
+    playground.install(app)
     app.add_middleware(RequestContext, metrics=metrics, token=token, max_body_bytes=settings.max_body_bytes,
                        max_headers=settings.max_headers)
     if settings.cors_origins:

@@ -11,7 +11,7 @@ from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
 from typing import Any
 
-from worker import entry
+from worker import entry, playground_tasks
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
@@ -19,10 +19,10 @@ from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, Tas
 from . import fanout
 from .errors import ApiError
 from .metrics import Metrics
-from .models import ReachSetRequest, UnderapproxRequest
+from .models import ReachSetRequest, TrajectoriesRequest, UnderapproxRequest
 from .settings import Settings
 from .systems import SystemStore
-from .validation import InvalidRequest, prepare, prepare_reach
+from .validation import InvalidRequest, prepare, prepare_reach, prepare_trajectories
 
 __all__ = ["Compute"]
 
@@ -38,7 +38,7 @@ class Compute:
         self.metrics = metrics
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest | ReachSetRequest) -> dict[str, Any]:
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest | TrajectoriesRequest) -> dict[str, Any]:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -48,6 +48,8 @@ class Compute:
             req = req.model_copy(update={"system": spec})
         if isinstance(req, ReachSetRequest):
             return prepare_reach(req, self.settings)
+        if isinstance(req, TrajectoriesRequest):
+            return prepare_trajectories(req, self.settings)
         return prepare(req, self.settings)
 
     def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
@@ -59,6 +61,9 @@ class Compute:
         try:
             if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
                 task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
+            elif payload.get("kind") == "trajectories":
+                task = self.executor.submit(playground_tasks.trajectories, payload, timeout=timeout, task_id=task_id,
+                                            on_start=on_start, on_progress=on_progress)
             elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
                     and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
                 task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
@@ -80,9 +85,9 @@ class Compute:
         now = time.time()
         timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
         timing["total_s"] = max(0.0, now - submitted_at)
-        if "cache" not in response:      # a reach set
-            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"],
-                                        False)
+        if "cache" not in response:      # a reach set, or sampled trajectories
+            label = "trajectories" if "trajectories" in response else f"reach_set_{response['method']}"
+            self.metrics.observe_result(label, timing["total_s"], timing["queue_s"], False)
             return response
         self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
                                     timing["queue_s"], response["cache"]["hit"])

@@ -35,6 +35,7 @@ __all__ = [
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
     "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
     "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
+    "FeedbackPolicy", "TrajectoriesRequest", "TrajectoriesResponse", "TrajectoryTiming",
 ]
 
 
@@ -303,6 +304,29 @@ class ReachSetRequest(ProblemSpec):
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 
 
+class FeedbackPolicy(_Model):
+    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
+
+    offsets: Matrix = Field(description="N rows of m: d_k.")
+    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+
+
+class TrajectoriesRequest(ProblemSpec):
+    """Sampled runs of a plan or a policy from one initial state, for pictures (not a certificate)."""
+
+    x0: Vector
+    input_sequence: Matrix | None = Field(None, description="N rows of m inputs (an open-loop plan, e.g. a "
+                                          "result's `input_sequence`); give this or `policy`.")
+    policy: FeedbackPolicy | None = Field(None, description="An affine policy (a result's `policy`), its inputs "
+                                          "saturated into the input set; give this or `input_sequence`.")
+    samples: Annotated[int, Field(ge=1), BeforeValidator(_integer)] = Field(
+        300, description="Runs to simulate (at most the server's max_trajectories, default 2000).")
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = 0
+    coordinates: Annotated[list[Annotated[int, Field(ge=0), BeforeValidator(_integer)]],
+                           Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="The state coordinates to return (default all), e.g. the two of a plot.")
+
+
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
                         "count", "vectors", "underapprox", "reach_set",
                         "ref"})
@@ -477,6 +501,25 @@ class ReachSetResponse(BaseModel):
     polytope: ReachPolytope | None
     volume: float = Field(description="Measure of the hull within the slice (an area in two dimensions).")
     timing: ReachTiming
+
+
+class TrajectoryTiming(BaseModel):
+    """Seconds: waiting for a worker, simulating, the whole request."""
+
+    queue_s: float
+    simulate_s: float
+    total_s: float
+
+
+class TrajectoriesResponse(BaseModel):
+    """Runs x_0..x_N restricted to `coordinates`; `safe[i]`: run i stayed in the tube (x0 in S, x_k in K_k)."""
+
+    coordinates: list[int]
+    nominal: list[list[float]] = Field(description="N + 1 states with every disturbance at its mean.")
+    trajectories: list[list[list[float]]] = Field(description="samples x (N + 1) x len(coordinates).")
+    safe: list[bool]
+    safe_fraction: float = Field(description="The fraction of safe runs (a plain Monte Carlo estimate).")
+    timing: TrajectoryTiming
 
 
 class JobStatus(StrEnum):

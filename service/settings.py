@@ -71,6 +71,7 @@ class Settings(BaseSettings):
     worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
                                   "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
                                   "is refused with 422, and the worker's cache is bounded by it.")
+    max_trajectories: int = Field(2000, ge=1, description="Most sampled runs in one POST /v1/trajectories.")
     max_result_mb: float = Field(32.0, gt=0, description="Largest response in MB (results of a batch, a DP "
                                  "value function); larger requests are refused with 422.")
     max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "

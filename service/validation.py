@@ -26,14 +26,22 @@ from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.options import METHOD_OPTIONS, inapplicable
 from worker.engine.model.sets import Polytope
-from worker.engine.support.sizes import Need, needs, result_bytes
+from worker.engine.support.sizes import JSON_NUMBER_BYTES, Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
+from .models import (
+    BoxSet,
+    PolytopeSet,
+    ProblemSpec,
+    ReachSetRequest,
+    SystemSpec,
+    TrajectoriesRequest,
+    UnderapproxRequest,
+)
 from .settings import Settings
 
-__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach", "prepare_trajectories"]
 
 Loc = tuple[str | int, ...]
 
@@ -415,4 +423,61 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     _check_answer(e, answer, limits)
     if e.items:
         raise InvalidRequest(e.items)
+    return payload
+
+
+def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) -> None:
+    """Exactly one of input_sequence and policy; a policy's shapes, and its feedback causal (K_{k,j} = 0, j >= k)."""
+    if (req.input_sequence is None) == (req.policy is None):
+        e.add(("policy",) if req.policy is not None else ("input_sequence",),
+              "give either input_sequence (a plan) or policy (an affine policy), not both" if req.policy is not None
+              else "required: give input_sequence (a plan) or policy (an affine policy)", "missing")
+        return
+    if req.policy is None:
+        return
+    loc = ("policy", "offsets")
+    if len(req.policy.offsets) != N or any(len(row) != m for row in req.policy.offsets):
+        e.add(loc, f"expected {N} rows (the horizon) of {m} entries (m)")
+    loc = ("policy", "feedback")
+    K = req.policy.feedback
+    if len(K) != N * m or any(len(row) != N * n for row in K):
+        e.add(loc, f"expected {N * m} rows (horizon * m) of {N * n} entries (horizon * n)")
+        return
+    for r, row in enumerate(K):
+        if any(row[(r // m) * n:]):
+            e.add(loc + (r,), f"must be causal: the input at step {r // m} may use innovations before it only "
+                  f"(entries from column {(r // m) * n} on must be 0)")
+            return
+
+
+def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for sampled trajectories; :class:`InvalidRequest` naming every field at fault.
+
+    The problem, x0 and a given plan are checked as the one-point ``ftbu`` query certifying that plan
+    would be; then the policy, the sample count and the response size.
+    """
+    fields = req.model_dump(include=set(ProblemSpec.model_fields))
+    probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": req.x0,
+                                               "input_sequence": req.input_sequence, "method": "ftbu"})
+    payload = prepare(probe, limits)
+    p = build(payload).problem
+    e = _Errors()
+    _check_policy(e, req, p.horizon, p.n, p.m)
+    if req.samples > limits.max_trajectories:
+        e.limit(("samples",), f"at most {limits.max_trajectories} (server limit max_trajectories), got {req.samples}")
+    coords = req.coordinates or list(range(p.n))
+    for i, c in enumerate(coords):
+        if c >= p.n:
+            e.add(("coordinates", i), f"must be a state coordinate below n = {p.n}, got {c}")
+            break
+    if len(set(coords)) != len(coords):
+        e.add(("coordinates",), "must not repeat a coordinate")
+    runs = JSON_NUMBER_BYTES * req.samples * (p.horizon + 1) * len(coords)
+    _check_answer(e, [Need("samples", f"{req.samples} runs of {p.horizon + 1} states of {len(coords)} coordinates",
+                           runs)], limits)
+    if e.items:
+        raise InvalidRequest(e.items)
+    del payload["method"]
+    payload.update(kind="trajectories", policy=None if req.policy is None else req.policy.model_dump(),
+                   samples=req.samples, seed=req.seed, coordinates=coords)
     return payload

@@ -84,3 +84,41 @@ def test_docs_lists_the_operations(visit: Visit, server: LiveServer, tmp_path: P
     visit.page.screenshot(path=str(tmp_path / "docs.png"))
     assert not visit.foreign(), visit.foreign()
     assert not visit.failed and not visit.errors, (visit.failed, visit.errors)
+
+
+def _painted(page: Any, selector: str) -> int:
+    """How many pixels of the canvas are not blank (drawn on)."""
+    return int(page.evaluate("""(sel) => {
+        const c = document.querySelector(sel);
+        const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+        let k = 0;
+        for (let i = 3; i < d.length; i += 4) if (d[i] > 0) k++;
+        return k;
+    }""", selector))
+
+
+def _assets(page: Any) -> list[str]:
+    return list(page.evaluate("""() => [...document.querySelectorAll("[src], link[href]")]
+        .map((e) => e.getAttribute("src") || e.getAttribute("href"))"""))
+
+
+def test_playground_deep_link_runs_and_draws(visit: Visit, server: LiveServer, tmp_path: Path) -> None:
+    page = visit.page
+    response = page.goto(server.url + "/playground?example=double_integrator&run=1")
+    assert response is not None and response.headers["content-type"].startswith("text/html")
+    page.wait_for_function("document.querySelector('#lower-bound').textContent !== ''", timeout=60_000)
+    page.wait_for_function("document.body.dataset.state === 'ready'", timeout=60_000)
+    bound = float(page.inner_text("#lower-bound"))
+    assert 0.0 < bound < 1.0
+    estimate = float(page.inner_text("#estimate"))
+    assert bound <= estimate
+    assert page.inner_text("#status").startswith("optimal")
+    runs = page.inner_text("#runs")
+    assert " of 300 safe" in runs, runs
+    assert _painted(page, "#plot") > 20_000 and _painted(page, "#inputs") > 1_000
+    assert page.inner_text("#error") == ""
+    page.screenshot(path=str(tmp_path / "playground.png"), full_page=True)
+    for asset in _assets(page):      # every script and style is the service's own
+        assert asset.startswith("/") or asset.startswith("data:"), asset
+    assert not visit.foreign(), visit.foreign()
+    assert not visit.failed and not visit.errors, (visit.failed, visit.errors)

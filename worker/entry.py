@@ -36,7 +36,7 @@ from .engine.support.sizes import needs
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
 ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
-                  "worker.engine.methods.affine", "worker.reach_tasks")
+                  "worker.engine.methods.affine", "worker.reach_tasks", "worker.playground_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 

@@ -1,5 +1,6 @@
-"""The routes, one module per resource (``docs``: Swagger UI with its assets served locally)."""
+"""The routes, one module per resource (``docs``: Swagger UI, ``playground``: the browser page, each with its
+assets served locally)."""
 
-from . import docs, health, jobs, reach_sets, systems, underapprox
+from . import docs, health, jobs, playground, reach_sets, systems, trajectories, underapprox
 
-__all__ = ["docs", "health", "jobs", "reach_sets", "systems", "underapprox"]
+__all__ = ["docs", "health", "jobs", "playground", "reach_sets", "systems", "trajectories", "underapprox"]
