@@ -11,6 +11,12 @@ so an accepted job is never lost.  Statuses::
 Finished jobs are kept ``job_retention_s`` and at most ``max_jobs`` jobs are stored (the oldest
 finished ones are deleted first; when all are unfinished a new job gets 503).
 
+When an outcome cannot be written (a full disk, a file-size limit) it is tried once more, then the
+job is recorded ``failed`` with a ``store_error`` (a few bytes, which may fit where a large result did
+not); if even that fails, the failed outcome is kept in memory and served from there, and the job no
+longer counts against ``max_jobs``.  Until a write succeeds again ``/readyz`` reports the store
+``degraded``; a job that cannot be stored at all is refused with 503.
+
 A result is stored as its JSON compressed with zlib (a DP value function's digits shrink about 3x)
 and served by splicing that JSON into the job's, never decoded: ``GET /v1/jobs/{id}`` of a large
 result costs a decompression, not a parse and a re-encoding with its Python objects.
@@ -25,6 +31,7 @@ import threading
 import time
 import uuid
 import zlib
+from collections.abc import Callable
 from concurrent.futures import Future
 from datetime import UTC, datetime
 from pathlib import Path
@@ -167,55 +174,103 @@ class JobManager:
         self.compute = compute
         self._tasks: dict[str, Task] = {}
         self._closing = False
+        self._store_error: str | None = None
+        self._outcomes: dict[str, dict[str, Any]] = {}   # failed outcomes the store could not take
+
+    @property
+    def store_degraded(self) -> bool:
+        """Whether the last write to the store failed (``/readyz`` reports it)."""
+        return self._store_error is not None
 
     def submit(self, payload: dict[str, Any]) -> str:
-        """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full (nothing stored)."""
+        """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full or the job cannot be
+        stored (nothing stored)."""
         settings = self.compute.settings
-        self.store.prune(settings.job_retention_s, settings.max_jobs - 1)
-        if self.store.count() >= settings.max_jobs:
-            raise ApiError(503, "jobs_full", f"{settings.max_jobs} unfinished jobs are stored (max_jobs); retry "
-                           "later", headers={"Retry-After": str(settings.retry_after_s)})
         job_id = uuid.uuid4().hex
-        self.store.create(job_id, payload["method"], request_id.get(), payload.get("kind", "underapprox"))
+        retry = {"Retry-After": str(settings.retry_after_s)}
+        try:
+            self.store.prune(settings.job_retention_s, settings.max_jobs - 1)
+            if self.store.count() - len(self._outcomes) >= settings.max_jobs:
+                raise ApiError(503, "jobs_full", f"{settings.max_jobs} unfinished jobs are stored (max_jobs); "
+                               "retry later", headers=retry)
+            self._write(self.store.create, job_id, payload["method"], request_id.get(),
+                        payload.get("kind", "underapprox"))
+        except sqlite3.Error as exc:
+            raise ApiError(503, "store_unavailable", f"the job store cannot take a new job ({exc}); retry later",
+                           headers=retry) from None
         try:
             task, submitted = self.compute.submit(
-                payload, task_id=job_id, on_start=lambda pid: self.store.start(job_id),
-                on_progress=lambda f: self.store.progress(job_id, f))
+                payload, task_id=job_id, on_start=lambda pid: self._write(self.store.start, job_id),
+                on_progress=lambda f: self._write(self.store.progress, job_id, f))
         except ApiError:
-            self.store.delete(job_id)
+            self._write(self.store.delete, job_id)
             raise
         self._tasks[job_id] = task
         task.future.add_done_callback(lambda f: self._finished(job_id, f, submitted))
         return job_id
 
+    def _write(self, write: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        """A store write, tried twice; on failure the store is degraded and the error raised."""
+        try:
+            out = write(*args, **kwargs)
+        except sqlite3.Error:
+            try:
+                out = write(*args, **kwargs)
+            except sqlite3.Error as exc:
+                if self._store_error is None:
+                    log.error("the job store is degraded: %s", exc)
+                self._store_error = str(exc)
+                raise
+        self._store_error = None
+        return out
+
     def _finished(self, job_id: str, future: Future[Any], submitted: float) -> None:
         self._tasks.pop(job_id, None)
         try:
-            if future.cancelled():
-                if self._closing:
-                    status, error = "interrupted", {"code": "interrupted",
-                                                    "message": "the service stopped before the job finished"}
-                else:
-                    status, error = "cancelled", {"code": "cancelled", "message": "cancelled by request"}
-                done = self.store.finish(job_id, status, error=error)
-            elif (exc := future.exception()) is None:
-                status = "succeeded"
-                raw = future.result()   # its start event may still be on its way: take the worker's clock
-                done = self.store.finish(job_id, status, result=self.compute.finish(raw, submitted),
-                                         started_at=raw["worker"]["started_at"])
-            else:
-                err = self.compute.failure(exc)
-                status = "failed"
-                code = err.code if isinstance(err, ApiError) else "validation_error"
-                done = self.store.finish(job_id, status, error={"code": code, "message": str(err)})
-            if done:
-                self.compute.metrics.jobs.labels(status).inc()
+            status, outcome = self._outcome(future, submitted)
+            if self._record(job_id, status, outcome):
+                self.compute.metrics.jobs.labels("failed" if job_id in self._outcomes else status).inc()
         except Exception:
             log.exception("could not record the outcome of job %s", job_id)
 
+    def _outcome(self, future: Future[Any], submitted: float) -> tuple[str, dict[str, Any]]:
+        """The job's status and the rest of :meth:`JobStore.finish`'s arguments."""
+        if future.cancelled():
+            if self._closing:
+                return "interrupted", {"error": {"code": "interrupted",
+                                                 "message": "the service stopped before the job finished"}}
+            return "cancelled", {"error": {"code": "cancelled", "message": "cancelled by request"}}
+        if (exc := future.exception()) is None:
+            raw = future.result()   # its start event may still be on its way: take the worker's clock
+            return "succeeded", {"result": self.compute.finish(raw, submitted),
+                                 "started_at": raw["worker"]["started_at"]}
+        err = self.compute.failure(exc)
+        code = err.code if isinstance(err, ApiError) else "validation_error"
+        return "failed", {"error": {"code": code, "message": str(err)}}
+
+    def _record(self, job_id: str, status: str, outcome: dict[str, Any]) -> bool:
+        """Write the outcome (twice at most); failing that, the job fails with a ``store_error``, written
+        if it fits, else kept in memory.  False if the job had already finished."""
+        try:
+            return bool(self._write(self.store.finish, job_id, status, **outcome))
+        except sqlite3.Error as exc:
+            error = {"code": "store_error", "message": f"the job's outcome ({status}) could not be stored ({exc}); "
+                     "the server log has details"}
+        try:
+            return bool(self.store.finish(job_id, "failed", error=error))
+        except sqlite3.Error:
+            self._outcomes[job_id] = {"status": "failed", "error": error, "finished_at": time.time()}
+            return True
+
     def render(self, job_id: str) -> bytes | None:
-        """The job as the API's JSON, or None."""
-        return self.store.render(job_id)
+        """The job as the API's JSON, or None (an outcome kept in memory overrides the stored row)."""
+        body = self.store.render(job_id)
+        kept = self._outcomes.get(job_id)
+        if body is None or kept is None:
+            return body
+        job = json.loads(body)
+        job.update(status=kept["status"], error=kept["error"], result=None, finished_at=_iso(kept["finished_at"]))
+        return json.dumps(job, separators=(",", ":")).encode()
 
     def cancel(self, job_id: str) -> None:
         """Cancel a queued or running job (a running one has its worker killed)."""

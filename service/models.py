@@ -538,3 +538,4 @@ class Ready(BaseModel):
     workers: int
     in_flight: int
     capacity: int
+    store: Literal["ok", "degraded"] = Field("ok", description="`degraded` while writes to the job store fail.")

@@ -112,3 +112,38 @@ def test_6_a_data_dir_that_is_a_file_and_a_port_in_use(tmp_path: Path) -> None:
         err = _one_line(_start(tmp_path / "ok", port))
     assert f":{port}" in err and "--port" in err
     assert time.monotonic() - t0 < 10          # before the pool starts (it was 16.8 s, after "ready")
+
+
+# --- 1: a job store that cannot take the outcome ------------------------------------------------------
+
+
+class _FileLimitedServer(ServerProcess):
+    """``python -m service`` whose files may not grow past ``fsize`` bytes (a full disk, as ulimit -f)."""
+
+    def __init__(self, data_dir: Path, fsize: int, *args: str, env: dict[str, str] | None = None) -> None:
+        super().__init__(data_dir, *args, env=env)
+        self.cmd = ["prlimit", f"--fsize={fsize}:{fsize}", *self.cmd]
+
+
+def test_1_outcomes_the_store_cannot_take_fail_the_job_and_free_its_slot(tmp_path: Path) -> None:
+    """Under ``ulimit -f`` DP jobs with value functions stayed ``running`` forever and held max_jobs."""
+    body = di_request("dp", grid_spacing=0.006, return_value_function=True)     # ~1 MB stored
+    with _FileLimitedServer(tmp_path, 512 << 10, "--workers", "2", env={"REACHAVOID_MAX_JOBS": "2"}) as s, \
+            httpx.Client(base_url=s.url, timeout=30) as http:
+        ids = [http.post("/v1/jobs", json=body).json()["id"] for _ in range(2)]
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:          # ~8 s each on a loaded machine
+            jobs = [http.get(f"/v1/jobs/{j}").json() for j in ids]
+            if all(j["status"] not in ("queued", "running") for j in jobs):
+                break
+            time.sleep(0.2)
+        assert [j["status"] for j in jobs] == ["failed"] * 2, jobs
+        assert all(j["error"]["code"] == "store_error" for j in jobs)
+        assert http.get("/healthz").status_code == 200
+        assert http.get("/readyz").json()["store"] == "degraded"
+        small = http.post("/v1/jobs", json=di_request("chance"))      # the slots are free again
+        assert small.status_code == 202
+        while http.get(f"/v1/jobs/{small.json()['id']}").json()["status"] in ("queued", "running"):
+            time.sleep(0.1)
+        assert http.get(f"/v1/jobs/{small.json()['id']}").json()["status"] == "succeeded"
+        assert http.get("/readyz").json()["store"] == "ok"          # a write succeeded again

@@ -21,14 +21,18 @@ async def healthz() -> dict[str, Any]:
 
 @router.get("/readyz", response_model=Ready, operation_id="readyz", summary="Readiness",
             responses={503: {"model": Ready, "description": "Not ready: the worker pool is not running, its queue is "
-                                                      "full, or the service is stopping."}})
+                                                      "full, or the service is stopping."}},
+            description="`store` is `degraded` while writes to the job store fail (a full disk): synchronous "
+                        "requests still work, job outcomes that cannot be written end `failed`.")
 async def readyz(request: Request, compute: ComputeDep) -> Any:
     ex = compute.executor
     in_flight = ex.in_flight()
-    ready = (ex.ready() and getattr(request.app.state, "jobs", None) is not None
+    jobs = getattr(request.app.state, "jobs", None)
+    ready = (ex.ready() and jobs is not None
              and getattr(request.app.state, "shutdown_asked", None) is None and in_flight < ex.capacity)
     body = {"status": "ready" if ready else "not_ready", "workers": getattr(ex, "workers", 0),
-            "in_flight": in_flight, "capacity": ex.capacity}
+            "in_flight": in_flight, "capacity": ex.capacity,
+            "store": "degraded" if jobs is not None and jobs.store_degraded else "ok"}
     return body if ready else JSONResponse(body, status_code=503)
 
 
