@@ -6,7 +6,8 @@ A violation is a returned ``lower_bound`` above the exact probability of the
 *returned* plan (tests/exact.py: Gauss-Legendre density propagation, products
 over decoupled coordinates).  A configuration passes when its violations are
 consistent with the nominal rate 1 - confidence: at most the binomial 99.9%
-upper limit (34 of 200 at 0.9, 8 of 200 at 0.99).  Sampled configurations use
+upper limit (34 of 200 at 0.9, 8 of 200 at 0.99); the column "<=0.01" is the share of
+bounds within 0.01 of the truth.  Sampled configurations use
 ``tolerance = 1e-2`` (Clopper-Pearson needs ~z^2 p (1-p) / tolerance^2 trajectories).
 """
 
@@ -23,7 +24,7 @@ import worker.engine.methods.ftbu as ftbu
 from tests import exact
 from worker.execution.threads import limit_blas_threads
 
-Case = tuple[exact.Decoupled, np.ndarray, np.ndarray]
+Case = tuple[exact.Decoupled, np.ndarray | exact.GaussianStart, np.ndarray]
 
 # name -> (case builder, plan given?, method, extra options, time-ordered estimator forced?)
 CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float], bool]] = {}
@@ -42,10 +43,19 @@ _add("prioritized n=40", lambda: exact.gaussian_case(40, (0.05, 0.1), 0.6), opti
 _add("prioritized singular n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True))
 _add("prioritized noise-free coordinate", exact.noise_free_case)
 _add("time-ordered n=2", lambda: exact.gaussian_case(2, (0.1, 0.15), 0.5, coupled_row=True), time_ordered=True)
+_add("belief n=3", exact.belief_case)
+_add("belief boole n=3", exact.belief_case, method="chance")
+_add("belief sampled laplace", lambda: _belief_scalar(exact.laplace(0.05, 0.2)), tolerance=1e-2)
 _add("boole n=10", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5), method="chance")
 _add("sampled laplace", lambda: exact.scalar_case(exact.laplace(0.05, 0.2), a=0.9), tolerance=1e-2)
 _add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tolerance=1e-2)
 _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3.0), a=0.9), tolerance=1e-2)
+
+
+def _belief_scalar(noise: exact.Noise) -> Case:
+    """:func:`exact.scalar_case` from x0 ~ N(0.2, 0.15^2) (the sampled path draws x0 per trajectory)."""
+    case, x0, U = exact.scalar_case(noise, a=0.9)
+    return case, exact.GaussianStart(x0, np.array([0.15])), U
 
 
 def _run(job: tuple[str, float, int]) -> str:
@@ -61,7 +71,7 @@ def _run(job: tuple[str, float, int]) -> str:
     finally:
         ftbu.prioritized = prioritized            # type: ignore[assignment]
     return (f"{name:<38} {conf:>5} {c.violations:>5}/{c.seeds:<5} {c.limit:>6} {'pass' if c.passed else 'FAIL':>6} "
-            f"{c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
+            f"{c.close / c.seeds:>6.0%} {c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
 
 
 def main() -> None:
@@ -72,7 +82,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="+", help="substrings of configuration names")
     args = ap.parse_args()
     names = [n for n in CONFIGS if not args.only or any(s in n for s in args.only)]
-    print(f"{'configuration':<38} {'conf':>5} {'violations':>11} {'limit':>6} {'result':>6} "
+    print(f"{'configuration':<38} {'conf':>5} {'violations':>11} {'limit':>6} {'result':>6} {'<=0.01':>6} "
           f"{'median/query':>13}  sources", flush=True)
     start = time.perf_counter()
     jobs = [(n, conf, args.seeds) for n in names for conf in args.confidence]

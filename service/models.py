@@ -29,8 +29,8 @@ from worker.engine.model.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
-    "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
-    "UniformDisturbance",
+    "GaussianBelief", "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance",
+    "StudentTDisturbance", "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
     "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
@@ -60,7 +60,19 @@ def _matrix_or_list(value: Any) -> str:
 
 
 def _point_or_batch(value: Any) -> str:
+    if isinstance(value, dict | GaussianBelief):
+        return "belief"
+    if isinstance(value, list) and value and isinstance(value[0], dict | GaussianBelief):
+        return "beliefs"
     return "batch" if isinstance(value, list) and value and isinstance(value[0], list) else "point"
+
+
+def _not_mixed(value: Any) -> Any:
+    """A list of initial states is all points or all beliefs."""
+    if isinstance(value, list) and len({isinstance(v, dict) for v in value if isinstance(v, dict | list)}) > 1:
+        raise PydanticCustomError("x0_mixed", "a list of initial states must be all points or all beliefs "
+                                  "({mean, cov}), not a mix")
+    return value
 
 
 def _set_kind(value: Any) -> str:
@@ -170,6 +182,14 @@ DISTURBANCE_TYPES = tuple(DISTURBANCES)
 its engine type's ``FIELDS``; the exact Genz estimator is Gaussian-only, the others are sampled)."""
 
 
+class GaussianBelief(_Model):
+    """An uncertain initial state `x0 ~ N(mean, cov)` (`cov` symmetric PSD, singular allowed): the answer
+    is then the probability over x0 and the disturbance together, x0 in the safe set included."""
+
+    mean: Vector
+    cov: Matrix
+
+
 class SystemSpec(_Model):
     """`x_{k+1} = A_k x_k + B_k u_k + F_k w_k` with `w_k` i.i.d."""
 
@@ -219,6 +239,9 @@ class Options(_Model):
         "disturbance_sigmas", "DP only: disturbance kernel truncation in standard deviations.")
     return_value_function: StrictBool = _engine_default("return_value_function", "DP only: include the value "
                                                         "function on the grid in `grid`.")
+    simultaneous: StrictBool = _engine_default("simultaneous", "With `input_sequences` (K candidate plans): "
+                                               "certify each at 1 - (1 - confidence) / K, so that the best of "
+                                               "them still holds at `confidence`.")
 
 
 def _count_or_vectors(value: Any) -> str:
@@ -263,12 +286,19 @@ class UnderapproxRequest(ProblemSpec):
 
     x0: Annotated[
         Annotated[Vector, Tag("point")]
-        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
+        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")]
+        | Annotated[GaussianBelief, Tag("belief")]
+        | Annotated[Annotated[list[GaussianBelief], Field(min_length=1, fail_fast=True)], Tag("beliefs")],
         Discriminator(_point_or_batch),
-        Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
+        BeforeValidator(_not_mixed),
+        Field(description="One initial state, or a list of them (a batch shares all precomputation); each "
+              "may be a Gaussian belief `{mean, cov}` instead of a point (methods ftbu and chance)."),
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
+    input_sequences: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="K candidate plans (each N rows of m) for one x0: one result per candidate "
+        "(`candidate` is its index), certified together (see `options.simultaneous`); methods ftbu and chance.")
     method: Literal["ftbu", "chance", "dp", "affine"] = Field(
         "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
         "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
@@ -303,8 +333,8 @@ class ReachSetRequest(ProblemSpec):
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 
 
-UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
-                        "count", "vectors", "underapprox", "reach_set",
+UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "belief", "beliefs", "box", "polytope", "one",
+                        "per_axis", "spec", "count", "vectors", "underapprox", "reach_set",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -324,7 +354,9 @@ class Policy(BaseModel):
 class QueryResult(BaseModel):
     """The answer for one initial state (fields that do not apply to the method are null)."""
 
-    x0: list[float]
+    x0: list[float] = Field(description="The initial state (a belief: its mean).")
+    x0_cov: list[list[float]] | None = Field(None, description="A belief's covariance (null for a point).")
+    candidate: int | None = Field(None, description="With `input_sequences`: the index of the candidate plan.")
     lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
                                       "requested confidence for the returned input_sequence (affine: the policy).")
     estimate: float | None = Field(None, description="The point estimate behind the bound.")

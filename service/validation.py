@@ -30,7 +30,7 @@ from worker.engine.support.sizes import Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
+from .models import BoxSet, GaussianBelief, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
 from .settings import Settings
 
 __all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
@@ -150,31 +150,62 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
                 e.add((name,), "required (or give tube instead of safe_set and target_set)", "missing")
             else:
                 _check_set(e, (name,), s, n, f"n = {n}")
-    x0s = req.x0 if isinstance(req.x0[0], list) else [req.x0]
-    if len(x0s) > lim.max_batch:
-        e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
-    for i, x in enumerate(x0s):
-        if len(x) != n:
-            e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
-            break
+    _check_x0(e, req, lim, n)
     if req.method == "chance" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
               f"{system.disturbance.type!r}; use ftbu")
     if req.method == "affine" and system.disturbance.type != "gaussian":
         e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
               f"{system.disturbance.type!r}; use ftbu for an open-loop plan")
+    plans: list[tuple[Loc, list[list[float]]]] = []
     if req.input_sequence is not None:
+        plans.append((("input_sequence",), req.input_sequence))
+    if req.input_sequences is not None:
+        if req.input_sequence is not None:
+            e.add(("input_sequences",), "give input_sequence or input_sequences, not both")
+        if len(req.input_sequences) > lim.max_batch:
+            e.limit(("input_sequences",), f"{len(req.input_sequences)} candidate plans is over the server limit "
+                    f"max_batch = {lim.max_batch}")
+        if isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief):
+            e.add(("x0",), "candidate plans (input_sequences) are for one initial state, got a list")
+        plans += [(("input_sequences", i), U) for i, U in enumerate(req.input_sequences)]
+    for loc, U in plans:
         if req.method in ("dp", "affine"):
-            e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
-        elif len(req.input_sequence) != N:
-            e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
-        elif m is not None:
-            for k, row in enumerate(req.input_sequence):
-                if len(row) != m:
-                    e.add(("input_sequence", k), f"expected {m} inputs (m), got {len(row)}")
-                    break
+            e.add(loc[:1], f"only for methods ftbu and chance ({req.method} computes a policy)")
+            break
+        if len(U) != N:
+            e.add(loc, f"expected {N} rows (the horizon), got {len(U)}")
+            break
+        bad = next((k for k, row in enumerate(U) if m is not None and len(row) != m), None)
+        if bad is not None:
+            e.add(loc + (bad,), f"expected {m} inputs (m), got {len(U[bad])}")
+            break
     _check_options(e, req, lim, n, m)
     return e.items
+
+
+def _check_x0(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int) -> None:
+    """Points and beliefs: how many, and their lengths against n (the covariance's PSD check is the engine's)."""
+    many = isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief)
+    x0s: list[Any] = list(req.x0) if many else [req.x0]
+    if len(x0s) > lim.max_batch:
+        e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
+    for i, x in enumerate(x0s):
+        loc: Loc = ("x0", i) if many else ("x0",)
+        if isinstance(x, GaussianBelief):
+            if req.method in ("dp", "affine"):
+                e.add(loc, f"method {req.method} takes point initial states; a belief ({{mean, cov}}) is for "
+                      "methods ftbu and chance")
+                return
+            if len(x.mean) != n:
+                e.add(loc + ("mean",), f"expected {n} entries (n), got {len(x.mean)}")
+                return
+            if len(x.cov) != n or any(len(row) != n for row in x.cov):
+                e.add(loc + ("cov",), f"expected an {n} x {n} matrix (n)")
+                return
+        elif len(x) != n:
+            e.add(loc, f"expected {n} entries (n), got {len(x)}")
+            return
 
 
 def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) -> tuple[int, int | None] | None:
@@ -286,6 +317,10 @@ def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
+    for i, U in enumerate(q.input_sequences if q.input_sequences is not None else []):
+        if not p.input_feasible(U):
+            e.add(("input_sequences", i), "a row lies outside the input set")
+            break
     if req.method == "dp":
         for loc, s in zip(named, sets, strict=True):
             box = s.bounding_box()
@@ -325,7 +360,7 @@ def _mb(n: float) -> str:
 
 def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
-    batch = q.x0.shape[0]
+    batch = q.batch
     memory = needs(q.problem, q.method, q.options, batch)
     total = sum(nd.bytes for nd in memory)
     if total > lim.worker_memory_mb * 2**20:
@@ -386,7 +421,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
     first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
     n = len(first_row)
-    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence",
+                                                                              "input_sequences"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
     payload = prepare(probe, limits, options_of="ftbu")      # a reach set reads FTBU's options, whatever its method
@@ -405,7 +441,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                 break
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["x0"], payload["input_sequence"]
+    del payload["x0"], payload["input_sequence"], payload["input_sequences"]
     payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
                    slice=None if req.slice is None else req.slice.model_dump())
     try:

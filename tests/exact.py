@@ -27,7 +27,8 @@ from scipy import stats
 
 from worker import Box, Gaussian, Laplace, Polytope, Problem, StudentT, System, Uniform
 
-__all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "Decoupled"]
+__all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "belief_probability",
+           "Decoupled"]
 
 
 @dataclass(frozen=True)
@@ -174,9 +175,25 @@ def tube_probability(a: float, b: float, x0: float, us: Sequence[float], noise: 
     lo, hi = tube[0]
     cur = _panels(lo, hi, a * x0 + shift + kinks, width, nodes)
     cur = _Panels(cur.edges, cur.nodes, cur.weights, noise.pdf(cur.nodes - a * x0 - shift))
-    for k in range(1, len(tube)):
-        lo, hi = tube[k]
-        shift = b * us[k]
+    return _propagate(cur, a, b, us[1:], noise, tube[1:], nodes, width)
+
+
+def belief_probability(a: float, b: float, mean: float, std: float, initial: tuple[float, float],
+                       us: Sequence[float], noise: Noise, tube: Sequence[tuple[float, float]], nodes: int = 20,
+                       panel: float = 1.0) -> float:
+    """P(x_0 in ``initial`` and x_k in [lo_k, hi_k] for k = 1..N) for x_0 ~ N(mean, std^2) (DESIGN 5e):
+    :func:`tube_probability` started from the Gaussian density restricted to ``initial``."""
+    start = _panels(initial[0], initial[1], np.zeros(0), panel * min(noise.scale, std), nodes)
+    start = _Panels(start.edges, start.nodes, start.weights, stats.norm(mean, std).pdf(start.nodes))
+    return _propagate(start, a, b, us, noise, tube, nodes, panel * noise.scale)
+
+
+def _propagate(cur: _Panels, a: float, b: float, us: Sequence[float], noise: Noise,
+               tube: Sequence[tuple[float, float]], nodes: int, width: float) -> float:
+    """The mass left after moving the density ``cur`` through the steps ``us`` and the sets ``tube``."""
+    kinks = np.asarray(noise.kinks, float)
+    for (lo, hi), u in zip(tube, us, strict=True):
+        shift = b * u
         cuts = (a * cur.edges[:, None] + shift + kinks[None, :]).reshape(-1)
         nxt = _panels(lo, hi, cuts, width, nodes)
         cur = _Panels(nxt.edges, nxt.nodes, nxt.weights, _step(cur, nxt, a, shift, noise, nodes))
@@ -238,6 +255,16 @@ class Decoupled:
             return 0.0
         return float(np.prod([self.coordinate(i, x0, U, nodes, panel) for i in range(self.n)]))
 
+    def belief_truth(self, mean: np.ndarray, std: np.ndarray, U: np.ndarray, nodes: int = 20,
+                     panel: float = 1.0) -> float:
+        """The exact probability of the plan ``U`` from x0 ~ N(mean, diag(std^2)), x0 in the safe box
+        included: a product over coordinates of :func:`belief_probability`."""
+        tube = [tuple(self.safe[i]) for i in range(self.n)]
+        return float(np.prod([belief_probability(
+            float(self.a[i]), float(self.b[i]), float(mean[i]), float(std[i]), tube[i], list(np.asarray(U)[:, i]),
+            self.noises[i], [tube[i]] * (self.horizon - 1) + [tuple(self.target[i])], nodes, panel)
+            for i in range(self.n)]))
+
 
 # --- coverage runs: the catalogue shared by tests/test_coverage.py and bench/certificate_coverage.py ---
 
@@ -249,6 +276,20 @@ def gaussian_case(n: int, std: tuple[float, float], target: float, coupled_row: 
                      tuple(gaussian(0.0, s) for s in rng.uniform(*std, n)), np.tile([-1.0, 1.0], (n, 1)),
                      np.tile([-target, target], (n, 1)), 10, coupled_row=coupled_row)
     return case, rng.uniform(-0.3, 0.3, n), rng.uniform(-0.1, 0.1, (10, n))
+
+
+@dataclass(frozen=True)
+class GaussianStart:
+    """An uncertain initial state x0 ~ N(mean, diag(std^2)) for :func:`coverage` (a belief query)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+
+def belief_case(seed: int = 5) -> tuple[Decoupled, GaussianStart, np.ndarray]:
+    """:func:`gaussian_case` (n = 3) from a Gaussian belief whose spreads (0.05-0.2) leave some mass outside S."""
+    case, x0, U = gaussian_case(3, (0.1, 0.15), 0.5, seed=seed)
+    return case, GaussianStart(x0, np.random.default_rng(seed + 1).uniform(0.05, 0.2, 3)), U
 
 
 def noise_free_case(seed: int = 5) -> tuple[Decoupled, np.ndarray, np.ndarray]:
@@ -283,19 +324,29 @@ class Coverage:
     limit: int
     median_s: float
     sources: set[str]
+    close: int = 0          # bounds within 0.01 of the truth
 
     @property
     def passed(self) -> bool:
         return self.violations <= self.limit
 
 
-def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: float, seeds: int,
+def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | None, confidence: float, seeds: int,
              method: str = "ftbu", options: dict[str, float] | None = None) -> Coverage:
-    """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds."""
+    """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds; a
+    :class:`GaussianStart` asks with a belief and compares with :meth:`Decoupled.belief_truth`."""
     import time
 
     from worker import Options, solve
+    from worker.engine.model.belief import Belief
     problem = case.problem()
+    start: np.ndarray | Belief = x0
+    truth: Callable[[np.ndarray], float] = lambda plan: case.truth(x0, plan)     # noqa: E731
+    if isinstance(x0, GaussianStart):
+        belief = x0
+        start = Belief(belief.mean, np.diag(belief.std ** 2))
+        truth = lambda plan: case.belief_truth(belief.mean, belief.std, plan)   # noqa: E731
+    close = 0
     truths: dict[bytes, float] = {}
     violations, times, sources = 0, [], set()
     for s in range(seeds):
@@ -303,12 +354,13 @@ def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: 
         o = Options(seed=s, confidence=confidence)
         for k, v in (options or {}).items():
             setattr(o, k, v)
-        r = solve(problem, x0, method, o, input_sequence=U).results[0]
+        r = solve(problem, start, method, o, input_sequence=U).results[0]
         times.append(time.perf_counter() - t0)
         plan = np.asarray(r.input_sequence, float)
         key = plan.tobytes()
         if key not in truths:
-            truths[key] = case.truth(x0, plan)
+            truths[key] = truth(plan)
         violations += int(float(r.lower_bound or 0.0) > truths[key])
+        close += int(abs(float(r.lower_bound or 0.0) - truths[key]) <= 0.01)
         sources.add(str(r.bound_source))
-    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources)
+    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources, close)

@@ -4,8 +4,9 @@ The payload is a validated request as plain data (nested lists and numbers,
 ``None`` for an unbounded side of a box), shaped like the HTTP request body::
 
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
-     "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
-     "input_sequence"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
+     "horizon", "input_set", "safe_set" + "target_set" | "tube",
+     "x0" (a point, a {"mean", "cov"} belief, or a list of either kind),
+     "input_sequence"? | "input_sequences"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
 :class:`~worker.engine.model.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .engine.model.belief import InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
@@ -45,10 +47,16 @@ class Query:
     """A payload turned into the front door's arguments."""
 
     problem: Problem
-    x0: np.ndarray
+    x0: list[InitialState]
     method: str
     options: Options
     input_sequence: np.ndarray | None
+    input_sequences: np.ndarray | None = None
+
+    @property
+    def batch(self) -> int:
+        """How many results the query gives: one per initial state, or per candidate plan."""
+        return len(self.x0) if self.input_sequences is None else len(self.input_sequences)
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
@@ -66,11 +74,12 @@ def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
 def build(payload: Mapping[str, Any]) -> Query:
     """The payload as worker dataclasses; :class:`InvalidProblem` (naming the field) when inconsistent."""
     problem = build_problem(payload)
-    x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
+    x0 = initial_states(payload["x0"], problem.n)
     U = payload.get("input_sequence")
+    Us = payload.get("input_sequences")
     options = Options(**payload.get("options", {}))
     return Query(problem, x0, payload.get("method", "ftbu"), options,
-                 None if U is None else np.asarray(U, dtype=float))
+                 None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float))
 
 
 def build_problem(payload: Mapping[str, Any]) -> Problem:
@@ -118,7 +127,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     started = time.time()
     q = build(payload)
     _reserve_memory(q)
-    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
+    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences)
     response = {
         "method": res.method,
         "results": [dataclasses.asdict(r) for r in res.results],
@@ -132,7 +141,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
+    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 

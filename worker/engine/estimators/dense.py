@@ -53,13 +53,17 @@ def _build_covariance(pre: Precomputed) -> np.ndarray | None:
     # x_{k+1} = mean + sum_{j<=k} A_k...A_{j+1} G_j z_j: the rows of step k see C_k times these blocks
     L = np.zeros((R, pre.dim))
     roots: list[np.ndarray] = []
-    start = 0
+    start = pre.lead_rows            # a belief's K_0 rows come first and see no disturbance
     for st in pre.steps:
         roots = [st.A @ P for P in roots] + [st.GQ]       # GQ is as good a square root as G
         part = st.intervals.C @ np.hstack(roots)
         L[start:start + part.shape[0], :part.shape[1]] = part
         start += part.shape[0]
-    return L @ L.T
+    cov = L @ L.T
+    if pre.x0_cov is not None:       # a belief: x0's part, independent of the disturbance
+        X = pre.rows.x0_map
+        cov += X @ pre.x0_cov @ X.T
+    return cov
 
 
 def row_covariance(pre: Precomputed) -> np.ndarray | None:

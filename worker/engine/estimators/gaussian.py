@@ -60,6 +60,7 @@ def genz(pre: Precomputed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,
     ``U`` is N x m; the gradient is with respect to U flattened row-major.  The
     recursion itself is the compiled loop of :mod:`worker.engine.estimators.kernel`.
     """
+    assert pre.x0_cov is None, "the time-ordered recursion starts from a point x0 (beliefs take the stacked rows)"
     return run(packed(pre), x0, U, points, gradient)
 
 

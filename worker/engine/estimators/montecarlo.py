@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..model.belief import Belief, InitialState, mean_of
 from ..model.problem import Problem
 
 __all__ = ["MonteCarlo", "monte_carlo"]
@@ -26,16 +27,18 @@ class MonteCarlo:
     samples: int
 
 
-def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, seed: int = 0,
+def monte_carlo(problem: Problem, x0: InitialState, U: np.ndarray, samples: int, seed: int = 0,
                 chunk: int = 1 << 16, deadline: float | None = None) -> MonteCarlo:
     """Empirical P(x_k in K_k, k = 1..N) under the open-loop inputs ``U`` (N x m).
 
-    Past ``deadline`` (``time.perf_counter()``) it stops after the current chunk and reports the
-    samples drawn so far (at least one chunk).
+    A :class:`~worker.engine.model.belief.Belief` draws x0 per sample, which must then lie in the
+    initial set.  Past ``deadline`` (``time.perf_counter()``) it stops after the current chunk and
+    reports the samples drawn so far (at least one chunk).
     """
-    x0 = np.asarray(x0, dtype=float)
+    belief = x0 if isinstance(x0, Belief) else None
+    point = np.asarray(mean_of(x0), dtype=float)
     U = np.asarray(U, dtype=float)
-    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+    if belief is None and problem.initial_set is not None and not bool(problem.initial_set.contains(point)):
         return MonteCarlo(0.0, 0.0, samples)
     rng = np.random.default_rng(seed)
     hits = 0
@@ -44,8 +47,12 @@ def monte_carlo(problem: Problem, x0: np.ndarray, U: np.ndarray, samples: int, s
     chunk = max(256, min(chunk, _CHUNK_ENTRIES // (problem.horizon * problem.n)))   # a chunk stays short
     while done < samples and (deadline is None or done == 0 or time.perf_counter() < deadline):
         size = min(chunk, samples - done)
-        x = np.tile(x0, (size, 1))
-        ok = np.ones(size, dtype=bool)
+        if belief is None:
+            x = np.tile(point, (size, 1))
+            ok = np.ones(size, dtype=bool)
+        else:
+            x = belief.sample(rng, size)
+            ok = np.ones(size, dtype=bool) if problem.initial_set is None else problem.initial_set.contains(x)
         for k in range(problem.horizon):
             w = d.sample(rng, size)
             x = x @ problem.As[k].T + U[k] @ problem.Bs[k].T + w @ problem.Fs[k].T

@@ -23,6 +23,10 @@ Per initial state:
    at the optimizer's estimate p (and n >= log(1/alpha) / tolerance, the count an
    all-hit sample needs), at least _MIN_CERT, and cut short only by the time left (status ``time_limit``).
 
+A Gaussian belief x0 ~ N(m, S0) samples x0 on each trajectory: the rows gain the
+x0 term ``Cx0 (x0 - m)`` and K_0 (x0 in the initial set) as rows of their own,
+first; queries pass m where a point x0 goes.
+
 ``Samples`` disturbances: the rows are shuffled (seeded by ``options.seed``, never
 by the data) and split; the optimizer resamples trajectories from the first
 ``1 - _HOLDOUT`` share, and the certificate uses the held-out rows grouped into
@@ -33,22 +37,23 @@ floor(held_out / N) trajectories of N distinct rows (no replacement, no bootstra
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import expit, logsumexp
 from scipy.stats import beta, norm
 
+from ..model.belief import Belief, InitialState, mean_of
 from ..model.disturbances import Gaussian, Samples
 from ..model.errors import InvalidProblem
 from ..model.problem import Options, Problem, QueryResult, System
 from ..model.sets import intervals_of, stack_intervals
 from ..optimizers.chance import maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
-from ..support.batch import run_batch
+from ..support.batch import Plans, given_plan, run_batch
 from ..support.cache import CACHE
-from ..support.precompute import cached_precompute
+from ..support.precompute import cached_precompute, with_belief
 
 __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
 
@@ -70,6 +75,8 @@ class _Rows:
     lo: np.ndarray      # (Q,)
     hi: np.ndarray      # (Q,)
     C: tuple[np.ndarray, ...]   # per step, the rows acting on x_{k+1}
+    x0_root: np.ndarray | None = None   # a belief: the square root of its covariance (n x r)
+    lead: int = 0               # a belief: the rows of K_0, before the steps' rows
 
 
 def _rows(problem: Problem) -> _Rows:
@@ -88,14 +95,23 @@ def _rows(problem: Problem) -> _Rows:
     return _Rows(np.vstack(Cx0), np.vstack(CU), iv.lo, iv.hi, tuple(p.C for p in parts))
 
 
-def _noise_rows(problem: Problem, rows: _Rows, W: np.ndarray) -> np.ndarray:
-    """Row values ``C e`` (S, Q) of the noise part for disturbance draws W (S, N, p)."""
+def _noise_rows(problem: Problem, rows: _Rows, W: np.ndarray, Z: np.ndarray | None = None) -> np.ndarray:
+    """Row values ``C e`` (S, Q) of the noise part for disturbance draws W (S, N, p); with a belief,
+    plus ``Cx0 x0_root z`` for its standard normal draws Z (S, r)."""
     e = np.zeros((W.shape[0], problem.n))
-    out = []
+    out = [np.zeros((W.shape[0], rows.lead))]
     for k in range(problem.horizon):
         e = e @ problem.As[k].T + W[:, k] @ problem.Fs[k].T
         out.append(e @ rows.C[k].T)
-    return np.hstack(out)
+    noise = np.hstack(out)
+    if rows.x0_root is not None:
+        assert Z is not None, "a belief's rows need its draws"
+        noise += (Z @ rows.x0_root.T) @ rows.Cx0.T
+    return noise
+
+
+def _x0_draws(rows: _Rows, rng: np.random.Generator, size: int) -> np.ndarray | None:
+    return None if rows.x0_root is None else rng.standard_normal((size, rows.x0_root.shape[1]))
 
 
 def hit_count(rows: _Rows, noise: np.ndarray, x0: np.ndarray, U: np.ndarray) -> int:
@@ -143,6 +159,25 @@ def _new_draws(problem: Problem, options: Options) -> _Draws:
         W = d.sample(rng, OPT_SAMPLES * N).reshape(OPT_SAMPLES, N, p)
     noise = _noise_rows(problem, rows, W)
     return _Draws(rows, noise, held, (time.perf_counter() - t0) / OPT_SAMPLES)
+
+
+def _belief_draws(problem: Problem, draws: _Draws, belief: Belief, options: Options) -> _Draws:
+    """``draws`` for x0 ~ belief: K_0's rows first, x0 drawn on every optimizer trajectory (cached)."""
+    def build() -> _Draws:
+        r = draws.rows
+        iv = intervals_of(problem.initial_set) if problem.initial_set is not None else None
+        q = 0 if iv is None else iv.lo.size
+        parts = [(r.Cx0, r.CU, r.lo, r.hi)] if iv is None else [
+            (iv.C, np.zeros((q, r.CU.shape[1])), iv.lo, iv.hi), (r.Cx0, r.CU, r.lo, r.hi)]
+        Cx0, CU, lo, hi = (np.vstack(c) if c[0].ndim == 2 else np.concatenate(c) for c in zip(*parts, strict=True))
+        rows = _Rows(Cx0, CU, lo, hi, C=r.C, x0_root=belief.root, lead=q)
+        rng = np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM, 1]))
+        Z = _x0_draws(rows, rng, draws.noise.shape[0])
+        assert Z is not None
+        noise = np.hstack([np.zeros((Z.shape[0], q)), draws.noise]) + (Z @ belief.root.T) @ rows.Cx0.T
+        return _Draws(rows, noise, draws.held_out, draws.seconds_per_sample)
+    value, _ = CACHE.get_or_build(("sampled", problem.key(), options.seed, "belief", belief.key()), build)
+    return value
 
 
 def _moment_gaussian(problem: Problem) -> Problem | None:
@@ -200,14 +235,17 @@ def _polish(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, dead
     return flat.reshape(U.shape), False
 
 
-def _optimize(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options,
-              deadline: float) -> tuple[np.ndarray, int, bool]:
+def _optimize(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, deadline: float,
+              belief: Belief | None) -> tuple[np.ndarray, int, bool]:
     """(U, iterations, timed_out): warm start, shrinking-bandwidth smoothed ascent, polish."""
     U = np.tile(interior_point(problem), (problem.horizon, 1))
     iterations = 0
     gp = _moment_gaussian(problem)
     if gp is not None:
-        out, _ = maximize_boole(gp, cached_precompute(gp)[0], x0, deadline, options.max_iterations)
+        pre = cached_precompute(gp)[0]
+        if belief is not None:
+            pre = with_belief(pre, gp, belief)
+        out, _ = maximize_boole(gp, pre, x0, deadline, options.max_iterations)
         U, iterations = out.U, out.iterations
         if out.timed_out:
             return U, iterations, True
@@ -233,7 +271,9 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
         assert data is not None       # Samples disturbances always hold rows out
         n = data.shape[0] // N
         W = data[:n * N].reshape(n, N, p)
-        return hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U), n, False
+        Z = _x0_draws(draws.rows, np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, index])),
+                      n)
+        return hit_count(draws.rows, _noise_rows(problem, draws.rows, W, Z), x0, U), n, False
     alpha = 1.0 - options.confidence
     z = float(norm.ppf(options.confidence))
     tol = options.tolerance
@@ -248,13 +288,18 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     for start in range(0, n, _CHUNK):
         size = min(_CHUNK, n - start)
         W = d.sample(rng, size * N).reshape(size, N, p)
-        hits += hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U)
+        Z = _x0_draws(draws.rows, rng, size)
+        hits += hit_count(draws.rows, _noise_rows(problem, draws.rows, W, Z), x0, U)
     return hits, n, n < need
 
 
-def _one(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, given: np.ndarray | None,
+def _one(problem: Problem, draws: _Draws, start: InitialState, options: Options, given: np.ndarray | None,
          deadline: float, index: int) -> QueryResult:
-    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+    belief = start if isinstance(start, Belief) else None
+    x0 = mean_of(start)
+    if belief is not None:
+        draws = _belief_draws(problem, draws, belief, options)
+    elif problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         U = given if given is not None else make_feasible(problem, np.tile(interior_point(problem),
                                                                            (problem.horizon, 1)))
         return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
@@ -265,7 +310,7 @@ def _one(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, give
         U, iterations, timed_out = given, 0, False
     else:
         opt_deadline = time.perf_counter() + 0.7 * max(deadline - time.perf_counter(), 0.0)
-        U, iterations, timed_out = _optimize(problem, draws, x0, options, opt_deadline)
+        U, iterations, timed_out = _optimize(problem, draws, x0, options, opt_deadline, belief)
     p_hat = hit_count(draws.rows, draws.noise, x0, U) / draws.noise.shape[0]
     hits, n, cert_timed_out = _certify(problem, draws, x0, U, options, deadline, p_hat, given is not None, index)
     est = hits / n
@@ -281,8 +326,8 @@ def _one(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, give
                        samples=n, iterations=iterations, message=message)
 
 
-def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Options,
-                  given: np.ndarray | None = None,
+def solve_sampled(problem: Problem, x0s: Collection[InitialState], method: str, options: Options,
+                  given: Plans = None,
                   progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU by sampling for a batch of initial states sharing one set of optimizer draws.
 
@@ -295,5 +340,6 @@ def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Optio
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start
     results = run_batch(problem, x0s, options, start,
-                        lambda i, x0, deadline: _one(problem, draws, x0, options, given, deadline, i), progress)
+                        lambda i, x0, deadline: _one(problem, draws, x0, options, given_plan(given, i), deadline, i),
+                        progress)
     return results, hit, pre_s

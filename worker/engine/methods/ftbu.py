@@ -26,20 +26,21 @@ Per initial state:
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import numpy as np
 
-from ..estimators.dense import estimate_dense, prioritized, weights_grad
+from ..estimators.dense import MAX_ROWS, estimate_dense, prioritized, weights_grad
 from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
+from ..model.belief import Belief, InitialState, mean_of
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
 from ..model.problem import Options, Problem, QueryResult
 from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
-from ..support.batch import run_batch
+from ..support.batch import Plans, given_plan, run_batch
 from ..support.cache import CACHE
-from ..support.precompute import Precomputed, cached_precompute, held_bytes
+from ..support.precompute import Precomputed, cached_precompute, held_bytes, with_belief
 from ..support.sizes import point_set_bytes
 
 __all__ = ["solve_open_loop", "certify", "certify_estimator", "unseen_share"]
@@ -248,10 +249,13 @@ def _boole_result(x0: np.ndarray, U: np.ndarray, bound: float, chance: float, it
                        "bound is returned" if before_sampling else None)
 
 
-def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, options: Options,
+def _one(problem: Problem, pre: Precomputed, start: InitialState, method: str, options: Options,
          given: np.ndarray | None, points: _Points, deadline: float) -> QueryResult:
     t_start = time.perf_counter()
-    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+    x0 = mean_of(start)
+    if isinstance(start, Belief):      # its rows (K_0 first) and their covariance; queries take its mean
+        pre = with_belief(pre, problem, start)
+    elif problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         U = given if given is not None else make_feasible(problem, np.tile(interior_point(problem),
                                                                            (problem.horizon, 1)))
         return _infeasible(x0, U)
@@ -315,12 +319,15 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
                        solve_s=time.perf_counter() - t_start)
 
 
-def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Options,
-                    given: np.ndarray | None = None,
+def solve_open_loop(problem: Problem, x0s: Collection[InitialState], method: str, options: Options,
+                    given: Plans = None,
                     progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
-    """FTBU or chance for a batch of initial states sharing one precomputation and point sets.
+    """FTBU or chance for a batch of initial states (points or beliefs) sharing one precomputation and
+    point sets; ``given`` plans are certified instead (:func:`~worker.engine.support.batch.given_plan`).
 
-    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.estimators.sampled.solve_sampled`).
+    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.estimators.sampled.solve_sampled`),
+    and so do beliefs on problems with too many stacked rows for the prioritized estimator (the
+    time-ordered recursion starts from a point).
     """
     if not isinstance(problem.system.disturbance, Gaussian):
         from ..estimators.sampled import solve_sampled
@@ -328,11 +335,16 @@ def solve_open_loop(problem: Problem, x0s: np.ndarray, method: str, options: Opt
     start = time.perf_counter()
     pre, hit = cached_precompute(problem, start + options.time_limit_s)
     pre_s = 0.0 if hit else pre.seconds
+    beliefs = [x for x in x0s if isinstance(x, Belief)]
+    if beliefs and method != "chance" and not 0 < with_belief(pre, problem, beliefs[0]).rows.lo.size <= MAX_ROWS:
+        from ..estimators.sampled import solve_sampled
+        return solve_sampled(problem, x0s, method, options, given, progress)
     with np.errstate(over="ignore", invalid="ignore"):
-        if not np.isfinite(x0s @ pre.rows.x0_map.T).all():
+        if not np.isfinite(np.array([mean_of(x) for x in x0s]) @ pre.rows.x0_map.T).all():
             raise InvalidProblem("x0", "propagating these initial states overflows double precision; rescale the state")
     points = _Points(options)
     results = run_batch(problem, x0s, options, start,
-                        lambda _i, x0, deadline: _one(problem, pre, x0, method, options, given, points, deadline),
+                        lambda i, x0, deadline: _one(problem, pre, x0, method, options, given_plan(given, i), points,
+                                                     deadline),
                         progress)
     return results, hit, pre_s

@@ -28,12 +28,13 @@ class Options:
     disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
     memory_mb: float = 2048.0        # working memory of one solve (point sets, DP grids): the worker's budget
     return_value_function: bool = False  # DP only
+    simultaneous: bool = True        # candidate plans: certify each at 1 - (1 - confidence) / K
 
 
 _SAMPLING = frozenset({"confidence", "seed", "tolerance", "randomizations", "optimizer_points", "min_points",
                        "max_points", "max_iterations", "mc_samples"})
 METHOD_OPTIONS: dict[str, frozenset[str]] = {
-    "ftbu": frozenset({"time_limit_s"}) | _SAMPLING,
+    "ftbu": frozenset({"time_limit_s", "simultaneous"}) | _SAMPLING,
     "affine": frozenset({"time_limit_s"}) | _SAMPLING,      # its open-loop start is an FTBU solve
     "chance": frozenset({"time_limit_s", "max_iterations", "mc_samples", "seed"}),   # Boole's bound is exact
     "dp": frozenset({"time_limit_s", "grid_spacing", "input_spacing", "disturbance_sigmas", "return_value_function"}),

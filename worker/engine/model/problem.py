@@ -152,7 +152,7 @@ class Problem:
 class QueryResult:
     """The answer for one initial state."""
 
-    x0: list[float]
+    x0: list[float]                       # the point, or a belief's mean
     status: str
     lower_bound: float | None = None
     estimate: float | None = None
@@ -168,6 +168,8 @@ class QueryResult:
     value: float | None = None            # DP only
     first_input: list[float] | None = None  # DP only
     policy: dict[str, list] | None = None   # affine only: {"offsets", "feedback"}
+    x0_cov: list[list[float]] | None = None  # a belief's covariance (x0 is its mean)
+    candidate: int | None = None          # with candidate plans: the index of this one
     solve_s: float = 0.0
 
 

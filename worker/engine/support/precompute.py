@@ -10,10 +10,15 @@ one :class:`Precomputed` serves every query on the same problem.  For step k
   z'_0..z'_{j_i}; rows are grouped by their last nonzero j_i (Genz's
   separation of variables for singular covariances);
 * the stacked mean maps and per-row standard deviations used by Boole's bound.
+
+A Gaussian belief x0 ~ N(m, S0) (:func:`with_belief`) keeps all of it: every
+stacked row gains the variance of its x0 term and K_0 becomes the first rows;
+the row covariance is still independent of the plan.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ..model.belief import Belief
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
 from ..model.problem import Problem, TimeLimitExceeded
@@ -28,7 +34,7 @@ from ..model.sets import Intervals, intervals_of
 from .cache import CACHE, nbytes
 from .sizes import precompute_bytes
 
-__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "held_bytes"]
+__all__ = ["Step", "StackedRows", "Precomputed", "precompute", "cached_precompute", "held_bytes", "with_belief"]
 
 _ZERO_TOL = 1e-10  # |T_ij| below this times the row norm counts as zero
 
@@ -70,6 +76,8 @@ class Precomputed:
     mean_c: np.ndarray        # (N, n): constant part of E[x_k]
     rows: StackedRows         # every interval row of every step, for Boole's bound
     seconds: float
+    x0_cov: np.ndarray | None = None   # a belief's covariance (with_belief): the time-ordered kernel does not apply
+    lead_rows: int = 0        # with a belief: the rows of K_0, stacked before the steps' rows
     _derived: dict = field(default_factory=dict, repr=False, compare=False)
 
     def derived(self, name: str, build: Callable[[], Any]) -> Any:
@@ -166,6 +174,36 @@ def precompute(problem: Problem, deadline: float | None = None) -> Precomputed:
     return Precomputed(key=problem.key(), n=n, m=m, N=N, steps=steps,
                        dim=sum(st.r for st in steps), mean_x0=mean_x0, mean_U=mean_U, mean_c=mean_c,
                        rows=rows, seconds=time.perf_counter() - t0)
+
+
+def with_belief(pre: Precomputed, problem: Problem, belief: Belief) -> Precomputed:
+    """``pre`` for x0 ~ N(mean, cov): the rows' x0 term becomes random, and x0 in K_0 (the problem's
+    initial set, if any) is one more block of rows, first.
+
+    Row i's value is ``x0_map_i x0 + U_map_i U + const_i + noise``; with x0 random its variance gains
+    ``x0_map_i S0 x0_map_i^T`` (Boole's ``std``), and the row covariance gains ``x0_map S0 x0_map^T``
+    (added by :func:`worker.engine.estimators.dense.row_covariance`), neither depending on the plan.
+    Queries pass the belief's mean where a point x0 goes.  Cached per (problem, covariance).
+    """
+    def build() -> Precomputed:
+        r = pre.rows
+        parts = [r]
+        if problem.initial_set is not None:
+            iv = intervals_of(problem.initial_set)
+            q = iv.lo.size
+            parts.insert(0, StackedRows(iv.C, np.zeros((q, r.U_map.shape[1])), np.zeros(q), iv.lo, iv.hi,
+                                        np.zeros(q)))
+        X = np.vstack([p.x0_map for p in parts])
+        extra = np.einsum("ij,jk,ik->i", X, belief.cov, X)
+        std = np.sqrt(np.concatenate([p.std for p in parts]) ** 2 + np.maximum(extra, 0.0))
+        rows = StackedRows(X, np.vstack([p.U_map for p in parts]), np.concatenate([p.const for p in parts]),
+                           np.concatenate([p.lo for p in parts]), np.concatenate([p.hi for p in parts]), std)
+        return dataclasses.replace(pre, key=f"{pre.key}:belief:{belief.key()}", rows=rows, x0_cov=belief.cov,
+                                   lead_rows=X.shape[0] - r.lo.size, _derived={})
+    # counted with the row covariance it will derive (R x R doubles)
+    value, _ = CACHE.get_or_build(("precompute", pre.key, "belief", belief.key()), build,
+                                  lambda b: nbytes(b) + 8 * b.rows.lo.size ** 2)
+    return value
 
 
 def cached_precompute(problem: Problem, deadline: float | None = None) -> tuple[Precomputed, bool]:
