@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .model.errors import InvalidProblem
 from .model.problem import Options, Problem, SolveResult, Timing
+
+if TYPE_CHECKING:
+    from .methods.affine import Given
 
 METHODS = ("ftbu", "chance", "dp", "affine")
 
@@ -16,13 +20,16 @@ Progress = Callable[[float], None]
 
 
 def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Options | None = None,
-          input_sequence: np.ndarray | None = None, progress: Progress | None = None) -> SolveResult:
+          input_sequence: np.ndarray | None = None, progress: Progress | None = None,
+          policy: Given | None = None) -> SolveResult:
     """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
 
     ``method`` is ``"ftbu"`` (certified Fourier-transform-based underapproximation),
     ``"chance"`` (Boole's analytic bound), ``"dp"`` (grid dynamic programming) or ``"affine"``
     (a certified affine disturbance-feedback policy, Gaussian disturbances).
-    With ``input_sequence`` (N x m) the given plan is certified instead of optimized.
+    With ``input_sequence`` (N x m) the given plan is certified instead of optimized; with ``policy``
+    (method ``affine``: a :class:`~worker.engine.methods.affine.Policy` or ``Tracking``) the given
+    closed-loop policy.
     ``progress`` is called with the fraction of initial states done.
     """
     options = options or Options()
@@ -40,6 +47,8 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
         if not problem.input_feasible(U):
             raise InvalidProblem("input_sequence", "violates the input set")
         input_sequence = U
+    if policy is not None and method != "affine":
+        raise InvalidProblem("policy", "only for method affine (a closed-loop policy to certify)")
     t0 = time.perf_counter()
     if method == "dp":
         from .methods.dp import solve_dp
@@ -49,7 +58,7 @@ def solve(problem: Problem, x0: np.ndarray, method: str = "ftbu", options: Optio
         if input_sequence is not None:
             raise InvalidProblem("input_sequence", "only for methods ftbu and chance (affine computes a policy)")
         from .methods.affine import solve_affine
-        results, hit, pre_s = solve_affine(problem, x0s, options, progress)
+        results, hit, pre_s = solve_affine(problem, x0s, options, progress, policy)
         grid = None
         timing = Timing(precompute_s=pre_s)
     else:

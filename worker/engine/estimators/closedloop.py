@@ -71,24 +71,33 @@ def loop_data(problem: Problem, centre: np.ndarray) -> Loop:
                 False, np.zeros(m), np.zeros(m), s.H.copy(), s.g.copy(), np.asarray(centre, float))
 
 
-def hits(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray,
-         Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(tube kept, tube kept with no input saturated) per trajectory of the standard normals Z (S, N, r)."""
-    S = Z.shape[0]
+def hits(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray | None, Z: np.ndarray,
+         gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(tube kept, tube kept with no input saturated) per trajectory of the standard normals Z (S, N, r).
+
+    The unsaturated input is ``offsets[k] + sum_{j<k} K_{k,j} e_j`` (``feedback``, (N m, N n);
+    None: none) ``+ gain[k] @ x_k`` (a state feedback on the state actually reached, (N, m, n);
+    None: none), so tracking controllers run as flown, saturation feeding back through x.
+    """
+    S, N = Z.shape[0], Z.shape[1]
+    n, m = x0.size, offsets.shape[1]
     ok, unsat = np.empty(S, np.bool_), np.empty(S, np.bool_)
     _hits(loop.A, loop.B, loop.G, loop.ebar, loop.C, loop.lo, loop.hi, loop.q, loop.box, loop.ulo, loop.uhi,
           loop.H, loop.g, loop.centre, np.asarray(x0, float), np.ascontiguousarray(offsets, dtype=float),
-          np.ascontiguousarray(feedback, dtype=float), np.ascontiguousarray(Z), ok, unsat)
+          np.zeros((N * m, 0)) if feedback is None else np.ascontiguousarray(feedback, dtype=float),
+          np.zeros((N, m, 0)) if gain is None else np.ascontiguousarray(gain, dtype=float).reshape(N, m, n),
+          np.ascontiguousarray(Z), ok, unsat)
     return ok, unsat
 
 
 @numba.njit(cache=True, fastmath=FAST)
 def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.ndarray, lo: np.ndarray,
           hi: np.ndarray, q: np.ndarray, box: bool, ulo: np.ndarray, uhi: np.ndarray, H: np.ndarray, g: np.ndarray,
-          c: np.ndarray, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, Z: np.ndarray, ok: np.ndarray,
-          unsat: np.ndarray) -> None:
+          c: np.ndarray, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, gain: np.ndarray, Z: np.ndarray,
+          ok: np.ndarray, unsat: np.ndarray) -> None:
     S, N, r = Z.shape
     n, m = x0.size, offsets.shape[1]
+    innovation, state = feedback.shape[1] > 0, gain.shape[2] > 0
     p = H.shape[0]
     slack = np.empty(p)
     for i in range(p):
@@ -104,10 +113,14 @@ def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.n
         for k in range(N):
             for i in range(m):
                 acc = offsets[k, i]
-                row = k * m + i
-                for j in range(k):
+                if innovation:
+                    row = k * m + i
+                    for j in range(k):
+                        for h in range(n):
+                            acc += feedback[row, j * n + h] * e[j, h]
+                if state:
                     for h in range(n):
-                        acc += feedback[row, j * n + h] * e[j, h]
+                        acc += gain[k, i, h] * x[h]
                 v[i] = acc
             if box:
                 for i in range(m):

@@ -34,6 +34,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
@@ -52,7 +53,8 @@ from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import _Points, certify_estimator, solve_open_loop
 
-__all__ = ["Policy", "open_loop", "saturate", "draw_normals", "innovations", "simulate", "closed_loop_monte_carlo",
+__all__ = ["Policy", "Tracking", "Given", "given_policy", "open_loop", "saturate", "draw_normals", "innovations",
+           "simulate", "closed_loop_monte_carlo",
            "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
            "solve_affine"]
 
@@ -85,6 +87,59 @@ def open_loop(U: np.ndarray, n: int) -> Policy:
     """The open-loop plan U as a policy (K = 0)."""
     N, m = U.shape
     return Policy(np.array(U, float), np.zeros((N * m, N * n)))
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """A tracking controller ``u_k = sat(u_ref[k] + gain[k] (x_k - x_ref[k]))``, x_k the state reached."""
+
+    u_ref: np.ndarray       # (N, m)
+    x_ref: np.ndarray       # (N, n)
+    gain: np.ndarray        # (N, m, n)
+
+    def innovation_form(self, problem: Problem, x0: np.ndarray) -> Policy:
+        """The unsaturated law written exactly on innovations (DESIGN 5e): equal to it on every
+        trajectory on which no input saturates.  The reference's own drift
+        c_k = x_ref[k+1] - A_k x_ref[k] - B_k u_ref[k] enters the offsets, delta_0 = x0 - x_ref[0]."""
+        N = problem.horizon
+        drift = np.zeros((N, problem.n))
+        for k in range(N - 1):
+            drift[k] = self.x_ref[k + 1] - problem.As[k] @ self.x_ref[k] - problem.Bs[k] @ self.u_ref[k]
+        return _feedback_form(problem, list(self.gain), self.u_ref, drift, np.asarray(x0, float) - self.x_ref[0])
+
+
+Given = Policy | Tracking
+"""A policy to certify as given: innovation form, or a tracking controller."""
+
+
+def given_policy(problem: Problem, spec: dict[str, Any]) -> Given:
+    """``{"offsets", "feedback"}`` or ``{"u_ref", "x_ref", "gain"}`` as a policy of ``problem``;
+    :class:`InvalidProblem` naming ``policy.<field>`` for a wrong shape, a non-finite entry or a
+    non-causal feedback (a block K_{k,j} with j >= k that is not zero)."""
+    N, n, m = problem.horizon, problem.n, problem.m
+
+    def array(name: str, shape: tuple[int, ...], what: str) -> np.ndarray:
+        try:
+            a = np.asarray(spec[name], dtype=float)
+        except (ValueError, TypeError):
+            raise InvalidProblem(f"policy.{name}", f"expected {what}") from None
+        if a.shape != shape:
+            raise InvalidProblem(f"policy.{name}", f"expected {what}, got shape {' x '.join(map(str, a.shape))}")
+        if not np.isfinite(a).all():
+            raise InvalidProblem(f"policy.{name}", "entries must be finite")
+        return a
+
+    if "gain" in spec or "u_ref" in spec or "x_ref" in spec:
+        return Tracking(array("u_ref", (N, m), f"{N} x {m} (horizon x m)"),
+                        array("x_ref", (N, n), f"{N} x {n} (horizon x n)"),
+                        array("gain", (N, m, n), f"{N} x {m} x {n} (horizon x m x n)"))
+    offsets = array("offsets", (N, m), f"{N} x {m} (horizon x m)")
+    feedback = array("feedback", (N * m, N * n), f"{N * m} x {N * n} (horizon m x horizon n)")
+    causal = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
+    if np.any(feedback[~causal] != 0.0):
+        raise InvalidProblem("policy.feedback", "block (k, j) must be zero for j >= k (u_k can only react to "
+                             "the innovations e_0..e_{k-1} already observed)")
+    return Policy(offsets, feedback)
 
 
 def saturate(problem: Problem, V: np.ndarray) -> np.ndarray:
@@ -142,14 +197,22 @@ def _loop(problem: Problem) -> Loop:
     return cached_precompute(problem)[0].derived("affine.loop", lambda: loop_data(problem, _centre(problem)))
 
 
-def simulate(problem: Problem, x0: np.ndarray, policy: Policy, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def simulate(problem: Problem, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The saturated closed loop on the normals Z (S, N, r) (:func:`draw_normals`), compiled
     (:mod:`worker.engine.estimators.closedloop`): per trajectory (tube kept, joint event), the joint
-    event also asking every unsaturated input to lie in U (saturation inactive)."""
-    return hits(_loop(problem), x0, policy.offsets, policy.feedback, Z)
+    event also asking every unsaturated input to lie in U (saturation inactive).  A tracking
+    controller runs as flown: its feedback acts on the state reached, saturation included."""
+    return _hits(_loop(problem), x0, policy, Z)
 
 
-def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, samples: int,
+def _hits(loop: Loop, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(policy, Tracking):      # u = (u_ref - K x_ref) + K x
+        offsets = policy.u_ref - np.einsum("kij,kj->ki", policy.gain, policy.x_ref)
+        return hits(loop, x0, offsets, None, Z, policy.gain)
+    return hits(loop, x0, policy.offsets, policy.feedback, Z)
+
+
+def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Given, samples: int,
                             seed: int = 0) -> MonteCarlo:
     """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
     hits_ = _count(problem, x0, policy, samples, np.random.default_rng(seed))
@@ -157,7 +220,7 @@ def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, sa
     return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
 
 
-def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator) -> int:
+def _count(problem: Problem, x0: np.ndarray, policy: Given, samples: int, rng: np.random.Generator) -> int:
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return 0
     loop = _loop(problem)
@@ -169,7 +232,7 @@ def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: 
     for start in range(0, samples, size):
         chunk = Z[:min(size, samples - start)]
         rng.standard_normal(out=chunk)
-        total += int(hits(loop, x0, policy.offsets, policy.feedback, chunk)[0].sum())
+        total += int(_hits(loop, x0, policy, chunk)[0].sum())
     return total
 
 
@@ -217,8 +280,15 @@ def lqr_gains(problem: Problem, Qs: list[np.ndarray], R: np.ndarray) -> list[np.
 
 def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_mean: np.ndarray) -> Policy:
     """The unsaturated policy ``u_k = U_k + K_k (x_k - xbar_k)`` (xbar the mean trajectory under U)
-    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k,
-    so block (k, j) = K_k M_{k-1} ... M_{j+1} (M_i = A_i + B_i K_i) and offsets absorb the noise mean."""
+    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k."""
+    return _feedback_form(problem, gains, U, e_mean, np.zeros(problem.n))
+
+
+def _feedback_form(problem: Problem, gains: list[np.ndarray], u_ref: np.ndarray, drift: np.ndarray,
+                   delta0: np.ndarray) -> Policy:
+    """``u_k = u_ref_k + K_k delta_k`` with delta_{k+1} = M_k delta_k + e_k - drift_k (M_k = A_k + B_k K_k)
+    on innovations: block (k, j) = K_k M_{k-1} ... M_{j+1}, offsets u_ref_k + K_k mu_k with the
+    deterministic part mu_0 = delta0, mu_{k+1} = M_k mu_k - drift_k."""
     N, n, m = problem.horizon, problem.n, problem.m
     feedback = np.zeros((N * m, N * n))
     for j in range(N - 1):
@@ -226,7 +296,11 @@ def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_
         for k in range(j + 1, N):
             feedback[k * m:(k + 1) * m, j * n:(j + 1) * n] = gains[k] @ T
             T = (problem.As[k] + problem.Bs[k] @ gains[k]) @ T
-    offsets = np.asarray(U, float) - (feedback @ e_mean.ravel()).reshape(N, m)
+    offsets = np.array(u_ref, float)
+    mu = np.asarray(delta0, float)
+    for k in range(N):
+        offsets[k] += gains[k] @ mu
+        mu = (problem.As[k] + problem.Bs[k] @ gains[k]) @ mu - drift[k]
     return Policy(offsets, feedback)
 
 
@@ -439,7 +513,7 @@ def _cert_samples(p_hat: float, options: Options, confidence: float) -> int:
     return int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
 
 
-def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Policy, options: Options, confidence: float,
+def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Given, options: Options, confidence: float,
                      p_hat: float, per_sample: float, deadline: float, index: int) -> tuple[float, float, int, bool]:
     """(Clopper-Pearson bound, estimate, trajectories, timed out) on fresh draws."""
     need = _cert_samples(p_hat, options, confidence)
@@ -482,13 +556,8 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
     noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
-    # predicted certified values (the saturated certificate's margin at the sample size it will get);
     # the open loop's own certificate is about p_ol, so feedback must beat that, not just p_ol's noise
-    alpha = 1.0 - options.confidence
-    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
-    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
-    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
-    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
+    pred_sat, pred_joint = _predicted(options, p_sat, p_joint, per_sample, deadline)
     if max(pred_sat, pred_joint) - p_ol <= noise:
         ol.iterations = search.evaluations
         ol.message += (f"; feedback did not beat it by enough on the optimizer's draws "
@@ -498,12 +567,52 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         ol.solve_s = time.perf_counter() - t_start
         return ol
     policy = search.best
+    cert = _certify(pre, problem, x0, policy, policy, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
+                    per_sample)
+    return QueryResult(x0=x0.tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
+                       lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
+                       bound_source=cert.source, chance_bound=ol.chance_bound, samples=cert.samples,
+                       iterations=search.evaluations, policy=policy.as_dict(),
+                       message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
+                               f"{p_sat:.4f} vs open loop {p_ol:.4f}{cert.split}",
+                       solve_s=time.perf_counter() - t_start)
+
+
+def _predicted(options: Options, p_sat: float, p_joint: float, per_sample: float,
+               deadline: float) -> tuple[float, float]:
+    """Predicted certified values of the saturated (at the sample size it will get, half the risk)
+    and the joint certificate, from pilot estimates of their probabilities."""
+    alpha = 1.0 - options.confidence
+    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
+    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
+    return p_sat - cp_margin, p_joint - options.tolerance
+
+
+@dataclass(frozen=True)
+class _Certificate:
+    lower: float
+    estimate: float
+    std_error: float
+    samples: int
+    source: str
+    timed_out: bool
+    split: str              # a note for the message when both certificates ran
+
+
+def _certify(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy, flown: Given, options: Options,
+             deadline: float, index: int, p_sat: float, pred_sat: float, pred_joint: float, noise: float,
+             per_sample: float) -> _Certificate:
+    """The certificates worth running (decided from the pilot's predictions alone), on fresh samples:
+    the joint event of ``policy`` (the innovation form) and/or the saturated Monte Carlo of ``flown``
+    (the loop as it runs); both: each at half the risk, the larger reported."""
     use_sat = pred_sat + noise >= pred_joint
     use_joint = pred_joint + noise >= pred_sat
+    alpha = 1.0 - options.confidence
     conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence
     half = dataclasses.replace(options, confidence=conf)
     candidates: list[tuple[float, float, float, int, str]] = []
-    cert_timed_out = False
+    timed_out = False
     if use_joint:
         share = 0.5 if use_sat else 1.0
         jb = joint_bound(pre, problem, x0, policy, half,
@@ -513,36 +622,68 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         elif not use_sat:          # too many rows: fall back on simulation at full confidence
             use_sat, conf = True, options.confidence
     if use_sat:
-        lb, est, n, cert_timed_out = _saturated_bound(problem, x0, policy, options, conf, p_sat, per_sample,
-                                                      deadline, index)
+        lb, est, n, timed_out = _saturated_bound(problem, x0, flown, options, conf, p_sat, per_sample, deadline,
+                                                 index)
         candidates.append((lb, est, float(np.sqrt(est * (1.0 - est) / n)), n, "saturated_mc"))
     lower, est_v, se, samples, source = max(candidates, key=lambda c: c[0])
-    status = "time_limit" if (timed_out or cert_timed_out) else "optimal"
     split = " (both certificates computed: each at half the risk)" if len(candidates) > 1 else ""
-    return QueryResult(x0=x0.tolist(), status=status, lower_bound=lower, estimate=est_v, std_error=se,
-                       bound_source=source, chance_bound=ol.chance_bound, samples=samples,
-                       iterations=search.evaluations, policy=policy.as_dict(),
-                       message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
-                               f"{p_sat:.4f} vs open loop {p_ol:.4f}{split}",
+    return _Certificate(lower, est_v, se, samples, source, timed_out, split)
+
+
+def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, options: Options, deadline: float,
+           index: int) -> QueryResult:
+    """Certify a given policy: a pilot on its own stream decides which certificates run, then
+    :func:`_certify` on fresh samples.  The answer's policy is the innovation form (for a tracking
+    controller: of its unsaturated law, the loops agree wherever no input saturates)."""
+    t_start = time.perf_counter()
+    policy = given.innovation_form(problem, x0) if isinstance(given, Tracking) else given
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
+                           bound_source="joint", samples=0, policy=policy.as_dict(),
+                           message="x0 lies outside the safe set: the probability is 0 for every policy")
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM, index])),
+                     VAL_SAMPLES)
+    t0 = time.perf_counter()
+    hit, free = simulate(problem, x0, given, Z)
+    per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
+    p_sat, p_joint = float(hit.mean()), float(free.mean())
+    noise = 3.0 * max(float((hit.astype(float) - free).std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
+    pred_sat, pred_joint = _predicted(options, p_sat, p_joint, per_sample, deadline)
+    cert = _certify(pre, problem, x0, policy, given, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
+                    per_sample)
+    form = "tracking controller (state feedback, saturated as flown)" if isinstance(given, Tracking) else \
+        "innovation-form policy"
+    return QueryResult(x0=x0.tolist(), status="time_limit" if cert.timed_out else "checked",
+                       lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
+                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(),
+                       message=f"given {form}: pilot {p_sat:.4f} saturated, {p_joint:.4f} without saturation"
+                               f"{cert.split}",
                        solve_s=time.perf_counter() - t_start)
 
 
 def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
-                 progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
-    """Affine disturbance-feedback policies and their certified bounds for a batch of initial states."""
+                 progress: Callable[[float], None] | None = None,
+                 policy: Given | None = None) -> tuple[list[QueryResult], bool, float]:
+    """Affine disturbance-feedback policies and their certified bounds for a batch of initial states
+    (``policy``: certify that one instead of optimizing)."""
     if not isinstance(problem.system.disturbance, Gaussian):
         raise InvalidProblem("method", "'affine' needs a Gaussian disturbance")
     _centre(problem)
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds
-    results = run_batch(problem, x0s, options, start,
-                        lambda i, x0, deadline: _one(problem, pre, x0, options, deadline, i), progress)
+    if policy is None:
+        results = run_batch(problem, x0s, options, start,
+                            lambda i, x0, deadline: _one(problem, pre, x0, options, deadline, i), progress)
+    else:
+        given = policy
+        results = run_batch(problem, x0s, options, start,
+                            lambda i, x0, deadline: _given(problem, pre, x0, given, options, deadline, i), progress)
     if options.mc_samples > 0:
         for x0, res in zip(x0s, results, strict=True):
             pol = res.policy
             assert pol is not None
-            mc = closed_loop_monte_carlo(problem, x0, Policy(np.array(pol["offsets"]), np.array(pol["feedback"])),
-                                         options.mc_samples, seed=options.seed + 7)
+            flown = policy or Policy(np.array(pol["offsets"]), np.array(pol["feedback"]))
+            mc = closed_loop_monte_carlo(problem, x0, flown, options.mc_samples, seed=options.seed + 7)
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
     return results, hit, pre_s
