@@ -137,6 +137,14 @@ class BaseClient:
         return _retry_seconds(response) or 1.0
 
     @staticmethod
+    def _with_policy(request: Request, policy: BaseModel | Mapping[str, Any]) -> dict[str, Any]:
+        """``request`` as a body for certifying ``policy`` (method affine, no plan of its own)."""
+        body = request.model_dump(mode="json", exclude_none=True) if isinstance(request, BaseModel) \
+            else dict(request)
+        body.pop("input_sequence", None)
+        return {**body, "method": "affine", "policy": _jsonable(policy)}
+
+    @staticmethod
     def _decode(response: httpx.Response) -> Any:
         """The JSON body of a 2xx answer; a :class:`ServiceError` subclass for any other."""
         _raise_for(response)
@@ -186,6 +194,12 @@ class Client(BaseClient):
     def underapprox(self, request: Request) -> UnderapproxResponse:
         """Solve now (``POST /v1/underapprox``)."""
         return UnderapproxResponse.model_validate(self._call("POST", "/v1/underapprox", request))
+
+    def certify_policy(self, request: Request, policy: BaseModel | Mapping[str, Any]) -> UnderapproxResponse:
+        """Certify a closed-loop ``policy`` for ``request``'s problem and x0 (method affine): the innovation
+        form the service returns (``{"offsets", "feedback"}``, e.g. a result's ``policy``) or a tracking
+        controller ``{"u_ref", "x_ref", "gain"}``.  The bound is for the saturated loop as flown."""
+        return self.underapprox(self._with_policy(request, policy))
 
     def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
         """A certified reach set now (``POST /v1/reach_sets``); plans for its points: :func:`blend_plan`."""
@@ -253,6 +267,9 @@ class AsyncClient(BaseClient):
 
     async def underapprox(self, request: Request) -> UnderapproxResponse:
         return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
+
+    async def certify_policy(self, request: Request, policy: BaseModel | Mapping[str, Any]) -> UnderapproxResponse:
+        return await self.underapprox(self._with_policy(request, policy))
 
     async def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
         return ReachSetResponse.model_validate(await self._call("POST", "/v1/reach_sets", request))

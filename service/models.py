@@ -258,6 +258,38 @@ class ProblemSpec(_Model):
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
 
 
+class InnovationPolicy(BaseModel):
+    """`u_k = sat(offsets[k] + sum_{j<k} K_{k,j} e_j)`: the innovation form the service returns (a
+    returned `policy` can be sent back as is; its other, descriptive fields are ignored: the saturation
+    is always the input set's)."""
+
+    offsets: Matrix = Field(description="N rows of m: d_k.")
+    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k.")
+
+
+class TrackingPolicy(_Model):
+    """A tracking controller `u_k = sat(u_ref[k] + gain[k] (x_k - x_ref[k]))` on the state x_k reached."""
+
+    u_ref: Matrix = Field(description="N rows of m: the reference inputs.")
+    x_ref: Matrix = Field(description="N rows of n: the reference states x_ref[0..N-1].")
+    gain: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] = Field(
+        description="N matrices of m x n: the feedback gains K_k.")
+
+
+def _policy_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "tracking" if {"u_ref", "x_ref", "gain"} & set(value) else "innovation"
+    return "tracking" if hasattr(value, "gain") else "innovation"
+
+
+GivenPolicy = Annotated[
+    Annotated[InnovationPolicy, Tag("innovation")] | Annotated[TrackingPolicy, Tag("tracking")],
+    Discriminator(_policy_kind),
+    Field(description="Method affine: certify this closed-loop policy instead of optimizing one, in "
+          "innovation form (`offsets`, `feedback`) or tracking form (`u_ref`, `x_ref`, `gain`)."),
+]
+
+
 class UnderapproxRequest(ProblemSpec):
     """One query: a system, a horizon, the sets, one or more initial states, a method."""
 
@@ -269,6 +301,7 @@ class UnderapproxRequest(ProblemSpec):
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
+    policy: GivenPolicy | None = None
     method: Literal["ftbu", "chance", "dp", "affine"] = Field(
         "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
         "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
@@ -304,7 +337,7 @@ class ReachSetRequest(ProblemSpec):
 
 
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
-                        "count", "vectors", "underapprox", "reach_set",
+                        "count", "vectors", "underapprox", "reach_set", "innovation", "tracking",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""

@@ -30,7 +30,7 @@ from worker.engine.support.sizes import Need, needs, result_bytes
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
+from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, TrackingPolicy, UnderapproxRequest
 from .settings import Settings
 
 __all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
@@ -173,8 +173,37 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
                 if len(row) != m:
                     e.add(("input_sequence", k), f"expected {m} inputs (m), got {len(row)}")
                     break
+    if req.policy is not None:
+        _check_policy(e, req, N, n, m)
     _check_options(e, req, lim, n, m)
     return e.items
+
+
+def _check_policy(e: _Errors, req: UnderapproxRequest, N: int, n: int, m: int | None) -> None:
+    """A given closed-loop policy: method affine, and every array of the shape N, n and m ask for
+    (the engine checks finiteness again and the causality of ``feedback``)."""
+    if req.method != "affine":
+        e.add(("policy",), f"only for method affine (a closed-loop policy to certify), got {req.method!r}")
+        return
+    if m is None:
+        return
+    pol = req.policy
+    shapes: dict[str, tuple[int, ...]] = (
+        {"u_ref": (N, m), "x_ref": (N, n), "gain": (N, m, n)} if isinstance(pol, TrackingPolicy)
+        else {"offsets": (N, m), "feedback": (N * m, N * n)})
+    for name, shape in shapes.items():
+        value = getattr(pol, name)
+        if len(value) != shape[0]:
+            e.add(("policy", name), f"expected {shape[0]} rows, got {len(value)}")
+            continue
+        for k, row in enumerate(value):
+            if len(shape) == 3:
+                if len(row) != shape[1] or any(len(r) != shape[2] for r in row):
+                    e.add(("policy", name, k), f"expected a {shape[1]} x {shape[2]} matrix (m x n)")
+                    break
+            elif len(row) != shape[1]:
+                e.add(("policy", name, k), f"expected {shape[1]} entries, got {len(row)}")
+                break
 
 
 def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) -> tuple[int, int | None] | None:
@@ -386,7 +415,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
     first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
     n = len(first_row)
-    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence", "policy"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
     payload = prepare(probe, limits, options_of="ftbu")      # a reach set reads FTBU's options, whatever its method
@@ -405,7 +434,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                 break
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["x0"], payload["input_sequence"]
+    del payload["x0"], payload["input_sequence"], payload["policy"]
     payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
                    slice=None if req.slice is None else req.slice.model_dump())
     try:

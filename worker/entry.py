@@ -5,7 +5,7 @@ The payload is a validated request as plain data (nested lists and numbers,
 
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
      "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
-     "input_sequence"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
+     "input_sequence"?, "policy"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
 :class:`~worker.engine.model.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .engine.methods.affine import Given, given_policy
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
@@ -49,6 +50,7 @@ class Query:
     method: str
     options: Options
     input_sequence: np.ndarray | None
+    policy: Given | None = None      # method affine: certify this closed-loop policy
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
@@ -69,8 +71,10 @@ def build(payload: Mapping[str, Any]) -> Query:
     x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
     U = payload.get("input_sequence")
     options = Options(**payload.get("options", {}))
+    spec = payload.get("policy")
     return Query(problem, x0, payload.get("method", "ftbu"), options,
-                 None if U is None else np.asarray(U, dtype=float))
+                 None if U is None else np.asarray(U, dtype=float),
+                 None if spec is None else given_policy(problem, spec))
 
 
 def build_problem(payload: Mapping[str, Any]) -> Problem:
@@ -118,7 +122,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     started = time.time()
     q = build(payload)
     _reserve_memory(q)
-    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
+    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.policy)
     response = {
         "method": res.method,
         "results": [dataclasses.asdict(r) for r in res.results],

@@ -1,0 +1,256 @@
+"""Certifying a given closed-loop policy (method affine with ``policy``): tracking controllers and
+innovation-form policies, against truths computed here.
+
+* an LQR tracking gain around FTBU's plan on the double integrator and on CWH: the bound against a
+  Monte Carlo of the saturated state-feedback loop written here (10^6 runs, its own clipping, its own
+  square root of the covariance);
+* coverage over seeds on a 1-D saturated tracking loop whose probability is exact (Gauss-Legendre
+  propagation of the state's density with the controller in the loop, split where saturation starts);
+* the tracking form's innovation form is exact wherever no input saturates;
+* the API: both forms over HTTP through ``Client.certify_policy``, the 422s naming the field.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from numpy.polynomial.legendre import leggauss
+from scipy.stats import norm
+
+from tests.exact import allowed
+from worker import Box, Gaussian, Options, Problem, System, solve
+from worker.engine.methods.affine import Policy, Tracking, draw_normals, given_policy, simulate
+from worker.engine.model.errors import InvalidProblem
+from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
+
+
+def _inside(s, x: np.ndarray) -> np.ndarray:
+    if isinstance(s, Box):
+        return np.all((x >= s.lower) & (x <= s.upper), axis=-1)
+    return np.all(x @ s.H.T <= s.g, axis=-1)
+
+
+def tracking_mc(problem: Problem, x0: np.ndarray, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray,
+                runs: int, seed: int, chunk: int = 250_000) -> tuple[float, float]:
+    """The saturated loop u_k = clip(u_ref_k + K_k (x_k - x_ref_k)) simulated from the system as given."""
+    rng = np.random.default_rng(seed)
+    d = problem.system.disturbance
+    vals, vecs = np.linalg.eigh(d.cov)
+    root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    A, B = np.asarray(problem.system.A, float), np.asarray(problem.system.B, float)
+    lo, hi = problem.input_set.lower, problem.input_set.upper
+    hits = 0
+    for start in range(0, runs, chunk):
+        size = min(chunk, runs - start)
+        x = np.tile(x0, (size, 1))
+        ok = np.ones(size, bool)
+        for k in range(problem.horizon):
+            u = np.clip(u_ref[k] + (x - x_ref[k]) @ gain[k].T, lo, hi)
+            x = x @ A.T + u @ B.T + d.mean + rng.standard_normal((size, d.dim)) @ root.T
+            ok &= _inside(problem.tube[k], x)
+        hits += int(ok.sum())
+    p = hits / runs
+    return p, float(np.sqrt(p * (1 - p) / runs))
+
+
+def lqr_tracking(problem: Problem, x0: np.ndarray, q: float) -> Tracking:
+    """FTBU's plan, its mean trajectory as the reference, and a finite-horizon LQR gain (Q = q I, R = I)."""
+    U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence, float)
+    A, B = np.asarray(problem.system.A, float), np.asarray(problem.system.B, float)
+    xs = [np.asarray(x0, float)]
+    for k in range(problem.horizon - 1):
+        xs.append(A @ xs[-1] + B @ U[k] + problem.system.disturbance.mean)
+    P, gains = q * np.eye(problem.n), []
+    for _ in range(problem.horizon):
+        K = -np.linalg.solve(np.eye(problem.m) + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = q * np.eye(problem.n) + A.T @ P @ (A + B @ K)
+    return Tracking(U, np.array(xs), np.array(gains[::-1]))
+
+
+@pytest.mark.parametrize("name", ["double integrator", "cwh"])
+def test_lqr_tracking_bound_against_an_independent_monte_carlo(name: str) -> None:
+    problem, x0 = (double_integrator(), X1) if name == "double integrator" else (cwh(), CWH_X0)
+    tr = lqr_tracking(problem, x0, 10.0)
+    solve(problem, x0, "affine", Options(), policy=tr)              # compiled kernels loaded
+    t0 = time.perf_counter()
+    res = solve(problem, x0, "affine", Options(), policy=tr).results[0]
+    elapsed = time.perf_counter() - t0
+    p, se = tracking_mc(problem, x0, tr.u_ref, tr.x_ref, tr.gain, 1_000_000, 17)
+    assert res.status == "checked" and res.bound_source == "saturated_mc"
+    assert p - 0.01 <= res.lower_bound <= p + 4 * se, (res.lower_bound, p, se)
+    assert elapsed < 2.0          # about 0.1-0.3 s idle; generous for a shared machine
+
+
+def test_innovation_form_is_exact_without_saturation() -> None:
+    """With an unbounded input set the tracking loop and its innovation form give the same
+    trajectories (hit for hit on common draws), and the joint certificate applies to both."""
+    base = double_integrator()
+    problem = Problem(base.system, base.horizon, Box([-np.inf], [np.inf]), base.tube, base.initial_set)
+    tr = lqr_tracking(base, X1, 10.0)
+    tr = Tracking(tr.u_ref + 0.05, tr.x_ref + 0.01, tr.gain)       # a reference off the mean trajectory
+    pol = tr.innovation_form(problem, X1)
+    Z = draw_normals(problem, np.random.default_rng(3), 20_000)
+    a, b = simulate(problem, X1, tr, Z), simulate(problem, X1, pol, Z)
+    assert np.mean(a[0] != b[0]) < 1e-3 and a[0].mean() > 0.2         # rounding at a row's edge only
+    assert np.array_equal(a[1], a[0])                                 # nothing can saturate
+    res = solve(problem, X1, "affine", Options(), policy=tr).results[0]
+    assert res.bound_source == "joint"
+    p, se = tracking_mc(problem, X1, tr.u_ref, tr.x_ref, tr.gain, 400_000, 5)
+    assert p - 0.01 <= res.lower_bound <= p + 4 * se
+
+
+def test_returned_policy_recertified() -> None:
+    """An optimized policy sent back as given: a bound for the same loop, below its Monte Carlo."""
+    problem = cwh()
+    opt = solve(problem, CWH_X0, "affine", Options()).results[0]
+    pol = given_policy(problem, opt.policy)
+    again = solve(problem, CWH_X0, "affine", Options(seed=3, mc_samples=200_000), policy=pol).results[0]
+    assert again.status == "checked" and abs(again.lower_bound - opt.lower_bound) < 0.01
+    assert again.lower_bound <= again.mc_estimate + 4 * again.mc_std_error
+
+
+def test_given_policy_is_checked() -> None:
+    problem = double_integrator()
+    N, n, m = problem.horizon, problem.n, problem.m
+    with pytest.raises(InvalidProblem) as err:
+        given_policy(problem, {"offsets": np.zeros((N, m)), "feedback": np.ones((N * m, N * n))})
+    assert err.value.loc == "policy.feedback" and "j >= k" in err.value.msg
+    with pytest.raises(InvalidProblem) as err:
+        given_policy(problem, {"u_ref": np.zeros((N, m)), "x_ref": np.zeros((N, n)), "gain": np.zeros((N, n, m))})
+    assert err.value.loc == "policy.gain"
+    with pytest.raises(InvalidProblem) as err:
+        solve(problem, X1, "ftbu", policy=Policy(np.zeros((N, m)), np.zeros((N * m, N * n))))
+    assert err.value.loc == "policy"
+
+
+# --------------------------------------------------------------------------- an exact 1-D closed loop
+
+A1, B1, SIGMA1, SAFE1, TARGET1, UMAX1 = 1.0, 1.0, 0.25, 1.0, 0.5, 0.3
+
+
+def _one_d(horizon: int) -> Problem:
+    system = System([[A1]], [[B1]], Gaussian(np.zeros(1), np.array([[SIGMA1 ** 2]])))
+    return Problem.reach_avoid(system, horizon, Box([-UMAX1], [UMAX1]), Box([-SAFE1], [SAFE1]),
+                               Box([-TARGET1], [TARGET1]))
+
+
+def _panels(lo: float, hi: float, cuts: list[float], nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [lo, hi] split at ``cuts`` and into panels of width <= SIGMA1."""
+    edges = sorted({lo, hi, *(c for c in cuts if lo < c < hi)})
+    t, w = leggauss(nodes)
+    xs, ws = [], []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        pieces = int(np.ceil((b - a) / SIGMA1))
+        for i in range(pieces):
+            p, q = a + (b - a) * i / pieces, a + (b - a) * (i + 1) / pieces
+            xs.append(0.5 * (q - p) * t + 0.5 * (p + q))
+            ws.append(0.5 * (q - p) * w)
+    return np.concatenate(xs), np.concatenate(ws)
+
+
+def exact_tracking_1d(x0: float, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray, nodes: int = 24) -> float:
+    """P(|x_k| <= SAFE1 for k < N, |x_N| <= TARGET1) for x_{k+1} = A1 x_k + B1 clip(u_k + g_k (x_k - r_k)) + w_k:
+    the sub-density of x_k on the safe interval, propagated on panels split where the input saturates
+    (the integrand is analytic on each panel), and the normal cdf for the last step."""
+    def mean_next(x: np.ndarray, k: int) -> np.ndarray:
+        return A1 * x + B1 * np.clip(u_ref[k] + gain[k] * (x - x_ref[k]), -UMAX1, UMAX1)
+
+    N = len(u_ref)
+    prev_x, prev_f, prev_w = np.array([x0]), np.array([1.0]), np.array([1.0])     # a point mass at x0
+    for k in range(1, N):
+        kinks = [x_ref[k] + (s - u_ref[k]) / gain[k] for s in (-UMAX1, UMAX1)] if gain[k] != 0 else []
+        y, wy = _panels(-SAFE1, SAFE1, kinks, nodes)
+        m = mean_next(prev_x, k - 1)
+        f = (norm.pdf((y[:, None] - m[None, :]) / SIGMA1) / SIGMA1) @ (prev_w * prev_f)
+        prev_x, prev_f, prev_w = y, f, wy
+    m = mean_next(prev_x, N - 1)
+    last = norm.cdf((TARGET1 - m) / SIGMA1) - norm.cdf((-TARGET1 - m) / SIGMA1)
+    return float((prev_w * prev_f) @ last)
+
+
+def _case_1d(gentle: bool) -> tuple[Problem, float, Tracking]:
+    N = 5
+    u = np.array([-0.2, -0.15, -0.1, 0.0, 0.0])
+    xr = np.array([0.6, 0.4, 0.25, 0.15, 0.15])
+    g = np.full(N, -0.2 if gentle else -0.9)
+    return _one_d(N), 0.6, Tracking(u[:, None], xr[:, None], g[:, None, None])
+
+
+def test_exact_1d_tracking_truth() -> None:
+    """The quadrature converges (nodes doubled) and agrees with plain simulation of the loop."""
+    problem, x0, tr = _case_1d(gentle=False)
+    args = (x0, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
+    exact = exact_tracking_1d(*args)
+    assert exact == pytest.approx(exact_tracking_1d(*args, nodes=48), abs=1e-10)
+    p, se = tracking_mc(problem, np.array([x0]), tr.u_ref, tr.x_ref, tr.gain, 400_000, 2)
+    assert exact == pytest.approx(p, abs=4 * se)
+    assert 0.2 < exact < 0.9
+
+
+def test_coverage_of_the_policy_certificate_on_an_exact_1d_case() -> None:
+    """Over seeds at confidence 0.9, the bound exceeds the exact probability of the given loop no more
+    often than the nominal 10% allows (P(Bin >= k) > 1e-3): the saturating gain (saturated Monte Carlo)
+    and the gentle one (rarely saturating: the joint certificate runs too)."""
+    confidence, seeds = 0.9, 30
+    for gentle in (False, True):
+        problem, x0, tr = _case_1d(gentle)
+        truth = exact_tracking_1d(x0, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
+        violations, estimates_above, sources = 0, 0, set()
+        for seed in range(seeds):
+            res = solve(problem, np.array([x0]), "affine", Options(confidence=confidence, seed=seed, tolerance=0.004),
+                        policy=tr).results[0]
+            violations += res.lower_bound > truth
+            estimates_above += res.estimate > truth
+            sources.add(res.bound_source)
+        assert violations <= allowed(seeds, confidence), (gentle, violations)
+        assert estimates_above >= 3, gentle           # the margin, not a biased estimate, keeps them below
+        assert "joint" in sources if gentle else sources == {"saturated_mc"}, sources
+
+
+# --------------------------------------------------------------------------- the API, live
+
+
+def test_api_certify_policy(tmp_path) -> None:
+    from service.client import AsyncClient, Client, InvalidRequestError
+    from tests.service_support import LiveServer, di_request
+
+    problem = double_integrator()
+    tr = lqr_tracking(problem, X1, 10.0)
+    body = di_request("affine", mc_samples=100_000)
+    body["x0"] = X1.tolist()
+    tracking = {"u_ref": tr.u_ref.tolist(), "x_ref": tr.x_ref.tolist(), "gain": tr.gain.tolist()}
+    with LiveServer(tmp_path, workers=1) as server, Client(server.url, timeout=120) as client:
+        res = client.certify_policy(body, tracking).results[0]
+        p, se = tracking_mc(problem, X1, tr.u_ref, tr.x_ref, tr.gain, 400_000, 8)
+        assert res.status == "checked" and p - 0.01 <= res.lower_bound <= p + 4 * se
+        assert res.mc_estimate == pytest.approx(p, abs=4 * (se + res.mc_std_error))
+        # an optimized policy, returned, sent back as is
+        opt = client.underapprox({**body, "options": {}}).results[0]
+        again = client.certify_policy(body, opt.policy).results[0]
+        assert again.status == "checked" and abs(again.lower_bound - opt.lower_bound) < 0.01
+
+        async def from_async() -> float:
+            async with AsyncClient(server.url, timeout=120) as ac:
+                return (await ac.certify_policy(body, opt.policy)).results[0].lower_bound
+        import asyncio
+        assert asyncio.run(from_async()) == pytest.approx(again.lower_bound, abs=0.01)
+        bad = {**tracking, "gain": tr.gain[:, :, :1].tolist()}
+        with pytest.raises(InvalidRequestError) as err:
+            client.certify_policy(body, bad)
+        assert err.value.detail[0]["field"] == "policy.gain[0]"
+        with pytest.raises(InvalidRequestError) as err:
+            client.certify_policy(body, {**tracking, "u_ref": tracking["u_ref"][:3]})
+        assert err.value.detail[0]["field"] == "policy.u_ref"
+        with pytest.raises(InvalidRequestError) as err:
+            client.certify_policy(body, {**tracking, "x_ref": [["a", 0.0]] * 10})
+        assert err.value.detail[0]["field"] == "policy.x_ref[0][0]"
+        noncausal = {"offsets": opt.policy.offsets, "feedback": np.ones((10, 20)).tolist()}
+        with pytest.raises(InvalidRequestError) as err:
+            client.certify_policy(body, noncausal)
+        assert err.value.detail[0]["field"] == "policy.feedback"
+        with pytest.raises(InvalidRequestError) as err:
+            client.underapprox({**body, "method": "ftbu", "policy": tracking})
+        assert err.value.detail[0]["field"] == "policy"
