@@ -53,7 +53,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     pool = executor
     metrics = Metrics(pool.in_flight, lambda: pool.capacity)
     compute = Compute(settings, pool, metrics)
-    offload = Offload(settings.request_threads)
+    offload = Offload(settings.request_threads, settings.inline_body_bytes)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -54,7 +54,7 @@ def _strip_tags(loc: Loc) -> Loc:
 
 
 def _item(loc: Loc, msg: str, kind: str) -> dict[str, Any]:
-    path = field_path(loc)
+    path = field_path(loc) or "body"      # an error of the body as a whole (not JSON, a duplicate key)
     if path and not msg.startswith(path + ":"):
         msg = f"{path}: {msg}"
     return {"loc": ["body", *loc], "field": path, "msg": msg, "type": kind}

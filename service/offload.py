@@ -1,12 +1,19 @@
-"""CPU work of a request off the event loop: a small, bounded thread pool, and a route class that parses
-and validates the JSON body there.
+"""CPU work of a request: on the event loop when it is small, else in a small, bounded thread pool; and a
+route class that decodes (orjson) and validates the JSON body.
 
-The event loop only moves bytes: JSON decoding, pydantic validation, the
-cross-field checks and their linear programs (:mod:`service.validation`),
-building 422 bodies and serializing results all run in :class:`Offload`'s
-threads, so ``/healthz`` answers while a large or malformed body is handled.
-The pool is bounded (``request_threads`` threads; excess work waits in its
-queue), so a burst of heavy bodies cannot start unbounded threads.
+A body of at most ``inline_body_bytes`` (a single query is ~1 KB) is decoded,
+validated, checked (:mod:`service.validation`) and its answer rendered on the
+loop: tens of microseconds, where a hop to a thread and back costs more than
+the work.  Anything larger runs in :class:`Offload`'s threads, so ``/healthz``
+answers while a large or malformed body is handled.  The pool is bounded
+(``request_threads`` threads; excess work waits in its queue), so a burst of
+heavy bodies cannot start unbounded threads.
+
+The body must be JSON (``Content-Type`` absent, ``application/json`` or
+``application/*+json``; else 415), without duplicate keys (orjson keeps the last
+one silently: the keys are counted in the raw bytes and in the decoded value),
+with integers of at most 4300 digits and nesting at most 1024 deep (orjson's
+limit); each of these is a 422 naming the body.
 """
 
 from __future__ import annotations
@@ -15,33 +22,44 @@ import asyncio
 import functools
 import gc
 import json
+import re
 import threading
 import time
 from collections.abc import Callable, Coroutine
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
+import orjson
 from fastapi import Request, Response
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 
-__all__ = ["JSONBodyRoute", "Offload", "json_response"]
+from .errors import ApiError
+
+__all__ = ["JSONBodyRoute", "Offload", "decode", "json_response"]
 
 T = TypeVar("T")
 
 
 class Offload:
-    """``await offload.run(fn, *args)``: ``fn(*args)`` in one of ``threads`` worker threads."""
+    """``await offload.run(fn, *args)``: ``fn(*args)`` in one of ``threads`` worker threads;
+    ``await offload.run_for(size, fn, *args)``: on the loop when ``size <= inline_bytes``."""
 
-    def __init__(self, threads: int) -> None:
+    def __init__(self, threads: int, inline_bytes: int = 0) -> None:
         self._threads = threads
+        self.inline_bytes = inline_bytes
         self._pool: ThreadPoolExecutor | None = None
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         if self._pool is None:        # started on first use (again after a shutdown: an app restarted)
             self._pool = ThreadPoolExecutor(max_workers=self._threads, thread_name_prefix="request-cpu")
         return await asyncio.get_running_loop().run_in_executor(self._pool, functools.partial(fn, *args))
+
+    async def run_for(self, size: int, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` for work that scales with ``size`` bytes of body: inline if small, else in a thread."""
+        if size <= self.inline_bytes:
+            return fn(*args)
+        return await self.run(fn, *args)
 
     def shutdown(self) -> None:
         if self._pool is not None:
@@ -50,13 +68,22 @@ class Offload:
 
 
 def json_response(content: Any, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
-    """A JSON response rendered now (call it through :meth:`Offload.run` for large content)."""
-    return JSONResponse(content, status_code=status_code, headers=headers)
+    """A JSON response rendered now with orjson (call it through :meth:`Offload.run` for large content)."""
+    return Response(orjson.dumps(content), status_code=status_code, headers=headers, media_type="application/json")
 
 
 def _is_json(request: Request) -> bool:
     kind = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     return kind == "application/json" or (kind.startswith("application/") and kind.endswith("+json"))
+
+
+_STRING = re.compile(rb'"(?:[^"\\]++|\\.)*+"\s*+(:?)')
+"""A JSON string and, if it is a key, its colon: matched from the first quote on, strings never overlap."""
+
+
+def _keys(text: bytes) -> int:
+    """How many object keys the JSON ``text`` has (each string followed by a colon)."""
+    return len(b"".join(_STRING.findall(text)))
 
 
 class _GCPause:
@@ -106,18 +133,48 @@ def _parse(body: bytes, field: Any) -> Any:
 
 
 def _decode_and_validate(body: bytes, field: Any) -> Any:
-    try:
-        data = json.loads(body)
-    except json.JSONDecodeError as exc:
-        raise RequestValidationError([{"type": "json_invalid", "loc": ("body", exc.pos), "msg": "JSON decode error",
-                                       "input": {}, "ctx": {"error": exc.msg}}]) from None
-    except UnicodeDecodeError:
-        raise RequestValidationError([{"type": "json_invalid", "loc": ("body",), "msg": "the body is not UTF-8",
-                                       "input": {}}]) from None
-    value, errors = field.validate(data, {}, loc=("body",))
+    value, errors = field.validate(decode(body), {}, loc=("body",))
     if errors:
         raise RequestValidationError(errors)
     return value
+
+
+def decode(body: bytes) -> Any:
+    """The body's JSON value; FastAPI's :class:`RequestValidationError` (a 422 naming the body) for text that
+    is not UTF-8 JSON, nesting deeper than 1024, an integer of more than 4300 digits or an object with a
+    key twice.  ``NaN``, ``Infinity`` and numbers beyond a double decode (through the standard library),
+    so that validation names their field."""
+    try:
+        data = orjson.loads(body)
+    except orjson.JSONDecodeError as exc:
+        return _decode_slowly(body, exc)
+    if _keys(body) != _keys(orjson.dumps(data)):
+        _decode_slowly(body, None)      # names the key
+    return data
+
+
+def _decode_slowly(body: bytes, error: orjson.JSONDecodeError | None) -> Any:
+    """The standard library's decoding, with duplicate keys refused: for what orjson refused (or
+    found a duplicate in), to say exactly what is wrong."""
+
+    def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out = dict(pairs)
+        if len(out) < len(pairs):
+            seen: set[str] = set()
+            key = next(k for k, _ in pairs if k in seen or seen.add(k))     # type: ignore[func-returns-value]
+            raise _invalid(f"the body has the key {key[:64]!r} more than once in one object", "duplicate_key")
+        return out
+
+    try:
+        return json.loads(body, object_pairs_hook=unique)
+    except (ValueError, RecursionError) as exc:     # JSONDecodeError, UnicodeDecodeError, the int-digit limit
+        reason = error.msg.split(": line")[0] if error is not None else str(exc).split(": line")[0]
+        where = f" at character {error.pos}" if error is not None else ""
+        raise _invalid(f"the body is not valid JSON{where}: {reason}", "json_invalid") from None
+
+
+def _invalid(msg: str, kind: str) -> RequestValidationError:
+    return RequestValidationError([{"type": kind, "loc": ("body",), "msg": msg, "input": {}}])
 
 
 class JSONBodyRoute(APIRoute):
@@ -136,9 +193,13 @@ class JSONBodyRoute(APIRoute):
 
         async def parse_then_handle(request: Request) -> Response:
             body = await request.body()
-            if body and _is_json(request):
+            if body and not _is_json(request):
+                raise ApiError(415, "unsupported_media_type", "the body must be JSON (Content-Type: "
+                               f"application/json), not {request.headers.get('content-type', '')[:100]!r}")
+            request.state.body_size = len(body)
+            if body:
                 offload: Offload = request.app.state.offload
-                request._json = await offload.run(_parse, body, field)
+                request._json = await offload.run_for(len(body), _parse, body, field)
             return await handler(request)
 
         return parse_then_handle

@@ -90,6 +90,9 @@ class Settings(BaseSettings):
                                  "head is closed to admit the new one.")
     max_header_bytes: int = Field(16384, ge=1024, description="Largest request head in bytes (400 above).")
     max_headers: int = Field(100, ge=8, description="Most request headers (431 above).")
+    inline_body_bytes: int = Field(8192, ge=0, description="Bodies up to this size are decoded, validated and "
+                                   "answered on the event loop (cheaper than a thread hop); larger ones in the "
+                                   "request threads. 0 sends all to the threads.")
     request_threads: int = Field(2, ge=1, description="Threads that parse, validate and serialize request and "
                                  "response bodies off the event loop (more requests wait for one).")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")

@@ -3,19 +3,29 @@ SQLite file, as an attacker (or a full disk) would meet it."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import sqlite3
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import psutil
 import pytest
 
-from tests.service_support import ROOT, ServerProcess, di_request, free_port
+from service.offload import decode
+from tests.service_support import ROOT, LiveServer, ServerProcess, di_request, free_port
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:
+    with LiveServer(tmp_path_factory.mktemp("round2"), workers=1) as server, \
+            httpx.Client(base_url=server.url, timeout=60) as http:
+        yield http
 
 # --- 5: stalled bodies --------------------------------------------------------------------------------
 
@@ -147,3 +157,40 @@ def test_1_outcomes_the_store_cannot_take_fail_the_job_and_free_its_slot(tmp_pat
             time.sleep(0.1)
         assert http.get(f"/v1/jobs/{small.json()['id']}").json()["status"] == "succeeded"
         assert http.get("/readyz").json()["store"] == "ok"          # a write succeeded again
+
+
+# --- 2, 7: odd JSON, duplicate keys, bodies that are not JSON -------------------------------------------
+
+
+def _post(http: httpx.Client, text: str | bytes, kind: str = "application/json") -> httpx.Response:
+    return http.post("/v1/underapprox", content=text, headers={"content-type": kind})
+
+
+@pytest.mark.parametrize("route", ["/v1/underapprox", "/v1/reach_sets", "/v1/jobs", "/v1/systems"])
+def test_2_huge_integers_and_deep_nesting_are_422_naming_the_body(live: httpx.Client, route: str) -> None:
+    body = json.dumps(di_request("chance"))
+    for text in (body.replace('"horizon": 10', '"horizon": 1' + "0" * 4300), "[" * 60_000 + "]" * 60_000,
+                 body.replace('"method": "chance"', '"method": "chance", "deep": ' + "[" * 5000 + "]" * 5000)):
+        r = live.post(route, content=text, headers={"content-type": "application/json"})
+        assert r.status_code == 422, (route, r.text[:300])
+        assert r.json()["detail"][0]["field"] == "body" and "not valid JSON" in r.json()["message"]
+
+
+def test_7_a_key_given_twice_is_422(live: httpx.Client) -> None:
+    body = json.dumps(di_request("chance"))
+    assert '"horizon": 10' in body
+    r = _post(live, body.replace('"horizon": 10', '"horizon": 10, "horizon": 5'))
+    assert r.status_code == 422 and r.json()["detail"][0]["type"] == "duplicate_key"
+    assert "'horizon'" in r.json()["message"]
+    nested = body.replace('"type": "gaussian"', '"type": "gaussian", "type": "gaussian"')
+    assert _post(live, nested).status_code == 422
+    # strings that look like keys are not keys: a colon right after a quote, escaped quotes, nesting
+    text = b'{"a": ":", "b": ["x\\":", {"a": ":a"}], "c" : {"c": {}}}'
+    assert decode(text) == json.loads(text)
+
+
+@pytest.mark.parametrize("kind", ["text/plain", "application/x-www-form-urlencoded", "multipart/form-data"])
+def test_7_a_body_that_is_not_json_is_415(live: httpx.Client, kind: str) -> None:
+    r = _post(live, json.dumps(di_request("chance")), kind)
+    assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
+    assert _post(live, json.dumps(di_request("chance")), "application/json; charset=utf-8").status_code == 200

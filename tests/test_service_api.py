@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import socket
 import sqlite3
 import tempfile
 from collections.abc import Iterator
@@ -22,7 +23,7 @@ from service.app import create_app
 from service.jobs import JobStore
 from service.models import Options as OptionsModel
 from service.settings import Settings
-from tests.service_support import InlineExecutor, di_request
+from tests.service_support import InlineExecutor, di_request, free_port
 from worker import entry
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import Options, TimeLimitExceeded
@@ -201,7 +202,8 @@ def test_cors_off_by_default_and_configurable(tmp_path: Path) -> None:
 
 def test_health_ready_metrics(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
-    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4}
+    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4,
+                                           "store": "ok"}
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json={"horizon": 0})
@@ -322,16 +324,20 @@ def test_command_line_flags_override_the_environment(monkeypatch: pytest.MonkeyP
         def __init__(self, config: Any, app: Any) -> None:
             seen.update(host=config.host, port=config.port, settings=app.state.settings)
 
-        def run(self) -> None:
-            pass
+        def run(self, sockets: list[socket.socket]) -> None:
+            seen["bound"] = sockets[0].getsockname()[1]
+            for sock in sockets:
+                sock.close()
     monkeypatch.setattr(cli, "Server", FakeServer)
     monkeypatch.setattr(cli, "configure_logging", lambda *a: None)
     (tmp_path / "token").write_text("tok\n")
-    cli.main(["--port", "8123", "--data-dir", str(tmp_path), "--token-file", str(tmp_path / "token"),
+    port = free_port()
+    cli.main(["--port", str(port), "--data-dir", str(tmp_path), "--token-file", str(tmp_path / "token"),
               "--host", "0.0.0.0"])
     s = seen["settings"]
     assert (seen["host"], seen["port"], s.workers, s.data_dir, s.token.get_secret_value()) == (
-        "0.0.0.0", 8123, 5, tmp_path, "tok")
+        "0.0.0.0", port, 5, tmp_path, "tok")
+    assert seen["bound"] == port          # bound before the app (and its pool) starts
     with pytest.raises(SystemExit):
         cli.main(["--workers", "0"])
 

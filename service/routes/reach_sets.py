@@ -10,7 +10,7 @@ from ..deps import ComputeDep, OffloadDep
 from ..errors import ERROR_RESPONSES
 from ..models import ErrorResponse, ReachSetRequest, ReachSetResponse
 from ..offload import JSONBodyRoute, json_response
-from .underapprox import disconnected
+from .underapprox import answer_size, disconnected
 
 router = APIRouter(tags=["reach sets"], route_class=JSONBodyRoute)
 
@@ -35,5 +35,7 @@ status `time_limit` (still certified)."""
              summary="Reach set now", description=_DESCRIPTION)
 async def reach_set(body: ReachSetRequest, compute: ComputeDep, offload: OffloadDep, request: Request
                     ) -> Response:
-    payload = await offload.run(compute.prepare, body)
-    return await offload.run(json_response, await compute.run(payload, lambda: disconnected(request)))
+    size = request.state.body_size
+    payload = await offload.run_for(size, compute.prepare, body)
+    result = await compute.run(payload, lambda: disconnected(request))
+    return await offload.run_for(answer_size(size, payload), json_response, result)

@@ -27,9 +27,18 @@ status `time_limit`; a computation still running `timeout_grace_s` after it is s
 
 
 async def _solve_now(body: UnderapproxRequest, compute: Compute, offload: Offload, request: Request) -> Response:
-    """Validate (off the loop), compute and wait (cancelled if the client leaves), serialize (off the loop)."""
-    payload = await offload.run(compute.prepare, body)
-    return await offload.run(json_response, await compute.run(payload, lambda: disconnected(request)))
+    """Validate, compute and wait (cancelled if the client leaves), serialize: the first and last on the
+    loop for a small body, else in a thread."""
+    size = request.state.body_size
+    payload = await offload.run_for(size, compute.prepare, body)
+    result = await compute.run(payload, lambda: disconnected(request))
+    return await offload.run_for(answer_size(size, payload), json_response, result)
+
+
+def answer_size(body_size: int, payload: dict[str, Any]) -> int:
+    """What rendering the answer costs, in body-size terms: as the body, unless a DP value function
+    (up to max_result_mb) comes back."""
+    return 1 << 62 if payload.get("options", {}).get("return_value_function") else body_size
 
 
 async def disconnected(request: Request) -> None:
