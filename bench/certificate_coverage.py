@@ -9,6 +9,9 @@ consistent with the nominal rate 1 - confidence: at most the binomial 99.9%
 upper limit (34 of 200 at 0.9, 8 of 200 at 0.99); the column "<=0.01" is the share of
 bounds within 0.01 of the truth.  Sampled configurations use
 ``tolerance = 1e-2`` (Clopper-Pearson needs ~z^2 p (1-p) / tolerance^2 trajectories).
+The affine rows check method ``affine``'s policy against the exact 1-D closed-loop quadrature;
+the reach-set rows check every vertex of a decoupled 2-D reach set (K = 4) against the product
+of its exact 1-D values, per set at 1 - c and per vertex at (1 - c)/K.
 """
 
 from __future__ import annotations
@@ -52,6 +55,15 @@ _add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tol
 _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3.0), a=0.9), tolerance=1e-2)
 
 
+# name -> coverage over (confidence, seeds) of the closed-loop and reach-set certificates (issue 21)
+OTHERS: dict[str, Callable[[float, int], exact.Coverage]] = {
+    "affine 1-D u=5 (both certificates)": lambda c, s: exact.affine_coverage(5.0, c, s),
+    "affine 1-D u=0.5 (saturated mc)": lambda c, s: exact.affine_coverage(0.5, c, s),
+    "reach-set 2-D sets (any vertex)": lambda c, s: exact.reach_coverage(exact.reach_case(), 0.6, 4, c, s).sets,
+    "reach-set 2-D vertices": lambda c, s: exact.reach_coverage(exact.reach_case(), 0.6, 4, c, s).vertices,
+}
+
+
 def _belief_scalar(noise: exact.Noise) -> Case:
     """:func:`exact.scalar_case` from x0 ~ N(0.2, 0.15^2) (the sampled path draws x0 per trajectory)."""
     case, x0, U = exact.scalar_case(noise, a=0.9)
@@ -61,6 +73,9 @@ def _belief_scalar(noise: exact.Noise) -> Case:
 def _run(job: tuple[str, float, int]) -> str:
     name, conf, seeds = job
     limit_blas_threads()
+    if name in OTHERS:
+        c = OTHERS[name](conf, seeds)
+        return _line(name, conf, c)
     build, given, method, options, time_ordered = CONFIGS[name]
     case, x0, U = build()
     prioritized = ftbu.prioritized
@@ -70,6 +85,10 @@ def _run(job: tuple[str, float, int]) -> str:
         c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options)
     finally:
         ftbu.prioritized = prioritized            # type: ignore[assignment]
+    return _line(name, conf, c)
+
+
+def _line(name: str, conf: float, c: exact.Coverage) -> str:
     return (f"{name:<38} {conf:>5} {c.violations:>5}/{c.seeds:<5} {c.limit:>6} {'pass' if c.passed else 'FAIL':>6} "
             f"{c.close / c.seeds:>6.0%} {c.median_s * 1e3:>10.1f} ms  {','.join(sorted(c.sources))}")
 
@@ -81,7 +100,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (one BLAS thread each)")
     ap.add_argument("--only", nargs="+", help="substrings of configuration names")
     args = ap.parse_args()
-    names = [n for n in CONFIGS if not args.only or any(s in n for s in args.only)]
+    names = [n for n in [*CONFIGS, *OTHERS] if not args.only or any(s in n for s in args.only)]
     print(f"{'configuration':<38} {'conf':>5} {'violations':>11} {'limit':>6} {'result':>6} {'<=0.01':>6} "
           f"{'median/query':>13}  sources", flush=True)
     start = time.perf_counter()

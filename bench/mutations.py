@@ -4,6 +4,7 @@
     python -m bench.mutations --only affine   # those whose name contains "affine"
     python -m bench.mutations --list          # names, files and tests, nothing run
     python -m bench.mutations --full          # the whole default suite (pytest -q) per mutation: slow
+    python -m bench.mutations -v              # also print which tests failed (the reason for each kill)
 
 Each mutation is a text replacement in one engine or service file.  It is applied to a
 temporary copy of the tree (``git ls-files`` of this checkout, with uncommitted edits), and
@@ -52,24 +53,24 @@ MUTATIONS: tuple[Mutation, ...] = (
     # --- issue 9: the open-loop certificate and the DP ---------------------------------------
     Mutation("ftbu-no-margin", "the RQMC estimate returned as the bound (no margin)", FTBU,
              (("return final, max(0.0, final.value - margin), limit", "return final, final.value, limit"),),
-             ("tests/test_coverage.py",)),
+             ("tests/test_coverage.py::test_rqmc_margin_is_t_times_se_plus_unseen_share",)),
     Mutation("ftbu-half-margin", "half the RQMC margin", FTBU,
              (("return final, max(0.0, final.value - margin), limit",
                "return final, max(0.0, final.value - 0.5 * margin), limit"),),
-             ("tests/test_coverage.py",)),
+             ("tests/test_coverage.py::test_rqmc_margin_is_t_times_se_plus_unseen_share",)),
     Mutation("ftbu-optimizer-points", "the final set is the optimizer's stream", FTBU,
              (("final = est(_FINAL_STREAM, size)", "final = est(_OPT_STREAM, size)"),),
              ("tests/test_coverage.py::test_rqmc_certificate_uses_points_the_optimizer_never_saw",)),
-    Mutation("ftbu-shared-stream", "the final stream is the first pilot's", FTBU,
+    Mutation("ftbu-shared-stream", "the final stream number is the optimizer's", FTBU,
              (("_OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4",
-               "_OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 1, 4"),),
-             ("tests/test_coverage.py",)),
+               "_OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 0, 4"),),
+             ("tests/test_coverage.py::test_rqmc_certificate_uses_points_the_optimizer_never_saw",)),
     Mutation("dp-no-safe-mask", "the safe-set mask dropped at one intermediate DP step", DP,
              (("V = _step(Vb, weight, grid,", "V = _step(Vb, weight if k != 2 else np.ones(grid.counts), grid,"),),
              ("tests/test_dp.py",)),
     Mutation("dp-error-1e-4", "every DP kernel mass 1e-4 low", DP,
              (("    return w / w.sum()\n", "    return w / w.sum() * (1.0 - 1e-4)\n"),),
-             ("tests/test_dp.py", "tests/test_dp_kernel.py")),
+             ("tests/test_dp_kernel.py",)),
     # --- issue 21: affine feedback, reach sets, exact checks, the DP kernel, split batches -----
     Mutation("affine-no-union-bound", "both affine certificates at the full confidence", AFFINE,
              (("conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence",
@@ -140,8 +141,9 @@ def _run_tests(tree: Path, tests: tuple[str, ...], full: bool) -> tuple[bool, fl
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *([] if full else tests)]
     t0 = time.perf_counter()
     done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
-    tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-3:])
-    return done.returncode == 0, time.perf_counter() - t0, tail
+    lines = (done.stdout + done.stderr).strip().splitlines()
+    failed = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    return done.returncode == 0, time.perf_counter() - t0, "\n".join(failed or lines[-3:])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="*", default=[], help="mutations whose name contains any of these")
     ap.add_argument("--list", action="store_true", help="print the mutations and their tests, run nothing")
     ap.add_argument("--full", action="store_true", help="run the whole default suite, not the targeted tests")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print the failing tests of each kill")
     args = ap.parse_args(argv)
     chosen = [m for m in MUTATIONS if not args.only or any(s in m.name for s in args.only)]
     if args.list:
@@ -175,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             passed, secs, tail = _run_tests(tree, m.tests, args.full)
             print(f"{m.name:32s} {'SURVIVED' if passed else 'killed':8s} {secs:6.1f} s  {m.what}", flush=True)
+            if not passed and args.verbose:
+                print("    " + tail.replace("\n", "\n    ")[:2000], flush=True)
             bad += passed
             shutil.rmtree(tree, ignore_errors=True)
     return 1 if bad else 0

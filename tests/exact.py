@@ -407,3 +407,69 @@ def closed_loop_1d(offsets: np.ndarray, K: np.ndarray, joint: bool = False, u_ma
     if joint:
         integrand = integrand * ((np.abs(v1) <= u_max)[:, None] & (np.abs(v2) <= u_max))
     return float(w1 @ integrand @ w1)
+
+
+def affine_coverage(u_max: float, confidence: float, seeds: int) -> Coverage:
+    """Violations of method ``affine`` on :func:`closed_loop_problem`: a ``lower_bound`` above the exact
+    probability (:func:`closed_loop_1d`) of the returned saturated policy.  u_max = 5: inputs never
+    saturate and both certificates run (each at half the risk); u_max = 0.5: the saturated loop's alone."""
+    import time
+
+    from worker import Options, solve
+    problem = closed_loop_problem(u_max)
+    violations, close, times, sources = 0, 0, [], set()
+    for s in range(seeds):
+        t0 = time.perf_counter()
+        r = solve(problem, [LOOP_X0], "affine", Options(seed=s, confidence=confidence, tolerance=0.01)).results[0]
+        times.append(time.perf_counter() - t0)
+        assert r.policy is not None
+        truth = closed_loop_1d(np.array(r.policy["offsets"]), np.array(r.policy["feedback"]), u_max=u_max)
+        violations += int(float(r.lower_bound or 0.0) > truth)
+        close += int(abs(float(r.lower_bound or 0.0) - truth) <= 0.01)
+        sources.add(str(r.bound_source))
+    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources, close)
+
+
+def reach_case() -> Decoupled:
+    """A decoupled 2-D system (N = 4, |u| <= 0.5, S = [-1, 1]^2, T = [-0.3, 0.3]^2) whose reach set at
+    theta = 0.6 ends inside S on every ray (the vertices carry final certificates, not Boole's)."""
+    return Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]), (gaussian(0.0, 0.1), gaussian(0.0, 0.12)),
+                     np.tile([-1.0, 1.0], (2, 1)), np.tile([-0.3, 0.3], (2, 1)), 4, u_max=0.5)
+
+
+@dataclass
+class ReachCoverage:
+    """Reach sets with any vertex above its truth (limit at the nominal 1 - c) and vertices above their
+    truth (limit at the per-vertex rate (1 - c)/K)."""
+
+    sets: Coverage
+    vertices: Coverage
+
+
+def reach_coverage(case: Decoupled, threshold: float, directions: int, confidence: float,
+                   seeds: int) -> ReachCoverage:
+    """Violations of method-``ftbu`` reach sets: a vertex whose ``lower_bound`` exceeds the exact
+    probability of its plan from it (a product of 1-D values)."""
+    import time
+
+    from worker import Options
+    from worker.engine import reach
+    problem = case.problem()
+    bad_sets = bad_vertices = total = close = 0
+    times, sources = [], set()
+    for s in range(seeds):
+        t0 = time.perf_counter()
+        rs = reach.reach_set(problem, threshold, directions=directions, method="ftbu",
+                             options=Options(seed=s, confidence=confidence, tolerance=5e-3))
+        times.append(time.perf_counter() - t0)
+        truths = [case.truth(v.x0, v.input_sequence) for v in rs.vertices]
+        above = [v.lower_bound > t for v, t in zip(rs.vertices, truths, strict=True)]
+        bad_sets += any(above)
+        bad_vertices += sum(above)
+        total += len(above)
+        close += sum(abs(v.lower_bound - t) <= 0.01 for v, t in zip(rs.vertices, truths, strict=True))
+        sources.update(str(v.bound_source) for v in rs.vertices)
+    per_vertex = 1.0 - (1.0 - confidence) / directions
+    median = float(np.median(times))
+    return ReachCoverage(Coverage(bad_sets, seeds, allowed(seeds, confidence), median, sources),
+                         Coverage(bad_vertices, total, allowed(total, per_vertex), median, sources, close))

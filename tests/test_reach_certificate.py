@@ -21,9 +21,7 @@ from tests import exact
 from worker import Options
 from worker.engine import reach
 
-CASE = exact.Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]),
-                       (exact.gaussian(0.0, 0.1), exact.gaussian(0.0, 0.12)),
-                       np.tile([-1.0, 1.0], (2, 1)), np.tile([-0.3, 0.3], (2, 1)), 4, u_max=0.5)
+CASE = exact.reach_case()
 K = 4
 
 
@@ -76,30 +74,14 @@ def test_each_vertex_has_one_fresh_final_certificate_at_the_vertex_confidence(
         assert final.options.seed != Options(seed=1).seed
 
 
-def _violations(seeds: range, confidence: float) -> tuple[int, int, int]:
-    """(reach sets with a vertex above its truth, vertices above their truth, vertices) over seeds."""
-    sets = verts = total = 0
-    problem = CASE.problem()
-    for seed in seeds:
-        rs = reach.reach_set(problem, 0.6, directions=K, method="ftbu",
-                             options=Options(seed=seed, confidence=confidence, tolerance=5e-3, time_limit_s=60.0))
-        above = [v.lower_bound > CASE.truth(v.x0, v.input_sequence) for v in rs.vertices]
-        sets += any(above)
-        verts += sum(above)
-        total += len(above)
-    return sets, verts, total
-
-
 def test_vertex_coverage_few_seeds() -> None:
-    seeds, c = range(6), 0.9
-    sets, verts, total = _violations(seeds, c)
-    assert total == K * len(seeds)
-    assert sets <= exact.allowed(len(seeds), c) and verts <= exact.allowed(total, 1.0 - (1.0 - c) / K)
+    c = exact.reach_coverage(CASE, 0.6, K, 0.9, 6)
+    assert c.vertices.seeds == 6 * K
+    assert c.sets.passed and c.vertices.passed, (c.sets, c.vertices)
 
 
 @pytest.mark.slow
 def test_vertex_coverage_over_seeds() -> None:
     """Within the binomial 99.9% limit of the nominal rates: per set 1 - c, per vertex (1 - c)/K."""
-    seeds, c = range(40), 0.9
-    sets, verts, total = _violations(seeds, c)
-    assert sets <= exact.allowed(len(seeds), c) and verts <= exact.allowed(total, 1.0 - (1.0 - c) / K)
+    c = exact.reach_coverage(CASE, 0.6, K, 0.9, 40)
+    assert c.sets.passed and c.vertices.passed, (c.sets, c.vertices)
