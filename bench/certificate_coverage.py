@@ -55,13 +55,18 @@ _add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tol
 _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3.0), a=0.9), tolerance=1e-2)
 
 
-# name -> coverage over (confidence, seeds) of the closed-loop and reach-set certificates (issue 21)
-OTHERS: dict[str, Callable[[float, int], exact.Coverage]] = {
-    "affine 1-D u=5 (both certificates)": lambda c, s: exact.affine_coverage(5.0, c, s),
-    "affine 1-D u=0.5 (saturated mc)": lambda c, s: exact.affine_coverage(0.5, c, s),
-    "reach-set 2-D sets (any vertex)": lambda c, s: exact.reach_coverage(exact.reach_case(), 0.6, 4, c, s).sets,
-    "reach-set 2-D vertices": lambda c, s: exact.reach_coverage(exact.reach_case(), 0.6, 4, c, s).vertices,
+# name -> coverage over (confidence, seeds) of the closed-loop and reach-set certificates (issue 21):
+# one row per (label, coverage) returned
+OTHERS: dict[str, Callable[[float, int], list[tuple[str, exact.Coverage]]]] = {
+    "affine 1-D u=5 (both certificates)": lambda c, s: [("", exact.affine_coverage(5.0, c, s))],
+    "affine 1-D u=0.5 (saturated mc)": lambda c, s: [("", exact.affine_coverage(0.5, c, s))],
+    "reach-set 2-D K=4": lambda c, s: _reach(c, s),
 }
+
+
+def _reach(confidence: float, seeds: int) -> list[tuple[str, exact.Coverage]]:
+    r = exact.reach_coverage(exact.reach_case(), 0.6, 4, confidence, seeds)
+    return [(" sets", r.sets), (" vertices", r.vertices)]
 
 
 def _belief_scalar(noise: exact.Noise) -> Case:
@@ -74,8 +79,7 @@ def _run(job: tuple[str, float, int]) -> str:
     name, conf, seeds = job
     limit_blas_threads()
     if name in OTHERS:
-        c = OTHERS[name](conf, seeds)
-        return _line(name, conf, c)
+        return "\n".join(_line(name + label, conf, c) for label, c in OTHERS[name](conf, seeds))
     build, given, method, options, time_ordered = CONFIGS[name]
     case, x0, U = build()
     prioritized = ftbu.prioritized

@@ -4,8 +4,9 @@ The numbers are recomputed here from what the result reports (estimate, samples,
 with scipy, not taken from the engine: the saturated loop's bound is the exact Clopper-Pearson
 bound of its hit count, the joint event's the RQMC margin of docs/certificates.md.  When both
 certificates run, each must be at confidence 1 - (1 - c)/2 (so that the larger of the two holds
-at c); when one runs, at c.  A spy on the closed-loop simulations shows that the
-saturated certificate's normals are fresh: none was simulated before (search, validation).
+at c); when one runs, at c.  Spies on both certificate functions record the confidence each is
+asked for, so the one not reported is checked too.  A spy on the closed-loop simulations shows
+that the saturated certificate's normals are fresh: none was simulated before (search, validation).
 """
 
 from __future__ import annotations
@@ -55,6 +56,32 @@ def test_each_certificate_gets_its_share_of_the_risk(u_max: float) -> None:
         _check_confidence(res, 0.9)
         both += _risk_share(res) < 1.0
     assert both == (2 if u_max == 5.0 else 0)
+
+
+@pytest.mark.parametrize("u_max", [5.0, 0.5])
+def test_the_confidence_each_certificate_is_computed_at(monkeypatch: pytest.MonkeyPatch, u_max: float) -> None:
+    """Both certificates, not only the one reported: spies on the joint-event bound and the
+    Clopper-Pearson bound record the confidence each was asked for."""
+    asked: dict[str, list[float]] = {"joint": [], "saturated_mc": []}
+    joint, cp = affine.joint_bound, affine.clopper_pearson_lower
+
+    def spy_joint(pre, problem, x0, policy, options, deadline):  # type: ignore[no-untyped-def]
+        asked["joint"].append(options.confidence)
+        return joint(pre, problem, x0, policy, options, deadline)
+
+    def spy_cp(hits, n, confidence):  # type: ignore[no-untyped-def]
+        asked["saturated_mc"].append(confidence)
+        return cp(hits, n, confidence)
+    monkeypatch.setattr(affine, "joint_bound", spy_joint)
+    monkeypatch.setattr(affine, "clopper_pearson_lower", spy_cp)
+    res = solve(closed_loop_problem(u_max), X0, "affine", Options(seed=1, confidence=0.9, tolerance=0.01,
+                                                                  time_limit_s=30.0)).results[0]
+    assert np.any(res.policy["feedback"])
+    if u_max == 5.0:         # both run: the union bound gives each half the risk
+        assert asked["joint"] == [pytest.approx(0.95, abs=1e-15)]
+        assert asked["saturated_mc"] == [pytest.approx(0.95, abs=1e-15)]
+    else:                    # the saturated loop's alone: the whole risk
+        assert asked["joint"] == [] and asked["saturated_mc"] == [pytest.approx(0.9, abs=1e-15)]
 
 
 def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
