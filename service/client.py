@@ -5,6 +5,10 @@
     with Client("http://127.0.0.1:8000") as client:
         answer = client.underapprox(request)          # an UnderapproxResponse
         print(answer.results[0].lower_bound)
+        ranked = client.certify_candidates(request, plans)   # K candidate plans, best bound first
+
+An initial state may be a point or a Gaussian belief ``{"mean": [...], "cov": [[...]]}``
+(a state estimate): the bound is then over x0 and the disturbance together.
 
 A request is an :class:`~service.models.UnderapproxRequest` or a plain mapping
 of the same shape (numpy arrays are accepted anywhere a list is).  Errors::
@@ -31,6 +35,7 @@ from .models import (
     Health,
     Job,
     JobCreated,
+    QueryResult,
     ReachSetRequest,
     ReachSetResponse,
     Ready,
@@ -143,6 +148,21 @@ class BaseClient:
         return response.json()
 
     @staticmethod
+    def _candidates(request: Request, plans: Any, simultaneous: bool) -> dict[str, Any]:
+        """``request`` with ``plans`` as its ``input_sequences`` (and ``options.simultaneous`` when off)."""
+        body = dict(_jsonable(request))
+        body.pop("input_sequence", None)
+        body["input_sequences"] = _jsonable(plans)
+        if not simultaneous:
+            body["options"] = {**body.get("options", {}), "simultaneous": False}
+        return body
+
+    @staticmethod
+    def _ranked(answer: UnderapproxResponse) -> list[QueryResult]:
+        """The candidates' results, the largest certified bound first (ties: the lower index)."""
+        return sorted(answer.results, key=lambda r: (-(r.lower_bound or 0.0), r.candidate or 0))
+
+    @staticmethod
     def _deadline(timeout: float | None) -> float | None:
         return None if timeout is None else time.monotonic() + timeout
 
@@ -184,8 +204,18 @@ class Client(BaseClient):
             time.sleep(delay)
 
     def underapprox(self, request: Request) -> UnderapproxResponse:
-        """Solve now (``POST /v1/underapprox``)."""
+        """Solve now (``POST /v1/underapprox``); each x0 a point or a belief ``{"mean", "cov"}``."""
         return UnderapproxResponse.model_validate(self._call("POST", "/v1/underapprox", request))
+
+    def certify_candidates(self, request: Request, plans: Any, *, simultaneous: bool = True) -> list[QueryResult]:
+        """Certify candidate plans (K of N x m) for the request's one x0 in one request, best bound first.
+
+        Each result's ``candidate`` is its index in ``plans``.  With ``simultaneous`` (the default)
+        each is certified at ``1 - (1 - c) / K``, so that the first one, picked *because* its bound is
+        the largest, still holds at confidence c; ``simultaneous=False`` certifies each at c (right
+        only when one candidate was chosen before asking).
+        """
+        return self._ranked(self.underapprox(self._candidates(request, plans, simultaneous)))
 
     def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
         """A certified reach set now (``POST /v1/reach_sets``); plans for its points: :func:`blend_plan`."""
@@ -253,6 +283,11 @@ class AsyncClient(BaseClient):
 
     async def underapprox(self, request: Request) -> UnderapproxResponse:
         return UnderapproxResponse.model_validate(await self._call("POST", "/v1/underapprox", request))
+
+    async def certify_candidates(self, request: Request, plans: Any, *,
+                                 simultaneous: bool = True) -> list[QueryResult]:
+        """:meth:`Client.certify_candidates`: candidate plans for one x0, best certified bound first."""
+        return self._ranked(await self.underapprox(self._candidates(request, plans, simultaneous)))
 
     async def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
         return ReachSetResponse.model_validate(await self._call("POST", "/v1/reach_sets", request))

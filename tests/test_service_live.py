@@ -190,6 +190,31 @@ def test_async_client_concurrent_requests(server: LiveServer) -> None:
     assert all(a.results[0].lower_bound >= 0 for a in answers)
 
 
+def test_candidates_and_beliefs_through_both_clients(server: LiveServer) -> None:
+    """Candidate plans ranked by bound, each equal to its own single-plan answer at 1 - (1 - c)/K;
+    a belief's answer carries its covariance, and a bad one is a 422 naming ``x0.cov``."""
+    plans = [[[-1.0]] * 9 + [[0.77]], [[0.0]] * 10, [[-1.0]] * 5 + [[0.0]] * 5]
+    request = di_request("ftbu", confidence=0.9, seed=3)
+    with Client(server.url, timeout=60) as c:
+        ranked = c.certify_candidates(request, plans)
+        alone = [c.underapprox(di_request("ftbu", confidence=1 - 0.1 / 3, seed=3) | {"input_sequence": U})
+                 .results[0].lower_bound for U in plans]
+        belief = {"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, 0.0025]]}
+        answer = c.underapprox(di_request("chance") | {"x0": belief}).results[0]
+        with pytest.raises(InvalidRequestError) as info:
+            c.underapprox(di_request("chance") | {"x0": {"mean": [0.1, 0.9], "cov": [[1.0, 2.0], [2.0, 1.0]]}})
+    assert [r.lower_bound for r in ranked] == sorted(alone, reverse=True)
+    assert sorted(r.candidate for r in ranked) == [0, 1, 2]            # type: ignore[type-var]
+    assert all(r.lower_bound == alone[r.candidate] for r in ranked)    # type: ignore[index]
+    assert answer.x0 == belief["mean"] and answer.x0_cov == belief["cov"] and 0 < answer.lower_bound < 0.43
+    assert [d["field"] for d in info.value.detail] == ["x0.cov"]
+
+    async def go() -> list:
+        async with AsyncClient(server.url) as ac:
+            return await ac.certify_candidates(request, plans)
+    assert [r.lower_bound for r in asyncio.run(go())] == [r.lower_bound for r in ranked]
+
+
 def test_full_queue_and_auth(tmp_path_factory: pytest.TempPathFactory) -> None:
     with LiveServer(tmp_path_factory.mktemp("full"), workers=1, queue_size=0, token="tok", retry_after_s=1) as s:
         with Client(s.url) as anonymous, pytest.raises(UnauthorizedError):
