@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,6 +14,9 @@ from .model.errors import InvalidProblem
 from .model.problem import Options, Problem, SolveResult, Timing
 from .support.batch import Plans
 
+if TYPE_CHECKING:
+    from .methods.affine import Given
+
 METHODS = ("ftbu", "chance", "dp", "affine")
 
 Progress = Callable[[float], None]
@@ -21,7 +24,7 @@ Progress = Callable[[float], None]
 
 def solve(problem: Problem, x0: Any, method: str = "ftbu", options: Options | None = None,
           input_sequence: np.ndarray | None = None, progress: Progress | None = None,
-          input_sequences: np.ndarray | None = None) -> SolveResult:
+          input_sequences: np.ndarray | None = None, policy: Given | None = None) -> SolveResult:
     """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
 
     An initial state may also be a Gaussian belief (a :class:`~worker.engine.model.belief.Belief` or
@@ -33,7 +36,8 @@ def solve(problem: Problem, x0: Any, method: str = "ftbu", options: Options | No
     With ``input_sequence`` (N x m) the given plan is certified instead of optimized; with
     ``input_sequences`` (K x N x m, one x0) each candidate plan is, one result per candidate
     (``candidate`` = its index), each at confidence ``1 - (1 - c) / K`` when ``options.simultaneous``
-    so that the best of them keeps confidence c.
+    so that the best of them keeps confidence c; with ``policy`` (method ``affine``: a
+    :class:`~worker.engine.methods.affine.Policy` or ``Tracking``) the given closed-loop policy.
     ``progress`` is called with the fraction of initial states (candidates) done.
     """
     options = options or Options()
@@ -60,6 +64,8 @@ def solve(problem: Problem, x0: Any, method: str = "ftbu", options: Options | No
     if given is not None and method in ("dp", "affine"):
         raise InvalidProblem("input_sequence" if input_sequence is not None else "input_sequences",
                              f"only for methods ftbu and chance ({method} computes a policy)")
+    if policy is not None and method != "affine":
+        raise InvalidProblem("policy", "only for method affine (a closed-loop policy to certify)")
     t0 = time.perf_counter()
     if method == "dp":
         from .methods.dp import solve_dp
@@ -67,7 +73,7 @@ def solve(problem: Problem, x0: Any, method: str = "ftbu", options: Options | No
         timing = Timing(precompute_s=pre_s)
     elif method == "affine":
         from .methods.affine import solve_affine
-        results, hit, pre_s = solve_affine(problem, np.array(x0s), options, progress)
+        results, hit, pre_s = solve_affine(problem, np.array(x0s), options, progress, policy)
         grid = None
         timing = Timing(precompute_s=pre_s)
     else:
