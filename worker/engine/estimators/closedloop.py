@@ -1,6 +1,7 @@
 """Compiled simulation of a saturated affine closed loop (numba): hit flags, and the smoothed objective.
 
-The loop is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)``, ``e_k = G_k z_k + ebar_k`` (z standard
+The loop is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j + S_k x_k)`` (S a state feedback: tracking
+controllers), ``e_k = G_k z_k + ebar_k`` (z standard
 normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``, success when every x_{k+1} keeps the interval
 rows of its tube set.  In numpy every step is a dozen array passes over all trajectories;
 here one scalar loop per trajectory does the whole horizon, stops at the first violated row

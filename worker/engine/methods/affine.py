@@ -25,6 +25,12 @@ pull toward the Chebyshev centre for a polytope).  Per initial state:
    gets half the risk (union bound).  Otherwise the open-loop result is returned unchanged
    (K = 0, FTBU's certificate).
 
+A given policy (:func:`given_policy`: innovation form, or a tracking controller
+``u_k = sat(u_ref_k + K_k (x_k - x_ref_k))``) skips steps 1-2: a pilot on its own stream decides
+which certificates run, the saturated Monte Carlo simulating the loop as flown (a tracking
+controller's feedback acts on the state reached) and the joint event using the exact innovation
+form of its unsaturated law (the loops coincide wherever nothing saturates).
+
 The search space and its stages are measured choices: see ``docs/affine.md``.
 """
 
