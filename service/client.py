@@ -147,6 +147,7 @@ class BaseClient:
         body = request.model_dump(mode="json", exclude_none=True) if isinstance(request, BaseModel) \
             else dict(request)
         body.pop("input_sequence", None)
+        body.pop("input_sequences", None)
         return {**body, "method": "affine", "policy": _jsonable(policy)}
 
     @staticmethod
