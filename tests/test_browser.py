@@ -5,6 +5,8 @@ Every request the pages make goes to the service itself (none to another host)."
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -86,15 +88,17 @@ def test_docs_lists_the_operations(visit: Visit, server: LiveServer, tmp_path: P
     assert not visit.failed and not visit.errors, (visit.failed, visit.errors)
 
 
-def _painted(page: Any, selector: str) -> int:
-    """How many pixels of the canvas are not blank (drawn on)."""
-    return int(page.evaluate("""(sel) => {
+def _painted(page: Any, selector: str, reddish: bool = False) -> int:
+    """How many pixels of the canvas are drawn on (``reddish``: of the DP heatmap's or failed runs' hues)."""
+    return int(page.evaluate("""([sel, reddish]) => {
         const c = document.querySelector(sel);
         const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
         let k = 0;
-        for (let i = 3; i < d.length; i += 4) if (d[i] > 0) k++;
+        for (let i = 0; i < d.length; i += 4) {
+            if (d[i + 3] > 0 && (!reddish || d[i] - d[i + 1] > 60)) k++;
+        }
         return k;
-    }""", selector))
+    }""", [selector, reddish]))
 
 
 def _assets(page: Any) -> list[str]:
@@ -102,12 +106,17 @@ def _assets(page: Any) -> list[str]:
         .map((e) => e.getAttribute("src") || e.getAttribute("href"))"""))
 
 
+READY = "document.body.dataset.state === 'ready'"
+SCREENSHOT = os.environ.get("PLAYGROUND_SCREENSHOT")
+"""Where to copy the playground's screenshot too (docs/images/playground.png is made this way)."""
+
+
 def test_playground_deep_link_runs_and_draws(visit: Visit, server: LiveServer, tmp_path: Path) -> None:
     page = visit.page
     response = page.goto(server.url + "/playground?example=double_integrator&run=1")
     assert response is not None and response.headers["content-type"].startswith("text/html")
     page.wait_for_function("document.querySelector('#lower-bound').textContent !== ''", timeout=60_000)
-    page.wait_for_function("document.body.dataset.state === 'ready'", timeout=60_000)
+    page.wait_for_function(READY, timeout=60_000)
     bound = float(page.inner_text("#lower-bound"))
     assert 0.0 < bound < 1.0
     estimate = float(page.inner_text("#estimate"))
@@ -117,8 +126,42 @@ def test_playground_deep_link_runs_and_draws(visit: Visit, server: LiveServer, t
     assert " of 300 safe" in runs, runs
     assert _painted(page, "#plot") > 20_000 and _painted(page, "#inputs") > 1_000
     assert page.inner_text("#error") == ""
+    page.select_option("#reach-method", "chance")     # a reach set with Boole's bound: quick
+    page.click("#reach")
+    page.wait_for_function("document.querySelector('#reach-info').textContent !== ''", timeout=90_000)
+    page.wait_for_function(READY, timeout=10_000)
+    assert page.inner_text("#reach-info").startswith("ok: 24 certified vertices"), page.inner_text("#reach-info")
+    assert page.inner_text("#error") == ""
     page.screenshot(path=str(tmp_path / "playground.png"), full_page=True)
+    if SCREENSHOT:
+        shutil.copy(tmp_path / "playground.png", SCREENSHOT)
     for asset in _assets(page):      # every script and style is the service's own
         assert asset.startswith("/") or asset.startswith("data:"), asset
     assert not visit.foreign(), visit.foreign()
     assert not visit.failed and not visit.errors, (visit.failed, visit.errors)
+
+
+def test_playground_shows_the_dp_value_and_the_apis_errors(visit: Visit, server: LiveServer) -> None:
+    page = visit.page
+    page.goto(server.url + "/playground?example=double_integrator")
+    page.wait_for_function(READY, timeout=60_000)
+    assert _painted(page, "#plot", reddish=True) < 1_000     # the x0 marker only
+    page.select_option("#method", "dp")
+    page.click("#run")
+    page.wait_for_function("document.querySelector('#status').textContent !== ''", timeout=60_000)
+    page.wait_for_function(READY, timeout=10_000)
+    assert page.inner_text("#lower-bound") == ""             # a DP grid value is not a certified bound
+    assert 0.3 < float(page.inner_text("#estimate").split()[0]) < 0.7
+    assert _painted(page, "#plot", reddish=True) > 50_000    # the heatmap covers much of the safe set
+    request = json.loads(page.input_value("#request"))
+    request["horizon"] = 0
+    page.click("summary")
+    page.fill("#request", json.dumps(request))
+    page.click("#apply")
+    page.select_option("#method", "ftbu")
+    page.click("#run")
+    page.wait_for_function("document.querySelector('#error').textContent !== ''", timeout=30_000)
+    error = page.inner_text("#error")
+    assert error.startswith("422 validation_error") and "horizon" in error, error
+    assert page.inner_text("#lower-bound") == ""
+    assert not visit.foreign() and not visit.errors, (visit.foreign(), visit.errors)

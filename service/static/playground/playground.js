@@ -205,7 +205,7 @@ function polygon(ctx, t, poly, fill, stroke) {
   poly.forEach((p, i) => { const [x, y] = t.px(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
   ctx.closePath();
   if (fill) { ctx.fillStyle = fill; ctx.fill(); }
-  if (stroke) { ctx.strokeStyle = stroke; ctx.lineWidth = 1.5; ctx.stroke(); }
+  if (stroke) { ctx.strokeStyle = stroke; ctx.lineWidth = 2; ctx.stroke(); }
 }
 
 function path(ctx, t, pts, color, width) {
@@ -218,7 +218,7 @@ function path(ctx, t, pts, color, width) {
 
 function heat(v) {   // 0 -> pale yellow, 1 -> dark red
   const r = Math.round(255 - 90 * v), g = Math.round(245 - 215 * v), b = Math.round(200 - 170 * v);
-  return `rgba(${r},${g},${b},0.85)`;
+  return `rgba(${r},${g},${b},0.7)`;
 }
 
 function drawHeatmap(ctx, t) {
@@ -247,14 +247,17 @@ function axes(ctx, t, box, labels) {
   for (let k = 0; k <= 4; k++) {
     const a = box[0] + (k / 4) * (box[1] - box[0]), b = box[2] + (k / 4) * (box[3] - box[2]);
     const [xa, ya] = t.px([a, box[2]]), [xb, yb] = t.px([box[0], b]);
-    ctx.fillText(tick(a), xa - 12, ya + 15);
-    ctx.fillText(tick(b), xb - 42, yb + 4);
+    ctx.fillText(tick(a, box[1] - box[0]), xa - 12, ya + 15);
+    ctx.fillText(tick(b, box[3] - box[2]), xb - 42, yb + 4);
   }
   ctx.fillText(labels[0], ctx.canvas.width / 2, ctx.canvas.height - 6);
   ctx.fillText(labels[1], 6, 16);
 }
 
-function tick(v) { return Math.abs(v) >= 100 || (Math.abs(v) < 0.01 && v !== 0) ? v.toExponential(1) : v.toFixed(2); }
+function tick(v, span) {
+  if (Math.abs(v) < 1e-9 * span) return "0";
+  return Math.abs(v) >= 1000 || Math.abs(v) < 0.01 ? v.toExponential(1) : v.toPrecision(3);
+}
 
 function draw() {
   const canvas = $("plot"), ctx = canvas.getContext("2d");
@@ -375,7 +378,7 @@ async function reachSet() {
   try {
     const [dx, dy] = state.dims;
     if (dx === dy) throw new Error("pick two different coordinates for the reach set");
-    const body = {...problemFields(state.request), kind: "reach_set", method: "ftbu",
+    const body = {...problemFields(state.request), kind: "reach_set", method: $("reach-method").value,
                   threshold: Number($("threshold").value), directions: 24};
     const fixed = x0().map((_, i) => i).filter((i) => i !== dx && i !== dy);
     if (fixed.length) body.slice = {E: fixed.map((i) => x0().map((_, j) => (j === i ? 1 : 0))), f: fixed.map((i) => x0()[i])};
@@ -423,7 +426,9 @@ async function start() {
   const params = new URLSearchParams(location.search);
   try {
     const [spec, examples] = await Promise.all([api("GET", "/openapi.json"), api("GET", "/playground/examples")]);
-    const methods = spec.components.schemas.UnderapproxRequest.properties.method.enum;
+    const methods = spec.components.schemas.UnderapproxRequest.properties.method.enum;   // the API's own lists
+    const reachMethods = spec.components.schemas.ReachSetRequest.properties.method.enum;
+    $("reach-method").replaceChildren(...reachMethods.map((m) => new Option(m, m)));
     $("method").replaceChildren(...methods.map((m) => new Option(m, m)));
     state.examples = examples.examples;
     $("example").replaceChildren(...Object.keys(state.examples).map((k) => new Option(k.replace(/_/g, " "), k)));
