@@ -400,13 +400,13 @@ def _mb(n: float) -> str:
 def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
     batch = q.batch
-    memory = needs(q.problem, q.method, q.options, batch)
+    memory = needs(q.problem, q.method, q.options, batch, q.beliefs)
     total = sum(nd.bytes for nd in memory)
     if total > lim.worker_memory_mb * 2**20:
         parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
         e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
                 f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
-    _check_answer(e, result_bytes(q.problem, q.method, q.options, batch), lim)
+    _check_answer(e, result_bytes(q.problem, q.method, q.options, batch, q.beliefs), lim)
 
 
 def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+import worker.engine.methods.ftbu as ftbu
 from tests import exact
 from worker import Box, Laplace, Options, Problem, System, solve
 from worker.engine.model.belief import Belief
@@ -66,6 +67,17 @@ def test_belief_sampled_path_coverage() -> None:
     start = exact.GaussianStart(x0, np.array([0.15]))
     c = exact.coverage(case, start, U, 0.9, 10, options={"tolerance": 1e-2})
     assert c.passed and c.sources == {"clopper_pearson"}
+
+
+def test_belief_past_the_prioritized_rows_is_sampled(monkeypatch: pytest.MonkeyPatch) -> None:
+    """More stacked rows than the prioritized estimator takes: the time-ordered recursion starts from a
+    point, so a belief goes to the sampled path (x0 drawn per trajectory), still below the truth."""
+    monkeypatch.setattr(ftbu, "MAX_ROWS", 20)          # the belief case has 3 + 30 rows
+    case, start, U = exact.belief_case()
+    belief = Belief(start.mean, np.diag(start.std ** 2))
+    r = solve(case.problem(), belief, "ftbu", Options(confidence=0.99, tolerance=1e-2), input_sequence=U).results[0]
+    truth = case.belief_truth(start.mean, start.std, U)
+    assert r.bound_source == "clopper_pearson" and truth - 0.05 < float(r.lower_bound) <= truth  # type: ignore[arg-type]
 
 
 def test_tiny_belief_agrees_with_the_point() -> None:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .engine.methods.affine import Given, given_policy
-from .engine.model.belief import InitialState, initial_states
+from .engine.model.belief import Belief, InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
@@ -60,6 +60,11 @@ class Query:
     def batch(self) -> int:
         """How many results the query gives: one per initial state, or per candidate plan."""
         return len(self.x0) if self.input_sequences is None else len(self.input_sequences)
+
+    @property
+    def beliefs(self) -> bool:
+        """Whether any initial state is a Gaussian belief."""
+        return any(isinstance(x, Belief) for x in self.x0)
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
@@ -146,7 +151,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch))
+    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch, q.beliefs))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 

@@ -87,10 +87,20 @@ def precompute_bytes(problem: Problem) -> int:
     return FLOAT * (steps + means + 2 * rows + packed + covariance)
 
 
-def needs(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
-    """The memory ``method`` asks for, largest first ([] for a method with no estimator)."""
+def needs(problem: Problem, method: str, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
+    """The memory ``method`` asks for, largest first ([] for a method with no estimator); ``beliefs``:
+    some initial states are Gaussian beliefs (past the prioritized estimator's rows they are sampled)."""
     fn = ESTIMATORS.get(method)
-    return sorted(fn(problem, options, batch), key=lambda nd: -nd.bytes) if fn is not None else []
+    out = fn(problem, options, batch) if fn is not None else []
+    if beliefs and method == "ftbu":
+        from ..estimators.dense import MAX_ROWS
+        from ..model.disturbances import Gaussian
+        rows = sum(tube_rows(problem)) + (0 if problem.initial_set is None else
+                                          intervals_of(problem.initial_set).C.shape[0])
+        if isinstance(problem.system.disturbance, Gaussian) and rows > MAX_ROWS:
+            out = out + [Need("x0", f"a belief with more than {MAX_ROWS} stacked rows is sampled: " + nd.what,
+                              nd.bytes) for nd in _sampled(problem)]
+    return sorted(out, key=lambda nd: -nd.bytes)
 
 
 @estimator("chance")
@@ -149,9 +159,11 @@ def _dp(problem: Problem, options: Options, batch: int) -> list[Need]:
                  plan(problem, options).nbytes)]
 
 
-def result_bytes(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
-    """The response's size as JSON: per initial state its input sequence, and the DP value function."""
-    per = _RESULT_FIXED + JSON_NUMBER_BYTES * (problem.n + problem.horizon * problem.m)
+def result_bytes(problem: Problem, method: str, options: Options, batch: int,
+                 beliefs: bool = False) -> list[Need]:
+    """The response's size as JSON: per initial state its input sequence (and a belief's covariance),
+    and the DP value function."""
+    per = _RESULT_FIXED + JSON_NUMBER_BYTES * (problem.n * (1 + problem.n * beliefs) + problem.horizon * problem.m)
     out = [Need("x0", "the results (one input sequence of horizon x m numbers per initial state)", batch * per)]
     if method == "affine":
         feedback = JSON_NUMBER_BYTES * problem.horizon ** 2 * problem.m * problem.n
