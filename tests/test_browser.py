@@ -135,8 +135,10 @@ def test_playground_deep_link_runs_and_draws(visit: Visit, server: LiveServer, t
     page.screenshot(path=str(tmp_path / "playground.png"), full_page=True)
     if SCREENSHOT:
         shutil.copy(tmp_path / "playground.png", SCREENSHOT)
-    for asset in _assets(page):      # every script and style is the service's own
-        assert asset.startswith("/") or asset.startswith("data:"), asset
+    assets = _assets(page)
+    assert {"/static/playground/playground.js", "/static/playground/playground.css"} <= set(assets)
+    for asset in assets:             # every script, style and icon is the service's own
+        assert asset.startswith("/") and visit.context.request.get(server.url + asset).ok, asset
     assert not visit.foreign(), visit.foreign()
     assert not visit.failed and not visit.errors, (visit.failed, visit.errors)
 
