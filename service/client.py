@@ -41,6 +41,8 @@ from .models import (
     Ready,
     RegisteredSystem,
     SystemSpec,
+    TrajectoriesRequest,
+    TrajectoriesResponse,
     UnderapproxRequest,
     UnderapproxResponse,
 )
@@ -236,6 +238,10 @@ class Client(BaseClient):
         """A certified reach set now (``POST /v1/reach_sets``); plans for its points: :func:`blend_plan`."""
         return ReachSetResponse.model_validate(self._call("POST", "/v1/reach_sets", request))
 
+    def trajectories(self, request: TrajectoriesRequest | Mapping[str, Any]) -> TrajectoriesResponse:
+        """Sampled runs of a plan or policy, marked safe or failed (``POST /v1/trajectories``): pictures."""
+        return TrajectoriesResponse.model_validate(self._call("POST", "/v1/trajectories", request))
+
     def submit_job(self, request: Request) -> JobCreated:
         """Queue a job (``POST /v1/jobs``)."""
         return JobCreated.model_validate(self._call("POST", "/v1/jobs", request))
@@ -309,6 +315,9 @@ class AsyncClient(BaseClient):
 
     async def reach_set(self, request: ReachSetRequest | Mapping[str, Any]) -> ReachSetResponse:
         return ReachSetResponse.model_validate(await self._call("POST", "/v1/reach_sets", request))
+
+    async def trajectories(self, request: TrajectoriesRequest | Mapping[str, Any]) -> TrajectoriesResponse:
+        return TrajectoriesResponse.model_validate(await self._call("POST", "/v1/trajectories", request))
 
     async def submit_job(self, request: Request) -> JobCreated:
         return JobCreated.model_validate(await self._call("POST", "/v1/jobs", request))

@@ -13,8 +13,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.client import Client
 from service.settings import Settings
-from tests.service_support import DI, InlineExecutor
+from tests.service_support import DI, InlineExecutor, LiveServer
 from worker.engine.estimators.montecarlo import monte_carlo
 from worker.engine.methods.affine import Policy, closed_loop_monte_carlo, open_loop
 from worker.engine.model.reference import X1, double_integrator
@@ -109,3 +110,17 @@ def test_endpoint_names_the_field_at_fault(client: TestClient) -> None:
     assert _fields(client.post("/v1/trajectories", json=_body(input_sequence=None, policy=short))) == [
         "policy.offsets"]
     assert client.post("/v1/trajectories", json=_body(input_sequence=None, policy=policy)).status_code == 200
+
+
+def test_live_runs_of_a_certified_plan_agree_with_its_numbers(tmp_path: Path) -> None:
+    """Through a real server and the client: the plan ftbu certifies, simulated by a worker."""
+    with LiveServer(tmp_path, workers=1) as server, Client(server.url, timeout=60) as client:
+        result = client.underapprox(DI).results[0]
+        body = {k: v for k, v in DI.items() if k != "method"} | {"input_sequence": result.input_sequence,
+                                                                  "samples": 2000, "seed": 9}
+        runs = client.trajectories(body)
+    assert runs.coordinates == [0, 1] and len(runs.trajectories) == 2000 and len(runs.safe) == 2000
+    assert result.lower_bound is not None and result.estimate is not None
+    assert _within(runs.safe_fraction, result.estimate, 2000)
+    assert result.lower_bound <= runs.safe_fraction + 4.5 * np.sqrt(0.25 / 2000)
+    assert runs.timing.total_s >= runs.timing.simulate_s > 0
