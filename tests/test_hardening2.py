@@ -14,11 +14,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
+import numpy as np
 import psutil
 import pytest
 
 from service.offload import decode
 from tests.service_support import ROOT, LiveServer, ServerProcess, di_request, free_port
+from worker.engine.model.reference import as_request, cwh, double_integrator
+from worker.engine.model.sets import Polytope
+from worker.engine.reach import coordinate_slice
 
 
 @pytest.fixture(scope="module")
@@ -194,3 +198,55 @@ def test_7_a_body_that_is_not_json_is_415(live: httpx.Client, kind: str) -> None
     r = _post(live, json.dumps(di_request("chance")), kind)
     assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
     assert _post(live, json.dumps(di_request("chance")), "application/json; charset=utf-8").status_code == 200
+
+
+# --- 3, 4, 8, 9: inputs that answered 500, a scale refused as empty, vertices just outside S ------------
+
+
+def test_3_an_affine_batch_under_a_tight_limit_answers(live: httpx.Client) -> None:
+    """256 x0 with time_limit_s 1: each x0's share ran out before its open-loop plan, then a 500."""
+    rng = np.random.default_rng(0)
+    body = di_request("affine", time_limit_s=1.0) | {"x0": rng.uniform(-0.8, 0.8, (256, 2)).tolist()}
+    r = live.post("/v1/underapprox", json=body)
+    assert r.status_code == 200, r.text[:300]
+    results = r.json()["results"]
+    assert len(results) == 256 and {q["status"] for q in results} <= {"optimal", "time_limit"}
+    assert all(q["lower_bound"] is None or 0.0 <= q["lower_bound"] <= 1.0 for q in results)
+
+
+def test_4_a_reach_set_in_a_safe_set_unbounded_everywhere_answers(live: httpx.Client) -> None:
+    body = as_request(double_integrator(), [0.0, 0.0], method="chance")
+    del body["x0"]
+    body["safe_set"] = {"lower": [None, None], "upper": [None, None]}
+    r = live.post("/v1/reach_sets", json=body | {"threshold": 0.5, "directions": 6})
+    assert r.status_code in (200, 422), r.text[:300]
+
+
+def test_8_a_badly_scaled_polytope_is_the_set_it_describes(live: httpx.Client) -> None:
+    """|x1| <= 1, |x2| <= 1 written with rows of 1e300: refused as empty."""
+    body = di_request("chance")
+    big = 1e300
+    body["safe_set"] = {"H": [[big, 0.0], [-big, 0.0], [0.0, big], [0.0, -big]], "g": [big] * 4}
+    r = live.post("/v1/underapprox", json=body)
+    plain = live.post("/v1/underapprox", json=di_request("chance")).json()["results"][0]["lower_bound"]
+    assert r.status_code == 200, r.text[:300]
+    assert r.json()["results"][0]["lower_bound"] == pytest.approx(plain, abs=0.02)
+    tiny = Polytope(np.array([[1e-300, 0.0], [-1e-300, 0.0]]), np.array([1e-300, 1e-300]))
+    assert tiny.bounding_box().upper[0] == 1.0 and not tiny.is_empty()     # the scaling is exact
+
+
+def test_9_reach_set_vertices_satisfy_the_safe_set_exactly(live: httpx.Client) -> None:
+    """CWH, theta 0.8, vx = vy = 0, 20 directions: 3 vertices lay outside S by 3e-17 to 1.1e-16."""
+    E, f = coordinate_slice(4, {2: 0.0, 3: 0.0})
+    body = as_request(cwh(), [0.0] * 4, method="chance")
+    del body["x0"]
+    body |= {"threshold": 0.8, "directions": 20, "slice": {"E": E.tolist(), "f": f.tolist()}}
+    r = live.post("/v1/reach_sets", json=body)
+    assert r.status_code == 200, r.text[:300]
+    H, g = np.array(body["safe_set"]["H"]), np.array(body["safe_set"]["g"])
+    vertices = [v["x0"] for v in r.json()["vertices"]]
+    assert len(vertices) >= 10
+    for x in vertices:
+        assert np.all(H @ np.array(x) <= g)                                   # numpy's order
+        assert all(sum(h * v for h, v in zip(row, x, strict=True)) <= b      # and left to right
+                   for row, b in zip(body["safe_set"]["H"], body["safe_set"]["g"], strict=True))

@@ -261,6 +261,8 @@ def _pull_inside(problem: Problem, fr: Frame, y: np.ndarray) -> np.ndarray:
 
 # --- rays ------------------------------------------------------------------------------------------
 
+_EPS = float(np.finfo(float).eps)
+
 
 def _ray_length(problem: Problem, x: np.ndarray, d: np.ndarray) -> float:
     """The largest t with x + t d in S (inf when S does not bound the ray)."""
@@ -268,12 +270,22 @@ def _ray_length(problem: Problem, x: np.ndarray, d: np.ndarray) -> float:
     if S is None:
         return np.inf
     P = S.as_polytope()
+    if P.H.shape[0] == 0:            # no finite side (a box unbounded everywhere)
+        return np.inf
     hd = P.H @ d
     slack = P.g - P.H @ x
     up = hd > 1e-14 * (1.0 + np.abs(P.H).max())
     if not up.any():
         return np.inf
-    return float(max(0.0, np.min(slack[up] / hd[up])))
+    length = float(max(0.0, np.min(slack[up] / hd[up])))
+    # the end point as the rays compute it, x + t d, inside S with a margin for the rounding of H y
+    # (so a client's own check H y <= g holds exactly, whatever its order of summation)
+    for k in range(60):
+        y = x + length * d
+        if np.all(P.H @ y <= P.g - 8 * _EPS * (np.abs(P.H) @ np.abs(y) + np.abs(P.g))):
+            break
+        length *= 1.0 - _EPS * 2.0 ** k
+    return length
 
 
 @dataclass

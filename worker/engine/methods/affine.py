@@ -459,6 +459,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     budget = max(deadline - t_start, 0.0)
     sub = dataclasses.replace(options, time_limit_s=max(_FTBU_SHARE * budget, 1e-3), mc_samples=0)
     ol = solve_open_loop(problem, x0[None, :], "ftbu", sub)[0][0]
+    if ol.input_sequence is None or np.size(ol.input_sequence) == 0:   # its share of the time ran out first
+        ol.message = "no open-loop plan within this initial state's share of the time limit"
+        return ol
     U = np.asarray(ol.input_sequence, float)
     ol.policy = open_loop(U, problem.n).as_dict()
     ol.message = f"open-loop FTBU plan (K = 0), certificate: {ol.bound_source}"

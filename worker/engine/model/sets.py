@@ -66,7 +66,12 @@ class Box:
 
 @dataclass(frozen=True, eq=False)
 class Polytope:
-    """The H-polytope ``H x <= g`` (possibly unbounded, e.g. a slab)."""
+    """The H-polytope ``H x <= g`` (possibly unbounded, e.g. a slab).
+
+    Each row is scaled by a power of two (exactly: the set is unchanged) so that its largest entry
+    is in [0.5, 1): a row given as ``[1e300, 0] x <= 1e300`` is ``|x1| <= 1`` to the emptiness LP,
+    the bounding box and every check after them, not a row of numbers near overflow.
+    """
 
     H: np.ndarray
     g: np.ndarray
@@ -81,6 +86,9 @@ class Polytope:
             raise InvalidProblem("H", "H must be a q x n matrix and g a vector of length q")
         if not (np.isfinite(H).all() and not np.isnan(g).any()):
             raise InvalidProblem("H" if not np.isfinite(H).all() else "g", "H must be finite and g not NaN")
+        if H.size:
+            _, exp = np.frexp(np.max(np.abs(H), axis=1))       # 0 for a zero row: left as it is
+            H, g = np.ldexp(H, -exp[:, None]), np.ldexp(g, -exp)
         object.__setattr__(self, "H", H)
         object.__setattr__(self, "g", g)
 
