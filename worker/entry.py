@@ -152,11 +152,14 @@ def _reserve_memory(q: Query) -> None:
 
 
 def initialize() -> None:
-    """Worker initializer: import the engines and load their compiled kernels now (a tiny solve),
-    rather than on the first query (measured: a cold first query ~180 ms, a warm one ~15 ms)."""
+    """Worker initializer: import the engines and load (or, after an install, compile) every method's
+    kernels now with one tiny query each, so that a worker is warm before ``/readyz`` says ready
+    (measured: a cold first query 2.2 s after an install, 0.2-1.2 s with numba's disk cache)."""
     for name in ENGINE_MODULES:
         importlib.import_module(name)
-    warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
-                                                                    "cov": [[0.01]]})),
-                   1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
-    solve(warm, np.zeros(1), "ftbu", Options(seed=0))
+    gaussian = disturbance_from_spec({"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]})
+    square = Box(np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    warm = Problem(System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], gaussian), 2,
+                   Box(np.array([-1.0]), np.array([1.0])), (square, square))
+    for method in ("ftbu", "chance", "dp", "affine"):
+        solve(warm, np.zeros(2), method, Options(seed=0))
