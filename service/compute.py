@@ -65,7 +65,7 @@ class Compute:
                 task = self.executor.submit(playground_tasks.trajectories, payload, timeout=timeout, task_id=task_id,
                                             on_start=on_start, on_progress=on_progress)
             elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
-                    and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
+                    and isinstance(payload["x0"][0], list | dict):   # a large batch (points or beliefs): per worker
                 task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
             else:
                 task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,

@@ -215,6 +215,20 @@ def test_candidates_and_beliefs_through_both_clients(server: LiveServer) -> None
     assert [r.lower_bound for r in asyncio.run(go())] == [r.lower_bound for r in ranked]
 
 
+def test_a_large_batch_of_beliefs_is_split_in_order(server: LiveServer) -> None:
+    """64 beliefs go out in parts to the two workers like points do, and come back in request order."""
+    from worker import solve
+    from worker.engine.model.reference import double_integrator
+    beliefs = [{"mean": [0.05 * (k % 8) - 0.2, 0.9 - 0.1 * (k // 8)], "cov": [[0.01, 0.0], [0.0, 0.001 * (1 + k % 3)]]}
+               for k in range(64)]
+    r = httpx.post(server.url + "/v1/underapprox", json=di_request("chance") | {"x0": beliefs}, timeout=120)
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert [(res["x0"], res["x0_cov"]) for res in results] == [(b["mean"], b["cov"]) for b in beliefs]
+    alone = solve(double_integrator(), beliefs[::21], "chance").results     # Boole's bound is deterministic
+    assert [res["lower_bound"] for res in results[::21]] == pytest.approx([a.lower_bound for a in alone], abs=1e-12)
+
+
 def test_full_queue_and_auth(tmp_path_factory: pytest.TempPathFactory) -> None:
     with LiveServer(tmp_path_factory.mktemp("full"), workers=1, queue_size=0, token="tok", retry_after_s=1) as s:
         with Client(s.url) as anonymous, pytest.raises(UnauthorizedError):
