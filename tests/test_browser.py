@@ -167,3 +167,13 @@ def test_playground_shows_the_dp_value_and_the_apis_errors(visit: Visit, server:
     assert error.startswith("422 validation_error") and "horizon" in error, error
     assert page.inner_text("#lower-bound") == ""
     assert not visit.foreign() and not visit.errors, (visit.foreign(), visit.errors)
+
+
+def test_playground_cancels_a_long_job(visit: Visit, server: LiveServer) -> None:
+    page = visit.page
+    page.goto(server.url + "/playground?example=chain&method=affine&run=1")     # 40 states: seconds of work
+    page.wait_for_selector("#cancel", state="visible", timeout=30_000)
+    page.click("#cancel")
+    page.wait_for_function("document.querySelector('#error').textContent !== ''", timeout=60_000)
+    assert page.inner_text("#error").startswith("cancelled"), page.inner_text("#error")
+    assert page.inner_text("#lower-bound") == "" and page.locator("#progress-row").is_hidden()

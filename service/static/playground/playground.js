@@ -9,7 +9,7 @@ const COLORS = {safe: "#d8ecd8", safeEdge: "#3a7d3a", target: "rgba(40,110,220,0
                 reach: "rgba(150,60,200,0.28)", reachEdge: "#8a2fc0", ok: "rgba(30,140,60,0.28)",
                 bad: "rgba(210,40,40,0.45)", nominal: "#111", x0: "#e08000"};
 
-const state = {examples: {}, request: null, dims: [0, 1], result: null, runs: null, reach: null, value: null,
+const state = {examples: {}, job: null, request: null, dims: [0, 1], result: null, runs: null, reach: null, value: null,
                view: null};
 
 class ApiError extends Error {
@@ -34,9 +34,10 @@ async function api(method, path, body) {
 
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
-// A job with progress: submit, poll until it ends, return its result.
+// A job with progress: submit, poll until it ends, return its result (Cancel: DELETE the job).
 async function runJob(body, what) {
   const created = await api("POST", "/v1/jobs", body);
+  state.job = created.id;
   showProgress(0, `${what}: queued`);
   for (let wait = 50; ; wait = Math.min(wait * 1.5, 500)) {
     const job = await api("GET", `/v1/jobs/${created.id}`);
@@ -51,6 +52,7 @@ async function runJob(body, what) {
 
 function showProgress(fraction, text) {
   $("progress-row").hidden = fraction === null;
+  if (fraction === null) state.job = null;
   $("progress").value = fraction || 0;
   $("progress-text").textContent = text || "";
 }
@@ -464,6 +466,10 @@ async function start() {
     state.reach = reach;
     writeRequest();
     draw();
+  });
+  $("access").addEventListener("submit", (ev) => ev.preventDefault());
+  $("cancel").addEventListener("click", () => {
+    if (state.job) api("DELETE", `/v1/jobs/${state.job}`).catch(showError);
   });
   $("run").addEventListener("click", run);
   $("reach").addEventListener("click", reachSet);
