@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .engine.methods.affine import Given, given_policy
-from .engine.model.belief import InitialState, initial_states
+from .engine.model.belief import Belief, InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
@@ -60,6 +60,11 @@ class Query:
     def batch(self) -> int:
         """How many results the query gives: one per initial state, or per candidate plan."""
         return len(self.x0) if self.input_sequences is None else len(self.input_sequences)
+
+    @property
+    def beliefs(self) -> bool:
+        """Whether any initial state is a Gaussian belief."""
+        return any(isinstance(x, Belief) for x in self.x0)
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
@@ -146,17 +151,20 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch))
+    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch, q.beliefs))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
 
 def initialize() -> None:
-    """Worker initializer: import the engines and load their compiled kernels now (a tiny solve),
-    rather than on the first query (measured: a cold first query ~180 ms, a warm one ~15 ms)."""
+    """Worker initializer: import the engines and load (or, after an install, compile) every method's
+    kernels now with one tiny query each, so that a worker is warm before ``/readyz`` says ready
+    (measured: a cold first query 2.2 s after an install, 0.2-1.2 s with numba's disk cache)."""
     for name in ENGINE_MODULES:
         importlib.import_module(name)
-    warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
-                                                                    "cov": [[0.01]]})),
-                   1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
-    solve(warm, np.zeros(1), "ftbu", Options(seed=0))
+    gaussian = disturbance_from_spec({"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]})
+    square = Box(np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    warm = Problem(System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], gaussian), 2,
+                   Box(np.array([-1.0]), np.array([1.0])), (square, square))
+    for method in ("ftbu", "chance", "dp", "affine"):
+        solve(warm, np.zeros(2), method, Options(seed=0))

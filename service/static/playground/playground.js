@@ -9,7 +9,7 @@ const COLORS = {safe: "#d8ecd8", safeEdge: "#3a7d3a", target: "rgba(40,110,220,0
                 reach: "rgba(150,60,200,0.28)", reachEdge: "#8a2fc0", ok: "rgba(30,140,60,0.28)",
                 bad: "rgba(210,40,40,0.45)", nominal: "#111", x0: "#e08000"};
 
-const state = {examples: {}, request: null, dims: [0, 1], result: null, runs: null, reach: null, value: null,
+const state = {examples: {}, job: null, request: null, dims: [0, 1], result: null, runs: null, reach: null, value: null,
                view: null};
 
 class ApiError extends Error {
@@ -34,9 +34,10 @@ async function api(method, path, body) {
 
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
-// A job with progress: submit, poll until it ends, return its result.
+// A job with progress: submit, poll until it ends, return its result (Cancel: DELETE the job).
 async function runJob(body, what) {
   const created = await api("POST", "/v1/jobs", body);
+  state.job = created.id;
   showProgress(0, `${what}: queued`);
   for (let wait = 50; ; wait = Math.min(wait * 1.5, 500)) {
     const job = await api("GET", `/v1/jobs/${created.id}`);
@@ -51,6 +52,7 @@ async function runJob(body, what) {
 
 function showProgress(fraction, text) {
   $("progress-row").hidden = fraction === null;
+  if (fraction === null) state.job = null;
   $("progress").value = fraction || 0;
   $("progress-text").textContent = text || "";
 }
@@ -205,7 +207,7 @@ function polygon(ctx, t, poly, fill, stroke) {
   poly.forEach((p, i) => { const [x, y] = t.px(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
   ctx.closePath();
   if (fill) { ctx.fillStyle = fill; ctx.fill(); }
-  if (stroke) { ctx.strokeStyle = stroke; ctx.lineWidth = 1.5; ctx.stroke(); }
+  if (stroke) { ctx.strokeStyle = stroke; ctx.lineWidth = 2; ctx.stroke(); }
 }
 
 function path(ctx, t, pts, color, width) {
@@ -218,7 +220,7 @@ function path(ctx, t, pts, color, width) {
 
 function heat(v) {   // 0 -> pale yellow, 1 -> dark red
   const r = Math.round(255 - 90 * v), g = Math.round(245 - 215 * v), b = Math.round(200 - 170 * v);
-  return `rgba(${r},${g},${b},0.85)`;
+  return `rgba(${r},${g},${b},0.7)`;
 }
 
 function drawHeatmap(ctx, t) {
@@ -247,14 +249,17 @@ function axes(ctx, t, box, labels) {
   for (let k = 0; k <= 4; k++) {
     const a = box[0] + (k / 4) * (box[1] - box[0]), b = box[2] + (k / 4) * (box[3] - box[2]);
     const [xa, ya] = t.px([a, box[2]]), [xb, yb] = t.px([box[0], b]);
-    ctx.fillText(tick(a), xa - 12, ya + 15);
-    ctx.fillText(tick(b), xb - 42, yb + 4);
+    ctx.fillText(tick(a, box[1] - box[0]), xa - 12, ya + 15);
+    ctx.fillText(tick(b, box[3] - box[2]), xb - 42, yb + 4);
   }
   ctx.fillText(labels[0], ctx.canvas.width / 2, ctx.canvas.height - 6);
   ctx.fillText(labels[1], 6, 16);
 }
 
-function tick(v) { return Math.abs(v) >= 100 || (Math.abs(v) < 0.01 && v !== 0) ? v.toExponential(1) : v.toFixed(2); }
+function tick(v, span) {
+  if (Math.abs(v) < 1e-9 * span) return "0";
+  return Math.abs(v) >= 1000 || Math.abs(v) < 0.01 ? v.toExponential(1) : v.toPrecision(3);
+}
 
 function draw() {
   const canvas = $("plot"), ctx = canvas.getContext("2d");
@@ -375,7 +380,7 @@ async function reachSet() {
   try {
     const [dx, dy] = state.dims;
     if (dx === dy) throw new Error("pick two different coordinates for the reach set");
-    const body = {...problemFields(state.request), kind: "reach_set", method: "ftbu",
+    const body = {...problemFields(state.request), kind: "reach_set", method: $("reach-method").value,
                   threshold: Number($("threshold").value), directions: 24};
     const fixed = x0().map((_, i) => i).filter((i) => i !== dx && i !== dy);
     if (fixed.length) body.slice = {E: fixed.map((i) => x0().map((_, j) => (j === i ? 1 : 0))), f: fixed.map((i) => x0()[i])};
@@ -423,7 +428,9 @@ async function start() {
   const params = new URLSearchParams(location.search);
   try {
     const [spec, examples] = await Promise.all([api("GET", "/openapi.json"), api("GET", "/playground/examples")]);
-    const methods = spec.components.schemas.UnderapproxRequest.properties.method.enum;
+    const methods = spec.components.schemas.UnderapproxRequest.properties.method.enum;   // the API's own lists
+    const reachMethods = spec.components.schemas.ReachSetRequest.properties.method.enum;
+    $("reach-method").replaceChildren(...reachMethods.map((m) => new Option(m, m)));
     $("method").replaceChildren(...methods.map((m) => new Option(m, m)));
     state.examples = examples.examples;
     $("example").replaceChildren(...Object.keys(state.examples).map((k) => new Option(k.replace(/_/g, " "), k)));
@@ -459,6 +466,10 @@ async function start() {
     state.reach = reach;
     writeRequest();
     draw();
+  });
+  $("access").addEventListener("submit", (ev) => ev.preventDefault());
+  $("cancel").addEventListener("click", () => {
+    if (state.job) api("DELETE", `/v1/jobs/${state.job}`).catch(showError);
   });
   $("run").addEventListener("click", run);
   $("reach").addEventListener("click", reachSet);

@@ -25,6 +25,12 @@ pull toward the Chebyshev centre for a polytope).  Per initial state:
    gets half the risk (union bound).  Otherwise the open-loop result is returned unchanged
    (K = 0, FTBU's certificate).
 
+A given policy (:func:`given_policy`: innovation form, or a tracking controller
+``u_k = sat(u_ref_k + K_k (x_k - x_ref_k))``) skips steps 1-2: a pilot on its own stream decides
+which certificates run, the saturated Monte Carlo simulating the loop as flown (a tracking
+controller's feedback acts on the state reached) and the joint event using the exact innovation
+form of its unsaturated law (the loops coincide wherever nothing saturates).
+
 The search space and its stages are measured choices: see ``docs/affine.md``.
 """
 
@@ -533,6 +539,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     budget = max(deadline - t_start, 0.0)
     sub = dataclasses.replace(options, time_limit_s=max(_FTBU_SHARE * budget, 1e-3), mc_samples=0)
     ol = solve_open_loop(problem, x0[None, :], "ftbu", sub)[0][0]
+    if ol.input_sequence is None or np.size(ol.input_sequence) == 0:   # its share of the time ran out first
+        ol.message = "no open-loop plan within this initial state's share of the time limit"
+        return ol
     U = np.asarray(ol.input_sequence, float)
     ol.policy = open_loop(U, problem.n).as_dict()
     ol.message = f"open-loop FTBU plan (K = 0), certificate: {ol.bound_source}"
