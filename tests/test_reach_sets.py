@@ -340,8 +340,11 @@ def test_rays_run_on_a_dask_cluster() -> None:
             ex.shutdown()
     here = reach.reach_set(double_integrator(), 0.4, directions=6, method="chance")
     assert got["status"] == "ok" and len(got["vertices"]) == 6
-    assert np.allclose([v["x0"] for v in got["vertices"]], [v.x0 for v in here.vertices], atol=1e-9)
-    assert got["volume"] == pytest.approx(here.volume, rel=1e-9)
+    # the same rays; each search starts from the ray before it in its group (a different one on the
+    # cluster than in turn here), so the vertices agree to the search's resolution, not bit for bit
+    scale = 2.0 * reach.RESOLUTION * 2.0 * np.sqrt(2.0)          # twice the resolution of the longest ray in S
+    assert np.allclose([v["x0"] for v in got["vertices"]], [v.x0 for v in here.vertices], atol=scale)
+    assert got["volume"] == pytest.approx(here.volume, rel=0.01)
 
 
 def test_time_limit_over_http_returns_a_smaller_certified_hull(server: LiveServer) -> None:

@@ -110,11 +110,13 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     deadline = time.perf_counter() + options.time_limit_s
     cpu = time.process_time()
     out: list[Any] = []
+    hint: tuple[float, float] | None = None
     for j, i in enumerate(payload["rays"]):
         if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
             out.extend([None] * (len(payload["rays"]) - j))
             break
-        v = reach.shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
+        v = reach.shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline, hint)
+        hint = v.hint if v is not None and v.hint is not None else hint     # the next ray starts from it
         out.append(None if v is None else _vertex_dict(v))
         if progress is not None:
             progress((j + 1) / len(payload["rays"]))
