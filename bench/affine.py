@@ -19,7 +19,8 @@ import numpy as np
 from engine import timed  # (bench/engine.py: a script's own folder is on sys.path)
 
 from worker import Options, Problem, solve
-from worker.engine.methods.affine import (
+from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
+from worker.engine.solvers.affine import (
     Policy,
     closed_loop_monte_carlo,
     draw_innovations,
@@ -31,7 +32,6 @@ from worker.engine.methods.affine import (
     simulate,
     state_weights,
 )
-from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
 from worker.execution.threads import limit_blas_threads
 
 OUT = Path(__file__).resolve().parent / "figures"

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-import worker.engine.methods.ftbu as ftbu
+import worker.engine.solvers.ftbu as ftbu
 from tests import exact
 from worker.execution.threads import limit_blas_threads
 

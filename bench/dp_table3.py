@@ -2,7 +2,7 @@
 
 The case of reference values (docs/method.md): Ts = 0.1, u in [-1, 1], w ~ N(0, 0.01 I), N = 10,
 S = [-1, 1]^2, T = [-0.5, 0.5]^2, x1 = [0.1, 0.9], x2 = -x1.  For each grid
-spacing it times a cold ``worker.engine.methods.dp.solve_dp`` (blur and interpolate, both x0
+spacing it times a cold ``worker.engine.solvers.dp.solve_dp`` (blur and interpolate, both x0
 in one DP solve) and prints V*(x1), V*(x2) next to the paper's values and
 MATLAB times.  The baseline, run in the same process at the coarse spacings
 where it fits in memory, is the textbook DP with an explicit G x G transition
@@ -26,8 +26,8 @@ from scipy.special import ndtr
 from threadpoolctl import threadpool_limits
 
 from worker import Box, Options, Problem
-from worker.engine.methods.dp import clear_cache, solve_dp
 from worker.engine.model.reference import X1, X2, double_integrator
+from worker.engine.solvers.dp import clear_cache, solve_dp
 
 PAPER = {0.1: (0.422, 0.527, 11.22), 0.05: (0.506, 0.510, 42.68), 0.01: (0.476, 0.483, 1206.59),
          0.005: (0.478, 0.479, 5710.06)}

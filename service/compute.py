@@ -12,6 +12,7 @@ from concurrent.futures import CancelledError
 from typing import Any
 
 from worker import entry
+from worker.engine.methods import get
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
@@ -59,8 +60,8 @@ class Compute:
         try:
             if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
                 task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
-            elif payload["method"] != "dp" and len(payload["x0"]) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
-                    and isinstance(payload["x0"][0], list):   # a large batch: one part per worker
+            elif get(payload["method"]).splittable and len(payload["x0"]) >= fanout.SPLIT_MIN \
+                    and self.executor.workers > 1 and isinstance(payload["x0"][0], list):   # one part per worker
                 task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
             else:
                 task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,

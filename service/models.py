@@ -10,7 +10,7 @@ other (shapes against n, m, p and the horizon) and the server's limits are in
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -24,7 +24,9 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from worker.engine.methods import DEFAULT, REGISTRY
 from worker.engine.model.disturbances import DISTURBANCES
+from worker.engine.model.options import CONSTRAINTS, Interval
 from worker.engine.model.options import Options as _EngineOptions
 
 __all__ = [
@@ -180,45 +182,53 @@ class SystemSpec(_Model):
 
 
 _ENGINE = _EngineOptions()
+LaxInt = Annotated[int, BeforeValidator(_integer)]
 
 
-def _engine_default(name: str, description: str) -> Any:
-    return Field(getattr(_ENGINE, name), description=description)
+def _option(name: str) -> Any:
+    """The request field of option ``name``: the engine's default, bounds and description (one declaration,
+    :data:`worker.engine.model.options.CONSTRAINTS`), and which methods read it."""
+    c = CONSTRAINTS[name]
+    extra: dict[str, Any] = {}
+    if isinstance(c, Interval):
+        extra = dict(c.bounds())
+        if c.kind is float:
+            extra.update(strict=True, allow_inf_nan=False)
+    users = [m.name for m in REGISTRY.values() if name in m.options]
+    return Field(getattr(_ENGINE, name), description=f"{c.description} Read by: {', '.join(users)}.", **extra)
 
 
 class Options(_Model):
-    """Solver options (ignored by methods they do not apply to); the defaults are the engine's."""
+    """Solver options; the defaults and bounds are the engine's.  Each method reads only some of them:
+    giving one that the method does not read is a 422 naming it (see the methods table)."""
 
-    confidence: Annotated[float, Strict(), Field(ge=0.5, le=0.999999, allow_inf_nan=False)] = _engine_default(
-        "confidence", "Confidence of the certified lower bound.")
-    time_limit_s: Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)] = _engine_default(
-        "time_limit_s", "Time budget; past it the best certified bound so far is returned with status "
-        "`time_limit`. At most the server's max_time_limit_s (default 600).")
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = _engine_default(
-        "seed", "Seed of the randomized quasi-Monte Carlo point sets.")
-    # below 1e-5 a margin needs > ln(1/(1-confidence)) / tolerance ~ 1e6-1e7 points per query (docs/certificates.md)
-    tolerance: Annotated[float, Strict(), Field(ge=1e-5, le=1, allow_inf_nan=False)] = _engine_default(
-        "tolerance", "Target certified margin (the estimate minus the bound), at least 1e-5.")
-    randomizations: Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer)] = _engine_default(
-        "randomizations", "Independent RQMC randomizations.")
-    optimizer_points: Annotated[int, Field(ge=1, le=2**20), BeforeValidator(_integer)] = _engine_default(
-        "optimizer_points", "Points per randomization while optimizing.")
-    min_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
-        "min_points", "Points per randomization to start certifying.")
-    max_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
-        "max_points", "Cap on points per randomization when certifying.")
-    max_iterations: Annotated[int, Field(ge=1, le=100_000), BeforeValidator(_integer)] = _engine_default(
-        "max_iterations", "Optimizer iterations per initial state.")
-    mc_samples: Annotated[int, Field(ge=0), BeforeValidator(_integer)] = _engine_default(
-        "mc_samples", "> 0: also report a plain Monte Carlo check with this many samples (at most the "
-        "server's max_mc_samples, default 10,000,000).")
-    grid_spacing: Spacing = _engine_default("grid_spacing", "DP only: state grid spacing, one value or one per axis.")
-    input_spacing: Spacing = _engine_default("input_spacing", "DP only: input grid spacing, one value or one per "
-                                             "input.")
-    disturbance_sigmas: Annotated[float, Strict(), Field(gt=0, le=20, allow_inf_nan=False)] = _engine_default(
-        "disturbance_sigmas", "DP only: disturbance kernel truncation in standard deviations.")
-    return_value_function: StrictBool = _engine_default("return_value_function", "DP only: include the value "
-                                                        "function on the grid in `grid`.")
+    confidence: float = _option("confidence")
+    time_limit_s: float = _option("time_limit_s")
+    seed: LaxInt = _option("seed")
+    tolerance: float = _option("tolerance")
+    randomizations: LaxInt = _option("randomizations")
+    optimizer_points: LaxInt = _option("optimizer_points")
+    min_points: LaxInt = _option("min_points")
+    max_points: LaxInt = _option("max_points")
+    max_iterations: LaxInt = _option("max_iterations")
+    mc_samples: LaxInt = _option("mc_samples")
+    grid_spacing: Spacing = _option("grid_spacing")
+    input_spacing: Spacing = _option("input_spacing")
+    disturbance_sigmas: float = _option("disturbance_sigmas")
+    return_value_function: StrictBool = _option("return_value_function")
+
+
+if TYPE_CHECKING:
+    MethodName = str
+    ReachMethodName = str
+else:   # the registered methods, as a Literal (pydantic validates it and the OpenAPI lists it)
+    MethodName = Literal[tuple(REGISTRY)]
+    ReachMethodName = Literal[tuple(name for name, m in REGISTRY.items() if m.reach_options is not None)]
+
+
+def _methods_text(reach: bool = False) -> str:
+    return "; ".join(f"`{m.name}`: {m.summary.rstrip('.')}" for m in REGISTRY.values()
+                     if not reach or m.reach_options is not None)
 
 
 def _count_or_vectors(value: Any) -> str:
@@ -269,10 +279,7 @@ class UnderapproxRequest(ProblemSpec):
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
-    method: Literal["ftbu", "chance", "dp", "affine"] = Field(
-        "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
-        "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
-        "disturbance-feedback policy (Gaussian disturbances).")
+    method: MethodName = Field(DEFAULT, description=_methods_text())
     options: Options = Field(default_factory=Options)
 
 
@@ -296,9 +303,8 @@ class ReachSetRequest(ProblemSpec):
         Field(description="How many ray directions, spread evenly over the slice (in two dimensions evenly "
               "spaced angles; in one, +-1), or the directions themselves (nonzero vectors with E d = 0)."),
     ] = 20
-    method: Literal["ftbu", "chance"] = Field(
-        "ftbu", description="`ftbu`: vertices with sampled certificates (at least as large as chance's); "
-        "`chance`: vertices with Boole's analytic bound (no sampling error).")
+    method: ReachMethodName = Field(DEFAULT, description="The method certifying each vertex: "
+                                    + _methods_text(reach=True))
     options: Options = Field(default_factory=Options, description="As for `/v1/underapprox`; `confidence` "
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 

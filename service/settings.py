@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from worker.engine.model.options import DEFAULT_MEMORY_MB
+
 __all__ = ["Settings"]
 
 
@@ -68,9 +70,10 @@ class Settings(BaseSettings):
     system_retention_s: float = Field(30 * 86400.0, gt=0, description="Registered systems are deleted this long "
                                       "after registration (default 30 days).")
     max_systems: int = Field(1000, ge=1, description="Most registered systems (507 past it; DELETE frees one).")
-    worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
-                                  "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
-                                  "is refused with 422, and the worker's cache is bounded by it.")
+    worker_memory_mb: int = Field(int(DEFAULT_MEMORY_MB), ge=64, description="Memory budget of one worker "
+                                  "process in MB: a request whose estimated working set (point sets, "
+                                  "precomputation, DP grids) exceeds it is refused with 422, and the worker's "
+                                  "cache is bounded by it.")
     max_result_mb: float = Field(32.0, gt=0, description="Largest response in MB (results of a batch, a DP "
                                  "value function); larger requests are refused with 422.")
     max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "

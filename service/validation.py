@@ -16,17 +16,19 @@ per problem found, each naming its field.  Three passes:
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from worker.engine.methods.dp import plan
+from worker.engine.methods import get
+from worker.engine.methods.registry import Method, option_errors
 from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
-from worker.engine.model.options import METHOD_OPTIONS, inapplicable
+from worker.engine.model.options import Options as EngineOptions
 from worker.engine.model.sets import Polytope
-from worker.engine.support.sizes import Need, needs, result_bytes
+from worker.engine.solve import check_input_sequence, check_x0
+from worker.engine.support.sizes import Need
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
@@ -68,6 +70,13 @@ class _Errors:
 
     def limit(self, loc: Loc, msg: str) -> None:
         self.add(loc, msg, "limit_exceeded")
+
+    def engine(self, check: Callable[..., Any], *args: Any) -> None:
+        """Run one of the engine's checks; its :class:`InvalidProblem` becomes an entry."""
+        try:
+            check(*args)
+        except InvalidProblem as exc:
+            self.items.extend(InvalidRequest.from_problem(exc).errors)
 
 
 def _is_per_step(value: list[Any]) -> bool:
@@ -153,27 +162,14 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
     x0s = req.x0 if isinstance(req.x0[0], list) else [req.x0]
     if len(x0s) > lim.max_batch:
         e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
-    for i, x in enumerate(x0s):
-        if len(x) != n:
-            e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
-            break
-    if req.method == "chance" and system.disturbance.type != "gaussian":
-        e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
-              f"{system.disturbance.type!r}; use ftbu")
-    if req.method == "affine" and system.disturbance.type != "gaussian":
-        e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
-              f"{system.disturbance.type!r}; use ftbu for an open-loop plan")
-    if req.input_sequence is not None:
-        if req.method in ("dp", "affine"):
-            e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
-        elif len(req.input_sequence) != N:
-            e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
-        elif m is not None:
-            for k, row in enumerate(req.input_sequence):
-                if len(row) != m:
-                    e.add(("input_sequence", k), f"expected {m} inputs (m), got {len(row)}")
-                    break
-    _check_options(e, req, lim, n, m)
+    method = get(req.method)
+    e.engine(check_x0, req.x0, n)
+    why = method.disturbance_error(system.disturbance.type)
+    if why is not None:
+        e.add(("method",), why)
+    if req.input_sequence is not None and m is not None:
+        e.engine(check_input_sequence, method, req.input_sequence, N, m)
+    _check_options(e, req, lim)
     return e.items
 
 
@@ -251,7 +247,8 @@ def check_system(sysm: SystemSpec, limits: Settings) -> None:
         raise InvalidRequest.from_problem(exc) from None
 
 
-def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
+def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings) -> None:
+    """The server's limits on options (their own bounds are the engine's, checked with the method)."""
     o = req.options
     if o.time_limit_s > lim.max_time_limit_s:
         e.limit(("options", "time_limit_s"), f"at most {lim.max_time_limit_s:g} s (server limit "
@@ -259,22 +256,17 @@ def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m
     if o.mc_samples > lim.max_mc_samples:
         e.limit(("options", "mc_samples"), f"at most {lim.max_mc_samples} (server limit max_mc_samples), "
                 f"got {o.mc_samples}")
-    if o.min_points > o.max_points:
-        e.add(("options", "min_points"), f"must not exceed max_points = {o.max_points}")
-    for name, dim in (("grid_spacing", n), ("input_spacing", m)):
-        value = getattr(o, name)
-        if isinstance(value, list) and dim is not None and len(value) != dim:
-            e.add(("options", name), f"expected one spacing or a list of {dim}, got {len(value)}")
 
 
 def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
     e = _Errors()
     p = q.problem
+    method = get(q.method)
     named = [("input_set",), *([("tube", k) for k in range(len(p.tube))] if req.tube is not None
                               else [("safe_set",), ("target_set",)])]
     sets = [p.input_set, *(p.tube if req.tube is not None else (p.initial_set, p.tube[-1]))]
     polytopes = {s.key(): (loc, s) for loc, s in zip(named, sets, strict=True) if isinstance(s, Polytope)}
-    lps = len(polytopes) * (1 + (4 * p.n if req.method == "dp" else 0))   # emptiness; DP bounding boxes
+    lps = len(polytopes) * (1 + (4 * p.n if method.bounded_sets else 0))   # emptiness; bounding boxes
     if lps > lim.max_validation_lps:
         e.limit(named[1][:1], f"{len(polytopes)} distinct polytopes need {lps} linear programs to check, over "
                 f"the server limit max_validation_lps = {lim.max_validation_lps}; use boxes or fewer distinct sets")
@@ -286,15 +278,15 @@ def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
-    if req.method == "dp":
+    if method.bounded_sets:
         for loc, s in zip(named, sets, strict=True):
             box = s.bounding_box()
             if not (np.isfinite(box.lower).all() and np.isfinite(box.upper).all()):
-                e.add(loc, "method dp needs bounded sets")
+                e.add(loc, f"method {method.name} needs bounded sets")
                 return e.items
-        _check_dp(e, p, q.options, lim)
+    _check_counts(e, method, q, lim)
     if not e.items:
-        _check_sizes(e, q, lim)
+        _check_sizes(e, method, q, lim)
     return e.items
 
 
@@ -302,37 +294,34 @@ def _loc(dotted: str) -> Loc:
     return tuple(dotted.split("."))
 
 
-def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
-    """The DP's grids as the engine will build them (:func:`worker.engine.methods.dp.plan`) against the limits."""
+def _check_counts(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
+    """The method's own checks and the counts it declares (DP: its grids) against the server's limits."""
     try:
-        pl = plan(problem, options)
+        counts = method.counts(q.problem, q.options)
     except InvalidProblem as exc:
         e.items.extend(InvalidRequest.from_problem(exc).errors)
         return
-    if pl.grid.cells > lim.max_dp_cells:
-        e.limit(("options", "grid_spacing"), f"the DP grid would have {pl.grid.cells:,} cells (padded by the "
-                f"disturbance kernel), over the server limit max_dp_cells = {lim.max_dp_cells:,}; "
-                "use a coarser spacing")
-    inputs = math.prod(pl.ucounts)
-    if inputs > lim.max_dp_inputs:
-        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,} points, over the "
-                f"server limit max_dp_inputs = {lim.max_dp_inputs:,}; use a coarser spacing")
+    for c in counts:
+        limit = getattr(lim, c.limit)
+        if c.value > limit:
+            e.limit(_loc(c.loc), f"{c.what} would be {c.value:,}, over the server limit {c.limit} = {limit:,}; "
+                    "use a coarser spacing")
 
 
 def _mb(n: float) -> str:
     return f"{n / 2**20:,.1f} MB"
 
 
-def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
+def _check_sizes(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
     batch = q.x0.shape[0]
-    memory = needs(q.problem, q.method, q.options, batch)
+    memory = sorted(method.memory(q.problem, q.options, batch), key=lambda nd: -nd.bytes)
     total = sum(nd.bytes for nd in memory)
     if total > lim.worker_memory_mb * 2**20:
         parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
         e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
                 f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
-    _check_answer(e, result_bytes(q.problem, q.method, q.options, batch), lim)
+    _check_answer(e, method.result_size(q.problem, q.options, batch), lim)
 
 
 def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:
@@ -344,23 +333,27 @@ def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:
                 f"{lim.max_result_mb:g} ({big.what}: {_mb(big.bytes)})")
 
 
-def _check_applicable(e: _Errors, method: str, given: set[str], what: str) -> None:
-    """An option given for a method that does not read it is an error, not silently ignored."""
-    for name in inapplicable(method, given):
-        users = [m for m, names in METHOD_OPTIONS.items() if name in names]
-        e.add(("options", name), f"does not apply to {what} (it is read by {', '.join(users) or 'no method'})",
-              "extra_forbidden")
+def _check_options_read(e: _Errors, options: Any, reads: frozenset[str], what: str) -> None:
+    """The engine's checks of the options (:func:`worker.engine.methods.registry.option_errors`): each within
+    its bounds, and none given that ``what`` does not read (an error, not silently ignored)."""
+    values = EngineOptions(**options.model_dump())
+    for exc in option_errors(values, reads, what, options.model_fields_set):
+        kind = "extra_forbidden" if exc.msg.startswith("does not apply") else "value_error"
+        e.items.extend({**item, "type": kind} for item in InvalidRequest.from_problem(exc).errors)
 
 
-def prepare(req: UnderapproxRequest, limits: Settings, *, options_of: str | None = None) -> dict[str, Any]:
+def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -> dict[str, Any]:
     """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault.
 
-    ``options_of``: the method whose options ``req.options`` may set (default ``req.method``).
+    ``reach``: ``req`` is a reach set's probe, whose options are those its method reads in a reach set.
     """
     e = _Errors()
-    method = options_of or req.method
-    _check_applicable(e, method, req.options.model_fields_set, f"method {req.method!r}" if options_of is None
-                      else "a reach set")
+    method = get(req.method)
+    if reach:
+        assert method.reach_options is not None, "the request model admits only methods that build reach sets"
+        _check_options_read(e, req.options, method.reach_options, f"a reach set with method {method.name!r}")
+    else:
+        _check_options_read(e, req.options, method.options, f"method {method.name!r}")
     errors = e.items + _check_shapes(req, limits)
     if errors:
         raise InvalidRequest(errors)
@@ -389,7 +382,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
-    payload = prepare(probe, limits, options_of="ftbu")      # a reach set reads FTBU's options, whatever its method
+    payload = prepare(probe, limits, reach=True)
     e = _Errors()
     if req.slice is not None:
         for i, row in enumerate(req.slice.E):

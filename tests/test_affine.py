@@ -15,9 +15,9 @@ from scipy.stats import norm
 
 from tests.exact import allowed
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
-from worker.engine.methods.affine import Policy, joint_bound
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, X2, cwh, double_integrator
+from worker.engine.solvers.affine import Policy, joint_bound
 from worker.engine.support.precompute import cached_precompute
 
 FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed

@@ -12,7 +12,7 @@ import pytest
 from scipy import integrate, stats
 
 import worker.engine.estimators.sampled as sampled
-import worker.engine.methods.ftbu as ftbu
+import worker.engine.solvers.ftbu as ftbu
 from tests import exact
 from worker import Box, Gaussian, Options, Polytope, Problem, QueryResult, System, solve
 from worker.engine.estimators.dense import Factor

@@ -26,10 +26,10 @@ from worker import (
     solve,
 )
 from worker.engine.estimators.sampled import clopper_pearson_lower, solve_sampled
-from worker.engine.methods.ftbu import solve_open_loop
 from worker.engine.model.disturbances import disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import X1, chain, double_integrator
+from worker.engine.solvers.ftbu import solve_open_loop
 
 RNG_DATA = np.random.default_rng(12345)
 SAMPLE_DATA = RNG_DATA.normal(0.0, 0.1, (4000, 2))   # Samples: iid N(0, 0.01 I) rows
@@ -151,10 +151,10 @@ def test_clopper_pearson_matches_scipy_exact():
 def test_gaussian_through_sampled_path_agrees_with_genz():
     problem = double_integrator()
     opts = Options(seed=4, tolerance=2e-3)
-    r = solve_sampled(problem, X1[None], "ftbu", opts)[0][0]
+    r = solve_sampled(problem, X1[None], opts)[0][0]
     assert r.bound_source == "clopper_pearson" and r.chance_bound is None
     U = np.asarray(r.input_sequence)
-    g = solve_open_loop(problem, X1[None], "ftbu", opts, given=U)[0][0]
+    g = solve_open_loop(problem, X1[None], opts, given=U)[0][0]
     assert abs(r.estimate - g.estimate) <= 4 * np.hypot(r.std_error, g.std_error)
     assert r.lower_bound <= g.estimate + 4 * g.std_error
     assert r.lower_bound >= 0.425                   # near W* = 0.434 (reference values, docs/method.md)

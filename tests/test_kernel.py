@@ -7,7 +7,10 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 from worker.engine.estimators.gaussian import point_set
-from worker.engine.estimators.kernel import _ndtr, _ndtri, _pdf, packed, run
+from worker.engine.estimators.kernel import ndtr as fast_ndtr
+from worker.engine.estimators.kernel import ndtri as fast_ndtri
+from worker.engine.estimators.kernel import packed, run
+from worker.engine.estimators.kernel import pdf as fast_pdf
 from worker.engine.model.disturbances import Gaussian
 from worker.engine.model.problem import Problem, System
 from worker.engine.model.reference import X1, double_integrator
@@ -17,13 +20,13 @@ from worker.engine.support.precompute import precompute
 
 def test_compiled_normal_functions_match_scipy() -> None:
     for x in np.linspace(-12.0, 12.0, 97):
-        assert abs(_ndtr(x) - ndtr(x)) <= 1e-14 + 1e-12 * ndtr(x)
-        assert abs(_pdf(x) - np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)) <= 1e-15
+        assert abs(fast_ndtr(x) - ndtr(x)) <= 1e-14 + 1e-12 * ndtr(x)
+        assert abs(fast_pdf(x) - np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)) <= 1e-15
     qs = [1e-300, 1e-12, 1e-6, 0.01, 0.3, 0.5, 0.77, 0.999, 1 - 1e-12]
     for q in qs:        # scipy's own ndtri called from compiled code: the binding passes its argument through
-        assert _ndtri(q) == ndtri(q)
-        assert abs(_ndtr(_ndtri(q)) - q) <= 1e-14 * q + 1e-300             # and it inverts the compiled CDF
-    assert _ndtri(0.0) == -np.inf and _ndtri(1.0) == np.inf
+        assert fast_ndtri(q) == ndtri(q)
+        assert abs(fast_ndtr(fast_ndtri(q)) - q) <= 1e-14 * q + 1e-300             # and it inverts the compiled CDF
+    assert fast_ndtri(0.0) == -np.inf and fast_ndtri(1.0) == np.inf
 
 
 def test_one_step_weights_are_the_exact_interval_mass() -> None:
@@ -60,15 +63,15 @@ def test_gradient_matches_central_differences_on_the_double_integrator() -> None
 
 
 def test_a_loose_interval_draws_untruncated_within_the_rounding_allowance() -> None:
-    """Past _LOOSE on both sides the mass is taken as 1: the mass left out (scipy) is under the 4 eps
+    """Past LOOSE on both sides the mass is taken as 1: the mass left out (scipy) is under the 4 eps
     the certificate allows per factor, and the draw is the plain inverse CDF; closer, the exact path."""
-    from worker.engine.estimators.kernel import _LOOSE, truncated_draw
-    from worker.engine.methods.ftbu import _ROUNDING
+    from worker.engine.estimators.kernel import LOOSE, truncated_draw
+    from worker.engine.solvers.ftbu import ROUNDING
 
-    assert 2.0 * ndtr(-_LOOSE) <= _ROUNDING
+    assert 2.0 * ndtr(-LOOSE) <= ROUNDING
     for u in (1e-9, 0.3, 0.5, 0.97):
-        z, mass = truncated_draw(-_LOOSE - 1e-9, _LOOSE + 1e-9, u)
+        z, mass = truncated_draw(-LOOSE - 1e-9, LOOSE + 1e-9, u)
         assert mass == 1.0 and z == ndtri(u)
-        z, mass = truncated_draw(-3.0, _LOOSE + 1.0, u)
-        assert abs(mass - (ndtr(_LOOSE + 1.0) - ndtr(-3.0))) < 1e-15
+        z, mass = truncated_draw(-3.0, LOOSE + 1.0, u)
+        assert abs(mass - (ndtr(LOOSE + 1.0) - ndtr(-3.0))) < 1e-15
         assert abs(ndtr(z) - (ndtr(-3.0) + u * mass)) < 1e-12

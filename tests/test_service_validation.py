@@ -19,7 +19,7 @@ from service import models
 from service.app import create_app
 from service.settings import Settings
 from tests.service_support import DI, InlineExecutor, di_request, with_value
-from worker.engine.model.options import METHOD_OPTIONS
+from worker.engine.methods import REGISTRY
 
 
 @pytest.fixture(scope="module")
@@ -245,8 +245,9 @@ def test_an_option_the_method_does_not_read_is_a_422(client: TestClient, method:
 
 def test_every_option_is_read_by_some_method_and_defaults_are_never_refused(client: TestClient) -> None:
     request_options = set(models.Options.model_fields)
-    assert set().union(*METHOD_OPTIONS.values()) == request_options     # the table names real options, all of them
-    for method, names in METHOD_OPTIONS.items():
+    reads = {name: m.options for name, m in REGISTRY.items()}
+    assert set().union(*reads.values()) == request_options     # the methods name real options, all of them
+    for method, names in reads.items():
         assert "time_limit_s" in names
         explicit = {k: v for k, v in models.Options().model_dump().items() if k in names}   # defaults, spelled out
         response = client.post("/v1/underapprox", json=di_request(method, **explicit))
@@ -258,5 +259,8 @@ def test_a_reach_set_refuses_dp_options_and_keeps_confidence_for_chance(client: 
         "threshold": 0.4, "directions": 4, "method": "chance"}
     response = client.post("/v1/reach_sets", json=body | {"options": {"grid_spacing": 0.1}})
     assert _fields(response) == ["options.grid_spacing"] and "a reach set" in response.json()["detail"][0]["msg"]
+    for sampling in ({"tolerance": 1e-3}, {"randomizations": 4}, {"mc_samples": 10}):   # Boole's bound samples nothing
+        response = client.post("/v1/reach_sets", json=body | {"options": sampling})
+        assert _fields(response) == [f"options.{next(iter(sampling))}"], sampling
     ok = client.post("/v1/reach_sets", json=body | {"options": {"confidence": 0.95, "time_limit_s": 5.0}})
     assert ok.status_code != 422, ok.text

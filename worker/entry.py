@@ -25,18 +25,18 @@ from typing import Any
 
 import numpy as np
 
+from .engine.methods import DEFAULT, get
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
 from .engine.model.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
 from .engine.support.cache import CACHE
-from .engine.support.sizes import needs
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
-                  "worker.engine.methods.affine", "worker.reach_tasks")
+ENGINE_MODULES = ("worker.entry", "worker.engine.solvers.ftbu", "worker.engine.solvers.dp",
+                  "worker.engine.solvers.affine", "worker.reach_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 
@@ -69,7 +69,7 @@ def build(payload: Mapping[str, Any]) -> Query:
     x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
     U = payload.get("input_sequence")
     options = Options(**payload.get("options", {}))
-    return Query(problem, x0, payload.get("method", "ftbu"), options,
+    return Query(problem, x0, payload.get("method", DEFAULT), options,
                  None if U is None else np.asarray(U, dtype=float))
 
 
@@ -132,7 +132,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
+    working = sum(nd.bytes for nd in get(q.method).memory(q.problem, q.options, q.x0.shape[0]))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
@@ -145,4 +145,4 @@ def initialize() -> None:
     warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
                                                                     "cov": [[0.01]]})),
                    1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
-    solve(warm, np.zeros(1), "ftbu", Options(seed=0))
+    solve(warm, np.zeros(1), DEFAULT, Options(seed=0))

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .engine import reach
+from .engine.methods import DEFAULT
 from .engine.model.problem import Options, Problem
 from .engine.support.sizes import Need, reach_result_bytes
 from .entry import build_problem, plain
@@ -33,11 +34,12 @@ __all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
 def _parts(payload: Mapping[str, Any]) -> tuple[Problem, reach.Frame, Options, float, str]:
     problem = build_problem(payload)
     threshold = float(payload["threshold"])
-    method = payload.get("method", "ftbu")
-    reach.check(problem, threshold, method)
+    method = payload.get("method", DEFAULT)
+    options = Options(**payload.get("options", {}))
+    reach.check(problem, threshold, method, options)
     sl = payload.get("slice") or {}
     fr = reach.frame(problem, sl.get("E"), sl.get("f"))
-    return problem, fr, Options(**payload.get("options", {})), threshold, method
+    return problem, fr, options, threshold, method
 
 
 def _anchor_dict(a: reach.Anchor) -> dict[str, Any]:

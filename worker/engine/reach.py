@@ -50,11 +50,12 @@ from scipy.linalg import null_space
 from scipy.spatial import ConvexHull, QhullError
 from scipy.stats import qmc
 
-from .methods.ftbu import solve_open_loop
+from .methods.registry import DEFAULT, REGISTRY, check_options, get
 from .model.errors import InvalidProblem
 from .model.problem import Gaussian, Options, Problem, QueryResult, System
 from .model.sets import Polytope
 from .optimizers.chance import maximize_boole
+from .solvers.ftbu import SIZE_SAFETY, solve_open_loop
 from .support.precompute import cached_precompute
 
 __all__ = ["RESOLUTION", "Frame", "ReachSet", "Vertex", "Anchor", "directions_for", "find_anchor", "frame",
@@ -64,9 +65,7 @@ RESOLUTION = 2.0 ** -9     # ray search stops when the bracket is below this fra
 MAX_DIRECTIONS = 1024
 _RANK_TOL = 1e-9           # relative singular-value cut for slice ranks and degenerate hulls
 _SEARCH_POINTS = 256       # points per randomization for the search bounds (the final certificate has its own)
-_SIZE_SAFETY = 0.8         # the final certificate aims at a margin of 0.8 x tolerance (worker.engine.methods.ftbu)
 _UNBOUNDED_DOUBLINGS = 40  # a ray leaving no bounded S is doubled this often before being declared unbounded
-METHODS = ("ftbu", "chance")
 
 
 @dataclass(frozen=True)
@@ -236,7 +235,8 @@ def find_anchor(problem: Problem, fr: Frame, method: str, options: Options) -> A
     if fr.Hy.shape[0] and Polytope(fr.Hy, fr.gy).is_empty():
         return None
     aug = _augmented(problem, fr)
-    res = solve_open_loop(aug, fr.origin[None, :], method, dataclasses.replace(options, mc_samples=0))[0][0]
+    res = solve_open_loop(aug, fr.origin[None, :], dataclasses.replace(options, mc_samples=0),
+                          boole_only=get(method).analytic)[0][0]
     Ua = np.asarray(res.input_sequence)
     m = problem.m
     x0 = fr.to_state(Ua[0, m:])
@@ -325,11 +325,11 @@ def _seeded(options: Options, purpose: int) -> Options:
     return dataclasses.replace(options, seed=seed, mc_samples=0)
 
 
-def _evaluate(problem: Problem, x: np.ndarray, method: str, options: Options, deadline: float,
+def _evaluate(problem: Problem, x: np.ndarray, options: Options, deadline: float,
               given: np.ndarray | None = None) -> QueryResult:
-    """The solver's answer at one initial state (``given``: certify that plan instead of optimizing)."""
+    """FTBU's answer at one initial state (``given``: certify that plan instead of optimizing)."""
     opts = dataclasses.replace(options, time_limit_s=max(deadline - time.perf_counter(), 1e-3), mc_samples=0)
-    return solve_open_loop(problem, x[None, :], method, opts, given)[0][0]
+    return solve_open_loop(problem, x[None, :], opts, given)[0][0]
 
 
 class _Ray:
@@ -356,8 +356,8 @@ class _Ray:
         """Boole's plan at t scored by its search estimate less two standard errors and the tolerance
         (about what the final certificate subtracts), or by Boole's exact bound when that is higher."""
         b = self.boole(t)
-        res = _evaluate(self.problem, self.a + t * self.d, "ftbu", self.search, self.deadline, b.plan)
-        est = (res.estimate or 0.0) - 2.0 * (res.std_error or 0.0) - _SIZE_SAFETY * self.options.tolerance
+        res = _evaluate(self.problem, self.a + t * self.d, self.search, self.deadline, b.plan)
+        est = (res.estimate or 0.0) - 2.0 * (res.std_error or 0.0) - SIZE_SAFETY * self.options.tolerance
         return _Trial(t, max(b.boole, est), b.plan, b.boole)
 
 
@@ -383,9 +383,10 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
             status = "time_limit" if timed_out else (edge if tr.t >= length else "boundary")
         return Vertex(anchor.x0 + tr.t * d, d, tr.t, bound, tr.plan, source, status, evaluations)
 
-    if best_b is not None and (method == "chance" or best_b.t >= length):
+    exact = get(method).analytic
+    if best_b is not None and (exact or best_b.t >= length):
         return vertex(best_b, best_b.boole, "boole", "boundary")
-    if method == "chance":
+    if exact:
         return None
     lo = best_b if best_b is not None else _Trial(0.0, threshold, anchor.input_sequence, 0.0)
     ray.plan = lo.plan
@@ -393,7 +394,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     evaluations += n
     plan = best.plan
     final_opts = dataclasses.replace(_seeded(options, 2), confidence=vertex_confidence(options.confidence, count))
-    final = _evaluate(problem, anchor.x0 + best.t * d, "ftbu", final_opts,
+    final = _evaluate(problem, anchor.x0 + best.t * d, final_opts,
                       max(deadline, time.perf_counter() + 1.0), plan)
     evaluations += 1
     if (final.lower_bound or 0.0) >= threshold:
@@ -411,7 +412,7 @@ def _bracket(ray: _Ray, threshold: float, method: str) -> tuple[float, str]:
     for _ in range(_UNBOUNDED_DOUBLINGS):
         if time.perf_counter() > ray.deadline:
             break
-        if (ray.boole(t) if method == "chance" else ray.ftbu(t)).score < threshold:
+        if (ray.boole(t) if get(method).analytic else ray.ftbu(t)).score < threshold:
             return t, "boundary"
         t *= 2.0
     return t, "unbounded"
@@ -462,12 +463,12 @@ RayMap = Callable[[Callable[[int], Vertex | None], Iterable[int]], Iterable[Vert
 
 
 def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
-              directions: int | Sequence[Sequence[float]] = 20, method: str = "ftbu",
+              directions: int | Sequence[Sequence[float]] = 20, method: str = DEFAULT,
               options: Options | None = None, ray_map: RayMap = map,
               progress: Callable[[float], None] | None = None) -> ReachSet:
     """Anchor, K rays (through ``ray_map``, e.g. an executor's ``map``), hull.  See the module docstring."""
     options = options or Options()
-    check(problem, threshold, method)
+    check(problem, threshold, method, options)
     t0 = time.perf_counter()
     deadline = t0 + options.time_limit_s
     fr = frame(problem, E, f)
@@ -493,15 +494,19 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
                     {"anchor_s": t_anchor, "rays_s": t_rays}, time.perf_counter() > deadline)
 
 
-def check(problem: Problem, threshold: float, method: str) -> None:
-    """What the construction needs: a Gaussian disturbance, a threshold in (0, 1), a known method."""
+def check(problem: Problem, threshold: float, method: str, options: Options) -> None:
+    """What the construction needs: a Gaussian disturbance, a threshold in (0, 1), a method that builds
+    reach sets, and only the options that such a reach set reads (:class:`InvalidProblem` otherwise)."""
     if not isinstance(problem.system.disturbance, Gaussian):
         raise InvalidProblem("system.disturbance", "reach sets need a Gaussian disturbance (the hull is "
                              "certified through the joint log-concavity of the probability)")
     if not 0.0 < threshold < 1.0:
         raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold:g}")
-    if method not in METHODS:
-        raise InvalidProblem("method", f"must be one of {', '.join(METHODS)}")
+    reads = get(method).reach_options
+    if reads is None:
+        builders = [m.name for m in REGISTRY.values() if m.reach_options is not None]
+        raise InvalidProblem("method", f"reach sets are built with {' or '.join(builders)}, not {method}")
+    check_options(options, reads, f"a reach set with method {method!r}")
 
 
 def empty(problem: Problem, fr: Frame, threshold: float, method: str, options: Options, anchor: Anchor | None,

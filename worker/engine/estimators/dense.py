@@ -31,13 +31,13 @@ import numba
 import numpy as np
 
 from ..support.precompute import Precomputed
+from ..support.sizes import MAX_ROWS
 from .gaussian import Estimate, PointSet
-from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw
+from .kernel import FAST, LOOSE, ndtr, ndtri, pdf, truncated_draw
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
            "estimate_dense"]
 
-MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
 _SINGULAR_TOL = 1e-10        # a residual variance (correlation units) below this times the stage: no new variable
 _SHRINK_SD = 9.0             # exact checks hold except with probability 2 Phi(-9) ~ 2e-19 per row
 _RESIDUAL_FLOOR = 1e-12      # the smallest residual variance assumed (rounding of the elimination)
@@ -111,7 +111,7 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
             ci = math.sqrt(c[i, i])
             la = (a[i] - s) / ci
             lb = (b[i] - s) / ci
-            mass = _ndtr(lb) - _ndtr(la) if la <= 0.0 else _ndtr(-la) - _ndtr(-lb)
+            mass = ndtr(lb) - ndtr(la) if la <= 0.0 else ndtr(-la) - ndtr(-lb)
             if mass < best_mass:
                 best_mass = mass
                 best = i
@@ -134,7 +134,7 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
                 c[i, j] -= cik * c[j, k]
         mass = best_mass
         if mass > 1e-300:
-            y[k] = (_pdf(la) - _pdf(lb)) / mass
+            y[k] = (pdf(la) - pdf(lb)) / mass
         elif la > 0.0:
             y[k] = la
         else:
@@ -238,7 +238,7 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
     """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU.
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
-    A row whose interval reaches past ``_LOOSE`` on both sides has mass 1 and the untruncated draw
+    A row whose interval reaches past ``LOOSE`` on both sides has mass 1 and the untruncated draw
     (:func:`~worker.engine.estimators.kernel.truncated_draw`): nothing of it depends on the plan (its terms are
     below 1e-15), so its gradient is not formed and later rows sum only over the other rows.
     """
@@ -271,8 +271,8 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
             a = lo[k] - acc
             b = hi[k] - acc
             u = pts[s, k]
-            if a < -_LOOSE and b > _LOOSE:
-                y[k] = min(max(_ndtri(u), a), b)
+            if a < -LOOSE and b > LOOSE:
+                y[k] = min(max(ndtri(u), a), b)
                 continue
             for p in range(P):
                 dacc[p] = 0.0
@@ -288,9 +288,9 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
             w *= mass
             z = min(max(z, a), b)
             y[k] = z
-            fa = _pdf(a)
-            fb = _pdf(b)
-            fz = _pdf(z)
+            fa = pdf(a)
+            fb = pdf(b)
+            fz = pdf(z)
             for p in range(P):
                 d = G[k, p] - dacc[p]            # d a / dU = d b / dU
                 dlogw[p] += (fb - fa) * d / mass

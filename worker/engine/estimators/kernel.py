@@ -21,7 +21,7 @@ from numba.extending import get_cython_function_address
 
 from ..support.precompute import Precomputed
 
-__all__ = ["Packed", "packed", "run"]
+__all__ = ["FAST", "LOOSE", "Packed", "ndtr", "ndtri", "packed", "pdf", "run", "truncated_draw"]
 
 llvm.add_symbol("reachavoid_cephes_ndtri", get_cython_function_address("scipy.special.cython_special", "ndtri"))
 _cephes_ndtri: Any = numba.types.ExternalFunction("reachavoid_cephes_ndtri",
@@ -29,7 +29,7 @@ _cephes_ndtri: Any = numba.types.ExternalFunction("reachavoid_cephes_ndtri",
 """scipy.special's ndtri as a C function (its second argument is Cython's skip-dispatch flag)."""
 
 _SQRT2 = math.sqrt(2.0)
-_LOOSE = 8.5             # standard deviations: 2 Phi(-8.5) ~ 2e-17 < the 4 eps allowed per factor
+LOOSE = 8.5             # standard deviations: 2 Phi(-8.5) ~ 2e-17 < the 4 eps allowed per factor
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _CHUNK = 64
 FAST = {"reassoc", "contract", "nsz", "arcp"}
@@ -100,12 +100,12 @@ def packed(pre: Precomputed) -> Packed:
 
 
 @numba.njit(cache=True)
-def _ndtr(x: float) -> float:
+def ndtr(x: float) -> float:
     return 0.5 * math.erfc(-x / _SQRT2)
 
 
 @numba.njit(cache=True)
-def _ndtri(p: float) -> float:
+def ndtri(p: float) -> float:
     """Inverse normal CDF: scipy's own (Cephes ``ndtri``, accurate to a few ulps), called from compiled code.
 
     A third of the time of the rational approximation with a Halley step it replaces
@@ -115,7 +115,7 @@ def _ndtri(p: float) -> float:
 
 
 @numba.njit(cache=True)
-def _pdf(x: float) -> float:
+def pdf(x: float) -> float:
     if math.isinf(x):
         return 0.0
     return math.exp(-0.5 * x * x) / _SQRT2PI
@@ -126,19 +126,19 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     """``(z, mass)``: the inverse-CDF draw at ``u`` of a standard normal restricted to ``[a, b]``, and ``P(a < Z < b)``.
 
     Both ends in the upper tail are mirrored into the lower one, where ``ndtr`` keeps its precision.
-    An interval reaching past ``_LOOSE`` on both sides (most safe-set rows of early steps) has the
+    An interval reaching past ``LOOSE`` on both sides (most safe-set rows of early steps) has the
     mass 1 in double precision anyway (it is at least 1 - 2e-17, inside the rounding allowance per
     factor) and the untruncated draw, without the two normal CDFs.
     """
-    if a < -_LOOSE and b > _LOOSE:
-        return _ndtri(u), 1.0
+    if a < -LOOSE and b > LOOSE:
+        return ndtri(u), 1.0
     if a > 0.0:
-        pa = _ndtr(-b)
-        mass = _ndtr(-a) - pa
-        return -_ndtri(pa + (1.0 - u) * mass), mass
-    pa = _ndtr(a)
-    mass = _ndtr(b) - pa
-    return _ndtri(pa + u * mass), mass
+        pa = ndtr(-b)
+        mass = ndtr(-a) - pa
+        return -ndtri(pa + (1.0 - u) * mass), mass
+    pa = ndtr(a)
+    mass = ndtr(b) - pa
+    return ndtri(pa + u * mass), mass
 
 
 @numba.njit(cache=True, fastmath=FAST)
@@ -215,7 +215,7 @@ def _run(x0: np.ndarray, U: np.ndarray, pts: np.ndarray, grad: bool, A: np.ndarr
                 for j in range(r[k]):
                     u = pts[s, col + j]
                     if ptr[k, j] == ptr[k, j + 1]:          # unconstrained coordinate
-                        z[j] = _ndtri(u)
+                        z[j] = ndtri(u)
                         for p in range(pact):
                             dz[p, j] = 0.0
                         continue
@@ -250,9 +250,9 @@ def _run(x0: np.ndarray, U: np.ndarray, pts: np.ndarray, grad: bool, A: np.ndarr
                     logw += math.log(mass)
                     z[j] = zz
                     if pact:
-                        fa = _pdf(a)
-                        fb = _pdf(b)
-                        fz = _pdf(zz)
+                        fa = pdf(a)
+                        fb = pdf(b)
+                        fz = pdf(zz)
                         for p in range(pact):
                             da[p] = 0.0
                             db[p] = 0.0

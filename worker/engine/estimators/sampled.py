@@ -54,7 +54,7 @@ __all__ = ["solve_sampled", "clopper_pearson_lower", "hit_count"]
 
 OPT_SAMPLES = 20_000         # common-random-number trajectories for the optimizer
 _MIN_CERT, _MAX_CERT = 2_000, 1 << 40   # the time left, not a count, bounds a certificate (chunks bound memory)
-_CHUNK = 1 << 15             # certification trajectories per batch
+CHUNK = 1 << 15             # certification trajectories per batch
 _HOLDOUT = 0.75              # share of Samples rows kept for the certificate
 _BANDWIDTHS = (0.3, 0.1, 0.03)
 _POLISH_HALVINGS = 6
@@ -245,8 +245,8 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     n = int(min(need, max(_MIN_CERT, budget)))
     rng = np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, index]))
     hits = 0
-    for start in range(0, n, _CHUNK):
-        size = min(_CHUNK, n - start)
+    for start in range(0, n, CHUNK):
+        size = min(CHUNK, n - start)
         W = d.sample(rng, size * N).reshape(size, N, p)
         hits += hit_count(draws.rows, _noise_rows(problem, draws.rows, W), x0, U)
     return hits, n, n < need
@@ -281,16 +281,14 @@ def _one(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, give
                        samples=n, iterations=iterations, message=message)
 
 
-def solve_sampled(problem: Problem, x0s: np.ndarray, method: str, options: Options,
+def solve_sampled(problem: Problem, x0s: np.ndarray, options: Options,
                   given: np.ndarray | None = None,
                   progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
     """FTBU by sampling for a batch of initial states sharing one set of optimizer draws.
 
-    Same signature and return as :func:`worker.engine.methods.ftbu.solve_open_loop`; works for every
+    Same signature and return as :func:`worker.engine.solvers.ftbu.solve_open_loop`; works for every
     disturbance type (the Gaussian one included, for comparison with its exact estimator).
     """
-    if method == "chance":
-        raise InvalidProblem("method", "'chance' needs a Gaussian disturbance")
     start = time.perf_counter()
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start

@@ -5,7 +5,7 @@ models and validation derive the list of types and the shape of every field
 from it (``FIELDS``).  Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
 input), ``mean_vector()`` and ``covariance()`` (the moments; the moment-matched
 Gaussian warm-starts the sampled FTBU); every type but :class:`Gaussian` (whose DP
-kernel is Gaussian quadrature in :mod:`worker.engine.methods.dp`) has, for grid DP, ``kernel_extent`` and
+kernel is Gaussian quadrature in :mod:`worker.engine.solvers.dp`) has, for grid DP, ``kernel_extent`` and
 ``grid_masses``: the cell masses of ``F (w - mean_vector())`` on grid offsets.
 Cell masses are exact CDF differences where a closed form exists (Laplace and
 Uniform coordinates mapped by a diagonal F: a separable kernel), otherwise a
@@ -25,8 +25,8 @@ import numpy as np
 from .errors import InvalidProblem
 
 __all__ = ["DISTURBANCES", "KERNEL_DRAWS", "MIN_SAMPLES", "PSD_TOL", "Disturbance", "FieldShape", "Gaussian",
-           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "disturbance_from_spec",
-           "psd_sqrt"]
+           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "as_matrix",
+           "disturbance_from_spec", "psd_sqrt"]
 
 PSD_TOL = 1e-9
 """Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
@@ -40,7 +40,7 @@ MIN_SAMPLES = 200
 _KERNEL_SEED = 20240601      # fixed: a DP kernel is a deterministic function of the problem
 
 
-def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
+def as_matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.ndim != 2:
         raise InvalidProblem(name, f"expected a matrix, got an array with {a.ndim} dimensions")
@@ -65,7 +65,7 @@ def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
 
 def _psd(name: str, value: Any, p: int) -> np.ndarray:
     """The one PSD check: a symmetric p x p matrix whose eigenvalues are >= ``-PSD_TOL * max|eig|``."""
-    a = _matrix(name, value, (p, p))
+    a = as_matrix(name, value, (p, p))
     if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
         raise InvalidProblem(name, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
@@ -391,7 +391,7 @@ class GaussianMixture:
         wts = _vector("system.disturbance.weights", self.weights)
         if np.any(wts < 0) or abs(wts.sum() - 1.0) > 1e-9:
             raise InvalidProblem("system.disturbance.weights", "must be >= 0 and sum to 1")
-        means = _matrix("system.disturbance.means", self.means, (wts.size, None))
+        means = as_matrix("system.disturbance.means", self.means, (wts.size, None))
         covs = np.asarray(self.covs, dtype=float)
         p = means.shape[1]
         if covs.shape != (wts.size, p, p):
@@ -448,7 +448,7 @@ class Samples:
     samples: np.ndarray
 
     def __post_init__(self) -> None:
-        s = _matrix("system.disturbance.samples", self.samples, (None, None))
+        s = as_matrix("system.disturbance.samples", self.samples, (None, None))
         if s.shape[0] < MIN_SAMPLES or s.shape[1] == 0:
             raise InvalidProblem("system.disturbance.samples",
                                  f"need at least {MIN_SAMPLES} rows of at least one entry, "

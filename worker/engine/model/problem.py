@@ -10,20 +10,17 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from .disturbances import PSD_TOL, Disturbance, Gaussian, _matrix, disturbance_from_spec
+from .disturbances import PSD_TOL, Disturbance, Gaussian, as_matrix, disturbance_from_spec
 from .errors import InvalidProblem
 from .options import Options
 from .sets import Box, ConvexSet, Polytope
 
-if TYPE_CHECKING:
-    from ..methods.dp import GridInfo
-
 __all__ = ["Gaussian", "Disturbance", "disturbance_from_spec", "System", "Problem", "Options", "QueryResult",
-           "SolveResult", "Timing", "PSD_TOL", "TimeLimitExceeded"]
+           "SolveResult", "Timing", "GridInfo", "PSD_TOL", "TimeLimitExceeded"]
 
 class TimeLimitExceeded(Exception):
     """``options.time_limit_s`` passed before a method had any answer to give (DP has no anytime result)."""
@@ -103,13 +100,13 @@ class Problem:
     def _per_step(name: str, value: Any, N: int, rows: int | None, cols: int | None) -> np.ndarray:
         a = np.asarray(value, dtype=float)
         if a.ndim == 2:
-            a = np.broadcast_to(_matrix(f"system.{name}", a, (rows, cols)), (N,) + a.shape).copy()
+            a = np.broadcast_to(as_matrix(f"system.{name}", a, (rows, cols)), (N,) + a.shape).copy()
         elif a.ndim == 3:
             if a.shape[0] != N:
                 raise InvalidProblem(f"system.{name}", f"a time-varying list needs {N} matrices (the horizon), "
                                  f"got {a.shape[0]}")
             for k in range(N):
-                _matrix(f"system.{name}[{k}]", a[k], (rows, cols))
+                as_matrix(f"system.{name}[{k}]", a[k], (rows, cols))
         else:
             raise InvalidProblem(f"system.{name}", "expected a matrix or a list of matrices")
         return a
@@ -179,6 +176,36 @@ class Timing:
     total_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class GridInfo:
+    """The grid a DP solve actually used (returned with its results as ``SolveResult.grid``).
+
+    Per state axis ``lower``, ``upper`` (padded beyond the tube), ``spacing``, ``counts``;
+    ``cells``; per input axis ``input_lower``, ``input_upper``, ``input_spacing`` (as used:
+    the bounds are grid inputs) and ``input_counts``; ``input_points`` (inside the input set);
+    ``disturbance_sigmas``; ``kernel`` ("separable" or "general"); ``memory_mb`` (the estimate
+    checked against ``options.memory_mb``).  ``value_function`` (with
+    ``options.return_value_function``): ``axes`` and ``values`` of V_0 on the whole grid for
+    n <= 2; for n = 3, 4 the 2-D slice over the first two axes through the first x0 (``fixed``
+    names the other coordinates and their values).
+    """
+
+    lower: list[float]
+    upper: list[float]
+    spacing: list[float]
+    counts: list[int]
+    cells: int
+    input_lower: list[float]
+    input_upper: list[float]
+    input_spacing: list[float]
+    input_counts: list[int]
+    input_points: int
+    disturbance_sigmas: float
+    kernel: str
+    memory_mb: float
+    value_function: dict[str, Any] | None = None
+
+
 @dataclass
 class SolveResult:
     method: str
@@ -186,4 +213,4 @@ class SolveResult:
     timing: Timing
     cache_hit: bool
     cache_key: str
-    grid: GridInfo | None = None           # DP only: the grid actually used (worker.engine.methods.dp.GridInfo)
+    grid: GridInfo | None = None           # DP only: the grid actually used

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 
 from .errors import InvalidProblem
 
@@ -98,6 +97,7 @@ class Polytope:
             return False
         if np.any(self.g == -np.inf):
             return True
+        from scipy.optimize import linprog  # here, not at the top: the model stays importable without scipy
         rows = np.isfinite(self.g)
         res = linprog(np.zeros(self.dim), A_ub=self.H[rows], b_ub=self.g[rows],
                       bounds=[(None, None)] * self.dim, method="highs")
@@ -105,6 +105,7 @@ class Polytope:
 
     def bounding_box(self) -> Box:
         """The tightest enclosing box (infinite sides where unbounded), by 2n LPs."""
+        from scipy.optimize import linprog
         n = self.dim
         lo = np.full(n, -np.inf)
         hi = np.full(n, np.inf)

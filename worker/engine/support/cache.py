@@ -20,12 +20,14 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from ..model.options import DEFAULT_MEMORY_MB
+
 __all__ = ["ByteCache", "CACHE", "DEFAULT_MAX_BYTES", "nbytes"]
 
 T = TypeVar("T")
 
-DEFAULT_MAX_BYTES = 2 << 30
-"""The bound until the service configures it (``worker_memory_mb``)."""
+DEFAULT_MAX_BYTES = int(DEFAULT_MEMORY_MB * 2**20)
+"""The bound until the service configures it (``worker_memory_mb``): the engine's default memory budget."""
 
 
 def nbytes(value: Any) -> int:

@@ -3,8 +3,8 @@
 The service checks these figures against the per-worker memory budget and the
 result-size limit and refuses (422 naming the field) what cannot fit; the
 engine uses the same formulas to cap what it builds at run time and to size its
-cache entries.  Each method registers its estimator in :data:`ESTIMATORS`
-(``@estimator("name")``); a new method adds one function here.
+cache entries.  Each method declares its own estimate from these parts
+(:mod:`worker.engine.methods`); nothing here knows the methods.
 
 Figures are upper estimates of the arrays that are alive at the peak (float64
 throughout), not of Python object overhead.
@@ -12,19 +12,22 @@ throughout), not of Python object overhead.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
-from ..model.problem import Options, Problem
+from ..model.problem import Problem
 from ..model.sets import intervals_of
 
-__all__ = ["ESTIMATORS", "JSON_NUMBER_BYTES", "Need", "estimator", "hull_facets", "needs", "point_set_bytes",
-           "pow2", "precompute_bytes", "reach_result_bytes", "result_bytes", "tube_rows"]
+__all__ = ["FLOAT", "JSON_NUMBER_BYTES", "MAX_ROWS", "RESULT_FIXED_BYTES", "Need", "hull_facets", "point_set_bytes",
+           "pow2", "precompute_bytes", "reach_result_bytes", "tube_rows"]
 
 FLOAT = 8
 JSON_NUMBER_BYTES = 24
 """A float as JSON text, with its separator (17 significant digits, sign, exponent)."""
-_RESULT_FIXED = 600     # bytes of a result's scalar fields as JSON
+RESULT_FIXED_BYTES = 600
+"""A result's scalar fields as JSON."""
+MAX_ROWS = 800
+"""Stacked rows above which the prioritized (dense) estimator is not used: its O(R^3) factorization per plan
+costs more than it saves (:mod:`worker.engine.estimators.dense`); no row covariance is built then."""
 
 
 @dataclass(frozen=True)
@@ -34,18 +37,6 @@ class Need:
     loc: str
     what: str
     bytes: int
-
-
-Estimator = Callable[[Problem, Options, int], list[Need]]
-ESTIMATORS: dict[str, Estimator] = {}
-
-
-def estimator(method: str) -> Callable[[Estimator], Estimator]:
-    """Register ``fn(problem, options, batch) -> [Need, ...]`` as the memory estimate of ``method``."""
-    def register(fn: Estimator) -> Estimator:
-        ESTIMATORS[method] = fn
-        return fn
-    return register
 
 
 def pow2(x: float) -> int:
@@ -83,87 +74,8 @@ def precompute_bytes(problem: Problem) -> int:
     means = N * n * (n + N * m + 1)
     rows = R * (n + N * m + 4)
     packed = N * (n * n + n * m + n + n * r + qmax * (n + r + 5) + r + 1)
-    covariance = R * R + R * N * r if R <= 800 else 0
+    covariance = R * R + R * N * r if R <= MAX_ROWS else 0
     return FLOAT * (steps + means + 2 * rows + packed + covariance)
-
-
-def needs(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
-    """The memory ``method`` asks for, largest first ([] for a method with no estimator)."""
-    fn = ESTIMATORS.get(method)
-    return sorted(fn(problem, options, batch), key=lambda nd: -nd.bytes) if fn is not None else []
-
-
-@estimator("chance")
-def _chance(problem: Problem, options: Options, batch: int) -> list[Need]:
-    return [Need("system", "the per-problem precomputation (grows with n, m and the horizon)",
-                 precompute_bytes(problem))]
-
-
-@estimator("ftbu")
-def _ftbu(problem: Problem, options: Options, batch: int) -> list[Need]:
-    from ..model.disturbances import Gaussian
-    if not isinstance(problem.system.disturbance, Gaussian):
-        return _sampled(problem)
-    dim = problem.horizon * problem.p
-    R = options.randomizations
-    opt = pow2(options.optimizer_points)
-    gradient = FLOAT * problem.horizon * problem.m * opt * R
-    pilot = point_set_bytes(dim, 4 * pow2(options.min_points), R)
-    return [*_chance(problem, options, batch),
-            Need("options.optimizer_points", "the optimizer's point set and gradients "
-                 "(randomizations x optimizer_points x horizon x p)", point_set_bytes(dim, opt, R) + gradient),
-            Need("options.min_points", "the certification pilot point set "
-                 "(randomizations x 4 min_points x horizon x p)", pilot)]
-
-
-@estimator("affine")
-def _affine(problem: Problem, options: Options, batch: int) -> list[Need]:
-    """FTBU's start plus the search's trajectories, the policy and the joint event's stacked rows."""
-    from ..methods.affine import CHUNK, VAL_SAMPLES
-    N, n, m, p = problem.horizon, problem.n, problem.m, problem.p
-    R = sum(tube_rows(problem)) + N * m
-    # the lower-triangular K (half of (N m) x (N n)) as L-BFGS-B's variables: its 10 correction pairs and
-    # workspace (~25 copies of the variables), plus K, its gradient and the best policy in full
-    policy = 16 * (N * m) * (N * n)
-    trajectories = 4 * max(VAL_SAMPLES, CHUNK) * N * (n + m + p)
-    joint = 3 * R * R + 2 * R * N * (n + p) + (N * n) ** 2 if R <= 800 else 0
-    return [*_ftbu(problem, options, batch),
-            Need("horizon", "the affine search: feedback matrix (horizon m x horizon n) and simulated "
-                 "trajectories", FLOAT * (policy + trajectories)),
-            Need("horizon", "the joint event's stacked-row covariance", FLOAT * joint)]
-
-
-def _sampled(problem: Problem) -> list[Need]:
-    """Sampled FTBU: the optimizer's trajectories (draws and row values) and a certification chunk."""
-    from ..estimators.sampled import _CHUNK, OPT_SAMPLES
-    Q, Np = sum(tube_rows(problem)), problem.horizon * problem.p
-    return [Need("system", "sampled trajectories (20,000 x (tube rows + horizon x p)) and the "
-                 "precomputation of the Gaussian warm start",
-                 FLOAT * (OPT_SAMPLES + _CHUNK) * (2 * Q + Np) + precompute_bytes(problem))]
-
-
-@estimator("dp")
-def _dp(problem: Problem, options: Options, batch: int) -> list[Need]:
-    from ..methods.dp import plan
-    return [Need("options.grid_spacing", "the DP grids (cells x work arrays) and its input grid",
-                 plan(problem, options).nbytes)]
-
-
-def result_bytes(problem: Problem, method: str, options: Options, batch: int) -> list[Need]:
-    """The response's size as JSON: per initial state its input sequence, and the DP value function."""
-    per = _RESULT_FIXED + JSON_NUMBER_BYTES * (problem.n + problem.horizon * problem.m)
-    out = [Need("x0", "the results (one input sequence of horizon x m numbers per initial state)", batch * per)]
-    if method == "affine":
-        feedback = JSON_NUMBER_BYTES * problem.horizon ** 2 * problem.m * problem.n
-        out.append(Need("horizon", "the policies (a feedback matrix of (horizon m) x (horizon n) numbers per "
-                        "initial state)", batch * feedback))
-    if method == "dp" and options.return_value_function:
-        from ..methods.dp import plan
-        counts = plan(problem, options).grid.counts
-        cells = counts[0] * (counts[1] if len(counts) > 1 else 1)
-        out.append(Need("options.return_value_function", f"the value function on {cells:,} grid points",
-                        JSON_NUMBER_BYTES * (cells + sum(counts))))
-    return out
 
 
 _HULL_K = (64, 256, 1024)
@@ -200,7 +112,7 @@ def hull_facets(d: int, K: int) -> int:
 
 def reach_result_bytes(problem: Problem, d: int, K: int) -> list[Need]:
     """A reach set's response as JSON: the vertices with their plans, and the hull's rows ``H x <= g``."""
-    vertex = _RESULT_FIXED + JSON_NUMBER_BYTES * (2 * problem.n + problem.horizon * problem.m)
+    vertex = RESULT_FIXED_BYTES + JSON_NUMBER_BYTES * (2 * problem.n + problem.horizon * problem.m)
     facets = hull_facets(d, K)
     return [Need("directions", f"{K} vertices with their input sequences", K * vertex),
             Need("directions", f"the hull of {K} vertices in a {d}-dimensional slice: about {facets:,} facets "

@@ -1,0 +1,592 @@
+"""Affine disturbance-feedback policies for Gaussian disturbances: optimize on common draws, certify afresh.
+
+The policy is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the observed innovations
+``e_j = x_{j+1} - A_j x_j - B_j u_j`` (= F_j w_j, whatever the applied input was), ``sat`` the
+identity on the input set U that maps everything into U (clipping for a box, a radial
+pull toward the Chebyshev centre for a polytope).  Per initial state:
+
+1. The open-loop FTBU plan and its certificate (:mod:`worker.engine.solvers.ftbu`): K = 0.
+2. A search on common random draws (``_OPT_SAMPLES`` trajectories, drawn once): finite-horizon
+   LQR gains on the deviation from the nominal trajectory (state weights from the tube's
+   interval rows, an input weight ``rho`` on a log grid), converted *exactly* to innovation
+   form (:func:`innovation_form`) and scored by the saturated loop's hit count; from the
+   best, L-BFGS over the full (d, K) on a smoothed saturated-loop objective (box input
+   sets; a polytope gets a pattern search on the offsets instead).  Offsets may leave U:
+   the saturation makes any offset implementable.
+3. On fresh validation draws (still the optimizer's side), the policy is kept only if its
+   predicted certified value beats the open loop's success rate by more than the noise.
+   Then it is certified on fresh draws: by plain simulation of the saturated loop with an
+   exact one-sided Clopper-Pearson bound (``saturated_mc``), and/or by the Gaussian
+   polytope probability of the joint event "every state in its tube set and every
+   *unsaturated* input in U" (``joint``), a lower bound for the saturated loop since
+   saturation is then inactive.  The joint event's rows are affine in the whitened noise;
+   they go through the same prioritized RQMC estimator and certificate sizing as FTBU.
+   Which certificates run is decided from the validation draws alone; when both run each
+   gets half the risk (union bound).  Otherwise the open-loop result is returned unchanged
+   (K = 0, FTBU's certificate).
+
+The search space and its stages are measured choices: see ``docs/affine.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import expit, logsumexp
+from scipy.stats import norm
+
+from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
+from ..estimators.gaussian import Estimate
+from ..estimators.montecarlo import MonteCarlo
+from ..estimators.sampled import clopper_pearson_lower
+from ..model.errors import InvalidProblem
+from ..model.problem import Gaussian, Options, Problem, QueryResult
+from ..model.sets import Box, Intervals, Polytope, intervals_of
+from ..optimizers.inputs import interior_point
+from ..support.batch import run_batch
+from ..support.precompute import Precomputed, cached_precompute, held_bytes
+from .ftbu import Points, certify_estimator, solve_open_loop
+
+__all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
+           "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
+           "solve_affine"]
+
+_OPT_SAMPLES = 2048             # common-random-number trajectories for the search
+VAL_SAMPLES = 8192              # fresh optimizer-side trajectories deciding feedback vs open loop
+_ASCENT_ITERATIONS = 30         # L-BFGS iterations on the smoothed objective (measured: enough on CWH and DI)
+_RHOS = 10.0 ** np.arange(-3.0, 3.25, 0.5)   # LQR input weights tried
+_OFFSET_RANGE = 5.0             # offsets searched within the input box's centre +- this many half-widths
+_SOFT_INPUT, _SOFT_ROWS = 0.05, 0.1   # smoothing widths: input half-widths, row noise scales
+_HALVINGS = 5                   # pattern-search step halvings
+_MIN_CERT, _MAX_CERT = 4_000, 1 << 18
+CHUNK = 1 << 15                 # simulated trajectories per batch
+_FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
+_OPT_STREAM, _VAL_STREAM, _SAT_STREAM = 20, 23, 21
+_JOINT_SEED = 0x5AFF1E          # joint-event point sets: a seed apart from FTBU's own certificate points
+
+
+@dataclass(frozen=True)
+class Policy:
+    """``u_k = sat(offsets[k] + sum_{j<k} feedback[k m:(k+1) m, j n:(j+1) n] @ e_j)``."""
+
+    offsets: np.ndarray     # (N, m)
+    feedback: np.ndarray    # (N m, N n), block strictly lower triangular
+
+    def as_dict(self) -> dict[str, list]:
+        return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist()}
+
+
+def open_loop(U: np.ndarray, n: int) -> Policy:
+    """The open-loop plan U as a policy (K = 0)."""
+    N, m = U.shape
+    return Policy(np.array(U, float), np.zeros((N * m, N * n)))
+
+
+def saturate(problem: Problem, V: np.ndarray) -> np.ndarray:
+    """Rows of ``V`` (..., m) mapped into the input set; the identity on it.
+
+    Box: clipping.  Polytope ``H u <= g``: the pull ``c + (u - c) / t`` toward the Chebyshev
+    centre c, t = max_i (H (u - c))_i / (g - H c)_i, when t > 1 (rows still outside after
+    rounding go to c itself), so every returned input satisfies the constraints exactly.
+    """
+    s = problem.input_set
+    if isinstance(s, Box):
+        return np.clip(V, s.lower, s.upper)
+    assert isinstance(s, Polytope)
+    c = _centre(problem)
+    slack = s.g - s.H @ c
+    D = V - c
+    t = np.max((D @ s.H.T) / slack, axis=-1, keepdims=True)
+    out = np.where(t > 1.0, c + D / np.maximum(t, 1.0) * (1.0 - 1e-12), V)
+    bad = np.any(out @ s.H.T > s.g, axis=-1)
+    out[bad] = c
+    return out
+
+
+def _centre(problem: Problem) -> np.ndarray:
+    c = interior_point(problem)
+    s = problem.input_set
+    if isinstance(s, Polytope) and not np.all(s.H @ c < s.g):
+        raise InvalidProblem("input_set", "method affine needs an input polytope with a nonempty interior")
+    return c
+
+
+def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-widths of the input set's bounding box (unbounded sides: width 1)."""
+    b = problem.input_set if isinstance(problem.input_set, Box) else problem.input_set.bounding_box()
+    c = interior_point(problem)
+    half = np.where(np.isfinite(b.lower) & np.isfinite(b.upper), 0.5 * (b.upper - b.lower), 1.0)
+    return c, np.maximum(half, 1e-12)
+
+
+def draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
+    """Innovations e_k = F_k w_k of ``samples`` trajectories: shape (S, N, n)."""
+    d = problem.system.disturbance
+    assert isinstance(d, Gaussian)
+    L = d.sqrt()
+    z = rng.standard_normal((problem.horizon, samples, L.shape[1]))
+    E = np.empty((samples, problem.horizon, problem.n))
+    for k in range(problem.horizon):
+        G = problem.Fs[k] @ L
+        E[:, k] = z[k] @ G.T + problem.Fs[k] @ d.mean
+    return E
+
+
+def simulate(problem: Problem, x0: np.ndarray, policy: Policy, E: np.ndarray,
+             joint: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """The saturated closed loop on innovations E (S, N, n): (tube kept, joint event or None).
+
+    The joint event also asks every unsaturated input to lie in U (saturation inactive).
+    """
+    return _run(problem, [intervals_of(s) for s in problem.tube], x0, policy.offsets,
+                _linear_part(policy, E), E, joint)
+
+
+def _linear_part(policy: Policy, E: np.ndarray) -> np.ndarray:
+    S, N, n = E.shape
+    return (E.reshape(S, N * n) @ policy.feedback.T).reshape(S, N, -1)
+
+
+def _run(problem: Problem, tube: list[Intervals], x0: np.ndarray, offsets: np.ndarray, KE: np.ndarray,
+         E: np.ndarray, joint: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    S = E.shape[0]
+    x = np.broadcast_to(np.asarray(x0, float), (S, problem.n))
+    ok = np.ones(S, bool)
+    both = np.ones(S, bool) if joint else None
+    for k in range(problem.horizon):
+        v = offsets[k] + KE[:, k]
+        u = saturate(problem, v)
+        if both is not None:
+            both &= np.all(u == v, axis=1)
+        x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
+        y = x @ tube[k].C.T
+        ok &= np.all((y >= tube[k].lo) & (y <= tube[k].hi), axis=1)
+    if both is not None:
+        both &= ok
+    return ok, both
+
+
+def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, samples: int,
+                            seed: int = 0) -> MonteCarlo:
+    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
+    hits = _count(problem, x0, policy, samples, np.random.default_rng(seed))
+    p = hits / samples
+    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
+
+
+def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator) -> int:
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        return 0
+    hits = 0
+    for start in range(0, samples, CHUNK):
+        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
+        hits += int(simulate(problem, x0, policy, E)[0].sum())
+    return hits
+
+
+# --- the structured gain family ---------------------------------------------------------------
+
+
+def nominal_trajectory(problem: Problem, x0: np.ndarray, U: np.ndarray, e_mean: np.ndarray) -> np.ndarray:
+    """Mean states x_1..x_N under the open-loop plan U: (N, n)."""
+    xs, x = [], np.asarray(x0, float)
+    for k in range(problem.horizon):
+        x = problem.As[k] @ x + problem.Bs[k] @ U[k] + e_mean[k]
+        xs.append(x)
+    return np.array(xs)
+
+
+def state_weights(problem: Problem, nominal: np.ndarray) -> list[np.ndarray]:
+    """Q_k = sum_i c_i c_i^T / w_i^2 over the interval rows of K_k, w_i the half-width of a
+    two-sided row or the nominal margin of a one-sided one (the deviations that matter)."""
+    Qs = []
+    for k, s in enumerate(problem.tube):
+        iv = intervals_of(s)
+        c = iv.C @ nominal[k]
+        two = np.isfinite(iv.lo) & np.isfinite(iv.hi)
+        with np.errstate(invalid="ignore"):
+            margin = np.minimum(np.abs(iv.hi - c), np.abs(c - iv.lo))
+        w = np.where(two, 0.5 * (iv.hi - iv.lo), margin)
+        wt = np.where(np.isfinite(w), 1.0 / np.maximum(w, 1e-9) ** 2, 0.0)
+        Qs.append(iv.C.T @ (wt[:, None] * iv.C))
+    return Qs
+
+
+def lqr_gains(problem: Problem, Qs: list[np.ndarray], R: np.ndarray) -> list[np.ndarray]:
+    """Finite-horizon LQR gains K_k (m x n), u_k = K_k x_k, for stage costs x_{k+1}^T Q_k x_{k+1} + u_k^T R u_k."""
+    P = np.zeros((problem.n, problem.n))
+    gains: list[np.ndarray] = []
+    for k in range(problem.horizon - 1, -1, -1):
+        A, B = problem.As[k], problem.Bs[k]
+        P = P + Qs[k]
+        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = A.T @ P @ (A + B @ K)
+        P = 0.5 * (P + P.T)
+    return gains[::-1]
+
+
+def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_mean: np.ndarray) -> Policy:
+    """The unsaturated policy ``u_k = U_k + K_k (x_k - xbar_k)`` (xbar the mean trajectory under U)
+    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k,
+    so block (k, j) = K_k M_{k-1} ... M_{j+1} (M_i = A_i + B_i K_i) and offsets absorb the noise mean."""
+    N, n, m = problem.horizon, problem.n, problem.m
+    feedback = np.zeros((N * m, N * n))
+    for j in range(N - 1):
+        T = np.eye(n)                      # maps e_j to delta_{j+1}, then onward
+        for k in range(j + 1, N):
+            feedback[k * m:(k + 1) * m, j * n:(j + 1) * n] = gains[k] @ T
+            T = (problem.As[k] + problem.Bs[k] @ gains[k]) @ T
+    offsets = np.asarray(U, float) - (feedback @ e_mean.ravel()).reshape(N, m)
+    return Policy(offsets, feedback)
+
+
+@dataclass
+class _Search:
+    """The optimizer's common draws and the best policy found on them."""
+
+    problem: Problem
+    tube: list[Intervals]
+    x0: np.ndarray
+    E: np.ndarray
+    best: Policy
+    hits: int
+    evaluations: int = 0
+
+    def score(self, offsets: np.ndarray, KE: np.ndarray) -> int:
+        self.evaluations += 1
+        return int(_run(self.problem, self.tube, self.x0, offsets, KE, self.E, False)[0].sum())
+
+    def consider(self, policy: Policy, hits: int) -> None:
+        if hits > self.hits:
+            self.best, self.hits = policy, hits
+
+
+def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centre: np.ndarray,
+             deadline: float) -> tuple[Policy, int]:
+    """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant)."""
+    KE = _linear_part(policy, search.E)
+    d = policy.offsets.copy()
+    step = np.tile(half, (d.shape[0], 1)).ravel()
+    lo = np.tile(centre - _OFFSET_RANGE * half, d.shape[0])
+    hi = np.tile(centre + _OFFSET_RANGE * half, d.shape[0])
+    flat = d.ravel()
+    for _ in range(_HALVINGS):
+        improved = True
+        while improved:
+            improved = False
+            for i in range(flat.size):
+                for sign in (1.0, -1.0):
+                    if time.perf_counter() > deadline:
+                        return Policy(flat.reshape(d.shape), policy.feedback), hits
+                    trial = flat.copy()
+                    trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
+                    if trial[i] == flat[i]:
+                        continue
+                    c = search.score(trial.reshape(d.shape), KE)
+                    if c > hits:
+                        hits, flat, improved = c, trial, True
+                        break
+        step = 0.5 * step
+    return Policy(flat.reshape(d.shape), policy.feedback), hits
+
+
+def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarray, deadline: float,
+            max_iter: int) -> Policy:
+    """L-BFGS on a smoothed saturated-loop objective over the full (d, K) (box input sets).
+
+    log mean_s prod_i sigmoid(margin_si / h_i), with clipping replaced by the soft clip
+    lo + h_u softplus((v - lo)/h_u) - h_u softplus((v - hi)/h_u); reverse-mode gradients
+    through the loop, K kept block strictly lower triangular by a mask.
+    """
+    problem, E, x0 = search.problem, search.E, search.x0
+    s = problem.input_set
+    assert isinstance(s, Box)
+    N, n, m = problem.horizon, problem.n, problem.m
+    S = E.shape[0]
+    Ef = E.reshape(S, N * n)
+    mask = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
+    hu = _SOFT_INPUT * half
+    lo_u, hi_u = s.lower, s.upper
+    tube = search.tube
+    sd = np.sqrt(np.einsum("snk,snk->nk", E - E.mean(0), E - E.mean(0)) / S)   # (N, n) innovation scale
+    h_rows = [np.maximum(_SOFT_ROWS * np.sqrt((tube[k].C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
+              for k in range(N)]
+    nd = N * m
+
+    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        K = np.zeros((N * m, N * n))
+        K[mask] = z[nd:]
+        return z[:nd].reshape(N, m), K
+
+    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+        if time.perf_counter() > deadline:
+            raise _Stop
+        d, K = unpack(z)
+        V = d.ravel() + Ef @ K.T                                     # (S, N m)
+        x = np.broadcast_to(x0, (S, n))
+        logp = np.zeros(S)
+        dsat, gy = [], []
+        for k in range(N):
+            v = V[:, k * m:(k + 1) * m]
+            a_, b_ = (v - lo_u) / hu, (v - hi_u) / hu
+            u = lo_u + hu * (np.logaddexp(0.0, a_) - np.logaddexp(0.0, b_))
+            u = np.where(np.isfinite(u), u, np.clip(v, lo_u, hi_u))
+            dsat.append(expit(a_) - expit(b_))
+            x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
+            y = x @ tube[k].C.T
+            ta, tb = (y - tube[k].lo) / h_rows[k], (tube[k].hi - y) / h_rows[k]
+            logp += np.where(np.isfinite(ta), -np.logaddexp(0.0, -ta), 0.0).sum(1)
+            logp += np.where(np.isfinite(tb), -np.logaddexp(0.0, -tb), 0.0).sum(1)
+            gy.append((np.where(np.isfinite(ta), expit(-ta), 0.0) - np.where(np.isfinite(tb), expit(-tb), 0.0))
+                      / h_rows[k])
+        value = float(logsumexp(logp) - np.log(S))
+        w = np.exp(logp - logsumexp(logp))[:, None]
+        lam = np.zeros((S, n))
+        gV = np.zeros((S, N * m))
+        for k in range(N - 1, -1, -1):
+            lam = lam + (w * gy[k]) @ tube[k].C                       # d f / d x_{k+1}
+            gV[:, k * m:(k + 1) * m] = (lam @ problem.Bs[k]) * dsat[k]
+            lam = lam @ problem.As[k]
+        grad = np.concatenate([gV.sum(0), (gV.T @ Ef)[mask]])
+        return value, grad
+
+    z0 = np.concatenate([policy.offsets.ravel(), policy.feedback[mask]])
+    bounds = ([(c - _OFFSET_RANGE * h, c + _OFFSET_RANGE * h) for c, h in zip(np.tile(centre, N), np.tile(half, N),
+                                                                             strict=True)]
+              + [(None, None)] * int(mask.sum()))
+    best = z0
+    try:
+        res = minimize(lambda z: tuple(-t for t in fun(z)), z0, jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": max_iter})
+        best = res.x
+    except _Stop:
+        pass
+    d, K = unpack(best)
+    return Policy(d, K)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_mean: np.ndarray,
+              deadline: float) -> tuple[_Search, int, bool]:
+    """(search state, open-loop hits on the same draws, timed out)."""
+    tube = [intervals_of(s) for s in problem.tube]
+    base = open_loop(U, problem.n)
+    search = _Search(problem, tube, x0, E, base, 0)
+    ol_hits = search.score(base.offsets, np.zeros(E.shape[:2] + (problem.m,)))
+    search.hits = ol_hits
+    centre, half = input_box(problem)
+    Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
+    R = np.diag(1.0 / half ** 2)
+    scored = []
+    for rho in _RHOS:
+        pol = innovation_form(problem, lqr_gains(problem, Qs, rho * R), U, e_mean)
+        hits = search.score(pol.offsets, _linear_part(pol, E))
+        search.consider(pol, hits)
+        scored.append((hits, float(rho), pol))
+        if time.perf_counter() > deadline:
+            return search, ol_hits, True
+    hits, _rho, start = max(scored, key=lambda t: t[0])
+    if isinstance(problem.input_set, Box):
+        pol = _ascent(search, start, centre, half, deadline, _ASCENT_ITERATIONS)
+        search.consider(pol, search.score(pol.offsets, _linear_part(pol, E)))
+    else:
+        polished, h = _pattern(search, start, hits, half, centre, deadline)
+        search.consider(polished, h)
+    return search, ol_hits, time.perf_counter() > deadline
+
+
+# --- certificates --------------------------------------------------------------------------------
+
+
+def _stacked_rows(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy,
+                  d: Gaussian) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, L, lo, hi): tube rows and unsaturated-input rows as ``mean + L z``, z ~ N(0, I)."""
+    N, n = problem.horizon, problem.n
+    Lw = d.sqrt()
+    r = Lw.shape[1]
+    G_hat = np.zeros((N * n, N * r))          # E = e_mean + G_hat z
+    for k in range(N):
+        G_hat[k * n:(k + 1) * n, k * r:(k + 1) * r] = problem.Fs[k] @ Lw
+    e_mean = np.concatenate([problem.Fs[k] @ d.mean for k in range(N)])
+    Gbar = np.zeros((N * n, N * n))           # X = ... + Gbar E
+    for j in range(N):
+        T = np.eye(n)
+        for k in range(j, N):
+            Gbar[k * n:(k + 1) * n, j * n:(j + 1) * n] = T
+            if k + 1 < N:
+                T = problem.As[k + 1] @ T
+    C = np.zeros((pre.rows.lo.size, N * n))
+    start = 0
+    for k, st in enumerate(pre.steps):
+        q = st.intervals.C.shape[0]
+        C[start:start + q, k * n:(k + 1) * n] = st.intervals.C
+        start += q
+    Hbar = np.vstack([pre.mean_U[k] for k in range(N)])
+    K = policy.feedback
+    toX = C @ (Hbar @ K + Gbar)
+    tube_mean = pre.rows.x0_map @ x0 + pre.rows.U_map @ policy.offsets.ravel() + toX @ e_mean
+    s = problem.input_set
+    Iu = intervals_of(s)
+    In = np.kron(np.eye(N), Iu.C)
+    in_mean = In @ (policy.offsets.ravel() + K @ e_mean)
+    mean = np.concatenate([tube_mean, in_mean])
+    L = np.vstack([toX @ G_hat, In @ K @ G_hat])
+    lo = np.concatenate([pre.rows.lo, np.tile(Iu.lo, N)])
+    hi = np.concatenate([pre.rows.hi, np.tile(Iu.hi, N)])
+    return mean, L, lo, hi
+
+
+def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy, options: Options,
+                deadline: float) -> tuple[float, float, float, int] | None:
+    """Certified P(tube kept and no input saturated): (lower bound, estimate, std error, samples),
+    or None when there are too many rows for the prioritized estimator.
+
+    Rows with zero variance are checked exactly here; the rest usually have a singular covariance
+    (more rows than noise dimensions), which the prioritized factorization turns into exact
+    checks on the rows that depend on earlier ones (:func:`worker.engine.estimators.dense.factor_rows`).
+    """
+    d = problem.system.disturbance
+    assert isinstance(d, Gaussian)
+    mean, L, lo, hi = _stacked_rows(pre, problem, x0, policy, d)
+    sd = np.linalg.norm(L, axis=1)
+    det = sd <= 1e-12 * (1.0 + np.abs(mean))
+    if np.any(det & ((mean < lo) | (mean > hi))):
+        return 0.0, 0.0, 0.0, 0
+    keep = ~det & (np.isfinite(lo) | np.isfinite(hi))
+    R = int(keep.sum())
+    if R == 0:
+        return 1.0, 1.0, 0.0, 0
+    if R > MAX_ROWS:
+        return None
+    mean, L, lo, hi = mean[keep], L[keep], lo[keep], hi[keep]
+    factor = factor_rows(L @ L.T, lo - mean, hi - mean, np.zeros(0))
+    points = Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
+    def estimator(stream: int, size: int) -> Estimate:
+        return estimate_dense(factor, points.get(factor.dims, stream, size))
+    est, bound, _ = certify_estimator(estimator, R, options, deadline, held_bytes(pre))
+    return bound, est.value, est.std_error, est.samples
+
+
+def _cert_samples(p_hat: float, options: Options, confidence: float) -> int:
+    """Trajectories for a Clopper-Pearson margin of about ``options.tolerance`` at ``p_hat``."""
+    z = float(norm.ppf(confidence))
+    tol = options.tolerance
+    need = max(z * z * p_hat * (1.0 - p_hat) / tol ** 2, np.log(1.0 / (1.0 - confidence)) / tol)
+    return int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
+
+
+def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Policy, options: Options, confidence: float,
+                     p_hat: float, per_sample: float, deadline: float, index: int) -> tuple[float, float, int, bool]:
+    """(Clopper-Pearson bound, estimate, trajectories, timed out) on fresh draws."""
+    need = _cert_samples(p_hat, options, confidence)
+    budget = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n = int(min(need, max(_MIN_CERT, budget)))
+    rng = np.random.default_rng(np.random.SeedSequence([options.seed, _SAT_STREAM, index]))
+    hits = _count(problem, x0, policy, n, rng)
+    return clopper_pearson_lower(hits, n, confidence), hits / n, n, n < need
+
+
+# --- the method ----------------------------------------------------------------------------------
+
+
+def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, deadline: float,
+         index: int) -> QueryResult:
+    t_start = time.perf_counter()
+    budget = max(deadline - t_start, 0.0)
+    sub = dataclasses.replace(options, time_limit_s=max(_FTBU_SHARE * budget, 1e-3), mc_samples=0)
+    ol = solve_open_loop(problem, x0[None, :], sub)[0][0]
+    U = np.asarray(ol.input_sequence, float)
+    ol.policy = open_loop(U, problem.n).as_dict()
+    ol.message = f"open-loop FTBU plan (K = 0), certificate: {ol.bound_source}"
+    ol.bound_source = "joint"
+    ol.input_sequence = None
+    if ol.status == "infeasible":
+        return ol
+    d = problem.system.disturbance
+    assert isinstance(d, Gaussian)
+    e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
+                          _OPT_SAMPLES)
+    search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
+    # decide on fresh draws (still the optimizer's side: the certificates draw their own)
+    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
+                          VAL_SAMPLES)
+    t0 = time.perf_counter()
+    hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
+    per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
+    hit_fb, hit_joint = simulate(problem, x0, search.best, E, joint=True)
+    assert hit_joint is not None
+    diff = hit_fb.astype(float) - hit_ol
+    p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
+    noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
+    # predicted certified values (the saturated certificate's margin at the sample size it will get);
+    # the open loop's own certificate is about p_ol, so feedback must beat that, not just p_ol's noise
+    alpha = 1.0 - options.confidence
+    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
+    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
+    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
+    if max(pred_sat, pred_joint) - p_ol <= noise:
+        ol.iterations = search.evaluations
+        ol.message += (f"; feedback did not beat it by enough on the optimizer's draws "
+                       f"({p_sat:.4f} vs {p_ol:.4f})")
+        if timed_out:
+            ol.status = "time_limit"
+        ol.solve_s = time.perf_counter() - t_start
+        return ol
+    policy = search.best
+    use_sat = pred_sat + noise >= pred_joint
+    use_joint = pred_joint + noise >= pred_sat
+    conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence
+    half = dataclasses.replace(options, confidence=conf)
+    candidates: list[tuple[float, float, float, int, str]] = []
+    cert_timed_out = False
+    if use_joint:
+        share = 0.5 if use_sat else 1.0
+        jb = joint_bound(pre, problem, x0, policy, half,
+                         time.perf_counter() + share * max(deadline - time.perf_counter(), 0.0))
+        if jb is not None:
+            candidates.append((jb[0], jb[1], jb[2], jb[3], "joint"))
+        elif not use_sat:          # too many rows: fall back on simulation at full confidence
+            use_sat, conf = True, options.confidence
+    if use_sat:
+        lb, est, n, cert_timed_out = _saturated_bound(problem, x0, policy, options, conf, p_sat, per_sample,
+                                                      deadline, index)
+        candidates.append((lb, est, float(np.sqrt(est * (1.0 - est) / n)), n, "saturated_mc"))
+    lower, est_v, se, samples, source = max(candidates, key=lambda c: c[0])
+    status = "time_limit" if (timed_out or cert_timed_out) else "optimal"
+    split = " (both certificates computed: each at half the risk)" if len(candidates) > 1 else ""
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=lower, estimate=est_v, std_error=se,
+                       bound_source=source, chance_bound=ol.chance_bound, samples=samples,
+                       iterations=search.evaluations, policy=policy.as_dict(),
+                       message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
+                               f"{p_sat:.4f} vs open loop {p_ol:.4f}{split}",
+                       solve_s=time.perf_counter() - t_start)
+
+
+def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
+                 progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
+    """Affine disturbance-feedback policies and their certified bounds for a batch of initial states."""
+    _centre(problem)
+    start = time.perf_counter()
+    pre, hit = cached_precompute(problem)
+    pre_s = 0.0 if hit else pre.seconds
+    results = run_batch(problem, x0s, options, start,
+                        lambda i, x0, deadline: _one(problem, pre, x0, options, deadline, i), progress)
+    if options.mc_samples > 0:
+        for x0, res in zip(x0s, results, strict=True):
+            pol = res.policy
+            assert pol is not None
+            mc = closed_loop_monte_carlo(problem, x0, Policy(np.array(pol["offsets"]), np.array(pol["feedback"])),
+                                         options.mc_samples, seed=options.seed + 7)
+            res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+    return results, hit, pre_s

@@ -1,0 +1,337 @@
+"""FTBU for Gaussian disturbances: optimize on common random numbers, certify on fresh ones.
+
+Per initial state:
+
+1. x0 outside the safe set: r = 0 for every plan (status ``infeasible``).
+2. Boole's bound and its maximizer U_c (method ``chance`` stops here).
+3. Maximize log r(x0, U) on a fixed RQMC point set (smooth, log-concave, exact
+   gradients), warm-started at U_c; skipped when Boole's bound is already
+   within the tolerance of 1.  When Boole's bound is 0 (its maximizer then says
+   little) the plan with the largest smallest normalized margin (an LP) is a
+   second start, and the better of the two by the fixed-sample objective wins.
+   The surrogate is the prioritized recursion of :mod:`worker.engine.estimators.dense` in
+   the ordering chosen at the start, else the time-ordered one.  The optimizer
+   stops when the Frank-Wolfe gap (for a concave objective, a bound on what is
+   left to gain) can no longer move the probability by a tenth of the tolerance.
+4. Certify the final U on independent point sets (prioritized estimator where
+   it applies): pilots size the final set, the final set alone gives
+   ``estimate``, ``std_error`` and ``lower_bound = max(0, estimate - t_{R-1,
+   conf} * std_error - estimate * s - rounding)`` with s ~ ln(1/(1-conf)) / samples
+   the share of the estimate that a region none of the points visited can hide
+   (:func:`unseen_share`).  Boole's bound is exact, so the larger of
+   the two certificates (and of Boole's bound at U_c with U_c returned) is
+   still a valid bound at the same confidence.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..estimators.dense import estimate_dense, prioritized, weights_grad
+from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
+from ..model.disturbances import Gaussian
+from ..model.errors import InvalidProblem
+from ..model.problem import Options, Problem, QueryResult
+from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
+from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support.batch import run_batch
+from ..support.cache import CACHE
+from ..support.precompute import Precomputed, cached_precompute, held_bytes
+from ..support.sizes import point_set_bytes, pow2
+
+__all__ = ["ROUNDING", "SIZE_SAFETY", "Points", "certify", "certify_estimator", "solve_open_loop", "unseen_share"]
+
+_OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
+_CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
+_MAX_RATE = 0.75       # assumed QMC error decay M^-rate is clamped to [0.5, this]: pilot rates are noisy
+SIZE_SAFETY = 0.8     # size the final set for a margin of 0.8 * tolerance
+_MEASURE_RATE_ABOVE = 8   # a second pilot (4x the first) pays off only for finals above 8x the first
+ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
+_DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
+_NEGLIGIBLE = 0.1      # stop optimizing when what is left to gain moves p by less than this times the tolerance
+
+
+class Points:
+    """Point sets by (stream, size), drawn once per process and shared by every query.
+
+    Streams keep the optimizer's points independent of the certification points;
+    reusing a stream across queries is harmless (each bound is valid on its own).
+    They live in the worker's byte-bounded cache (:mod:`worker.engine.support.cache`).
+    """
+
+    def __init__(self, options: Options) -> None:
+        self.options = options
+
+    def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
+        o = self.options
+        key = ("points", dim, o.seed, o.randomizations, stream, per_randomization)
+        seed = np.random.SeedSequence([o.seed, stream, per_randomization])
+        ps, _ = CACHE.get_or_build(key, lambda: point_set(dim, per_randomization, o.randomizations, seed),
+                                   lambda p: p.points.nbytes)
+        return ps
+
+
+def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
+               points: Points) -> tuple[Callable[[int, int], Estimate], int]:
+    """``(stream, points per randomization) -> Estimate`` for the plan: the prioritized estimator
+    (far lower variance) when the stacked rows allow it, else the time-ordered recursion.
+    Also the number of truncated-normal factors in each weight (for the rounding allowance)."""
+    factor = prioritized(pre, x0, U)
+    if factor is None:
+        return (lambda stream, size: estimate(pre, x0, U, points.get(pre.dim, stream, size))), pre.dim
+    return (lambda stream, size: estimate_dense(factor, points.get(factor.dims, stream, size))), factor.rows
+
+
+def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: Points,
+            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
+    """Certified (estimate, lower bound, limit) for the plan ``U`` on fresh point sets.
+
+    Pilot sets size the final set; the final set alone gives the bound, so the
+    sizing never biases it.  The final set is the smallest whose predicted margin
+    (t times the standard error plus :func:`unseen_share`) meets 0.8 times the
+    tolerance, within ``max_points``, the time left and the memory budget.  A small
+    pilot (m points per randomization) predicts the standard error at the slowest
+    plausible rate (1/sqrt(M)); when that asks for
+    more than 8m, a second pilot of 4m first measures how fast the standard
+    error really falls (QMC beats 1/sqrt(M) by an integrand-dependent
+    amount; the measured rate is clamped).  When the pilots show that no sample
+    size can beat ``floor`` (an exact bound already in hand) by the tolerance,
+    the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
+    ``limit`` says what kept the final set below the size the tolerance asks for:
+    ``"time_limit"``, ``"max_points"``, ``"memory"`` (the worker's budget), or None.
+    """
+    est, factors = _estimator(pre, x0, U, points)
+    return certify_estimator(est, factors, options, deadline, held_bytes(pre), floor)
+
+
+def unseen_share(confidence: float, samples: int) -> float:
+    """``ln(1 / (1 - confidence)) / samples``: the share of the estimate that no spread of the samples can show.
+
+    Every point is uniform on the unit cube.  A region of measure v is missed by all
+    N points with probability at least 1 - N v, and then no statistic of the points
+    sees it (so no N-point certificate, of any kind, can have a margin much below
+    ~1/N for every integrand).  For independent points a region of measure
+    v >= ln(1/alpha) / N is missed with probability (1 - v)^N <= alpha; a missed
+    region smaller than that leaves the estimate at about the mean weight w over the
+    rest of the cube, while the probability is at least (1 - v) w (the weights are
+    >= 0): the estimate overstates it by at most the share v of itself.  So the bound
+    subtracts ``estimate * unseen_share`` on top of the t
+    margin, which covers what the points did see.  (Measured: without it 27 of 30
+    bounds of a 100-row query with std_error ~1e-9 lay above the exact truth at
+    confidence 0.9; docs/certificates.md.)
+    """
+    return min(1.0, float(-np.log1p(-confidence) / samples))
+
+
+def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, target: float,
+                m0: int, cap: int) -> int:
+    """Smallest power of two M in [m0, cap] whose predicted margin, t * se * (m_pilot / M)^rate plus
+    the unseen share of R M points, meets ``target`` (else ``cap``); comparisons only, no overflow."""
+    M = m0
+    value = min(max(pilot.value, 0.0), 1.0)
+    while M < cap and tq * pilot.std_error * (m_pilot / M) ** rate + value * unseen_share(
+            options.confidence, M * options.randomizations) > target:
+        M *= 2
+    return M
+
+
+def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
+                      reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
+    """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
+    multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too);
+    ``reserved_bytes`` of the memory budget are taken already (the precomputation).
+
+    The bound is ``estimate * (1 - unseen_share(conf, samples)) - t_{R-1, conf} * std_error - rounding``.
+    """
+    tq = t_quantile(options.confidence, options.randomizations)
+    m0 = pow2(options.min_points)
+    cap = max(m0, pow2(options.max_points))
+    target = SIZE_SAFETY * options.tolerance
+    # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
+    # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
+    rounding = factors * ROUNDING
+    t0 = time.perf_counter()
+    pilot, m_pilot = est(_PILOT_STREAM, m0), m0
+    first_s = time.perf_counter() - t0
+    per_point = first_s / pilot.samples
+    rate = 0.5                                              # the slowest plausible rate (plain Monte Carlo)
+    need = _final_size(pilot, m0, rate, tq, options, target, m0, cap)
+    if (pilot.std_error > 0.0 and need > _MEASURE_RATE_ABOVE * m0
+            and time.perf_counter() + 4.0 * first_s < deadline):   # worth measuring the rate
+        small = pilot
+        pilot, m_pilot = est(_PILOT2_STREAM, 4 * m0), 4 * m0
+        rate = _MAX_RATE if pilot.std_error == 0.0 else float(
+            np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
+        need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
+    if pilot.value - floor < 2.0 * options.tolerance:
+        return pilot, 0.0, None
+
+    def fits(per_point: float) -> int:
+        """The largest power of two per randomization that fits in the time left at ``per_point`` seconds
+        a point, never below the small pilot's size (the t margin assumes roughly normal means)."""
+        budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
+        return max(m0, pow2(budget) // 2)
+    by_time = fits(per_point)
+    if by_time < need:
+        # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
+        # pays one-time costs, imports and point generation: a 5 s query stopped after 0.96 s)
+        t1 = time.perf_counter()
+        est(_PILOT_STREAM, m0)
+        by_time = fits(min(per_point, (time.perf_counter() - t1) / (m0 * options.randomizations)))
+    # and within the worker's memory budget (what the precomputation and its derived data leave)
+    room = options.memory_mb * 2**20 - reserved_bytes
+    by_memory = max(m0, pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2)
+    size = min(need, by_time, by_memory)
+    limit = None
+    if size < need:
+        limit = "time_limit" if by_time <= by_memory else "memory"
+    elif need == cap and _final_size(pilot, m_pilot, rate, tq, options, target, m0, 2 * cap) > cap:
+        limit = "max_points"
+    final = est(_FINAL_STREAM, size)
+    margin = tq * final.std_error + final.value * unseen_share(options.confidence, final.samples) + rounding
+    return final, max(0.0, final.value - margin), limit
+
+
+def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options,
+               points: Points) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
+    """log of the fixed-sample estimate and its exact gradient, as a function of the plan.
+
+    The prioritized recursion in the ordering chosen at ``U`` (a fixed ordering keeps it
+    smooth in the plan; its variance is far lower, so fewer points do), else the
+    time-ordered one.
+    """
+    factor = prioritized(pre, x0, U)
+    if factor is not None:
+        ps = points.get(factor.dims, _OPT_STREAM, pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
+
+        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return weights_grad(pre, factor, Ux, ps.points)
+    else:
+        ps = points.get(pre.dim, _OPT_STREAM, pow2(options.optimizer_points))
+
+        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            w, grad = genz(pre, x0, Ux, ps.points, gradient=True)
+            assert grad is not None
+            return w, grad
+
+    def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
+        w, dlogw = weights_and_grad(Ux)
+        total = w.sum()
+        if total <= 0.0:
+            return -1e300, np.zeros(Ux.size)
+        # a sample whose mass underflowed can carry an infinite d log w with a zero weight
+        used = (w > 0.0) & np.isfinite(dlogw).all(axis=0)
+        return float(np.log(total / w.size)), (dlogw[:, used] @ w[used]) / total
+
+    return objective
+
+
+def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
+    return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
+                       input_sequence=U.tolist(), bound_source="exact", chance_bound=0.0, samples=0,
+                       iterations=0, message="x0 is outside the safe set: the probability is 0 for every input")
+
+
+def _boole_result(x0: np.ndarray, U: np.ndarray, bound: float, chance: float, iterations: int, status: str,
+                  before_sampling: bool) -> QueryResult:
+    """The answer certified by Boole's exact bound alone (method chance, or no time left to sample)."""
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=bound, estimate=bound, std_error=0.0,
+                       input_sequence=U.tolist(), bound_source="boole", chance_bound=chance, samples=0,
+                       iterations=iterations, message="time limit reached before sampling: Boole's analytic "
+                       "bound is returned" if before_sampling else None)
+
+
+def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, boole_only: bool, options: Options,
+         given: np.ndarray | None, points: Points, deadline: float) -> QueryResult:
+    t_start = time.perf_counter()
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        U = given if given is not None else make_feasible(problem, np.tile(interior_point(problem),
+                                                                           (problem.horizon, 1)))
+        return _infeasible(x0, U)
+    timed_out = False
+    iterations = 0
+    if given is not None:
+        U_c, chance = given, boole_bound(pre, x0, given)
+        converged = True
+    else:
+        out, chance = maximize_boole(problem, pre, x0, deadline, options.max_iterations)
+        U_c, iterations, converged, timed_out = out.U, out.iterations, out.converged, out.timed_out
+    if boole_only or timed_out:
+        return _boole_result(x0, U_c, chance, chance, iterations, "time_limit" if timed_out else (
+            "checked" if given is not None else "optimal"), timed_out and not boole_only)
+
+    U = U_c
+    if given is None and chance < 1.0 - options.tolerance:
+        starts = [U_c]
+        if chance == 0.0:           # Boole's bound carries no information: also start from the LP plan
+            lp = max_margin_plan(problem, pre, x0)
+            if lp is not None:
+                starts.append(lp[0])
+        # the better start by the fixed-sample objective, each in the ordering chosen at it
+        candidates = [(_surrogate(pre, x0, start, options, points), start) for start in starts]
+        objective, U0 = candidates[0] if len(candidates) == 1 else max(candidates, key=lambda c: c[0](c[1])[0])
+        remaining = deadline - time.perf_counter()
+        opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining
+
+        def negligible(log_p: float, gain: float) -> bool:
+            # a gain in log p that moves p by less than a fraction of the tolerance is invisible to the
+            # certificate (whose margin is sized to the tolerance): stop there, not at scipy's ftol
+            return bool(np.exp(log_p) * np.expm1(gain) <= _NEGLIGIBLE * options.tolerance)
+
+        out = maximize(problem, objective, U0, options.max_iterations, opt_deadline, negligible=negligible)
+        U, timed_out = out.U, out.timed_out
+        iterations += max(out.iterations, 0)
+        converged = converged and out.converged
+    boole_U = boole_bound(pre, x0, U)
+    if time.perf_counter() >= deadline:     # no time left to sample: the better exact Boole bound
+        U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
+        return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
+    est, sampled, limit = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+    timed_out = timed_out or limit == "time_limit"
+    lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
+    message = None
+    if source == "sampled" and limit in ("max_points", "memory") and est.value - lower > options.tolerance:
+        message = (f"the certificate's margin {est.value - lower:.3g} is over the tolerance {options.tolerance:g}: "
+                   + ("options.max_points" if limit == "max_points" else "the worker memory budget")
+                   + f" capped the final point set at {est.samples:,} points")
+    if chance > lower:
+        # Boole's exact bound at the warm start beats the sampled certificate of the optimum
+        # (near-certain events, where Boole is tight): return the warm start with its bound.
+        U, lower, source = U_c, chance, "boole"
+        est = _estimator(pre, x0, U, points)[0](_REPORT_STREAM, max(est.samples // options.randomizations, 1))
+        message = "Boole's analytic bound at the chance-constrained inputs exceeds the sampled certificate"
+    status = "time_limit" if timed_out else ("checked" if given is not None else
+                                             ("optimal" if converged else "iteration_limit"))
+    return QueryResult(x0=x0.tolist(), status=status, lower_bound=lower, estimate=est.value,
+                       std_error=est.std_error, input_sequence=U.tolist(), bound_source=source,
+                       chance_bound=chance, samples=est.samples, iterations=iterations, message=message,
+                       solve_s=time.perf_counter() - t_start)
+
+
+def solve_open_loop(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarray | None = None,
+                    progress: Callable[[float], None] | None = None, *,
+                    boole_only: bool = False) -> tuple[list[QueryResult], bool, float]:
+    """FTBU (``boole_only``: Boole's bound alone, method chance) for a batch of initial states sharing one
+    precomputation and point sets.
+
+    Non-Gaussian disturbances go to the sampled FTBU (:func:`worker.engine.estimators.sampled.solve_sampled`;
+    Boole's bound needs a Gaussian: the method declares it).
+    """
+    if not isinstance(problem.system.disturbance, Gaussian):
+        assert not boole_only, "Boole's bound needs a Gaussian disturbance"
+        from ..estimators.sampled import solve_sampled
+        return solve_sampled(problem, x0s, options, given, progress)
+    start = time.perf_counter()
+    pre, hit = cached_precompute(problem, start + options.time_limit_s)
+    pre_s = 0.0 if hit else pre.seconds
+    with np.errstate(over="ignore", invalid="ignore"):
+        if not np.isfinite(x0s @ pre.rows.x0_map.T).all():
+            raise InvalidProblem("x0", "propagating these initial states overflows double precision; rescale the state")
+    points = Points(options)
+    results = run_batch(problem, x0s, options, start,
+                        lambda _i, x0, deadline: _one(problem, pre, x0, boole_only, options, given, points, deadline),
+                        progress)
+    return results, hit, pre_s
