@@ -295,12 +295,14 @@ def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: 
     import time
 
     from worker import Options, solve
+    from worker.engine.methods import get
     problem = case.problem()
+    reads = get(method).options
     truths: dict[bytes, float] = {}
     violations, times, sources = 0, [], set()
     for s in range(seeds):
         t0 = time.perf_counter()
-        o = Options(seed=s, confidence=confidence)
+        o = Options(seed=s, **({"confidence": confidence} if "confidence" in reads else {}))   # Boole's is exact
         for k, v in (options or {}).items():
             setattr(o, k, v)
         r = solve(problem, x0, method, o, input_sequence=U).results[0]

@@ -16,6 +16,7 @@ import worker.engine.solvers.ftbu as ftbu
 from tests import exact
 from worker import Box, Gaussian, Options, Polytope, Problem, QueryResult, System, solve
 from worker.engine.estimators.dense import Factor
+from worker.engine.model.errors import InvalidProblem
 
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
           "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}
@@ -160,9 +161,9 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
     must come from a point set that is neither the optimizer's nor a prefix-sharing twin of it."""
     handed: list[tuple[int, np.ndarray]] = []
     estimates: list[tuple[float, np.ndarray]] = []
-    get = ftbu._Points.get
+    get = ftbu.Points.get
 
-    def spy_get(self: ftbu._Points, dim: int, stream: int, per: int) -> ftbu.PointSet:
+    def spy_get(self: ftbu.Points, dim: int, stream: int, per: int) -> ftbu.PointSet:
         ps = get(self, dim, stream, per)
         handed.append((stream, ps.points))
         return ps
@@ -172,7 +173,7 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
         e = real_dense(factor, ps)
         estimates.append((e.value, ps.points))
         return e
-    monkeypatch.setattr(ftbu._Points, "get", spy_get)
+    monkeypatch.setattr(ftbu.Points, "get", spy_get)
     monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
     case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
@@ -206,7 +207,7 @@ def test_sampled_certificate_uses_fresh_trajectories(monkeypatch: pytest.MonkeyP
     opt_rows = {row.tobytes() for row in draws.noise}
     fresh = [(noise, k) for noise, k in calls if not np.shares_memory(noise, draws.noise)]
     _, est, _, n = _numbers(r)
-    cert = fresh[-int(np.ceil(n / sampled._CHUNK)):]
+    cert = fresh[-int(np.ceil(n / sampled.CHUNK)):]
     assert sum(len(noise) for noise, _ in cert) == n
     assert sum(k for _, k in cert) == round(est * n)
     assert not any(row.tobytes() in opt_rows for noise, _ in cert for row in noise)
@@ -228,12 +229,15 @@ def test_margin_meets_the_tolerance() -> None:
 @pytest.mark.parametrize("tolerance", [1e-160, 1e-300])
 def test_tiny_tolerance_runs_to_the_time_limit_without_overflow(tolerance: float) -> None:
     case, x0, U = exact.gaussian_case(2, (0.1, 0.15), 0.5)
+    """The front door refuses such a tolerance (below 1e-5); the solvers behind it must still not overflow."""
     o = Options(seed=1, confidence=0.999999, tolerance=tolerance, time_limit_s=0.5, max_points=1 << 12)
+    with pytest.raises(InvalidProblem, match="options.tolerance"):
+        solve(case.problem(), x0, "ftbu", o)
     for plan in (U, None):
-        lower, est, _, _ = _numbers(solve(case.problem(), x0, "ftbu", o, input_sequence=plan).results[0])
+        lower, est, _, _ = _numbers(ftbu.solve_open_loop(case.problem(), x0[None], o, plan)[0][0])
         assert 0.0 <= lower <= est
     s_case, s_x0, s_U = exact.scalar_case(NOISES["laplace"], a=0.9)
-    r = solve(s_case.problem(), s_x0, "ftbu", o, input_sequence=s_U).results[0]
+    r = sampled.solve_sampled(s_case.problem(), np.atleast_2d(s_x0), o, s_U)[0][0]
     lower, est, _, _ = _numbers(r)
     assert r.status == "time_limit" and 0.0 <= lower <= est
 

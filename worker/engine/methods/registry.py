@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..model.disturbances import DISTURBANCES
 from ..model.errors import InvalidProblem
 from ..model.options import CONSTRAINTS, SERVER_OPTIONS, Options
 from ..model.problem import GridInfo, Problem, QueryResult
@@ -115,8 +116,8 @@ class Method:
         if self.disturbances is None or kind in self.disturbances:
             return None
         takers = " or ".join(m.name for m in REGISTRY.values() if m.supports(kind))
-        return (f"{self.name!r} needs a {' or '.join(sorted(self.disturbances))} disturbance, got {kind!r}; "
-                f"use {takers}")
+        wanted = " or ".join(DISTURBANCES[k].__name__ for k in sorted(self.disturbances))
+        return f"{self.name!r} needs a {wanted} disturbance, got {kind!r}; use {takers}"
 
     def input_sequence_error(self) -> str | None:
         """Why no input sequence may be given (None if one may)."""
