@@ -31,12 +31,13 @@ from worker.engine.model.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
-    "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
-    "UniformDisturbance",
+    "GaussianBelief", "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance",
+    "StudentTDisturbance", "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
     "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
     "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
+    "FeedbackPolicy", "TrajectoriesRequest", "TrajectoriesResponse", "TrajectoryTiming",
 ]
 
 
@@ -62,7 +63,19 @@ def _matrix_or_list(value: Any) -> str:
 
 
 def _point_or_batch(value: Any) -> str:
+    if isinstance(value, dict | GaussianBelief):
+        return "belief"
+    if isinstance(value, list) and value and isinstance(value[0], dict | GaussianBelief):
+        return "beliefs"
     return "batch" if isinstance(value, list) and value and isinstance(value[0], list) else "point"
+
+
+def _not_mixed(value: Any) -> Any:
+    """A list of initial states is all points or all beliefs."""
+    if isinstance(value, list) and len({isinstance(v, dict) for v in value if isinstance(v, dict | list)}) > 1:
+        raise PydanticCustomError("x0_mixed", "a list of initial states must be all points or all beliefs "
+                                  "({mean, cov}), not a mix")
+    return value
 
 
 def _set_kind(value: Any) -> str:
@@ -172,6 +185,14 @@ DISTURBANCE_TYPES = tuple(DISTURBANCES)
 its engine type's ``FIELDS``; the exact Genz estimator is Gaussian-only, the others are sampled)."""
 
 
+class GaussianBelief(_Model):
+    """An uncertain initial state `x0 ~ N(mean, cov)` (`cov` symmetric PSD, singular allowed): the answer
+    is then the probability over x0 and the disturbance together, x0 in the safe set included."""
+
+    mean: Vector
+    cov: Matrix
+
+
 class SystemSpec(_Model):
     """`x_{k+1} = A_k x_k + B_k u_k + F_k w_k` with `w_k` i.i.d."""
 
@@ -216,6 +237,7 @@ class Options(_Model):
     input_spacing: Spacing = _option("input_spacing")
     disturbance_sigmas: float = _option("disturbance_sigmas")
     return_value_function: StrictBool = _option("return_value_function")
+    simultaneous: StrictBool = _option("simultaneous")
 
 
 if TYPE_CHECKING:
@@ -273,12 +295,19 @@ class UnderapproxRequest(ProblemSpec):
 
     x0: Annotated[
         Annotated[Vector, Tag("point")]
-        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
+        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")]
+        | Annotated[GaussianBelief, Tag("belief")]
+        | Annotated[Annotated[list[GaussianBelief], Field(min_length=1, fail_fast=True)], Tag("beliefs")],
         Discriminator(_point_or_batch),
-        Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
+        BeforeValidator(_not_mixed),
+        Field(description="One initial state, or a list of them (a batch shares all precomputation); each "
+              "may be a Gaussian belief `{mean, cov}` instead of a point (methods ftbu and chance)."),
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
+    input_sequences: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="K candidate plans (each N rows of m) for one x0: one result per candidate "
+        "(`candidate` is its index), certified together (see `options.simultaneous`); methods ftbu and chance.")
     method: MethodName = Field(DEFAULT, description=_methods_text())
     options: Options = Field(default_factory=Options)
 
@@ -309,8 +338,31 @@ class ReachSetRequest(ProblemSpec):
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 
 
-UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
-                        "count", "vectors", "underapprox", "reach_set",
+class FeedbackPolicy(_Model):
+    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
+
+    offsets: Matrix = Field(description="N rows of m: d_k.")
+    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+
+
+class TrajectoriesRequest(ProblemSpec):
+    """Sampled runs of a plan or a policy from one initial state, for pictures (not a certificate)."""
+
+    x0: Vector
+    input_sequence: Matrix | None = Field(None, description="N rows of m inputs (an open-loop plan, e.g. a "
+                                          "result's `input_sequence`); give this or `policy`.")
+    policy: FeedbackPolicy | None = Field(None, description="An affine policy (a result's `policy`), its inputs "
+                                          "saturated into the input set; give this or `input_sequence`.")
+    samples: Annotated[int, Field(ge=1), BeforeValidator(_integer)] = Field(
+        300, description="Runs to simulate (at most the server's max_trajectories, default 2000).")
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = 0
+    coordinates: Annotated[list[Annotated[int, Field(ge=0), BeforeValidator(_integer)]],
+                           Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="The state coordinates to return (default all), e.g. the two of a plot.")
+
+
+UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "belief", "beliefs", "box", "polytope", "one",
+                        "per_axis", "spec", "count", "vectors", "underapprox", "reach_set",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -330,7 +382,9 @@ class Policy(BaseModel):
 class QueryResult(BaseModel):
     """The answer for one initial state (fields that do not apply to the method are null)."""
 
-    x0: list[float]
+    x0: list[float] = Field(description="The initial state (a belief: its mean).")
+    x0_cov: list[list[float]] | None = Field(None, description="A belief's covariance (null for a point).")
+    candidate: int | None = Field(None, description="With `input_sequences`: the index of the candidate plan.")
     lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
                                       "requested confidence for the returned input_sequence (affine: the policy).")
     estimate: float | None = Field(None, description="The point estimate behind the bound.")
@@ -485,6 +539,25 @@ class ReachSetResponse(BaseModel):
     timing: ReachTiming
 
 
+class TrajectoryTiming(BaseModel):
+    """Seconds: waiting for a worker, simulating, the whole request."""
+
+    queue_s: float
+    simulate_s: float
+    total_s: float
+
+
+class TrajectoriesResponse(BaseModel):
+    """Runs x_0..x_N restricted to `coordinates`; `safe[i]`: run i stayed in the tube (x0 in S, x_k in K_k)."""
+
+    coordinates: list[int]
+    nominal: list[list[float]] = Field(description="N + 1 states with every disturbance at its mean.")
+    trajectories: list[list[list[float]]] = Field(description="samples x (N + 1) x len(coordinates).")
+    safe: list[bool]
+    safe_fraction: float = Field(description="The fraction of safe runs (a plain Monte Carlo estimate).")
+    timing: TrajectoryTiming
+
+
 class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
@@ -544,3 +617,4 @@ class Ready(BaseModel):
     workers: int
     in_flight: int
     capacity: int
+    store: Literal["ok", "degraded"] = Field("ok", description="`degraded` while writes to the job store fail.")

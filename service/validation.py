@@ -21,21 +21,30 @@ from typing import Any
 
 import numpy as np
 
-from worker.engine.methods import get
+from worker.engine.methods import DEFAULT, get
 from worker.engine.methods.registry import Method, option_errors
 from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.options import Options as EngineOptions
 from worker.engine.model.sets import Polytope
-from worker.engine.solve import check_input_sequence, check_x0
-from worker.engine.support.sizes import Need
+from worker.engine.solve import check_initial_states, check_input_sequence
+from worker.engine.support.sizes import JSON_NUMBER_BYTES, Need
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
+from .models import (
+    BoxSet,
+    GaussianBelief,
+    PolytopeSet,
+    ProblemSpec,
+    ReachSetRequest,
+    SystemSpec,
+    TrajectoriesRequest,
+    UnderapproxRequest,
+)
 from .settings import Settings
 
-__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach", "prepare_trajectories"]
 
 Loc = tuple[str | int, ...]
 
@@ -159,18 +168,41 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
                 e.add((name,), "required (or give tube instead of safe_set and target_set)", "missing")
             else:
                 _check_set(e, (name,), s, n, f"n = {n}")
-    x0s = req.x0 if isinstance(req.x0[0], list) else [req.x0]
-    if len(x0s) > lim.max_batch:
-        e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
     method = get(req.method)
-    e.engine(check_x0, req.x0, n)
+    _check_x0(e, req, lim, method, n)
     why = method.disturbance_error(system.disturbance.type)
     if why is not None:
         e.add(("method",), why)
-    if req.input_sequence is not None and m is not None:
-        e.engine(check_input_sequence, method, req.input_sequence, N, m)
+    plans: list[tuple[str, list[list[float]]]] = []
+    if req.input_sequence is not None:
+        plans.append(("input_sequence", req.input_sequence))
+    if req.input_sequences is not None:
+        if req.input_sequence is not None:
+            e.add(("input_sequences",), "give input_sequence or input_sequences, not both")
+        if len(req.input_sequences) > lim.max_batch:
+            e.limit(("input_sequences",), f"{len(req.input_sequences)} candidate plans is over the server limit "
+                    f"max_batch = {lim.max_batch}")
+        if isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief):
+            e.add(("x0",), "candidate plans (input_sequences) are for one initial state, got a list")
+        plans += [(f"input_sequences[{i}]", U) for i, U in enumerate(req.input_sequences)]
+    for loc, U in plans if m is not None else []:
+        before = len(e.items)
+        e.engine(check_input_sequence, method, U, N, m, loc)
+        if len(e.items) > before:
+            break
     _check_options(e, req, lim)
     return e.items
+
+
+def _check_x0(e: _Errors, req: UnderapproxRequest, lim: Settings, method: Method, n: int) -> None:
+    """How many initial states (the server's limit); their lengths and kinds (a belief only for methods that take
+    them) are the engine's check (:func:`worker.engine.solve.check_initial_states`)."""
+    many = isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief)
+    count = len(req.x0) if many and isinstance(req.x0, list) else 1
+    if count > lim.max_batch:
+        e.limit(("x0",), f"{count} initial states is over the server limit max_batch = {lim.max_batch}")
+        return
+    e.engine(check_initial_states, method, req.model_dump(include={"x0"})["x0"], n)
 
 
 def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) -> tuple[int, int | None] | None:
@@ -278,6 +310,10 @@ def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
+    for i, U in enumerate(q.input_sequences if q.input_sequences is not None else []):
+        if not p.input_feasible(U):
+            e.add(("input_sequences", i), "a row lies outside the input set")
+            break
     if method.bounded_sets:
         for loc, s in zip(named, sets, strict=True):
             box = s.bounding_box()
@@ -314,7 +350,7 @@ def _mb(n: float) -> str:
 
 def _check_sizes(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
-    batch = q.x0.shape[0]
+    batch = q.batch
     memory = sorted(method.memory(q.problem, q.options, batch), key=lambda nd: -nd.bytes)
     total = sum(nd.bytes for nd in memory)
     if total > lim.worker_memory_mb * 2**20:
@@ -379,7 +415,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
     first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
     n = len(first_row)
-    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence",
+                                                                              "input_sequences"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
     payload = prepare(probe, limits, reach=True)
@@ -398,7 +435,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                 break
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["x0"], payload["input_sequence"]
+    del payload["x0"], payload["input_sequence"], payload["input_sequences"]
     payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
                    slice=None if req.slice is None else req.slice.model_dump())
     try:
@@ -408,4 +445,61 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     _check_answer(e, answer, limits)
     if e.items:
         raise InvalidRequest(e.items)
+    return payload
+
+
+def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) -> None:
+    """Exactly one of input_sequence and policy; a policy's shapes, and its feedback causal (K_{k,j} = 0, j >= k)."""
+    if (req.input_sequence is None) == (req.policy is None):
+        e.add(("policy",) if req.policy is not None else ("input_sequence",),
+              "give either input_sequence (a plan) or policy (an affine policy), not both" if req.policy is not None
+              else "required: give input_sequence (a plan) or policy (an affine policy)", "missing")
+        return
+    if req.policy is None:
+        return
+    loc = ("policy", "offsets")
+    if len(req.policy.offsets) != N or any(len(row) != m for row in req.policy.offsets):
+        e.add(loc, f"expected {N} rows (the horizon) of {m} entries (m)")
+    loc = ("policy", "feedback")
+    K = req.policy.feedback
+    if len(K) != N * m or any(len(row) != N * n for row in K):
+        e.add(loc, f"expected {N * m} rows (horizon * m) of {N * n} entries (horizon * n)")
+        return
+    for r, row in enumerate(K):
+        if any(row[(r // m) * n:]):
+            e.add(loc + (r,), f"must be causal: the input at step {r // m} may use innovations before it only "
+                  f"(entries from column {(r // m) * n} on must be 0)")
+            return
+
+
+def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for sampled trajectories; :class:`InvalidRequest` naming every field at fault.
+
+    The problem, x0 and a given plan are checked as the one-point ``ftbu`` query certifying that plan
+    would be; then the policy, the sample count and the response size.
+    """
+    fields = req.model_dump(include=set(ProblemSpec.model_fields))
+    probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": req.x0,
+                                               "input_sequence": req.input_sequence, "method": DEFAULT})
+    payload = prepare(probe, limits)
+    p = build(payload).problem
+    e = _Errors()
+    _check_policy(e, req, p.horizon, p.n, p.m)
+    if req.samples > limits.max_trajectories:
+        e.limit(("samples",), f"at most {limits.max_trajectories} (server limit max_trajectories), got {req.samples}")
+    coords = req.coordinates or list(range(p.n))
+    for i, c in enumerate(coords):
+        if c >= p.n:
+            e.add(("coordinates", i), f"must be a state coordinate below n = {p.n}, got {c}")
+            break
+    if len(set(coords)) != len(coords):
+        e.add(("coordinates",), "must not repeat a coordinate")
+    runs = JSON_NUMBER_BYTES * req.samples * (p.horizon + 1) * len(coords)
+    _check_answer(e, [Need("samples", f"{req.samples} runs of {p.horizon + 1} states of {len(coords)} coordinates",
+                           runs)], limits)
+    if e.items:
+        raise InvalidRequest(e.items)
+    del payload["method"]
+    payload.update(kind="trajectories", policy=None if req.policy is None else req.policy.model_dump(),
+                   samples=req.samples, seed=req.seed, coordinates=coords)
     return payload

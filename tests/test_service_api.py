@@ -201,7 +201,8 @@ def test_cors_off_by_default_and_configurable(tmp_path: Path) -> None:
 
 def test_health_ready_metrics(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
-    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4}
+    assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4,
+                                           "store": "ok"}
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json=di_request("chance"))
     client.post("/v1/underapprox", json={"horizon": 0})

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support.batch import Plans
 from ..support.sizes import FLOAT, JSON_NUMBER_BYTES, MAX_ROWS, Need, tube_rows
 from . import ftbu
 from .registry import Method, Progress, Solved, register, result_bytes
@@ -39,10 +41,10 @@ def result_size(problem: Problem, options: Options, batch: int) -> list[Need]:
                  "initial state)", batch * feedback)]
 
 
-def _solve(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarray | None,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
            progress: Progress | None) -> Solved:
     from ..solvers.affine import solve_affine
-    return Solved(*solve_affine(problem, x0s, options, progress))
+    return Solved(*solve_affine(problem, np.array(x0s), options, progress))
 
 
 METHOD = register(Method(

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
-
+from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support.batch import Plans
 from ..support.sizes import Need, precompute_bytes
 from .registry import Method, Progress, Solved, register
 
@@ -16,7 +16,7 @@ def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
                  precompute_bytes(problem))]
 
 
-def _solve(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarray | None,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
            progress: Progress | None) -> Solved:
     from ..solvers.ftbu import solve_open_loop
     return Solved(*solve_open_loop(problem, x0s, options, given, progress, boole_only=True))
@@ -28,6 +28,7 @@ METHOD = register(Method(
     options=frozenset({"time_limit_s", "max_iterations", "mc_samples", "seed"}),
     disturbances=frozenset({"gaussian"}),
     analytic=True,
+    beliefs=True,
     # a reach set reports the confidence of the whole set (Boole's vertices hold with certainty), and samples nothing
     reach_options=frozenset({"time_limit_s", "max_iterations", "confidence"}),
     solve=_solve,

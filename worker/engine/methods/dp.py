@@ -10,8 +10,10 @@ import math
 
 import numpy as np
 
+from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support.batch import Plans
 from ..support.sizes import JSON_NUMBER_BYTES, Need
 from .registry import Count, Method, Progress, Solved, register, result_bytes
 
@@ -44,10 +46,10 @@ def counts(problem: Problem, options: Options) -> list[Count]:
             Count("options.input_spacing", "the DP input grid's points", math.prod(pl.ucounts), "max_dp_inputs")]
 
 
-def _solve(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarray | None,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
            progress: Progress | None) -> Solved:
     from ..solvers.dp import solve_dp
-    results, grid, hit, pre_s = solve_dp(problem, x0s, options, progress)
+    results, grid, hit, pre_s = solve_dp(problem, np.array(x0s), options, progress)
     return Solved(results, hit, pre_s, grid)
 
 

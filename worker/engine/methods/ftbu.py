@@ -7,11 +7,11 @@ ones (:mod:`worker.engine.solvers.ftbu`); for a non-Gaussian disturbance, by sam
 
 from __future__ import annotations
 
-import numpy as np
-
+from ..model.belief import InitialState
 from ..model.disturbances import Gaussian
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support.batch import Plans
 from ..support.sizes import FLOAT, Need, point_set_bytes, pow2, precompute_bytes, tube_rows
 from . import chance
 from .registry import Method, Progress, Solved, register
@@ -42,7 +42,7 @@ def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
                  "(randomizations x 4 min_points x horizon x p)", pilot)]
 
 
-def _solve(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarray | None,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
            progress: Progress | None) -> Solved:
     from ..solvers.ftbu import solve_open_loop
     return Solved(*solve_open_loop(problem, x0s, options, given, progress))
@@ -51,7 +51,8 @@ def _solve(problem: Problem, x0s: np.ndarray, options: Options, given: np.ndarra
 METHOD = register(Method(
     name="ftbu",
     summary="Certified sampled bound for an optimized open-loop input sequence (every disturbance type).",
-    options=frozenset({"time_limit_s"}) | SAMPLING,
+    options=frozenset({"time_limit_s", "simultaneous"}) | SAMPLING,
+    beliefs=True,
     reach_options=frozenset({"time_limit_s"}) | SAMPLING - {"mc_samples"},
     solve=_solve,
     memory=memory,

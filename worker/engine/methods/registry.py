@@ -15,12 +15,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-import numpy as np
-
+from ..model.belief import InitialState
 from ..model.disturbances import DISTURBANCES
 from ..model.errors import InvalidProblem
 from ..model.options import CONSTRAINTS, SERVER_OPTIONS, Options
 from ..model.problem import GridInfo, Problem, QueryResult
+from ..support.batch import Plans
 from ..support.sizes import JSON_NUMBER_BYTES, RESULT_FIXED_BYTES, Need
 
 __all__ = ["DEFAULT", "REGISTRY", "Count", "Method", "Solved", "check_options", "describe", "get", "names",
@@ -50,7 +50,7 @@ class Count:
     limit: str
 
 
-Solve = Callable[[Problem, np.ndarray, Options, "np.ndarray | None", "Progress | None"], Solved]
+Solve = Callable[[Problem, list[InitialState], Options, Plans, "Progress | None"], Solved]
 Sizes = Callable[[Problem, Options, int], list[Need]]
 
 
@@ -82,6 +82,7 @@ class Method:
     certified instead) or ``"policy"`` (no input sequence may be given);
     ``splittable``: a batch of initial states may be split across workers (no shared solve);
     ``analytic``: the bound is exact (no sampling, so no confidence);
+    ``beliefs``: an initial state may be a Gaussian belief ``{mean, cov}``;
     ``bounded_sets``: the sets must be bounded (validation checks their bounding boxes, 4 n LPs each);
     ``reach_options``: what a reach set built on it reads (None: no reach sets);
     ``solve(problem, x0s, options, input_sequence, progress) -> Solved``;
@@ -100,6 +101,7 @@ class Method:
     computes: str = "input_sequence"
     splittable: bool = True
     analytic: bool = False
+    beliefs: bool = False
     bounded_sets: bool = False
     reach_options: frozenset[str] | None = None
     result_size: Sizes = _results_only
@@ -125,6 +127,14 @@ class Method:
             return None
         takers = " and ".join(m.name for m in REGISTRY.values() if m.computes == "input_sequence")
         return f"only for methods {takers} ({self.name} computes a {self.computes})"
+
+
+    def belief_error(self) -> str | None:
+        """Why no initial state may be a belief (None if one may)."""
+        if self.beliefs:
+            return None
+        takers = " and ".join(m.name for m in REGISTRY.values() if m.beliefs)
+        return f"method {self.name} takes point initial states; a belief ({{mean, cov}}) is for methods {takers}"
 
 
 REGISTRY: dict[str, Method] = {}

@@ -39,6 +39,7 @@ class Options:
     disturbance_sigmas: float = 4.0  # DP only: kernel truncation in standard deviations
     memory_mb: float = DEFAULT_MEMORY_MB   # working memory of one solve (point sets, DP grids): the worker's budget
     return_value_function: bool = False  # DP only
+    simultaneous: bool = True        # candidate plans: certify each at 1 - (1 - confidence) / K
 
 
 class Constraint:
@@ -134,6 +135,8 @@ CONSTRAINTS: dict[str, Constraint] = {
     "memory_mb": Interval(float, 0, None, "neither", description="Working memory of one solve in MiB (the "
                           "server's worker_memory_mb; not a request option)."),
     "return_value_function": Flag(description="DP: include the value function on the grid in `grid`."),
+    "simultaneous": Flag(description="Candidate plans (`input_sequences`, K of them): certify each at confidence "
+                         "1 - (1 - confidence) / K, so that the best of them keeps `confidence`."),
 }
 """Every option's constraint and description: the engine's checks and the request model's bounds."""
 
