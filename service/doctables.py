@@ -34,10 +34,10 @@ def _yes(flag: bool) -> str:
 def methods() -> str:
     """One row per registered method."""
     rows = [[f"`{m.name}`", m.summary, "all" if m.disturbances is None else ", ".join(sorted(m.disturbances)),
-             "certified" if m.computes == "input_sequence" else "no (computes a policy)",
-             _yes(m.splittable), _yes(m.reach_options is not None)] for m in REGISTRY.values()]
-    return _table(["method", "what", "disturbances", "a given `input_sequence`", "batch split across workers",
-                   "reach sets"], rows)
+             "certified" if m.computes == "input_sequence" else "no (computes a policy)", _yes(m.given_policy),
+             _yes(m.beliefs), _yes(m.splittable), _yes(m.reach_options is not None)] for m in REGISTRY.values()]
+    return _table(["method", "what", "disturbances", "a given `input_sequence(s)`", "a given `policy`",
+                   "belief `x0`", "batch split across workers", "reach sets"], rows)
 
 
 def _number(v: float) -> str:

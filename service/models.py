@@ -290,6 +290,36 @@ class ProblemSpec(_Model):
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
 
 
+class FeedbackPolicy(_Model):
+    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
+
+    offsets: Matrix = Field(description="N rows of m: d_k.")
+    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+
+
+class TrackingPolicy(_Model):
+    """A tracking controller `u_k = sat(u_ref[k] + gain[k] (x_k - x_ref[k]))` on the state x_k reached."""
+
+    u_ref: Matrix = Field(description="N rows of m: the reference inputs.")
+    x_ref: Matrix = Field(description="N rows of n: the reference states x_ref[0..N-1].")
+    gain: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] = Field(
+        description="N matrices of m x n: the feedback gains K_k.")
+
+
+def _policy_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "tracking" if {"u_ref", "x_ref", "gain"} & set(value) else "innovation"
+    return "tracking" if hasattr(value, "gain") else "innovation"
+
+
+GivenPolicy = Annotated[
+    Annotated[FeedbackPolicy, Tag("innovation")] | Annotated[TrackingPolicy, Tag("tracking")],
+    Discriminator(_policy_kind),
+    Field(description="Method affine: certify this closed-loop policy instead of optimizing one, in "
+          "innovation form (`offsets`, `feedback`) or tracking form (`u_ref`, `x_ref`, `gain`)."),
+]
+
+
 class UnderapproxRequest(ProblemSpec):
     """One query: a system, a horizon, the sets, one or more initial states, a method."""
 
@@ -308,6 +338,7 @@ class UnderapproxRequest(ProblemSpec):
     input_sequences: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] | None = Field(
         None, description="K candidate plans (each N rows of m) for one x0: one result per candidate "
         "(`candidate` is its index), certified together (see `options.simultaneous`); methods ftbu and chance.")
+    policy: GivenPolicy | None = None
     method: MethodName = Field(DEFAULT, description=_methods_text())
     options: Options = Field(default_factory=Options)
 
@@ -338,13 +369,6 @@ class ReachSetRequest(ProblemSpec):
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 
 
-class FeedbackPolicy(_Model):
-    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
-
-    offsets: Matrix = Field(description="N rows of m: d_k.")
-    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
-
-
 class TrajectoriesRequest(ProblemSpec):
     """Sampled runs of a plan or a policy from one initial state, for pictures (not a certificate)."""
 
@@ -362,7 +386,7 @@ class TrajectoriesRequest(ProblemSpec):
 
 
 UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "belief", "beliefs", "box", "polytope", "one",
-                        "per_axis", "spec", "count", "vectors", "underapprox", "reach_set",
+                        "per_axis", "spec", "count", "vectors", "underapprox", "reach_set", "innovation", "tracking",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""

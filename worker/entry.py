@@ -6,7 +6,8 @@ The payload is a validated request as plain data (nested lists and numbers,
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
      "horizon", "input_set", "safe_set" + "target_set" | "tube",
      "x0" (a point, a {"mean", "cov"} belief, or a list of either kind),
-     "input_sequence"? | "input_sequences"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
+     "input_sequence"? | "input_sequences"? | "policy"?, "method",
+     "options": {<worker.engine.model.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
 :class:`~worker.engine.model.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
@@ -26,13 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from .engine.methods import DEFAULT, get
+from .engine.methods import DEFAULT, REGISTRY, get
 from .engine.model.belief import InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
 from .engine.model.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
+from .engine.solvers.affine import Given, given_policy
 from .engine.support.cache import CACHE
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
@@ -52,6 +54,7 @@ class Query:
     options: Options
     input_sequence: np.ndarray | None
     input_sequences: np.ndarray | None = None
+    policy: Given | None = None      # method affine: certify this closed-loop policy
 
     @property
     def batch(self) -> int:
@@ -78,8 +81,10 @@ def build(payload: Mapping[str, Any]) -> Query:
     U = payload.get("input_sequence")
     Us = payload.get("input_sequences")
     options = Options(**payload.get("options", {}))
+    spec = payload.get("policy")
     return Query(problem, x0, payload.get("method", DEFAULT), options,
-                 None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float))
+                 None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float),
+                 None if spec is None else given_policy(problem, spec))
 
 
 def build_problem(payload: Mapping[str, Any]) -> Problem:
@@ -127,7 +132,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     started = time.time()
     q = build(payload)
     _reserve_memory(q)
-    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences)
+    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences, q.policy)
     response = {
         "method": res.method,
         "results": [dataclasses.asdict(r) for r in res.results],
@@ -147,11 +152,14 @@ def _reserve_memory(q: Query) -> None:
 
 
 def initialize() -> None:
-    """Worker initializer: import the engines and load their compiled kernels now (a tiny solve),
-    rather than on the first query (measured: a cold first query ~180 ms, a warm one ~15 ms)."""
+    """Worker initializer: import the engines and load (or, after an install, compile) every method's
+    kernels now with one tiny query each, so that a worker is warm before ``/readyz`` says ready
+    (measured: a cold first query 2.2 s after an install, 0.2-1.2 s with numba's disk cache)."""
     for name in ENGINE_MODULES:
         importlib.import_module(name)
-    warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
-                                                                    "cov": [[0.01]]})),
-                   1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
-    solve(warm, np.zeros(1), DEFAULT, Options(seed=0))
+    gaussian = disturbance_from_spec({"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]})
+    square = Box(np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    warm = Problem(System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], gaussian), 2,
+                   Box(np.array([-1.0]), np.array([1.0])), (square, square))
+    for method in REGISTRY:
+        solve(warm, np.zeros(2), method, Options(seed=0))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,9 @@ __all__ = ["METHODS", "check", "check_initial_states", "check_input_sequence", "
 
 METHODS = names()
 """The registered method names, the default first."""
+
+if TYPE_CHECKING:
+    from .solvers.affine import Given
 
 Progress = Callable[[float], None]
 
@@ -74,7 +77,7 @@ def _plan(method: Method, problem: Problem, U: Any, loc: str) -> np.ndarray:
 
 def solve(problem: Problem, x0: Any, method: str = DEFAULT, options: Options | None = None,
           input_sequence: np.ndarray | None = None, progress: Progress | None = None,
-          input_sequences: np.ndarray | None = None) -> SolveResult:
+          input_sequences: np.ndarray | None = None, policy: Given | None = None) -> SolveResult:
     """Solve ``problem`` for one initial state (shape (n,)) or a batch (shape (B, n)).
 
     An initial state may also be a Gaussian belief (a :class:`~worker.engine.model.belief.Belief` or
@@ -85,7 +88,8 @@ def solve(problem: Problem, x0: Any, method: str = DEFAULT, options: Options | N
     With ``input_sequence`` (N x m) the given plan is certified instead of optimized; with
     ``input_sequences`` (K x N x m, one x0) each candidate plan is, one result per candidate
     (``candidate`` = its index), each at confidence ``1 - (1 - c) / K`` when ``options.simultaneous``
-    so that the best of them keeps confidence c.
+    so that the best of them keeps confidence c; with ``policy`` (a method that certifies given policies:
+    a :class:`~worker.engine.solvers.affine.Policy` or ``Tracking``) the given closed-loop policy.
     ``progress`` is called with the fraction of initial states (candidates) done.  An invalid option,
     or one the method does not read set to other than its default, raises :class:`InvalidProblem`.
     """
@@ -107,8 +111,10 @@ def solve(problem: Problem, x0: Any, method: str = DEFAULT, options: Options | N
         x0s, given = x0s * len(plans), plans
         if options.simultaneous and len(plans) > 1:
             options = dataclasses.replace(options, confidence=1.0 - (1.0 - options.confidence) / len(plans))
+    if policy is not None and (why := m.policy_error()) is not None:
+        raise InvalidProblem("policy", why)
     t0 = time.perf_counter()
-    out = m.solve(problem, x0s, options, given, progress)
+    out = m.solve(problem, x0s, options, given, policy, progress)
     if input_sequences is not None:
         for i, r in enumerate(out.results):
             r.candidate = i

@@ -6,6 +6,8 @@ Its open-loop start is an FTBU solve, so it reads FTBU's options; the numerics a
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ..model.belief import InitialState
@@ -41,10 +43,10 @@ def result_size(problem: Problem, options: Options, batch: int) -> list[Need]:
                  "initial state)", batch * feedback)]
 
 
-def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans, policy: Any,
            progress: Progress | None) -> Solved:
     from ..solvers.affine import solve_affine
-    return Solved(*solve_affine(problem, np.array(x0s), options, progress))
+    return Solved(*solve_affine(problem, np.array(x0s), options, progress, policy))
 
 
 METHOD = register(Method(
@@ -53,6 +55,7 @@ METHOD = register(Method(
     options=frozenset({"time_limit_s"}) | ftbu.SAMPLING,
     disturbances=frozenset({"gaussian"}),
     computes="policy",
+    given_policy=True,
     solve=_solve,
     memory=memory,
     result_size=result_size,

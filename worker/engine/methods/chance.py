@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
@@ -16,7 +18,7 @@ def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
                  precompute_bytes(problem))]
 
 
-def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans, policy: Any,
            progress: Progress | None) -> Solved:
     from ..solvers.ftbu import solve_open_loop
     return Solved(*solve_open_loop(problem, x0s, options, given, progress, boole_only=True))

@@ -7,6 +7,7 @@ An approximation of the closed-loop optimum, not a certified bound; the numerics
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,7 @@ def counts(problem: Problem, options: Options) -> list[Count]:
             Count("options.input_spacing", "the DP input grid's points", math.prod(pl.ucounts), "max_dp_inputs")]
 
 
-def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans, policy: Any,
            progress: Progress | None) -> Solved:
     from ..solvers.dp import solve_dp
     results, grid, hit, pre_s = solve_dp(problem, np.array(x0s), options, progress)

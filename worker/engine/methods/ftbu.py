@@ -7,6 +7,8 @@ ones (:mod:`worker.engine.solvers.ftbu`); for a non-Gaussian disturbance, by sam
 
 from __future__ import annotations
 
+from typing import Any
+
 from ..model.belief import InitialState
 from ..model.disturbances import Gaussian
 from ..model.options import Options
@@ -42,7 +44,7 @@ def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
                  "(randomizations x 4 min_points x horizon x p)", pilot)]
 
 
-def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans,
+def _solve(problem: Problem, x0s: list[InitialState], options: Options, given: Plans, policy: Any,
            progress: Progress | None) -> Solved:
     from ..solvers.ftbu import solve_open_loop
     return Solved(*solve_open_loop(problem, x0s, options, given, progress))

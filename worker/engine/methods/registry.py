@@ -50,7 +50,8 @@ class Count:
     limit: str
 
 
-Solve = Callable[[Problem, list[InitialState], Options, Plans, "Progress | None"], Solved]
+Solve = Callable[[Problem, list[InitialState], Options, Plans, Any, "Progress | None"], Solved]
+"""``solve(problem, x0s, options, given plans, given policy, progress)``."""
 Sizes = Callable[[Problem, Options, int], list[Need]]
 
 
@@ -83,9 +84,10 @@ class Method:
     ``splittable``: a batch of initial states may be split across workers (no shared solve);
     ``analytic``: the bound is exact (no sampling, so no confidence);
     ``beliefs``: an initial state may be a Gaussian belief ``{mean, cov}``;
+    ``given_policy``: a closed-loop policy may be given to certify instead of optimizing one;
     ``bounded_sets``: the sets must be bounded (validation checks their bounding boxes, 4 n LPs each);
     ``reach_options``: what a reach set built on it reads (None: no reach sets);
-    ``solve(problem, x0s, options, input_sequence, progress) -> Solved``;
+    ``solve(problem, x0s, options, plans, policy, progress) -> Solved``;
     ``memory`` / ``result_size`` ``(problem, options, batch) -> [Need]``: bytes of working memory and of
     the response; ``seconds(problem, options, batch)``: how long it may run (it stops itself then);
     ``counts(problem, options) -> [Count]``: its own checks before solving (InvalidProblem) and the
@@ -102,6 +104,7 @@ class Method:
     splittable: bool = True
     analytic: bool = False
     beliefs: bool = False
+    given_policy: bool = False
     bounded_sets: bool = False
     reach_options: frozenset[str] | None = None
     result_size: Sizes = _results_only
@@ -128,6 +131,13 @@ class Method:
         takers = " and ".join(m.name for m in REGISTRY.values() if m.computes == "input_sequence")
         return f"only for methods {takers} ({self.name} computes a {self.computes})"
 
+
+    def policy_error(self) -> str | None:
+        """Why no policy may be given (None if one may)."""
+        if self.given_policy:
+            return None
+        takers = " and ".join(m.name for m in REGISTRY.values() if m.given_policy)
+        return f"only for method {takers} (a closed-loop policy to certify)"
 
     def belief_error(self) -> str | None:
         """Why no initial state may be a belief (None if one may)."""
