@@ -66,7 +66,7 @@ class Compute:
                 task = self.executor.submit(playground_tasks.trajectories, payload, timeout=timeout, task_id=task_id,
                                             on_start=on_start, on_progress=on_progress)
             elif get(payload["method"]).splittable and len(payload["x0"]) >= fanout.SPLIT_MIN \
-                    and self.executor.workers > 1 and isinstance(payload["x0"][0], list):   # one part per worker
+                    and self.executor.workers > 1 and isinstance(payload["x0"][0], list | dict):   # points or beliefs
                 task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
             else:
                 task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,

@@ -19,7 +19,7 @@ from . import ftbu
 from .registry import Method, Progress, Solved, register, result_bytes
 
 
-def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
+def memory(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
     """FTBU's start plus the search's trajectories, the policy and the joint event's stacked rows."""
     from ..solvers.affine import CHUNK, VAL_SAMPLES
     N, n, m, p = problem.horizon, problem.n, problem.m, problem.p
@@ -35,10 +35,10 @@ def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
             Need("horizon", "the joint event's stacked-row covariance", FLOAT * joint)]
 
 
-def result_size(problem: Problem, options: Options, batch: int) -> list[Need]:
+def result_size(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
     """The results, each with its policy's feedback matrix."""
     feedback = JSON_NUMBER_BYTES * problem.horizon ** 2 * problem.m * problem.n
-    return [*result_bytes(problem, batch),
+    return [*result_bytes(problem, batch, beliefs),
             Need("horizon", "the policies (a feedback matrix of (horizon m) x (horizon n) numbers per "
                  "initial state)", batch * feedback)]
 

@@ -12,7 +12,7 @@ from ..support.sizes import Need, precompute_bytes
 from .registry import Method, Progress, Solved, register
 
 
-def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
+def memory(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
     """The per-problem precomputation (Boole's bound needs nothing else of size)."""
     return [Need("system", "the per-problem precomputation (grows with n, m and the horizon)",
                  precompute_bytes(problem))]

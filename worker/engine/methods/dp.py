@@ -19,16 +19,16 @@ from ..support.sizes import JSON_NUMBER_BYTES, Need
 from .registry import Count, Method, Progress, Solved, register, result_bytes
 
 
-def memory(problem: Problem, options: Options, batch: int) -> list[Need]:
+def memory(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
     """The DP's grids and its input grid (as :func:`worker.engine.solvers.dp.plan` sizes them)."""
     from ..solvers.dp import plan
     return [Need("options.grid_spacing", "the DP grids (cells x work arrays) and its input grid",
                  plan(problem, options).nbytes)]
 
 
-def result_size(problem: Problem, options: Options, batch: int) -> list[Need]:
+def result_size(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
     """The results, and the value function when asked for."""
-    out = result_bytes(problem, batch)
+    out = result_bytes(problem, batch, beliefs)
     if options.return_value_function:
         from ..solvers.dp import plan
         counts = plan(problem, options).grid.counts

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Protocol
 
 from ..model.belief import InitialState
 from ..model.disturbances import DISTURBANCES
@@ -52,12 +52,17 @@ class Count:
 
 Solve = Callable[[Problem, list[InitialState], Options, Plans, Any, "Progress | None"], Solved]
 """``solve(problem, x0s, options, given plans, given policy, progress)``."""
-Sizes = Callable[[Problem, Options, int], list[Need]]
+class Sizes(Protocol):
+    """``(problem, options, batch, beliefs) -> [Need]``: bytes a solve of ``batch`` initial states asks for
+    (``beliefs``: some of them are Gaussian beliefs)."""
+
+    def __call__(self, problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]: ...
 
 
-def result_bytes(problem: Problem, batch: int) -> list[Need]:
-    """The results as JSON: per initial state its scalars and an input sequence of horizon x m numbers."""
-    per = RESULT_FIXED_BYTES + JSON_NUMBER_BYTES * (problem.n + problem.horizon * problem.m)
+def result_bytes(problem: Problem, batch: int, beliefs: bool = False) -> list[Need]:
+    """The results as JSON: per initial state its scalars, an input sequence of horizon x m numbers, and a
+    belief's covariance."""
+    per = RESULT_FIXED_BYTES + JSON_NUMBER_BYTES * (problem.n * (1 + problem.n * beliefs) + problem.horizon * problem.m)
     return [Need("x0", "the results (one input sequence of horizon x m numbers per initial state)", batch * per)]
 
 
@@ -65,8 +70,8 @@ def _no_counts(problem: Problem, options: Options) -> list[Count]:
     return []
 
 
-def _results_only(problem: Problem, options: Options, batch: int) -> list[Need]:
-    return result_bytes(problem, batch)
+def _results_only(problem: Problem, options: Options, batch: int, beliefs: bool = False) -> list[Need]:
+    return result_bytes(problem, batch, beliefs)
 
 
 def _time_limit(problem: Problem, options: Options, batch: int) -> float:
