@@ -42,11 +42,11 @@ class Mutation:
     tests: tuple[str, ...]                   # pytest node ids or files
 
 
-AFFINE = "worker/engine/methods/affine.py"
+AFFINE = "worker/engine/solvers/affine.py"
 REACH = "worker/engine/reach.py"
-FTBU = "worker/engine/methods/ftbu.py"
+FTBU = "worker/engine/solvers/ftbu.py"
 DENSE = "worker/engine/estimators/dense.py"
-DP = "worker/engine/methods/dp.py"
+DP = "worker/engine/solvers/dp.py"
 FANOUT = "service/fanout.py"
 
 MUTATIONS: tuple[Mutation, ...] = (

@@ -338,8 +338,10 @@ def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | No
     import time
 
     from worker import Options, solve
+    from worker.engine.methods import get
     from worker.engine.model.belief import Belief
     problem = case.problem()
+    reads = get(method).options
     start: np.ndarray | Belief = x0
     truth: Callable[[np.ndarray], float] = lambda plan: case.truth(x0, plan)     # noqa: E731
     if isinstance(x0, GaussianStart):
@@ -351,7 +353,7 @@ def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | No
     violations, times, sources = 0, [], set()
     for s in range(seeds):
         t0 = time.perf_counter()
-        o = Options(seed=s, confidence=confidence)
+        o = Options(seed=s, **({"confidence": confidence} if "confidence" in reads else {}))   # Boole's is exact
         for k, v in (options or {}).items():
             setattr(o, k, v)
         r = solve(problem, start, method, o, input_sequence=U).results[0]

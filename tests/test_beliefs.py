@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-import worker.engine.methods.ftbu as ftbu
+import worker.engine.solvers.ftbu as ftbu
 from tests import exact
 from worker import Box, Laplace, Options, Problem, System, solve
 from worker.engine.model.belief import Belief
