@@ -23,7 +23,7 @@ from .keys import KeyLimits, Keyring
 from .metrics import Metrics
 from .middleware import RequestContext
 from .offload import Offload
-from .routes import docs, health, jobs, reach_sets, systems, underapprox
+from .routes import docs, health, jobs, playground, reach_sets, systems, trajectories, underapprox
 from .scheduler import BULK, INTERACTIVE, Scheduler
 from .settings import Settings
 from .systems import SystemStore
@@ -70,7 +70,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     limits = KeyLimits(Keyring(settings.keys()), settings.key_max_in_flight, settings.key_rate)
     metrics.watch(pool.lanes, limits.in_flight)
     compute = Compute(settings, pool, metrics, limits)
-    offload = Offload(settings.request_threads)
+    offload = Offload(settings.request_threads, settings.inline_body_bytes)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -114,10 +114,11 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.offload = offload
     install_handlers(app)
     auth = [Depends(bearer)] if limits.keyring else []     # the OpenAPI declares bearer auth only when it is on
-    for module in (underapprox, reach_sets, jobs, systems):
+    for module in (underapprox, reach_sets, trajectories, jobs, systems):
         app.include_router(module.router, dependencies=auth)
     app.include_router(health.router)
     docs.install(app)
+    playground.install(app)
     app.add_middleware(RequestContext, metrics=metrics, limits=limits, max_body_bytes=settings.max_body_bytes,
                        max_headers=settings.max_headers)
     if settings.cors_origins:

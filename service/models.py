@@ -10,7 +10,7 @@ other (shapes against n, m, p and the horizon) and the server's limits are in
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -24,17 +24,20 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from worker.engine.methods import DEFAULT, REGISTRY
 from worker.engine.model.disturbances import DISTURBANCES
+from worker.engine.model.options import CONSTRAINTS, Interval
 from worker.engine.model.options import Options as _EngineOptions
 
 __all__ = [
     "DISTURBANCE_TYPES", "UNION_TAGS", "BoxSet", "Cache", "DPGrid", "ErrorItem", "ErrorResponse", "GaussianDisturbance",
-    "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance", "StudentTDisturbance",
-    "UniformDisturbance",
+    "GaussianBelief", "GaussianMixtureDisturbance", "Health", "LaplaceDisturbance", "SamplesDisturbance",
+    "StudentTDisturbance", "UniformDisturbance",
     "Job", "JobCreated", "JobError", "JobStatus", "Options", "Policy", "PolytopeSet", "QueryResult", "Ready",
     "RegisteredSystem", "SystemId", "SystemSpec", "Timing", "UnderapproxRequest", "UnderapproxResponse",
     "JobRequest", "ProblemSpec", "ReachAnchor", "ReachPolytope", "ReachSetJob", "ReachSetRequest", "ReachSetResponse",
     "ReachTiming", "ReachVertex", "SliceSpec", "UnderapproxJob",
+    "FeedbackPolicy", "TrajectoriesRequest", "TrajectoriesResponse", "TrajectoryTiming",
 ]
 
 
@@ -60,7 +63,19 @@ def _matrix_or_list(value: Any) -> str:
 
 
 def _point_or_batch(value: Any) -> str:
+    if isinstance(value, dict | GaussianBelief):
+        return "belief"
+    if isinstance(value, list) and value and isinstance(value[0], dict | GaussianBelief):
+        return "beliefs"
     return "batch" if isinstance(value, list) and value and isinstance(value[0], list) else "point"
+
+
+def _not_mixed(value: Any) -> Any:
+    """A list of initial states is all points or all beliefs."""
+    if isinstance(value, list) and len({isinstance(v, dict) for v in value if isinstance(v, dict | list)}) > 1:
+        raise PydanticCustomError("x0_mixed", "a list of initial states must be all points or all beliefs "
+                                  "({mean, cov}), not a mix")
+    return value
 
 
 def _set_kind(value: Any) -> str:
@@ -170,6 +185,14 @@ DISTURBANCE_TYPES = tuple(DISTURBANCES)
 its engine type's ``FIELDS``; the exact Genz estimator is Gaussian-only, the others are sampled)."""
 
 
+class GaussianBelief(_Model):
+    """An uncertain initial state `x0 ~ N(mean, cov)` (`cov` symmetric PSD, singular allowed): the answer
+    is then the probability over x0 and the disturbance together, x0 in the safe set included."""
+
+    mean: Vector
+    cov: Matrix
+
+
 class SystemSpec(_Model):
     """`x_{k+1} = A_k x_k + B_k u_k + F_k w_k` with `w_k` i.i.d."""
 
@@ -180,45 +203,54 @@ class SystemSpec(_Model):
 
 
 _ENGINE = _EngineOptions()
+LaxInt = Annotated[int, BeforeValidator(_integer)]
 
 
-def _engine_default(name: str, description: str) -> Any:
-    return Field(getattr(_ENGINE, name), description=description)
+def _option(name: str) -> Any:
+    """The request field of option ``name``: the engine's default, bounds and description (one declaration,
+    :data:`worker.engine.model.options.CONSTRAINTS`), and which methods read it."""
+    c = CONSTRAINTS[name]
+    extra: dict[str, Any] = {}
+    if isinstance(c, Interval):
+        extra = dict(c.bounds())
+        if c.kind is float:
+            extra.update(strict=True, allow_inf_nan=False)
+    users = [m.name for m in REGISTRY.values() if name in m.options]
+    return Field(getattr(_ENGINE, name), description=f"{c.description} Read by: {', '.join(users)}.", **extra)
 
 
 class Options(_Model):
-    """Solver options (ignored by methods they do not apply to); the defaults are the engine's."""
+    """Solver options; the defaults and bounds are the engine's.  Each method reads only some of them:
+    giving one that the method does not read is a 422 naming it (see the methods table)."""
 
-    confidence: Annotated[float, Strict(), Field(ge=0.5, le=0.999999, allow_inf_nan=False)] = _engine_default(
-        "confidence", "Confidence of the certified lower bound.")
-    time_limit_s: Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)] = _engine_default(
-        "time_limit_s", "Time budget; past it the best certified bound so far is returned with status "
-        "`time_limit`. At most the server's max_time_limit_s (default 600).")
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = _engine_default(
-        "seed", "Seed of the randomized quasi-Monte Carlo point sets.")
-    # below 1e-5 a margin needs > ln(1/(1-confidence)) / tolerance ~ 1e6-1e7 points per query (docs/certificates.md)
-    tolerance: Annotated[float, Strict(), Field(ge=1e-5, le=1, allow_inf_nan=False)] = _engine_default(
-        "tolerance", "Target certified margin (the estimate minus the bound), at least 1e-5.")
-    randomizations: Annotated[int, Field(ge=2, le=1024), BeforeValidator(_integer)] = _engine_default(
-        "randomizations", "Independent RQMC randomizations.")
-    optimizer_points: Annotated[int, Field(ge=1, le=2**20), BeforeValidator(_integer)] = _engine_default(
-        "optimizer_points", "Points per randomization while optimizing.")
-    min_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
-        "min_points", "Points per randomization to start certifying.")
-    max_points: Annotated[int, Field(ge=1, le=2**24), BeforeValidator(_integer)] = _engine_default(
-        "max_points", "Cap on points per randomization when certifying.")
-    max_iterations: Annotated[int, Field(ge=1, le=100_000), BeforeValidator(_integer)] = _engine_default(
-        "max_iterations", "Optimizer iterations per initial state.")
-    mc_samples: Annotated[int, Field(ge=0), BeforeValidator(_integer)] = _engine_default(
-        "mc_samples", "> 0: also report a plain Monte Carlo check with this many samples (at most the "
-        "server's max_mc_samples, default 10,000,000).")
-    grid_spacing: Spacing = _engine_default("grid_spacing", "DP only: state grid spacing, one value or one per axis.")
-    input_spacing: Spacing = _engine_default("input_spacing", "DP only: input grid spacing, one value or one per "
-                                             "input.")
-    disturbance_sigmas: Annotated[float, Strict(), Field(gt=0, le=20, allow_inf_nan=False)] = _engine_default(
-        "disturbance_sigmas", "DP only: disturbance kernel truncation in standard deviations.")
-    return_value_function: StrictBool = _engine_default("return_value_function", "DP only: include the value "
-                                                        "function on the grid in `grid`.")
+    confidence: float = _option("confidence")
+    time_limit_s: float = _option("time_limit_s")
+    seed: LaxInt = _option("seed")
+    tolerance: float = _option("tolerance")
+    randomizations: LaxInt = _option("randomizations")
+    optimizer_points: LaxInt = _option("optimizer_points")
+    min_points: LaxInt = _option("min_points")
+    max_points: LaxInt = _option("max_points")
+    max_iterations: LaxInt = _option("max_iterations")
+    mc_samples: LaxInt = _option("mc_samples")
+    grid_spacing: Spacing = _option("grid_spacing")
+    input_spacing: Spacing = _option("input_spacing")
+    disturbance_sigmas: float = _option("disturbance_sigmas")
+    return_value_function: StrictBool = _option("return_value_function")
+    simultaneous: StrictBool = _option("simultaneous")
+
+
+if TYPE_CHECKING:
+    MethodName = str
+    ReachMethodName = str
+else:   # the registered methods, as a Literal (pydantic validates it and the OpenAPI lists it)
+    MethodName = Literal[tuple(REGISTRY)]
+    ReachMethodName = Literal[tuple(name for name, m in REGISTRY.items() if m.reach_options is not None)]
+
+
+def _methods_text(reach: bool = False) -> str:
+    return "; ".join(f"`{m.name}`: {m.summary.rstrip('.')}" for m in REGISTRY.values()
+                     if not reach or m.reach_options is not None)
 
 
 def _count_or_vectors(value: Any) -> str:
@@ -258,21 +290,56 @@ class ProblemSpec(_Model):
         None, description="K_1..K_N, one set per step, instead of safe_set and target_set.")
 
 
+class FeedbackPolicy(_Model):
+    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
+
+    offsets: Matrix = Field(description="N rows of m: d_k.")
+    feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+
+
+class TrackingPolicy(_Model):
+    """A tracking controller `u_k = sat(u_ref[k] + gain[k] (x_k - x_ref[k]))` on the state x_k reached."""
+
+    u_ref: Matrix = Field(description="N rows of m: the reference inputs.")
+    x_ref: Matrix = Field(description="N rows of n: the reference states x_ref[0..N-1].")
+    gain: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] = Field(
+        description="N matrices of m x n: the feedback gains K_k.")
+
+
+def _policy_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "tracking" if {"u_ref", "x_ref", "gain"} & set(value) else "innovation"
+    return "tracking" if hasattr(value, "gain") else "innovation"
+
+
+GivenPolicy = Annotated[
+    Annotated[FeedbackPolicy, Tag("innovation")] | Annotated[TrackingPolicy, Tag("tracking")],
+    Discriminator(_policy_kind),
+    Field(description="Method affine: certify this closed-loop policy instead of optimizing one, in "
+          "innovation form (`offsets`, `feedback`) or tracking form (`u_ref`, `x_ref`, `gain`)."),
+]
+
+
 class UnderapproxRequest(ProblemSpec):
     """One query: a system, a horizon, the sets, one or more initial states, a method."""
 
     x0: Annotated[
         Annotated[Vector, Tag("point")]
-        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")],
+        | Annotated[Annotated[list[Vector], Field(min_length=1, fail_fast=True)], Tag("batch")]
+        | Annotated[GaussianBelief, Tag("belief")]
+        | Annotated[Annotated[list[GaussianBelief], Field(min_length=1, fail_fast=True)], Tag("beliefs")],
         Discriminator(_point_or_batch),
-        Field(description="One initial state, or a list of them (a batch shares all precomputation)."),
+        BeforeValidator(_not_mixed),
+        Field(description="One initial state, or a list of them (a batch shares all precomputation); each "
+              "may be a Gaussian belief `{mean, cov}` instead of a point (methods ftbu and chance)."),
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
-    method: Literal["ftbu", "chance", "dp", "affine"] = Field(
-        "ftbu", description="`ftbu`: certified sampled bound; `chance`: Boole's analytic bound; "
-        "`dp`: grid dynamic programming (n <= 4, bounded sets); `affine`: a certified affine "
-        "disturbance-feedback policy (Gaussian disturbances).")
+    input_sequences: Annotated[list[Matrix], Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="K candidate plans (each N rows of m) for one x0: one result per candidate "
+        "(`candidate` is its index), certified together (see `options.simultaneous`); methods ftbu and chance.")
+    policy: GivenPolicy | None = None
+    method: MethodName = Field(DEFAULT, description=_methods_text())
     options: Options = Field(default_factory=Options)
 
 
@@ -296,15 +363,30 @@ class ReachSetRequest(ProblemSpec):
         Field(description="How many ray directions, spread evenly over the slice (in two dimensions evenly "
               "spaced angles; in one, +-1), or the directions themselves (nonzero vectors with E d = 0)."),
     ] = 20
-    method: Literal["ftbu", "chance"] = Field(
-        "ftbu", description="`ftbu`: vertices with sampled certificates (at least as large as chance's); "
-        "`chance`: vertices with Boole's analytic bound (no sampling error).")
+    method: ReachMethodName = Field(DEFAULT, description="The method certifying each vertex: "
+                                    + _methods_text(reach=True))
     options: Options = Field(default_factory=Options, description="As for `/v1/underapprox`; `confidence` "
                              "is for the whole set (each of K vertices is certified at 1 - (1 - c)/K).")
 
 
-UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "box", "polytope", "one", "per_axis", "spec",
-                        "count", "vectors", "underapprox", "reach_set",
+class TrajectoriesRequest(ProblemSpec):
+    """Sampled runs of a plan or a policy from one initial state, for pictures (not a certificate)."""
+
+    x0: Vector
+    input_sequence: Matrix | None = Field(None, description="N rows of m inputs (an open-loop plan, e.g. a "
+                                          "result's `input_sequence`); give this or `policy`.")
+    policy: FeedbackPolicy | None = Field(None, description="An affine policy (a result's `policy`), its inputs "
+                                          "saturated into the input set; give this or `input_sequence`.")
+    samples: Annotated[int, Field(ge=1), BeforeValidator(_integer)] = Field(
+        300, description="Runs to simulate (at most the server's max_trajectories, default 2000).")
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1), BeforeValidator(_integer)] = 0
+    coordinates: Annotated[list[Annotated[int, Field(ge=0), BeforeValidator(_integer)]],
+                           Field(min_length=1, fail_fast=True)] | None = Field(
+        None, description="The state coordinates to return (default all), e.g. the two of a plot.")
+
+
+UNION_TAGS = frozenset({"matrix", "per_step", "point", "batch", "belief", "beliefs", "box", "polytope", "one",
+                        "per_axis", "spec", "count", "vectors", "underapprox", "reach_set", "innovation", "tracking",
                         "ref"})
 """Union member tags pydantic puts into error locations (no field has these names); :mod:`service.errors`
 strips them, and a disturbance type tag right after ``disturbance``."""
@@ -324,7 +406,9 @@ class Policy(BaseModel):
 class QueryResult(BaseModel):
     """The answer for one initial state (fields that do not apply to the method are null)."""
 
-    x0: list[float]
+    x0: list[float] = Field(description="The initial state (a belief: its mean).")
+    x0_cov: list[list[float]] | None = Field(None, description="A belief's covariance (null for a point).")
+    candidate: int | None = Field(None, description="With `input_sequences`: the index of the candidate plan.")
     lower_bound: float | None = Field(None, description="Certified: P(reach-avoid) >= lower_bound at the "
                                       "requested confidence for the returned input_sequence (affine: the policy).")
     estimate: float | None = Field(None, description="The point estimate behind the bound.")
@@ -479,6 +563,25 @@ class ReachSetResponse(BaseModel):
     timing: ReachTiming
 
 
+class TrajectoryTiming(BaseModel):
+    """Seconds: waiting for a worker, simulating, the whole request."""
+
+    queue_s: float
+    simulate_s: float
+    total_s: float
+
+
+class TrajectoriesResponse(BaseModel):
+    """Runs x_0..x_N restricted to `coordinates`; `safe[i]`: run i stayed in the tube (x0 in S, x_k in K_k)."""
+
+    coordinates: list[int]
+    nominal: list[list[float]] = Field(description="N + 1 states with every disturbance at its mean.")
+    trajectories: list[list[list[float]]] = Field(description="samples x (N + 1) x len(coordinates).")
+    safe: list[bool]
+    safe_fraction: float = Field(description="The fraction of safe runs (a plain Monte Carlo estimate).")
+    timing: TrajectoryTiming
+
+
 class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
@@ -538,3 +641,4 @@ class Ready(BaseModel):
     workers: int
     in_flight: int
     capacity: int
+    store: Literal["ok", "degraded"] = Field("ok", description="`degraded` while writes to the job store fail.")

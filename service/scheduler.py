@@ -125,8 +125,20 @@ class Scheduler:
     def start(self) -> None:
         with self._lock:
             self._closed = False
-        for ex in self._executors():
-            ex.start()
+        errors: list[BaseException] = []
+
+        def start(ex: Executor) -> None:
+            try:
+                ex.start()
+            except BaseException as exc:     # re-raised below, in the caller's thread
+                errors.append(exc)
+        threads = [threading.Thread(target=start, args=(ex,), daemon=True) for ex in self._executors()]
+        for t in threads:                    # the pools start side by side (each waits for its workers)
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
         for lane in self._lanes.values():     # a Dask cluster's size is known once connected
             lane.slots = max(1, lane.executor.workers)
 

@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from worker.engine.model.options import DEFAULT_MEMORY_MB
+
 from .keys import DEFAULT_NAME, Key, read_keys
 
 __all__ = ["Settings"]
@@ -87,20 +89,33 @@ class Settings(BaseSettings):
     system_retention_s: float = Field(30 * 86400.0, gt=0, description="Registered systems are deleted this long "
                                       "after registration (default 30 days).")
     max_systems: int = Field(1000, ge=1, description="Most registered systems (507 past it; DELETE frees one).")
-    worker_memory_mb: int = Field(4096, ge=64, description="Memory budget of one worker process in MB: a request "
-                                  "whose estimated working set (point sets, precomputation, DP grids) exceeds it "
-                                  "is refused with 422, and the worker's cache is bounded by it.")
+    worker_memory_mb: int = Field(int(DEFAULT_MEMORY_MB), ge=64, description="Memory budget of one worker "
+                                  "process in MB: a request whose estimated working set (point sets, "
+                                  "precomputation, DP grids) exceeds it is refused with 422, and the worker's "
+                                  "cache is bounded by it.")
+    max_trajectories: int = Field(2000, ge=1, description="Most sampled runs in one POST /v1/trajectories.")
     max_result_mb: float = Field(32.0, gt=0, description="Largest response in MB (results of a batch, a DP "
                                  "value function); larger requests are refused with 422.")
     max_validation_lps: int = Field(2000, ge=1, description="Most linear programs validation may solve for one "
                                     "request (emptiness and DP bounding boxes of its polytopes).")
     header_timeout_s: float = Field(10.0, gt=0, description="A connection must complete its request head "
                                     "(request line and headers) within this many seconds, or it is closed.")
+    body_timeout_s: float = Field(10.0, gt=0, description="A request body must arrive within this many seconds "
+                                  "plus its size at min_body_rate (Content-Length, or the bytes so far when "
+                                  "chunked), or the request gets 408 and its connection is closed.")
+    min_body_rate: float = Field(256 * 1024.0, gt=0, description="The slowest body upload allowed, in bytes per "
+                                 "second (see body_timeout_s): a 4 MB body has 10 + 16 s by default.")
+    max_pending_body_bytes: int = Field(128 * 2**20, ge=1024, description="Bytes all request bodies still "
+                                        "arriving may hold together (each counted at its Content-Length, at most "
+                                        "max_body_bytes); a request past it gets 503 with Retry-After.")
     max_connections: int = Field(2048, ge=16, description="Open connections at most (lowered to fit the "
                                  "open-file limit); past it the oldest connection still waiting for its request "
                                  "head is closed to admit the new one.")
     max_header_bytes: int = Field(16384, ge=1024, description="Largest request head in bytes (400 above).")
     max_headers: int = Field(100, ge=8, description="Most request headers (431 above).")
+    inline_body_bytes: int = Field(8192, ge=0, description="Bodies up to this size are decoded, validated and "
+                                   "answered on the event loop (cheaper than a thread hop); larger ones in the "
+                                   "request threads. 0 sends all to the threads.")
     request_threads: int = Field(2, ge=1, description="Threads that parse, validate and serialize request and "
                                  "response bodies off the event loop (more requests wait for one).")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")

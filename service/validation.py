@@ -16,25 +16,37 @@ per problem found, each naming its field.  Three passes:
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from worker.engine.methods.dp import plan
+from worker.engine.methods import DEFAULT, get
+from worker.engine.methods.registry import Method, option_errors
 from worker.engine.model.disturbances import DISTURBANCES, disturbance_from_spec
 from worker.engine.model.errors import InvalidProblem
-from worker.engine.model.options import METHOD_OPTIONS, Options, inapplicable
+from worker.engine.model.options import Options as EngineOptions
 from worker.engine.model.sets import Polytope
-from worker.engine.support.costs import reach_seconds, seconds
-from worker.engine.support.sizes import Need, needs, result_bytes
+from worker.engine.solve import check_initial_states, check_input_sequence
+from worker.engine.support.costs import reach_seconds
+from worker.engine.support.sizes import JSON_NUMBER_BYTES, Need
 from worker.entry import Query, build
 from worker.reach_tasks import check_reach
 
-from .models import BoxSet, PolytopeSet, ReachSetRequest, SystemSpec, UnderapproxRequest
+from .models import (
+    BoxSet,
+    GaussianBelief,
+    PolytopeSet,
+    ProblemSpec,
+    ReachSetRequest,
+    SystemSpec,
+    TrackingPolicy,
+    TrajectoriesRequest,
+    UnderapproxRequest,
+)
 from .settings import Settings
 
-__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach"]
+__all__ = ["InvalidRequest", "check_system", "field_path", "prepare", "prepare_reach", "prepare_trajectories"]
 
 Loc = tuple[str | int, ...]
 
@@ -69,6 +81,13 @@ class _Errors:
 
     def limit(self, loc: Loc, msg: str) -> None:
         self.add(loc, msg, "limit_exceeded")
+
+    def engine(self, check: Callable[..., Any], *args: Any) -> None:
+        """Run one of the engine's checks; its :class:`InvalidProblem` becomes an entry."""
+        try:
+            check(*args)
+        except InvalidProblem as exc:
+            self.items.extend(InvalidRequest.from_problem(exc).errors)
 
 
 def _is_per_step(value: list[Any]) -> bool:
@@ -151,31 +170,71 @@ def _check_shapes(req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]
                 e.add((name,), "required (or give tube instead of safe_set and target_set)", "missing")
             else:
                 _check_set(e, (name,), s, n, f"n = {n}")
-    x0s = req.x0 if isinstance(req.x0[0], list) else [req.x0]
-    if len(x0s) > lim.max_batch:
-        e.limit(("x0",), f"{len(x0s)} initial states is over the server limit max_batch = {lim.max_batch}")
-    for i, x in enumerate(x0s):
-        if len(x) != n:
-            e.add(("x0", i) if x0s is req.x0 else ("x0",), f"expected {n} entries (n), got {len(x)}")
-            break
-    if req.method == "chance" and system.disturbance.type != "gaussian":
-        e.add(("method",), f"'chance' (Boole's bound) needs a Gaussian disturbance, got "
-              f"{system.disturbance.type!r}; use ftbu")
-    if req.method == "affine" and system.disturbance.type != "gaussian":
-        e.add(("method",), f"'affine' (disturbance feedback) needs a Gaussian disturbance, got "
-              f"{system.disturbance.type!r}; use ftbu for an open-loop plan")
+    method = get(req.method)
+    _check_x0(e, req, lim, method, n)
+    why = method.disturbance_error(system.disturbance.type)
+    if why is not None:
+        e.add(("method",), why)
+    plans: list[tuple[str, list[list[float]]]] = []
     if req.input_sequence is not None:
-        if req.method in ("dp", "affine"):
-            e.add(("input_sequence",), f"only for methods ftbu and chance ({req.method} computes a policy)")
-        elif len(req.input_sequence) != N:
-            e.add(("input_sequence",), f"expected {N} rows (the horizon), got {len(req.input_sequence)}")
-        elif m is not None:
-            for k, row in enumerate(req.input_sequence):
-                if len(row) != m:
-                    e.add(("input_sequence", k), f"expected {m} inputs (m), got {len(row)}")
-                    break
-    _check_options(e, req, lim, n, m)
+        plans.append(("input_sequence", req.input_sequence))
+    if req.input_sequences is not None:
+        if req.input_sequence is not None:
+            e.add(("input_sequences",), "give input_sequence or input_sequences, not both")
+        if len(req.input_sequences) > lim.max_batch:
+            e.limit(("input_sequences",), f"{len(req.input_sequences)} candidate plans is over the server limit "
+                    f"max_batch = {lim.max_batch}")
+        if isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief):
+            e.add(("x0",), "candidate plans (input_sequences) are for one initial state, got a list")
+        plans += [(f"input_sequences[{i}]", U) for i, U in enumerate(req.input_sequences)]
+    for loc, U in plans if m is not None else []:
+        before = len(e.items)
+        e.engine(check_input_sequence, method, U, N, m, loc)
+        if len(e.items) > before:
+            break
+    if req.policy is not None:
+        _check_given_policy(e, req, N, n, m)
+    _check_options(e, req, lim)
     return e.items
+
+
+def _check_given_policy(e: _Errors, req: UnderapproxRequest, N: int, n: int, m: int | None) -> None:
+    """A given closed-loop policy: a method that certifies one, and every array of the shape N, n and m ask for
+    (the engine checks finiteness again and the causality of ``feedback``)."""
+    why = get(req.method).policy_error()
+    if why is not None:
+        e.add(("policy",), why)
+        return
+    if m is None:
+        return
+    pol = req.policy
+    shapes: dict[str, tuple[int, ...]] = (
+        {"u_ref": (N, m), "x_ref": (N, n), "gain": (N, m, n)} if isinstance(pol, TrackingPolicy)
+        else {"offsets": (N, m), "feedback": (N * m, N * n)})
+    for name, shape in shapes.items():
+        value = getattr(pol, name)
+        if len(value) != shape[0]:
+            e.add(("policy", name), f"expected {shape[0]} rows, got {len(value)}")
+            continue
+        for k, row in enumerate(value):
+            if len(shape) == 3:
+                if len(row) != shape[1] or any(len(r) != shape[2] for r in row):
+                    e.add(("policy", name, k), f"expected a {shape[1]} x {shape[2]} matrix (m x n)")
+                    break
+            elif len(row) != shape[1]:
+                e.add(("policy", name, k), f"expected {shape[1]} entries, got {len(row)}")
+                break
+
+
+def _check_x0(e: _Errors, req: UnderapproxRequest, lim: Settings, method: Method, n: int) -> None:
+    """How many initial states (the server's limit); their lengths and kinds (a belief only for methods that take
+    them) are the engine's check (:func:`worker.engine.solve.check_initial_states`)."""
+    many = isinstance(req.x0, list) and isinstance(req.x0[0], list | GaussianBelief)
+    count = len(req.x0) if many and isinstance(req.x0, list) else 1
+    if count > lim.max_batch:
+        e.limit(("x0",), f"{count} initial states is over the server limit max_batch = {lim.max_batch}")
+        return
+    e.engine(check_initial_states, method, req.model_dump(include={"x0"})["x0"], n)
 
 
 def _check_system(e: _Errors, sysm: SystemSpec, N: int | None, lim: Settings) -> tuple[int, int | None] | None:
@@ -252,7 +311,8 @@ def check_system(sysm: SystemSpec, limits: Settings) -> None:
         raise InvalidRequest.from_problem(exc) from None
 
 
-def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m: int | None) -> None:
+def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings) -> None:
+    """The server's limits on options (their own bounds are the engine's, checked with the method)."""
     o = req.options
     if o.time_limit_s > lim.max_time_limit_s:
         e.limit(("options", "time_limit_s"), f"at most {lim.max_time_limit_s:g} s (server limit "
@@ -260,22 +320,17 @@ def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings, n: int, m
     if o.mc_samples > lim.max_mc_samples:
         e.limit(("options", "mc_samples"), f"at most {lim.max_mc_samples} (server limit max_mc_samples), "
                 f"got {o.mc_samples}")
-    if o.min_points > o.max_points:
-        e.add(("options", "min_points"), f"must not exceed max_points = {o.max_points}")
-    for name, dim in (("grid_spacing", n), ("input_spacing", m)):
-        value = getattr(o, name)
-        if isinstance(value, list) and dim is not None and len(value) != dim:
-            e.add(("options", name), f"expected one spacing or a list of {dim}, got {len(value)}")
 
 
 def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
     e = _Errors()
     p = q.problem
+    method = get(q.method)
     named = [("input_set",), *([("tube", k) for k in range(len(p.tube))] if req.tube is not None
                               else [("safe_set",), ("target_set",)])]
     sets = [p.input_set, *(p.tube if req.tube is not None else (p.initial_set, p.tube[-1]))]
     polytopes = {s.key(): (loc, s) for loc, s in zip(named, sets, strict=True) if isinstance(s, Polytope)}
-    lps = len(polytopes) * (1 + (4 * p.n if req.method == "dp" else 0))   # emptiness; DP bounding boxes
+    lps = len(polytopes) * (1 + (4 * p.n if method.bounded_sets else 0))   # emptiness; bounding boxes
     if lps > lim.max_validation_lps:
         e.limit(named[1][:1], f"{len(polytopes)} distinct polytopes need {lps} linear programs to check, over "
                 f"the server limit max_validation_lps = {lim.max_validation_lps}; use boxes or fewer distinct sets")
@@ -287,15 +342,19 @@ def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[
         return e.items
     if q.input_sequence is not None and not p.input_feasible(q.input_sequence):
         e.add(("input_sequence",), "a row lies outside the input set")
-    if req.method == "dp":
+    for i, U in enumerate(q.input_sequences if q.input_sequences is not None else []):
+        if not p.input_feasible(U):
+            e.add(("input_sequences", i), "a row lies outside the input set")
+            break
+    if method.bounded_sets:
         for loc, s in zip(named, sets, strict=True):
             box = s.bounding_box()
             if not (np.isfinite(box.lower).all() and np.isfinite(box.upper).all()):
-                e.add(loc, "method dp needs bounded sets")
+                e.add(loc, f"method {method.name} needs bounded sets")
                 return e.items
-        _check_dp(e, p, q.options, lim)
+    _check_counts(e, method, q, lim)
     if not e.items:
-        _check_sizes(e, q, lim)
+        _check_sizes(e, method, q, lim)
     return e.items
 
 
@@ -303,37 +362,34 @@ def _loc(dotted: str) -> Loc:
     return tuple(dotted.split("."))
 
 
-def _check_dp(e: _Errors, problem: Any, options: Any, lim: Settings) -> None:
-    """The DP's grids as the engine will build them (:func:`worker.engine.methods.dp.plan`) against the limits."""
+def _check_counts(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
+    """The method's own checks and the counts it declares (DP: its grids) against the server's limits."""
     try:
-        pl = plan(problem, options)
+        counts = method.counts(q.problem, q.options)
     except InvalidProblem as exc:
         e.items.extend(InvalidRequest.from_problem(exc).errors)
         return
-    if pl.grid.cells > lim.max_dp_cells:
-        e.limit(("options", "grid_spacing"), f"the DP grid would have {pl.grid.cells:,} cells (padded by the "
-                f"disturbance kernel), over the server limit max_dp_cells = {lim.max_dp_cells:,}; "
-                "use a coarser spacing")
-    inputs = math.prod(pl.ucounts)
-    if inputs > lim.max_dp_inputs:
-        e.limit(("options", "input_spacing"), f"the DP input grid would have {inputs:,} points, over the "
-                f"server limit max_dp_inputs = {lim.max_dp_inputs:,}; use a coarser spacing")
+    for c in counts:
+        limit = getattr(lim, c.limit)
+        if c.value > limit:
+            e.limit(_loc(c.loc), f"{c.what} would be {c.value:,}, over the server limit {c.limit} = {limit:,}; "
+                    "use a coarser spacing")
 
 
 def _mb(n: float) -> str:
     return f"{n / 2**20:,.1f} MB"
 
 
-def _check_sizes(e: _Errors, q: Query, lim: Settings) -> None:
+def _check_sizes(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
-    batch = q.x0.shape[0]
-    memory = needs(q.problem, q.method, q.options, batch)
+    batch = q.batch
+    memory = sorted(method.memory(q.problem, q.options, batch, q.beliefs), key=lambda nd: -nd.bytes)
     total = sum(nd.bytes for nd in memory)
     if total > lim.worker_memory_mb * 2**20:
         parts = "; ".join(f"{nd.loc}: {nd.what}: {_mb(nd.bytes)}" for nd in memory)
         e.limit(_loc(memory[0].loc), f"the computation would need about {_mb(total)} of worker memory, over the "
                 f"server's per-worker budget worker_memory_mb = {lim.worker_memory_mb:,} ({parts})")
-    _check_answer(e, result_bytes(q.problem, q.method, q.options, batch), lim)
+    _check_answer(e, method.result_size(q.problem, q.options, batch, q.beliefs), lim)
 
 
 def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:
@@ -345,23 +401,27 @@ def _check_answer(e: _Errors, answer: list[Need], lim: Settings) -> None:
                 f"{lim.max_result_mb:g} ({big.what}: {_mb(big.bytes)})")
 
 
-def _check_applicable(e: _Errors, method: str, given: set[str], what: str) -> None:
-    """An option given for a method that does not read it is an error, not silently ignored."""
-    for name in inapplicable(method, given):
-        users = [m for m, names in METHOD_OPTIONS.items() if name in names]
-        e.add(("options", name), f"does not apply to {what} (it is read by {', '.join(users) or 'no method'})",
-              "extra_forbidden")
+def _check_options_read(e: _Errors, options: Any, reads: frozenset[str], what: str) -> None:
+    """The engine's checks of the options (:func:`worker.engine.methods.registry.option_errors`): each within
+    its bounds, and none given that ``what`` does not read (an error, not silently ignored)."""
+    values = EngineOptions(**options.model_dump())
+    for exc in option_errors(values, reads, what, options.model_fields_set):
+        kind = "extra_forbidden" if exc.msg.startswith("does not apply") else "value_error"
+        e.items.extend({**item, "type": kind} for item in InvalidRequest.from_problem(exc).errors)
 
 
-def prepare(req: UnderapproxRequest, limits: Settings, *, options_of: str | None = None) -> dict[str, Any]:
+def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -> dict[str, Any]:
     """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault.
 
-    ``options_of``: the method whose options ``req.options`` may set (default ``req.method``).
+    ``reach``: ``req`` is a reach set's probe, whose options are those its method reads in a reach set.
     """
     e = _Errors()
-    method = options_of or req.method
-    _check_applicable(e, method, req.options.model_fields_set, f"method {req.method!r}" if options_of is None
-                      else "a reach set")
+    method = get(req.method)
+    if reach:
+        assert method.reach_options is not None, "the request model admits only methods that build reach sets"
+        _check_options_read(e, req.options, method.reach_options, f"a reach set with method {method.name!r}")
+    else:
+        _check_options_read(e, req.options, method.options, f"method {method.name!r}")
     errors = e.items + _check_shapes(req, limits)
     if errors:
         raise InvalidRequest(errors)
@@ -374,7 +434,7 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, options_of: str | None
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)
-    payload["cost_s"] = seconds(query.problem, query.method, query.options, query.x0.shape[0])
+    payload["cost_s"] = min(method.seconds(query.problem, query.options, query.batch), query.options.time_limit_s)
     return payload
 
 
@@ -388,10 +448,11 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     A = req.system.A if isinstance(req.system, SystemSpec) else [[0.0]]
     first_row: Any = A[0][0] if _is_per_step(A) else A[0]     # the first row of A (of A_0 if time-varying)
     n = len(first_row)
-    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence"})
+    fields = req.model_dump(include=set(UnderapproxRequest.model_fields) - {"x0", "input_sequence",
+                                                                              "input_sequences", "policy"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
-    payload = prepare(probe, limits, options_of="ftbu")      # a reach set reads FTBU's options, whatever its method
+    payload = prepare(probe, limits, reach=True)
     e = _Errors()
     if req.slice is not None:
         for i, row in enumerate(req.slice.E):
@@ -407,7 +468,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                 break
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["x0"], payload["input_sequence"]
+    del payload["x0"], payload["input_sequence"], payload["input_sequences"], payload["policy"]
     payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
                    slice=None if req.slice is None else req.slice.model_dump())
     try:
@@ -418,5 +479,62 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
     if e.items:
         raise InvalidRequest(e.items)
     count = req.directions if isinstance(req.directions, int) else len(req.directions)
-    payload["cost_s"] = reach_seconds(payload["cost_s"], count, Options(**payload["options"]))
+    payload["cost_s"] = reach_seconds(payload["cost_s"], count, EngineOptions(**payload["options"]))
+    return payload
+
+
+def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) -> None:
+    """Exactly one of input_sequence and policy; a policy's shapes, and its feedback causal (K_{k,j} = 0, j >= k)."""
+    if (req.input_sequence is None) == (req.policy is None):
+        e.add(("policy",) if req.policy is not None else ("input_sequence",),
+              "give either input_sequence (a plan) or policy (an affine policy), not both" if req.policy is not None
+              else "required: give input_sequence (a plan) or policy (an affine policy)", "missing")
+        return
+    if req.policy is None:
+        return
+    loc = ("policy", "offsets")
+    if len(req.policy.offsets) != N or any(len(row) != m for row in req.policy.offsets):
+        e.add(loc, f"expected {N} rows (the horizon) of {m} entries (m)")
+    loc = ("policy", "feedback")
+    K = req.policy.feedback
+    if len(K) != N * m or any(len(row) != N * n for row in K):
+        e.add(loc, f"expected {N * m} rows (horizon * m) of {N * n} entries (horizon * n)")
+        return
+    for r, row in enumerate(K):
+        if any(row[(r // m) * n:]):
+            e.add(loc + (r,), f"must be causal: the input at step {r // m} may use innovations before it only "
+                  f"(entries from column {(r // m) * n} on must be 0)")
+            return
+
+
+def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str, Any]:
+    """The worker payload for sampled trajectories; :class:`InvalidRequest` naming every field at fault.
+
+    The problem, x0 and a given plan are checked as the one-point ``ftbu`` query certifying that plan
+    would be; then the policy, the sample count and the response size.
+    """
+    fields = req.model_dump(include=set(ProblemSpec.model_fields))
+    probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": req.x0,
+                                               "input_sequence": req.input_sequence, "method": DEFAULT})
+    payload = prepare(probe, limits)
+    p = build(payload).problem
+    e = _Errors()
+    _check_policy(e, req, p.horizon, p.n, p.m)
+    if req.samples > limits.max_trajectories:
+        e.limit(("samples",), f"at most {limits.max_trajectories} (server limit max_trajectories), got {req.samples}")
+    coords = req.coordinates or list(range(p.n))
+    for i, c in enumerate(coords):
+        if c >= p.n:
+            e.add(("coordinates", i), f"must be a state coordinate below n = {p.n}, got {c}")
+            break
+    if len(set(coords)) != len(coords):
+        e.add(("coordinates",), "must not repeat a coordinate")
+    runs = JSON_NUMBER_BYTES * req.samples * (p.horizon + 1) * len(coords)
+    _check_answer(e, [Need("samples", f"{req.samples} runs of {p.horizon + 1} states of {len(coords)} coordinates",
+                           runs)], limits)
+    if e.items:
+        raise InvalidRequest(e.items)
+    del payload["method"]
+    payload.update(kind="trajectories", policy=None if req.policy is None else req.policy.model_dump(),
+                   samples=req.samples, seed=req.seed, coordinates=coords)
     return payload

@@ -124,7 +124,7 @@ class LiveServer:
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
-        end = time.monotonic() + 60
+        end = time.monotonic() + 120      # two lanes of workers, each importing the engine, on a loaded machine
         while not self.server.started:
             if time.monotonic() > end or not self.thread.is_alive():
                 raise RuntimeError("the server did not start")

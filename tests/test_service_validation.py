@@ -19,7 +19,7 @@ from service import models
 from service.app import create_app
 from service.settings import Settings
 from tests.service_support import DI, InlineExecutor, di_request, with_value
-from worker.engine.model.options import METHOD_OPTIONS
+from worker.engine.methods import REGISTRY
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +133,37 @@ CASES: list[tuple[str, Callable[[dict], Any], str, str]] = [
      "system.disturbance.samples[0]", "2 entries"),
     ("chance needs a Gaussian", _set("system.disturbance", {"type": "uniform", "lower": [-0.1, -0.1],
                                                             "upper": [0.1, 0.1]}), "method", "Gaussian"),
+    # beliefs about x0 and candidate plans (issue 22)
+    ("belief cov not PSD", _set("x0", {"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, -0.01]]}), "x0.cov",
+     "positive semidefinite"),
+    ("belief cov not symmetric", _set("x0", {"mean": [0.1, 0.9], "cov": [[0.01, 0.005], [0.0, 0.01]]}), "x0.cov",
+     "symmetric"),
+    ("belief cov shape", _set("x0", {"mean": [0.1, 0.9], "cov": [[0.01]]}), "x0.cov", "expected 2 rows"),
+    ("belief mean size", _set("x0", {"mean": [0.1], "cov": [[0.01, 0.0], [0.0, 0.01]]}), "x0.mean", "2 entries"),
+    ("belief cov entry", _set("x0", {"mean": [0.1, 0.9], "cov": [[0.01, "x"], [0.0, 0.01]]}), "x0.cov[0][1]",
+     "valid number"),
+    ("belief in a list", _set("x0", [{"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, 0.01]]},
+                                     {"mean": [0.1, 0.9], "cov": [[-0.01, 0.0], [0.0, 0.01]]}]), "x0[1].cov",
+     "positive semidefinite"),
+    ("points and beliefs mixed", _set("x0", [[0.1, 0.9], {"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, 0.01]]}]),
+     "x0", "not a mix"),
+    ("belief with dp", lambda b: b.update(method="dp", x0={"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, 0.01]]}),
+     "x0", "point initial states"),
+    ("belief with affine", lambda b: b.update(method="affine", x0={"mean": [0.1, 0.9],
+                                                                   "cov": [[0.01, 0.0], [0.0, 0.01]]}),
+     "x0", "point initial states"),
+    ("candidate rows", _set("input_sequences", [[[0.0]] * 10, [[0.0]] * 9]), "input_sequences[1]", "10 rows"),
+    ("candidate inputs", _set("input_sequences", [[[0.0]] * 9 + [[0.0, 1.0]]]), "input_sequences[0][9]", "1 inputs"),
+    ("candidate outside U", _set("input_sequences", [[[0.0]] * 10, [[0.0]] * 9 + [[2.0]]]), "input_sequences[1]",
+     "input set"),
+    ("candidates for a batch", lambda b: b.update(x0=[[0.1, 0.9]] * 2, input_sequences=[[[0.0]] * 10]), "x0",
+     "one initial state"),
+    ("candidates limit", _set("input_sequences", [[[0.0]] * 10] * 17), "input_sequences", "max_batch"),
+    ("candidates and a plan", lambda b: b.update(input_sequence=[[0.0]] * 10, input_sequences=[[[0.0]] * 10]),
+     "input_sequences", "not both"),
+    ("candidates with dp", lambda b: b.update(method="dp", input_sequences=[[[0.0]] * 10]), "input_sequences",
+     "dp"),
+    ("simultaneous is ftbu's", _set("options", {"simultaneous": False}), "options.simultaneous", "does not apply"),
 ]
 
 
@@ -245,8 +276,9 @@ def test_an_option_the_method_does_not_read_is_a_422(client: TestClient, method:
 
 def test_every_option_is_read_by_some_method_and_defaults_are_never_refused(client: TestClient) -> None:
     request_options = set(models.Options.model_fields)
-    assert set().union(*METHOD_OPTIONS.values()) == request_options     # the table names real options, all of them
-    for method, names in METHOD_OPTIONS.items():
+    reads = {name: m.options for name, m in REGISTRY.items()}
+    assert set().union(*reads.values()) == request_options     # the methods name real options, all of them
+    for method, names in reads.items():
         assert "time_limit_s" in names
         explicit = {k: v for k, v in models.Options().model_dump().items() if k in names}   # defaults, spelled out
         response = client.post("/v1/underapprox", json=di_request(method, **explicit))
@@ -258,5 +290,8 @@ def test_a_reach_set_refuses_dp_options_and_keeps_confidence_for_chance(client: 
         "threshold": 0.4, "directions": 4, "method": "chance"}
     response = client.post("/v1/reach_sets", json=body | {"options": {"grid_spacing": 0.1}})
     assert _fields(response) == ["options.grid_spacing"] and "a reach set" in response.json()["detail"][0]["msg"]
+    for sampling in ({"tolerance": 1e-3}, {"randomizations": 4}, {"mc_samples": 10}):   # Boole's bound samples nothing
+        response = client.post("/v1/reach_sets", json=body | {"options": sampling})
+        assert _fields(response) == [f"options.{next(iter(sampling))}"], sampling
     ok = client.post("/v1/reach_sets", json=body | {"options": {"confidence": 0.95, "time_limit_s": 5.0}})
     assert ok.status_code != 422, ok.text

@@ -4,8 +4,10 @@ The payload is a validated request as plain data (nested lists and numbers,
 ``None`` for an unbounded side of a box), shaped like the HTTP request body::
 
     {"system": {"A", "B", "F"?, "disturbance": {"type": "gaussian", "mean", "cov"} (or another type)},
-     "horizon", "input_set", "safe_set" + "target_set" | "tube", "x0",
-     "input_sequence"?, "method", "options": {<worker.engine.model.problem.Options fields>}}
+     "horizon", "input_set", "safe_set" + "target_set" | "tube",
+     "x0" (a point, a {"mean", "cov"} belief, or a list of either kind),
+     "input_sequence"? | "input_sequences"? | "policy"?, "method",
+     "options": {<worker.engine.model.problem.Options fields>}}
 
 :func:`build` turns it into the worker's dataclasses (their constructors raise
 :class:`~worker.engine.model.errors.InvalidProblem` naming the field); :func:`run` solves it through the front door
@@ -25,18 +27,20 @@ from typing import Any
 
 import numpy as np
 
+from .engine.methods import DEFAULT, REGISTRY, get
+from .engine.model.belief import Belief, InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
 from .engine.model.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
+from .engine.solvers.affine import Given, given_policy
 from .engine.support.cache import CACHE
-from .engine.support.sizes import needs
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "in_time", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
-                  "worker.engine.methods.affine", "worker.reach_tasks")
+ENGINE_MODULES = ("worker.entry", "worker.engine.solvers.ftbu", "worker.engine.solvers.dp",
+                  "worker.engine.solvers.affine", "worker.reach_tasks", "worker.playground_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 
@@ -45,10 +49,22 @@ class Query:
     """A payload turned into the front door's arguments."""
 
     problem: Problem
-    x0: np.ndarray
+    x0: list[InitialState]
     method: str
     options: Options
     input_sequence: np.ndarray | None
+    input_sequences: np.ndarray | None = None
+    policy: Given | None = None      # method affine: certify this closed-loop policy
+
+    @property
+    def batch(self) -> int:
+        """How many results the query gives: one per initial state, or per candidate plan."""
+        return len(self.x0) if self.input_sequences is None else len(self.input_sequences)
+
+    @property
+    def beliefs(self) -> bool:
+        """Whether any initial state is a Gaussian belief."""
+        return any(isinstance(x, Belief) for x in self.x0)
 
 
 def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
@@ -66,11 +82,14 @@ def build_set(name: str, spec: Mapping[str, Any]) -> ConvexSet:
 def build(payload: Mapping[str, Any]) -> Query:
     """The payload as worker dataclasses; :class:`InvalidProblem` (naming the field) when inconsistent."""
     problem = build_problem(payload)
-    x0 = np.atleast_2d(np.asarray(payload["x0"], dtype=float))
+    x0 = initial_states(payload["x0"], problem.n)
     U = payload.get("input_sequence")
+    Us = payload.get("input_sequences")
     options = Options(**payload.get("options", {}))
-    return Query(problem, x0, payload.get("method", "ftbu"), options,
-                 None if U is None else np.asarray(U, dtype=float))
+    spec = payload.get("policy")
+    return Query(problem, x0, payload.get("method", DEFAULT), options,
+                 None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float),
+                 None if spec is None else given_policy(problem, spec))
 
 
 def build_problem(payload: Mapping[str, Any]) -> Problem:
@@ -129,7 +148,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
     started = time.time()
     q = build(in_time(payload))
     _reserve_memory(q)
-    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress)
+    res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences, q.policy)
     response = {
         "method": res.method,
         "results": [dataclasses.asdict(r) for r in res.results],
@@ -143,17 +162,20 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.x0.shape[0]))
+    working = sum(nd.bytes for nd in get(q.method).memory(q.problem, q.options, q.batch, q.beliefs))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
 
 def initialize() -> None:
-    """Worker initializer: import the engines and load their compiled kernels now (a tiny solve),
-    rather than on the first query (measured: a cold first query ~180 ms, a warm one ~15 ms)."""
+    """Worker initializer: import the engines and load (or, after an install, compile) every method's
+    kernels now with one tiny query each, so that a worker is warm before ``/readyz`` says ready
+    (measured: a cold first query 2.2 s after an install, 0.2-1.2 s with numba's disk cache)."""
     for name in ENGINE_MODULES:
         importlib.import_module(name)
-    warm = Problem(System([[1.0]], [[1.0]], disturbance_from_spec({"type": "gaussian", "mean": [0.0],
-                                                                    "cov": [[0.01]]})),
-                   1, Box(np.array([-1.0]), np.array([1.0])), (Box(np.array([-1.0]), np.array([1.0])),))
-    solve(warm, np.zeros(1), "ftbu", Options(seed=0))
+    gaussian = disturbance_from_spec({"type": "gaussian", "mean": [0.0, 0.0], "cov": [[0.01, 0.0], [0.0, 0.01]]})
+    square = Box(np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    warm = Problem(System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], gaussian), 2,
+                   Box(np.array([-1.0]), np.array([1.0])), (square, square))
+    for method in REGISTRY:
+        solve(warm, np.zeros(2), method, Options(seed=0))

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .engine import reach
+from .engine.methods import DEFAULT
 from .engine.model.problem import Options, Problem
 from .engine.support.sizes import Need, reach_result_bytes
 from .entry import build_problem, in_time, plain
@@ -33,11 +34,12 @@ __all__ = ["check_reach", "finish", "response", "run", "rays", "start"]
 def _parts(payload: Mapping[str, Any]) -> tuple[Problem, reach.Frame, Options, float, str]:
     problem = build_problem(payload)
     threshold = float(payload["threshold"])
-    method = payload.get("method", "ftbu")
-    reach.check(problem, threshold, method)
+    method = payload.get("method", DEFAULT)
+    options = Options(**payload.get("options", {}))
+    reach.check(problem, threshold, method, options)
     sl = payload.get("slice") or {}
     fr = reach.frame(problem, sl.get("E"), sl.get("f"))
-    return problem, fr, Options(**payload.get("options", {})), threshold, method
+    return problem, fr, options, threshold, method
 
 
 def _anchor_dict(a: reach.Anchor) -> dict[str, Any]:
@@ -110,11 +112,13 @@ def rays(payload: Mapping[str, Any], progress: Callable[[float], None] | None = 
     deadline = time.perf_counter() + options.time_limit_s
     cpu = time.process_time()
     out: list[Any] = []
+    hint: tuple[float, float] | None = None
     for j, i in enumerate(payload["rays"]):
         if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
             out.extend([None] * (len(payload["rays"]) - j))
             break
-        v = reach.shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
+        v = reach.shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline, hint)
+        hint = v.hint if v is not None and v.hint is not None else hint     # the next ray starts from it
         out.append(None if v is None else _vertex_dict(v))
         if progress is not None:
             progress((j + 1) / len(payload["rays"]))

@@ -50,11 +50,12 @@ from scipy.linalg import null_space
 from scipy.spatial import ConvexHull, QhullError
 from scipy.stats import qmc
 
-from .methods.ftbu import solve_open_loop
+from .methods.registry import DEFAULT, REGISTRY, check_options, get
 from .model.errors import InvalidProblem
 from .model.problem import Gaussian, Options, Problem, QueryResult, System
 from .model.sets import Polytope
 from .optimizers.chance import maximize_boole
+from .solvers.ftbu import SIZE_SAFETY, solve_open_loop
 from .support import stop
 from .support.precompute import cached_precompute
 
@@ -65,10 +66,9 @@ RESOLUTION = 2.0 ** -9     # ray search stops when the bracket is below this fra
 MAX_DIRECTIONS = 1024
 _RANK_TOL = 1e-9           # relative singular-value cut for slice ranks and degenerate hulls
 _SEARCH_POINTS = 256       # points per randomization for the search bounds (the final certificate has its own)
-_SIZE_SAFETY = 0.8         # the final certificate aims at a margin of 0.8 x tolerance (worker.engine.methods.ftbu)
 _UNBOUNDED_DOUBLINGS = 40  # a ray leaving no bounded S is doubled this often before being declared unbounded
 _FINAL_MIN_S = 0.5         # a vertex found at the deadline still gets this long for its certificate
-METHODS = ("ftbu", "chance")
+_ITP_K1, _ITP_SLACK = 0.2, 1   # ITP's truncation constant (times 1 / bracket) and evaluations allowed beyond bisection
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,8 @@ class Vertex:
     status: str            # "boundary" (the bound falls below theta past it), "safe_set_edge", "unbounded",
                            # "boole_fallback", "time_limit"
     trials: int
+    hint: tuple[float, float] | None = None   # (Boole's step / ray length, final step / Boole's step):
+                                              # where the next ray's searches start (:func:`shoot`)
 
 
 @dataclass
@@ -238,7 +240,8 @@ def find_anchor(problem: Problem, fr: Frame, method: str, options: Options) -> A
     if fr.Hy.shape[0] and Polytope(fr.Hy, fr.gy).is_empty():
         return None
     aug = _augmented(problem, fr)
-    res = solve_open_loop(aug, fr.origin[None, :], method, dataclasses.replace(options, mc_samples=0))[0][0]
+    res = solve_open_loop(aug, fr.origin[None, :], dataclasses.replace(options, mc_samples=0),
+                          boole_only=get(method).analytic)[0][0]
     Ua = np.asarray(res.input_sequence)
     m = problem.m
     x0 = fr.to_state(Ua[0, m:])
@@ -263,6 +266,8 @@ def _pull_inside(problem: Problem, fr: Frame, y: np.ndarray) -> np.ndarray:
 
 # --- rays ------------------------------------------------------------------------------------------
 
+_EPS = float(np.finfo(float).eps)
+
 
 def _ray_length(problem: Problem, x: np.ndarray, d: np.ndarray) -> float:
     """The largest t with x + t d in S (inf when S does not bound the ray)."""
@@ -270,12 +275,22 @@ def _ray_length(problem: Problem, x: np.ndarray, d: np.ndarray) -> float:
     if S is None:
         return np.inf
     P = S.as_polytope()
+    if P.H.shape[0] == 0:            # no finite side (a box unbounded everywhere)
+        return np.inf
     hd = P.H @ d
     slack = P.g - P.H @ x
     up = hd > 1e-14 * (1.0 + np.abs(P.H).max())
     if not up.any():
         return np.inf
-    return float(max(0.0, np.min(slack[up] / hd[up])))
+    length = float(max(0.0, np.min(slack[up] / hd[up])))
+    # the end point as the rays compute it, x + t d, inside S with a margin for the rounding of H y
+    # (so a client's own check H y <= g holds exactly, whatever its order of summation)
+    for k in range(60):
+        y = x + length * d
+        if np.all(P.H @ y <= P.g - 8 * _EPS * (np.abs(P.H) @ np.abs(y) + np.abs(P.g))):
+            break
+        length *= 1.0 - _EPS * 2.0 ** k
+    return length
 
 
 @dataclass
@@ -289,36 +304,80 @@ class _Trial:
 
 
 def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi: float, tol: float,
-             deadline: float, gallop: bool = False) -> tuple[_Trial, int, bool]:
-    """The largest t in [lo.t, hi] whose trial scores >= theta, given that ``lo`` does, by bisection
-    (the set is convex: each ray leaves it once).  ``gallop``: first step out from ``lo`` by
-    doubling steps (for an end expected near ``lo``).  Returns ``(trial, evaluations, timed_out)``."""
+             deadline: float, gallop: bool = False, guess: float | None = None) -> tuple[_Trial, int, bool]:
+    """The largest t in [lo.t, hi] whose trial scores >= theta, given that ``lo`` does (the set is
+    convex: each ray leaves it once).  ``gallop``: first step out from ``lo`` by doubling steps (for
+    an end expected near ``lo``).  ``guess`` (a neighbouring ray's answer scaled to this one) is tried
+    first: passing, the doubling steps start there; failing, it closes the bracket.  Only the number
+    of evaluations depends on it.  Returns ``(trial, evaluations, timed_out)``.
+
+    The bracket is narrowed to ``tol`` by ITP (interpolate, truncate, project; Oliveira and Takahashi
+    2020): regula falsi on the scores, kept within a shrinking distance of the midpoint, so it never
+    needs more than one evaluation beyond bisection and far fewer on smooth scores (measured on the
+    reference sets: 4-6 evaluations per bracket instead of 9-10).
+    """
     evaluations = 0
     step = tol
+    hi_score = -np.inf
+    prev: _Trial | None = None          # the passing trial before ``lo`` (for the slope)
+    if guess is not None and lo.t + tol < guess < hi - tol:
+        first = trial(guess)
+        evaluations += 1
+        if first.score >= threshold:
+            prev, lo, gallop = lo, first, True
+            step = _secant_step(prev, lo, threshold, tol)
+        else:
+            hi, hi_score, gallop = first.t, first.score, False
     while gallop and lo.t + step < hi:
         if stop.past(deadline):
             return lo, evaluations, True
         out = trial(lo.t + step)
         evaluations += 1
         if out.score < threshold:
-            hi = out.t
+            hi, hi_score = out.t, out.score
             break
-        lo, step = out, 2.0 * step
+        prev, lo = lo, out
+        step = max(2.0 * step, _secant_step(prev, lo, threshold, tol))
     else:
-        top = trial(hi)
-        evaluations += 1
-        if top.score >= threshold:
-            return top, evaluations, False
+        if not np.isfinite(hi_score):
+            top = trial(hi)
+            evaluations += 1
+            if top.score >= threshold:
+                return top, evaluations, False
+            hi_score = top.score
+    eps = 0.5 * tol
+    n_max = int(np.ceil(np.log2(max((hi - lo.t) / tol, 1.0)))) + _ITP_SLACK
+    k1 = _ITP_K1 / max(hi - lo.t, 1e-300)
+    j = 0
     while hi - lo.t > tol:
         if stop.past(deadline):
             return lo, evaluations, True
-        mid = trial(0.5 * (lo.t + hi))
+        a, b = lo.t, hi
+        fa, fb = lo.score - threshold, hi_score - threshold
+        mid = 0.5 * (a + b)
+        x_f = (b * fa - a * fb) / (fa - fb) if np.isfinite(fb) and fa > fb else mid
+        sigma = np.sign(mid - x_f)
+        delta = k1 * (b - a) ** 2
+        x_t = x_f + sigma * delta if delta <= abs(mid - x_f) else mid
+        r = eps * 2.0 ** (n_max - j) - 0.5 * (b - a)
+        t = x_t if abs(x_t - mid) <= r else mid - sigma * r
+        t = min(max(t, a + 0.25 * tol), b - 0.25 * tol)
+        out = trial(t)
         evaluations += 1
-        if mid.score >= threshold:
-            lo = mid
+        j += 1
+        if out.score >= threshold:
+            lo = out
         else:
-            hi = mid.t
+            hi, hi_score = out.t, out.score
     return lo, evaluations, False
+
+
+def _secant_step(prev: _Trial, lo: _Trial, threshold: float, tol: float) -> float:
+    """A step past ``lo`` a little beyond where the secant through ``prev`` and ``lo`` meets theta
+    (scores that fall ever faster put the end before it: one more trial then closes the bracket)."""
+    if prev.score <= lo.score:
+        return tol
+    return max(tol, 1.1 * (lo.score - threshold) * (lo.t - prev.t) / (prev.score - lo.score))
 
 
 def _seeded(options: Options, purpose: int) -> Options:
@@ -327,11 +386,11 @@ def _seeded(options: Options, purpose: int) -> Options:
     return dataclasses.replace(options, seed=seed, mc_samples=0)
 
 
-def _evaluate(problem: Problem, x: np.ndarray, method: str, options: Options, deadline: float,
+def _evaluate(problem: Problem, x: np.ndarray, options: Options, deadline: float,
               given: np.ndarray | None = None) -> QueryResult:
-    """The solver's answer at one initial state (``given``: certify that plan instead of optimizing)."""
+    """FTBU's answer at one initial state (``given``: certify that plan instead of optimizing)."""
     opts = dataclasses.replace(options, time_limit_s=max(deadline - time.perf_counter(), 1e-3), mc_samples=0)
-    return solve_open_loop(problem, x[None, :], method, opts, given)[0][0]
+    return solve_open_loop(problem, x[None, :], opts, given)[0][0]
 
 
 class _Ray:
@@ -358,14 +417,16 @@ class _Ray:
         """Boole's plan at t scored by its search estimate less two standard errors and the tolerance
         (about what the final certificate subtracts), or by Boole's exact bound when that is higher."""
         b = self.boole(t)
-        res = _evaluate(self.problem, self.a + t * self.d, "ftbu", self.search, self.deadline, b.plan)
-        est = (res.estimate or 0.0) - 2.0 * (res.std_error or 0.0) - _SIZE_SAFETY * self.options.tolerance
+        res = _evaluate(self.problem, self.a + t * self.d, self.search, self.deadline, b.plan)
+        est = (res.estimate or 0.0) - 2.0 * (res.std_error or 0.0) - SIZE_SAFETY * self.options.tolerance
         return _Trial(t, max(b.boole, est), b.plan, b.boole)
 
 
 def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: float, method: str,
-          options: Options, count: int, deadline: float) -> Vertex | None:
-    """The vertex on the ray anchor + t d (t >= 0), or None when no point of it keeps a bound >= theta."""
+          options: Options, count: int, deadline: float, hint: tuple[float, float] | None = None) -> Vertex | None:
+    """The vertex on the ray anchor + t d (t >= 0), or None when no point of it keeps a bound >= theta.
+
+    ``hint``: a neighbouring ray's :attr:`Vertex.hint`, where both searches start (warm start)."""
     d = np.asarray(direction, float)
     length = _ray_length(problem, anchor.x0, d)
     ray = _Ray(problem, anchor, d, options, deadline)
@@ -377,25 +438,31 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     evaluations, timed_out = 1, False
     best_b: _Trial | None = None
     if start.score >= threshold:
-        best_b, n, timed_out = _largest(ray.boole, threshold, start, length, tol, deadline)
+        best_b, n, timed_out = _largest(ray.boole, threshold, start, length, tol, deadline,
+                                        guess=None if hint is None else hint[0] * length)
         evaluations += n
 
     def vertex(tr: _Trial, bound: float, source: str | None, status: str) -> Vertex:
         if status == "boundary":
             status = "time_limit" if timed_out else (edge if tr.t >= length else "boundary")
-        return Vertex(anchor.x0 + tr.t * d, d, tr.t, bound, tr.plan, source, status, evaluations)
+        t_b = best_b.t if best_b is not None else 0.0
+        own = (t_b / length, tr.t / t_b) if t_b > 0.0 and length > 0.0 else None
+        return Vertex(anchor.x0 + tr.t * d, d, tr.t, bound, tr.plan, source, status, evaluations, own)
 
-    if best_b is not None and (method == "chance" or best_b.t >= length):
+    exact = get(method).analytic
+    if best_b is not None and (exact or best_b.t >= length):
         return vertex(best_b, best_b.boole, "boole", "boundary")
-    if method == "chance":
+    if exact:
         return None
     lo = best_b if best_b is not None else _Trial(0.0, threshold, anchor.input_sequence, 0.0)
     ray.plan = lo.plan
-    best, n, timed_out = _largest(ray.ftbu, threshold, lo, length, tol, deadline, gallop=best_b is not None)
+    guess = None if hint is None or best_b is None else hint[1] * best_b.t
+    best, n, timed_out = _largest(ray.ftbu, threshold, lo, length, tol, deadline, gallop=best_b is not None,
+                                  guess=guess)
     evaluations += n
     plan = best.plan
     final_opts = dataclasses.replace(_seeded(options, 2), confidence=vertex_confidence(options.confidence, count))
-    final = _evaluate(problem, anchor.x0 + best.t * d, "ftbu", final_opts,
+    final = _evaluate(problem, anchor.x0 + best.t * d, final_opts,
                       max(deadline, time.perf_counter() + _FINAL_MIN_S), plan)
     evaluations += 1
     if (final.lower_bound or 0.0) >= threshold:
@@ -413,7 +480,7 @@ def _bracket(ray: _Ray, threshold: float, method: str) -> tuple[float, str]:
     for _ in range(_UNBOUNDED_DOUBLINGS):
         if stop.past(ray.deadline):
             break
-        if (ray.boole(t) if method == "chance" else ray.ftbu(t)).score < threshold:
+        if (ray.boole(t) if get(method).analytic else ray.ftbu(t)).score < threshold:
             return t, "boundary"
         t *= 2.0
     return t, "unbounded"
@@ -464,12 +531,12 @@ RayMap = Callable[[Callable[[int], Vertex | None], Iterable[int]], Iterable[Vert
 
 
 def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
-              directions: int | Sequence[Sequence[float]] = 20, method: str = "ftbu",
+              directions: int | Sequence[Sequence[float]] = 20, method: str = DEFAULT,
               options: Options | None = None, ray_map: RayMap = map,
               progress: Callable[[float], None] | None = None) -> ReachSet:
     """Anchor, K rays (through ``ray_map``, e.g. an executor's ``map``), hull.  See the module docstring."""
     options = options or Options()
-    check(problem, threshold, method)
+    check(problem, threshold, method, options)
     t0 = time.perf_counter()
     deadline = t0 + options.time_limit_s
     fr = frame(problem, E, f)
@@ -479,11 +546,14 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
     if anchor is None or anchor.lower_bound < threshold:
         return empty(problem, fr, threshold, method, options, anchor, len(D), {"anchor_s": t_anchor})
     done = [0]
+    last: list[tuple[float, float] | None] = [None]     # the previous ray's hint (in turn: its neighbour)
 
     def ray(i: int) -> Vertex | None:
         if stop.past(deadline):       # out of time: no vertex on this ray
             return None
-        v = shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline)
+        v = shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline, last[0])
+        if v is not None and v.hint is not None:
+            last[0] = v.hint
         done[0] += 1
         if progress is not None:
             progress(done[0] / len(D))
@@ -495,15 +565,19 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
                     {"anchor_s": t_anchor, "rays_s": t_rays}, time.perf_counter() > deadline)
 
 
-def check(problem: Problem, threshold: float, method: str) -> None:
-    """What the construction needs: a Gaussian disturbance, a threshold in (0, 1), a known method."""
+def check(problem: Problem, threshold: float, method: str, options: Options) -> None:
+    """What the construction needs: a Gaussian disturbance, a threshold in (0, 1), a method that builds
+    reach sets, and only the options that such a reach set reads (:class:`InvalidProblem` otherwise)."""
     if not isinstance(problem.system.disturbance, Gaussian):
         raise InvalidProblem("system.disturbance", "reach sets need a Gaussian disturbance (the hull is "
                              "certified through the joint log-concavity of the probability)")
     if not 0.0 < threshold < 1.0:
         raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold:g}")
-    if method not in METHODS:
-        raise InvalidProblem("method", f"must be one of {', '.join(METHODS)}")
+    reads = get(method).reach_options
+    if reads is None:
+        builders = [m.name for m in REGISTRY.values() if m.reach_options is not None]
+        raise InvalidProblem("method", f"reach sets are built with {' or '.join(builders)}, not {method}")
+    check_options(options, reads, f"a reach set with method {method!r}")
 
 
 def empty(problem: Problem, fr: Frame, threshold: float, method: str, options: Options, anchor: Anchor | None,

@@ -2,9 +2,9 @@
 
 The service gives every request a lane by this figure (interactive below about
 half a second, bulk above: docs/operations.md) and refines it per method from
-the times the workers report.  Each method registers its model in :data:`MODELS`
-(``@model("name")``), like its memory estimate in :mod:`.sizes`; a new method
-adds one function here.
+the times the workers report.  Each method declares its model
+(the ``seconds`` of its :class:`~worker.engine.methods.registry.Method`), as it declares
+its memory estimate; a new method adds one function here.
 
 The constants were measured on the double integrator and chains of integrators
 (n = 2..40, N = 10..50) on a 2-core machine; the figures are orders of magnitude
@@ -14,12 +14,10 @@ The constants were measured on the double integrator and chains of integrators
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from ..model.disturbances import Gaussian
 from ..model.problem import Options, Problem
 
-__all__ = ["MODELS", "model", "reach_seconds", "seconds"]
+__all__ = ["affine", "chance", "dp", "ftbu", "reach_seconds"]
 
 _POINT_S = 0.006          # a warm FTBU query of a small system (the double integrator: ~8 ms idle)
 _PER_N2N_S = 1.7e-5       # and its growth with n^2 N (the n = 40, N = 10 chain: ~0.27 s)
@@ -29,18 +27,6 @@ _AFFINE_POINT_S = 1.0     # the affine search, validation and certificates of on
 _MC_ENTRY_S = 2e-8        # the Monte Carlo check: per simulated state entry (samples x N x n)
 _DP_CELL_INPUT_S = 2e-8   # one grid cell interpolated for one input, per step
 _RAY_EVALUATIONS = 12     # FTBU evaluations along one reach-set ray (bisection to its tolerance)
-
-Model = Callable[[Problem, Options, int], float]
-MODELS: dict[str, Model] = {}
-
-
-def model(method: str) -> Callable[[Model], Model]:
-    """Register ``fn(problem, options, batch) -> seconds`` as the time model of ``method``."""
-    def register(fn: Model) -> Model:
-        MODELS[method] = fn
-        return fn
-    return register
-
 
 def _point_s(problem: Problem) -> float:
     """One warm FTBU query."""
@@ -52,36 +38,31 @@ def _monte_carlo_s(problem: Problem, options: Options, batch: int) -> float:
     return batch * options.mc_samples * problem.horizon * problem.n * _MC_ENTRY_S
 
 
-@model("ftbu")
-def _ftbu(problem: Problem, options: Options, batch: int) -> float:
-    return batch * _point_s(problem) + _monte_carlo_s(problem, options, batch)
+def ftbu(problem: Problem, options: Options, batch: int) -> float:
+    """Predicted seconds of ``batch`` FTBU queries."""
+    return min(batch * _point_s(problem) + _monte_carlo_s(problem, options, batch), options.time_limit_s)
 
 
-@model("chance")
-def _chance(problem: Problem, options: Options, batch: int) -> float:
-    return batch * _CHANCE_SHARE * _point_s(problem) + _monte_carlo_s(problem, options, batch)
+def chance(problem: Problem, options: Options, batch: int) -> float:
+    """Predicted seconds of ``batch`` Boole's-bound queries."""
+    return min(batch * _CHANCE_SHARE * _point_s(problem) + _monte_carlo_s(problem, options, batch),
+               options.time_limit_s)
 
 
-@model("affine")
-def _affine(problem: Problem, options: Options, batch: int) -> float:
-    return batch * (_AFFINE_POINT_S + 50 * _point_s(problem)) + _monte_carlo_s(problem, options, batch)
+def affine(problem: Problem, options: Options, batch: int) -> float:
+    """Predicted seconds of ``batch`` affine-feedback queries."""
+    return min(batch * (_AFFINE_POINT_S + 50 * _point_s(problem)) + _monte_carlo_s(problem, options, batch),
+               options.time_limit_s)
 
 
-@model("dp")
-def _dp(problem: Problem, options: Options, batch: int) -> float:
-    from ..methods.dp import plan
+def dp(problem: Problem, options: Options, batch: int) -> float:
+    """Predicted seconds of a DP solve (its grid, inputs and steps; the batch costs nothing more)."""
+    from ..solvers.dp import plan
     pl = plan(problem, options)
     inputs = 1
     for c in pl.ucounts:
         inputs *= c
-    return pl.grid.cells * problem.horizon * (inputs + 10) * _DP_CELL_INPUT_S
-
-
-def seconds(problem: Problem, method: str, options: Options, batch: int) -> float:
-    """Predicted worker seconds of ``batch`` queries of ``method`` (capped by ``options.time_limit_s``)."""
-    fn = MODELS.get(method)
-    predicted = fn(problem, options, batch) if fn is not None else options.time_limit_s
-    return min(predicted, options.time_limit_s)
+    return min(pl.grid.cells * problem.horizon * (inputs + 10) * _DP_CELL_INPUT_S, options.time_limit_s)
 
 
 def reach_seconds(query_s: float, directions: int, options: Options) -> float:
