@@ -120,7 +120,8 @@ async def keep_in_flight(url: str, who: str, bodies: list[tuple[str, dict[str, A
         async def loop(path: str, body: dict[str, Any]) -> None:
             while not until.is_set():
                 r = await http.post(path, json=body)
-                counts["done" if r.status_code == 200 else f"status {r.status_code}"] += 1
+                key = "done" if r.status_code == 200 else f"status {r.status_code}"
+                counts[key] = counts.get(key, 0) + 1
         await asyncio.gather(*(loop(p, b) for p, b in bodies))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 import uuid
@@ -210,8 +211,11 @@ class Compute:
 
 
 def _kind(payload: dict[str, Any]) -> str:
-    """What the lanes' calibration tells apart: the method, and reach sets by their method."""
-    return f"reach_set_{payload['method']}" if payload.get("kind") == "reach_set" else str(payload["method"])
+    """What the lanes' calibration tells apart: the method (reach sets by theirs) and the order of magnitude
+    of the prediction (a 10 ms query and a 10 s one of the same method err differently)."""
+    what = f"reach_set_{payload['method']}" if payload.get("kind") == "reach_set" else str(payload["method"])
+    predicted = payload.get("cost_s", payload["options"]["time_limit_s"])
+    return f"{what}:1e{round(math.log10(max(predicted, 1e-4)))}"
 
 
 def _remote_traceback(exc: BaseException) -> str:

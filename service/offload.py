@@ -19,6 +19,7 @@ limit); each of these is a 422 naming the body.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import functools
 import gc
 import json
@@ -53,7 +54,9 @@ class Offload:
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         if self._pool is None:        # started on first use (again after a shutdown: an app restarted)
             self._pool = ThreadPoolExecutor(max_workers=self._threads, thread_name_prefix="request-cpu")
-        return await asyncio.get_running_loop().run_in_executor(self._pool, functools.partial(fn, *args))
+        # in the request's context: its request id and client (a job is queued for its client from here)
+        call = functools.partial(contextvars.copy_context().run, fn, *args)
+        return await asyncio.get_running_loop().run_in_executor(self._pool, call)
 
     async def run_for(self, size: int, fn: Callable[..., T], *args: Any) -> T:
         """``fn(*args)`` for work that scales with ``size`` bytes of body: inline if small, else in a thread."""

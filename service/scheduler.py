@@ -39,9 +39,10 @@ _PRIORITY = {INTERACTIVE: 10, BULK: 0}     # for a backend that orders its own q
 
 
 class Calibration:
-    """Per method, how the workers' measured times compare with the engine's predictions.
+    """Per kind of computation (its method and the order of magnitude of its prediction), how the
+    workers' measured times compare with the engine's predictions.
 
-    ``scale(method)`` multiplies a prediction; each observation moves its logarithm a
+    ``scale(kind)`` multiplies a prediction; each observation moves its logarithm a
     fifth of the way to log(measured / predicted), within [1/20, 20].
     """
 

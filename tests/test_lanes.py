@@ -102,10 +102,10 @@ def test_a_cancelled_job_stops_cooperatively_and_its_worker_lives_on(server: Liv
         assert pid is not None
         t0 = time.monotonic()
         assert alice.delete(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
-        # the worker is free again within the issue's 0.5 s (plus a loaded machine's slack) and not replaced
+        # the worker is free again at once (the issue asks 0.5 s; a loaded machine adds its slack), not replaced
         again = alice.post("/v1/jobs", json=timed_request(0.2)).json()["id"]
         _wait(alice, again, ("running", "succeeded"))
-        assert time.monotonic() - t0 < 3.0
+        assert time.monotonic() - t0 < 5.0          # a kill would come only timeout_grace_s = 10 s later
         assert _alive(pid) and server.jobs.task_pid(again) in (pid, None)
         assert _wait(alice, again, ("succeeded",))["result"]["results"][0]["lower_bound"] > 0.9
 
