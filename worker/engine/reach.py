@@ -370,6 +370,23 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
     return lo, evaluations, False
 
 
+_STARTS: dict[bytes, _Trial] = {}
+"""Boole's maximum at recent anchors (every ray starts there: computed once per worker, not per ray)."""
+
+
+def _start(ray: _Ray, problem: Problem, anchor: Anchor) -> _Trial:
+    key = b"".join([problem.key().encode(), anchor.x0.tobytes(), np.asarray(anchor.input_sequence).tobytes(),
+                    str(ray.options.max_iterations).encode()])
+    if key not in _STARTS:
+        if len(_STARTS) >= 8:
+            _STARTS.clear()
+        _STARTS[key] = ray.boole(0.0)
+    start = _STARTS[key]
+    if start.boole > 0.0:
+        ray.plan = start.plan
+    return start
+
+
 def _secant_step(prev: _Trial, lo: _Trial, threshold: float, tol: float) -> float:
     """A step past ``lo`` a little beyond where the secant through ``prev`` and ``lo`` meets theta
     (scores that fall ever faster put the end before it: one more trial then closes the bracket)."""
@@ -432,7 +449,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     if not np.isfinite(length):
         length, edge = _bracket(ray, threshold, method)
     tol = RESOLUTION * max(length, 1e-12)
-    start = ray.boole(0.0)
+    start = _start(ray, problem, anchor)
     evaluations, timed_out = 1, False
     best_b: _Trial | None = None
     if start.score >= threshold:
