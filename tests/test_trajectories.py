@@ -17,8 +17,8 @@ from service.client import Client
 from service.settings import Settings
 from tests.service_support import DI, InlineExecutor, LiveServer
 from worker.engine.estimators.montecarlo import monte_carlo
-from worker.engine.methods.affine import Policy, closed_loop_monte_carlo, open_loop
 from worker.engine.model.reference import X1, double_integrator
+from worker.engine.solvers.affine import Policy, closed_loop_monte_carlo, open_loop
 from worker.engine.trajectories import sample_trajectories
 
 # a feasible plan for the double integrator from x1 (the optimal one is about u_0..u_8 = -1, u_9 = 0.76)

@@ -27,20 +27,20 @@ from typing import Any
 
 import numpy as np
 
-from .engine.methods.affine import Given, given_policy
+from .engine.methods import DEFAULT, REGISTRY, get
 from .engine.model.belief import Belief, InitialState, initial_states
 from .engine.model.disturbances import disturbance_from_spec
 from .engine.model.errors import InvalidProblem
 from .engine.model.problem import Options, Problem, System
 from .engine.model.sets import Box, ConvexSet, Polytope
 from .engine.solve import solve
+from .engine.solvers.affine import Given, given_policy
 from .engine.support.cache import CACHE
-from .engine.support.sizes import needs
 
 __all__ = ["ENGINE_MODULES", "Query", "build", "build_problem", "build_set", "initialize", "plain", "run"]
 
-ENGINE_MODULES = ("worker.entry", "worker.engine.methods.ftbu", "worker.engine.methods.dp",
-                  "worker.engine.methods.affine", "worker.reach_tasks", "worker.playground_tasks")
+ENGINE_MODULES = ("worker.entry", "worker.engine.solvers.ftbu", "worker.engine.solvers.dp",
+                  "worker.engine.solvers.affine", "worker.reach_tasks", "worker.playground_tasks")
 """Imported once per worker (or once in the fork server) so the first query pays no import cost."""
 
 
@@ -87,7 +87,7 @@ def build(payload: Mapping[str, Any]) -> Query:
     Us = payload.get("input_sequences")
     options = Options(**payload.get("options", {}))
     spec = payload.get("policy")
-    return Query(problem, x0, payload.get("method", "ftbu"), options,
+    return Query(problem, x0, payload.get("method", DEFAULT), options,
                  None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float),
                  None if spec is None else given_policy(problem, spec))
 
@@ -151,7 +151,7 @@ def run(payload: Mapping[str, Any], progress: Callable[[float], None] | None = N
 def _reserve_memory(q: Query) -> None:
     """Bound the worker's cache by the budget in the options (``memory_mb``, set by the service) and
     evict ahead of this solve's estimated working set (:mod:`worker.engine.support.sizes`)."""
-    working = sum(nd.bytes for nd in needs(q.problem, q.method, q.options, q.batch, q.beliefs))
+    working = sum(nd.bytes for nd in get(q.method).memory(q.problem, q.options, q.batch, q.beliefs))
     CACHE.configure(int(q.options.memory_mb * 2**20))
     CACHE.make_room(working - CACHE.size_of(("precompute", q.problem.key())))
 
@@ -166,5 +166,5 @@ def initialize() -> None:
     square = Box(np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
     warm = Problem(System([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]], gaussian), 2,
                    Box(np.array([-1.0]), np.array([1.0])), (square, square))
-    for method in ("ftbu", "chance", "dp", "affine"):
+    for method in REGISTRY:
         solve(warm, np.zeros(2), method, Options(seed=0))

@@ -6,7 +6,7 @@ normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``, success when every x_{k+1} keeps
 rows of its tube set.  In numpy every step is a dozen array passes over all trajectories;
 here one scalar loop per trajectory does the whole horizon, stops at the first violated row
 and never materializes the innovations (measured 10-30x on CWH, the double integrator and
-the 10-state chain).  Saturation is exactly :func:`worker.engine.methods.affine.saturate`:
+the 10-state chain).  Saturation is exactly :func:`worker.engine.solvers.affine.saturate`:
 clipping for a box, the radial pull toward the centre for a polytope (with the same final
 check, so every input used satisfies the constraints exactly).  Single-threaded on purpose,
 like the other kernels (one worker process per core).

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .disturbances import _psd, _vector, psd_sqrt
+from .disturbances import as_psd, as_vector, psd_sqrt
 from .errors import InvalidProblem
 
 __all__ = ["Belief", "InitialState", "initial_states", "mean_of"]
@@ -36,8 +36,8 @@ class Belief:
     root: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        mean = _vector(f"{self.loc}.mean", self.mean)
-        cov = _psd(f"{self.loc}.cov", self.cov, mean.size)
+        mean = as_vector(f"{self.loc}.mean", self.mean)
+        cov = as_psd(f"{self.loc}.cov", self.cov, mean.size)
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "root", psd_sqrt(cov))
@@ -80,9 +80,12 @@ def initial_states(x0: Any, n: int) -> list[InitialState]:
                                  "({mean, cov}), not a mix")
         items, locs = x0, [f"x0[{i}]" for i in range(len(x0))]
     else:
-        pts = np.atleast_2d(np.asarray(x0, dtype=float))
-        if pts.ndim != 2 or pts.shape[1] != n:
-            raise InvalidProblem("x0", f"expected vectors of length {n}")
+        rows = x0 if isinstance(x0, Sequence | np.ndarray) and len(x0) and np.ndim(x0[0]) == 1 else [x0]
+        for i, row in enumerate(rows):
+            if np.ndim(row) != 1 or len(row) != n:
+                raise InvalidProblem(f"x0[{i}]" if rows is x0 else "x0",
+                                     f"expected {n} entries (n), got {len(row) if np.ndim(row) == 1 else 1}")
+        pts = np.atleast_2d(np.asarray(rows, dtype=float))
         if not np.isfinite(pts).all():
             raise InvalidProblem("x0", "entries must be finite")
         return list(pts)

@@ -5,7 +5,7 @@ models and validation derive the list of types and the shape of every field
 from it (``FIELDS``).  Each type has ``dim``, ``sample(rng, size) -> (size, p)``, ``key()`` (content-hash
 input), ``mean_vector()`` and ``covariance()`` (the moments; the moment-matched
 Gaussian warm-starts the sampled FTBU); every type but :class:`Gaussian` (whose DP
-kernel is Gaussian quadrature in :mod:`worker.engine.methods.dp`) has, for grid DP, ``kernel_extent`` and
+kernel is Gaussian quadrature in :mod:`worker.engine.solvers.dp`) has, for grid DP, ``kernel_extent`` and
 ``grid_masses``: the cell masses of ``F (w - mean_vector())`` on grid offsets.
 Cell masses are exact CDF differences where a closed form exists (Laplace and
 Uniform coordinates mapped by a diagonal F: a separable kernel), otherwise a
@@ -25,8 +25,8 @@ import numpy as np
 from .errors import InvalidProblem
 
 __all__ = ["DISTURBANCES", "KERNEL_DRAWS", "MIN_SAMPLES", "PSD_TOL", "Disturbance", "FieldShape", "Gaussian",
-           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "disturbance_from_spec",
-           "psd_sqrt"]
+           "GaussianMixture", "GridKernel", "Laplace", "Samples", "StudentT", "Uniform", "as_matrix", "as_psd",
+           "as_vector", "disturbance_from_spec", "psd_sqrt"]
 
 PSD_TOL = 1e-9
 """Relative tolerance: eigenvalues of a covariance above ``-PSD_TOL * max|eig|`` count as >= 0."""
@@ -40,7 +40,7 @@ MIN_SAMPLES = 200
 _KERNEL_SEED = 20240601      # fixed: a DP kernel is a deterministic function of the problem
 
 
-def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
+def as_matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.ndim != 2:
         raise InvalidProblem(name, f"expected a matrix, got an array with {a.ndim} dimensions")
@@ -52,7 +52,7 @@ def _matrix(name: str, value: Any, shape: tuple[int | None, int | None]) -> np.n
     return a
 
 
-def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
+def as_vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     v = np.asarray(value, dtype=float)
     if v.ndim != 1 or v.size == 0:
         raise InvalidProblem(name, "expected a non-empty list of numbers")
@@ -63,9 +63,9 @@ def _vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
     return v
 
 
-def _psd(name: str, value: Any, p: int) -> np.ndarray:
+def as_psd(name: str, value: Any, p: int) -> np.ndarray:
     """The one PSD check: a symmetric p x p matrix whose eigenvalues are >= ``-PSD_TOL * max|eig|``."""
-    a = _matrix(name, value, (p, p))
+    a = as_matrix(name, value, (p, p))
     if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
         raise InvalidProblem(name, "must be symmetric")
     eig = np.linalg.eigvalsh(a)
@@ -189,9 +189,9 @@ class Gaussian:
     cov: np.ndarray
 
     def __post_init__(self) -> None:
-        mean = _vector("system.disturbance.mean", np.asarray(self.mean, dtype=float).reshape(-1))
+        mean = as_vector("system.disturbance.mean", np.asarray(self.mean, dtype=float).reshape(-1))
         object.__setattr__(self, "mean", mean)
-        object.__setattr__(self, "cov", _psd("system.disturbance.cov", self.cov, mean.size))
+        object.__setattr__(self, "cov", as_psd("system.disturbance.cov", self.cov, mean.size))
 
     @property
     def dim(self) -> int:
@@ -232,8 +232,8 @@ class StudentT:
     dof: float
 
     def __post_init__(self) -> None:
-        mean = _vector("system.disturbance.mean", self.mean)
-        scale = _psd("system.disturbance.scale", self.scale, mean.size)
+        mean = as_vector("system.disturbance.mean", self.mean)
+        scale = as_psd("system.disturbance.scale", self.scale, mean.size)
         dof = float(self.dof)
         if not (np.isfinite(dof) and dof > 0):
             raise InvalidProblem("system.disturbance.dof", "must be positive and finite")
@@ -284,8 +284,8 @@ class Laplace:
     scale: np.ndarray
 
     def __post_init__(self) -> None:
-        mean = _vector("system.disturbance.mean", self.mean)
-        scale = _vector("system.disturbance.scale", self.scale, mean.size)
+        mean = as_vector("system.disturbance.mean", self.mean)
+        scale = as_vector("system.disturbance.scale", self.scale, mean.size)
         if np.any(scale <= 0):
             raise InvalidProblem("system.disturbance.scale", "entries must be positive")
         object.__setattr__(self, "mean", mean)
@@ -337,8 +337,8 @@ class Uniform:
     upper: np.ndarray
 
     def __post_init__(self) -> None:
-        lo = _vector("system.disturbance.lower", self.lower)
-        hi = _vector("system.disturbance.upper", self.upper, lo.size)
+        lo = as_vector("system.disturbance.lower", self.lower)
+        hi = as_vector("system.disturbance.upper", self.upper, lo.size)
         if np.any(lo > hi):
             raise InvalidProblem("system.disturbance.upper", "must be >= lower in every coordinate")
         object.__setattr__(self, "lower", lo)
@@ -388,16 +388,16 @@ class GaussianMixture:
     covs: np.ndarray
 
     def __post_init__(self) -> None:
-        wts = _vector("system.disturbance.weights", self.weights)
+        wts = as_vector("system.disturbance.weights", self.weights)
         if np.any(wts < 0) or abs(wts.sum() - 1.0) > 1e-9:
             raise InvalidProblem("system.disturbance.weights", "must be >= 0 and sum to 1")
-        means = _matrix("system.disturbance.means", self.means, (wts.size, None))
+        means = as_matrix("system.disturbance.means", self.means, (wts.size, None))
         covs = np.asarray(self.covs, dtype=float)
         p = means.shape[1]
         if covs.shape != (wts.size, p, p):
             raise InvalidProblem("system.disturbance.covs",
                                  f"expected {wts.size} matrices of {p} x {p}, got shape {covs.shape}")
-        covs = np.stack([_psd(f"system.disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
+        covs = np.stack([as_psd(f"system.disturbance.covs[{c}]", covs[c], p) for c in range(wts.size)])
         object.__setattr__(self, "weights", wts)
         object.__setattr__(self, "means", means)
         object.__setattr__(self, "covs", covs)
@@ -448,7 +448,7 @@ class Samples:
     samples: np.ndarray
 
     def __post_init__(self) -> None:
-        s = _matrix("system.disturbance.samples", self.samples, (None, None))
+        s = as_matrix("system.disturbance.samples", self.samples, (None, None))
         if s.shape[0] < MIN_SAMPLES or s.shape[1] == 0:
             raise InvalidProblem("system.disturbance.samples",
                                  f"need at least {MIN_SAMPLES} rows of at least one entry, "
