@@ -11,6 +11,9 @@ that the saturated certificate's normals are fresh: none was simulated before (s
 
 from __future__ import annotations
 
+import inspect
+from typing import Any
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -65,13 +68,13 @@ def test_the_confidence_each_certificate_is_computed_at(monkeypatch: pytest.Monk
     asked: dict[str, list[float]] = {"joint": [], "saturated_mc": []}
     joint, cp = affine.joint_bound, affine.clopper_pearson_lower
 
-    def spy_joint(pre, problem, x0, policy, options, deadline):  # type: ignore[no-untyped-def]
-        asked["joint"].append(options.confidence)
-        return joint(pre, problem, x0, policy, options, deadline)
+    def spy_joint(*args: Any, **kwargs: Any) -> Any:
+        asked["joint"].append(inspect.signature(joint).bind(*args, **kwargs).arguments["options"].confidence)
+        return joint(*args, **kwargs)
 
-    def spy_cp(hits, n, confidence):  # type: ignore[no-untyped-def]
-        asked["saturated_mc"].append(confidence)
-        return cp(hits, n, confidence)
+    def spy_cp(*args: Any, **kwargs: Any) -> Any:
+        asked["saturated_mc"].append(inspect.signature(cp).bind(*args, **kwargs).arguments["confidence"])
+        return cp(*args, **kwargs)
     monkeypatch.setattr(affine, "joint_bound", spy_joint)
     monkeypatch.setattr(affine, "clopper_pearson_lower", spy_cp)
     res = solve(closed_loop_problem(u_max), X0, "affine", Options(seed=1, confidence=0.9, tolerance=0.01,
@@ -91,8 +94,9 @@ def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.Monk
     simulated: list[tuple[np.ndarray, int]] = []
     real = affine.hits
 
-    def spy(loop, x0, offsets, feedback, Z):  # type: ignore[no-untyped-def]
-        out = real(loop, x0, offsets, feedback, Z)
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        out = real(*args, **kwargs)
+        Z = inspect.signature(real).bind(*args, **kwargs).arguments["Z"]
         simulated.append((np.array(Z, copy=True), int(out[0].sum())))    # copied: buffers are reused
         return out
     monkeypatch.setattr(affine, "hits", spy)

@@ -10,6 +10,7 @@ that its points (seed) are none of the search's.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,13 +35,17 @@ class _Call:
 
 
 def _spy(monkeypatch: pytest.MonkeyPatch) -> list[_Call]:
+    """Every FTBU solve the construction makes (arguments taken by name, so their order may change)."""
     calls: list[_Call] = []
     real = reach.solve_open_loop
+    signature = inspect.signature(real)
 
-    def spy(problem, x0s, method, options, given=None):  # type: ignore[no-untyped-def]
-        out = real(problem, x0s, method, options, given)
-        calls.append(_Call(np.array(x0s, float).reshape(-1), options, None if given is None else np.array(given),
-                           out[0][0]))
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        out = real(*args, **kwargs)
+        a = signature.bind(*args, **kwargs).arguments
+        given = a.get("given")
+        calls.append(_Call(np.array(a["x0s"], float).reshape(-1), a["options"],
+                           None if given is None else np.array(given), out[0][0]))
         return out
     monkeypatch.setattr(reach, "solve_open_loop", spy)
     return calls
