@@ -17,17 +17,21 @@ construction:
    whose input set also holds "x_p + Z y in S", so the ordinary FTBU (or
    Boole) solver does the joint optimization and its certificate.
 3. **Rays** (:func:`shoot`): along each direction d, the largest step t with a
-   bound >= theta at anchor + t d, by bisection to ``RESOLUTION`` of the ray's
-   length inside S (the set is convex: each ray leaves it once).  Method
-   ``chance`` bisects on Boole's bound (exact: no sampling error), each trial's
-   maximization warm-started from the last plan.  Method ``ftbu`` first finds
-   that Boole step t_B, then steps out from it (doubling, then bisecting) with
-   Boole's plan scored by its FTBU estimate on *search* point sets (less two
-   standard errors and the margin the final certificate will subtract), and
-   finally certifies the chosen point's plan once, on fresh point sets, at the
-   per-vertex confidence 1 - (1 - c)/K.  Should that certificate fall below
-   theta, the Boole vertex at t_B (exact) is used instead, so no ray ends
-   short of chance's.
+   bound >= theta at anchor + t d, to ``RESOLUTION`` of the ray's length inside
+   S (the set is convex: each ray leaves it once), the bracket narrowed by ITP
+   (:func:`_largest`: regula falsi kept near the midpoint, never more than one
+   trial beyond bisection).  Method ``chance`` searches on Boole's bound (exact:
+   no sampling error), each trial's maximization warm-started from the last
+   plan.  Method ``ftbu`` first finds that Boole step t_B, then steps out from
+   it (steps that at least double, stretched to the secant's estimate of the
+   end) with Boole's plan scored by its FTBU estimate on *search* point sets
+   (less two standard errors and the margin the final certificate will
+   subtract), and finally certifies the chosen point's plan once, on fresh
+   point sets, at the per-vertex confidence 1 - (1 - c)/K.  Should that
+   certificate fall below theta, the Boole vertex at t_B (exact) is used
+   instead, so no ray ends short of chance's.  Rays shot in turn start both
+   searches where the previous one ended (``Vertex.hint``, scaled to the new
+   ray), and Boole's maximum at the anchor is computed once per worker.
 4. **Hull** (:func:`hull`): ``H x <= g`` within ``E x = f`` from qhull in the
    slice coordinates (an interval in one dimension; a hull of lower dimension
    adds equality rows and has volume 0).
