@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from .engine.methods.affine import Policy, open_loop
+from .engine.methods import DEFAULT
 from .engine.model.reference import CWH_X0, X1, as_request, chain_problem, cwh, double_integrator
+from .engine.solvers.affine import Policy, open_loop
 from .engine.trajectories import sample_trajectories
 from .entry import build_problem, plain
 
@@ -28,9 +29,9 @@ CHAIN_N = 40
 
 def examples(_: Any = None) -> dict[str, Any]:
     """The reference problems (:mod:`worker.engine.model.reference`) as ``POST /v1/underapprox`` bodies."""
-    bodies = {"double_integrator": as_request(double_integrator(), X1, method="ftbu"),
-              "cwh": as_request(cwh(), CWH_X0, method="ftbu"),
-              "chain": as_request(chain_problem(CHAIN_N, 10.0, 8.0), np.full(CHAIN_N, 2.5), method="ftbu")}
+    bodies = {"double_integrator": as_request(double_integrator(), X1, method=DEFAULT),
+              "cwh": as_request(cwh(), CWH_X0, method=DEFAULT),
+              "chain": as_request(chain_problem(CHAIN_N, 10.0, 8.0), np.full(CHAIN_N, 2.5), method=DEFAULT)}
     return {"examples": bodies}
 
 

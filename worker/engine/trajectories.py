@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .methods.affine import Policy, saturate
 from .model.problem import Problem
+from .solvers.affine import Policy, saturate
 
 __all__ = ["Trajectories", "sample_trajectories"]
 
