@@ -21,8 +21,8 @@ from collections.abc import Callable
 import numpy as np
 
 import worker.engine.solvers.ftbu as ftbu
-from tests import exact
 from worker.execution.threads import limit_blas_threads
+from worker.testing import exact
 
 Case = tuple[exact.Decoupled, np.ndarray | exact.GaussianStart, np.ndarray]
 

@@ -22,11 +22,21 @@ import httpx
 import numpy as np
 import psutil
 
-from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
-from tests.test_hardening import _healthz_worst, _LimitedServer, _wait_for, big_system
+from service.testing.servers import (
+    DI,
+    X40_SLOW,
+    LimitedServer,
+    LiveServer,
+    ServerProcess,
+    big_system,
+    di_request,
+    healthz_worst,
+    timed_request,
+    wait_for,
+)
 from worker.engine.model.reference import as_request, chain_problem
 from worker.engine.support.sizes import precompute_bytes
-from worker.entry import build
+from worker.tasks.query import build_problem
 
 __all__ = ["report"]
 
@@ -45,7 +55,7 @@ def _memory(server: LiveServer, http: httpx.Client, say: Say, budget_mb: int) ->
     say(f"1 point sets: min_points 2^24 on the double integrator -> {r.status_code} "
         f"({r.json()['detail'][0]['field']}) in {dt:.2f} s (budget {budget_mb} MB; was a 500 or host OOM)")
     body = big_system(100, 100, 100) | {"method": "chance"}
-    need = precompute_bytes(build(body).problem) / 2**20
+    need = precompute_bytes(build_problem(body)) / 2**20
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=body))
     say(f"2 precomputation: n = m = N = 100 ({len(json.dumps(body)) / 1e3:.0f} KB body) estimated {need:,.0f} MB "
         f"-> {r.status_code} ({r.json()['detail'][0]['field']}) in {dt:.2f} s; the cache holds at most "
@@ -61,11 +71,11 @@ def _memory(server: LiveServer, http: httpx.Client, say: Say, budget_mb: int) ->
         f"in {dt:.2f} s (qhull alone took 94 s for its 3.5 million facets)")
     body["options"]["grid_spacing"] = 0.0025
     job = http.post("/v1/jobs", json=body).json()["id"]
-    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] not in ("queued", "running"), 300.0)
+    wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] not in ("queued", "running"), 300.0)
     got, dt = _timed(lambda: http.get(f"/v1/jobs/{job}"))
     with sqlite3.connect(server.settings.jobs_path) as db:
         stored = db.execute("SELECT length(result) FROM jobs WHERE id = ?", (job,)).fetchone()[0]
-    worst, _ = _healthz_worst(server.url, lambda: httpx.get(f"{server.url}/v1/jobs/{job}", timeout=120))
+    worst, _ = healthz_worst(server.url, lambda: httpx.get(f"{server.url}/v1/jobs/{job}", timeout=120))
     say(f"3 result storage: the same at grid_spacing 0.0025 as a job: {len(got.content) / 2**20:.1f} MB of JSON "
         f"stored in {stored / 2**20:.1f} MB; one GET {dt:.2f} s; worst /healthz during 3 concurrent GETs "
         f"{worst:.3f} s (was 0.70 s and 0.54 s, stored as text, decoded and re-encoded per GET)")
@@ -80,7 +90,7 @@ def _loop(tmp: Path, http: httpx.Client, say: Say) -> None:
             def post(body: str = body) -> httpx.Response:
                 return httpx.post(s.url + "/v1/underapprox", content=body,
                                   headers={"content-type": "application/json"}, timeout=120)
-            worst, answers = _healthz_worst(s.url, post)
+            worst, answers = healthz_worst(s.url, post)
             seen.append(f"3 x {name} ({len(body) / 2**20:.1f} MB) -> {[a.status_code for a in answers]}, "
                         f"{max(len(a.content) for a in answers):,} bytes each at most, worst /healthz {worst:.3f} s")
     H = np.vstack([np.eye(4), -np.eye(4)])
@@ -96,7 +106,7 @@ def _loop(tmp: Path, http: httpx.Client, say: Say) -> None:
 
 
 def _connections(tmp: Path, idle: int, say: Say) -> None:
-    with _LimitedServer(tmp / "conn", 4096, "--workers", "1") as s:
+    with LimitedServer(tmp / "conn", 4096, "--workers", "1") as s:
         socks = []
         for _ in range(idle):
             c = socket.create_connection(("127.0.0.1", s.port), timeout=10)
@@ -132,17 +142,17 @@ def _deadlines(server: LiveServer, http: httpx.Client, say: Say) -> None:
         httpx.post(server.url + "/v1/underapprox", json=timed_request(60.0), timeout=1.0)
     except httpx.ReadTimeout:
         pass
-    freed = _wait_for(lambda: http.get("/readyz").json()["in_flight"] == 0, 30.0)
+    freed = wait_for(lambda: http.get("/readyz").json()["in_flight"] == 0, 30.0)
     time.sleep(3.0)      # the stopped worker's replacement starts (tasks queued meanwhile can wait long)
     jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
-    _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 120.0)
+    wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 120.0)
     r, dt = _timed(lambda: http.post("/v1/underapprox", json=di_request("chance")))
     jobs.append(http.post("/v1/jobs", json=timed_request(20.0)).json()["id"])
     ready = http.get("/readyz").status_code
     for j in jobs:
         http.delete(f"/v1/jobs/{j}")
     # the stopped workers' replacements take a few seconds to start (measured ~4 s on this machine)
-    back = _wait_for(lambda: http.post("/v1/underapprox", json=di_request("chance")).status_code == 200, 120.0)
+    back = wait_for(lambda: http.post("/v1/underapprox", json=di_request("chance")).status_code == 200, 120.0)
     say(f"7 abandoned work: a client gone after 1 s frees its worker {freed:.2f} s later; with both workers busy "
         f"a request waits {dt:.2f} s -> {r.status_code} {r.json().get('code')}; /readyz at capacity -> {ready}; "
         f"after cancelling the jobs a request succeeds again within {back:.1f} s (the replacement workers start)")
@@ -154,7 +164,7 @@ def _shutdown(tmp: Path, say: Say) -> None:
         client = threading.Thread(target=lambda: answers.append(
             httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90)), daemon=True)
         client.start()
-        _wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 20.0)
+        wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 20.0)
         t0 = time.monotonic()
         s.terminate()
         term = time.monotonic() - t0
@@ -163,7 +173,7 @@ def _shutdown(tmp: Path, say: Say) -> None:
     with ServerProcess(tmp / "kill", "--workers", "2") as s:
         assert s.proc is not None
         job = httpx.post(s.url + "/v1/jobs", json=timed_request(60.0)).json()["id"]
-        _wait_for(lambda: httpx.get(f"{s.url}/v1/jobs/{job}").json()["status"] == "running", 30.0)
+        wait_for(lambda: httpx.get(f"{s.url}/v1/jobs/{job}").json()["status"] == "running", 30.0)
         children = psutil.Process(s.proc.pid).children(recursive=True)
         t0 = time.monotonic()
         os.kill(s.proc.pid, signal.SIGKILL)
@@ -197,7 +207,7 @@ def _retention(server: LiveServer, http: httpx.Client, say: Say) -> None:
     ids = []
     for i in range(6):
         ids.append(http.post("/v1/jobs", json=di_request("chance") | {"x0": [0.1, 0.9 - 0.01 * i]}).json()["id"])
-        _wait_for(lambda: http.get(f"/v1/jobs/{ids[-1]}").json()["status"] == "succeeded", 30.0)
+        wait_for(lambda: http.get(f"/v1/jobs/{ids[-1]}").json()["status"] == "succeeded", 30.0)
     kept = sum(http.get(f"/v1/jobs/{j}").status_code == 200 for j in ids)
     systems = [copy.deepcopy(DI["system"]) for _ in range(3)]
     for k, sysm in enumerate(systems):

@@ -167,9 +167,11 @@ def direct_p50(method: str, repeats: int) -> float:
     """p50 seconds of an in-process ``solve`` of the query (a cache hit after the first call)."""
     from threadpoolctl import threadpool_limits
 
-    from worker import entry, solve
+    from worker import solve
+    from worker.tasks.payloads import Query
+    from worker.tasks.query import build
 
-    q = entry.build({**query(method), "options": {}})
+    q = build(Query.from_body({**query(method), "options": {}}))
     times = []
     with threadpool_limits(1):
         solve(q.problem, q.x0, q.method, q.options)

@@ -28,7 +28,7 @@ import numpy as np
 
 from service.client import Client
 from service.fanout import reach_set as fan_out
-from tests.service_support import LiveServer
+from service.testing.servers import LiveServer
 from worker import Options, solve
 from worker.engine import reach
 from worker.engine.estimators.montecarlo import monte_carlo

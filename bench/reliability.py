@@ -29,8 +29,8 @@ import httpx
 from distributed import LocalCluster
 
 from bench import hardening
-from tests.service_support import DI, LiveServer, di_request, timed_request, with_value
-from tests.test_reliability import PATHS, STRUCTURAL
+from service.testing.cases import PATHS, STRUCTURAL
+from service.testing.servers import DI, LiveServer, di_request, timed_request, with_value
 
 
 def malformed(url: str, count: int, seed: int = 0) -> dict[str, int]:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.service_support import ServerProcess, di_request
+from service.testing.servers import ServerProcess, di_request
 
 __all__ = ["measure"]
 

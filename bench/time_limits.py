@@ -23,7 +23,7 @@ from typing import Any
 
 import httpx
 
-from tests.service_support import N40, X40, X40_SLOW, LiveServer, timed_request
+from service.testing.servers import N40, X40, X40_SLOW, LiveServer, timed_request
 
 
 def _post(url: str, body: dict[str, Any]) -> tuple[dict[str, Any], float]:

@@ -12,7 +12,7 @@ from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
-from worker import entry
+from worker import tasks
 from worker.execution import Executor, PoolExecutor
 
 from .compute import Compute
@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
         executor = DaskExecutor(settings.scheduler, settings.queue_size)
     elif executor is None:
         executor = PoolExecutor(settings.workers, settings.queue_size, settings.mp_context,
-                                initializer=entry.initialize, preload=entry.ENGINE_MODULES)
+                                initializer=tasks.initialize, preload=tasks.ENGINE_MODULES)
     pool = executor
     metrics = Metrics(pool.in_flight, lambda: pool.capacity)
     compute = Compute(settings, pool, metrics)

@@ -9,13 +9,14 @@ import time
 import uuid
 from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
-from typing import Any
+from typing import Any, overload
 
-from worker import entry, playground_tasks
 from worker.engine.methods import get
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.tasks import playground, query
+from worker.tasks.payloads import Answer, Query, Reach, ReachAnswer, Trajectories, TrajectoriesAnswer
 
 from . import fanout
 from .errors import ApiError
@@ -39,7 +40,14 @@ class Compute:
         self.metrics = metrics
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest | ReachSetRequest | TrajectoriesRequest) -> dict[str, Any]:
+    @overload
+    def prepare(self, req: ReachSetRequest) -> Reach: ...
+    @overload
+    def prepare(self, req: TrajectoriesRequest) -> Trajectories: ...
+    @overload
+    def prepare(self, req: UnderapproxRequest) -> Query: ...
+
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest | TrajectoriesRequest) -> Query | Reach | Trajectories:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -53,23 +61,23 @@ class Compute:
             return prepare_trajectories(req, self.settings)
         return prepare(req, self.settings)
 
-    def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> tuple[Task, float]:
-        """Queue the computation with its hard timeout (time limit + grace); ``(task, submitted_at)``."""
-        timeout = payload["options"]["time_limit_s"] + self.settings.timeout_grace_s
+    def submit(self, payload: Query | Reach | Trajectories, *, task_id: str | None = None,
+               on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> tuple[Task, float]:
+        """Queue the computation with its hard timeout (its ``seconds`` + grace); ``(task, submitted_at)``."""
+        timeout = payload.seconds + self.settings.timeout_grace_s
         grace = self.settings.timeout_grace_s
         task_id = task_id or uuid.uuid4().hex
         try:
-            if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
+            if isinstance(payload, Reach):          # anchor, rays on every worker, hull
                 task: Task = fanout.reach_set(self.executor, grace, payload, task_id, on_start, on_progress)
-            elif payload.get("kind") == "trajectories":
-                task = self.executor.submit(playground_tasks.trajectories, payload, timeout=timeout, task_id=task_id,
+            elif isinstance(payload, Trajectories):
+                task = self.executor.submit(playground.trajectories, payload, timeout=timeout, task_id=task_id,
                                             on_start=on_start, on_progress=on_progress)
-            elif get(payload["method"]).splittable and len(payload["x0"]) >= fanout.SPLIT_MIN \
-                    and self.executor.workers > 1 and isinstance(payload["x0"][0], list | dict):   # points or beliefs
+            elif payload.many and len(payload.x0) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
+                    and get(payload.method).splittable and payload.input_sequences is None:   # one part per worker
                 task = fanout.split_batch(self.executor, grace, payload, task_id, on_start, on_progress)
             else:
-                task = self.executor.submit(entry.run, payload, timeout=timeout, task_id=task_id,
+                task = self.executor.submit(query.solve_query, payload, timeout=timeout, task_id=task_id,
                                             on_start=on_start, on_progress=on_progress)
         except QueueFull as exc:
             raise ApiError(503, "queue_full", f"{exc}; retry later",
@@ -79,19 +87,21 @@ class Compute:
                            headers={"Retry-After": str(self.settings.retry_after_s)}) from None
         return task, time.time()
 
-    def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
-        """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
-        response: dict[str, Any] = raw["response"]
+    def finish(self, raw: Answer | ReachAnswer | TrajectoriesAnswer, submitted_at: float) -> dict[str, Any]:
+        """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission.
+
+        Only a query looks up the per-problem cache, so only an :class:`Answer` counts a hit or a miss."""
+        response = raw.body
         timing = response["timing"]
-        now = time.time()
-        timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
-        timing["total_s"] = max(0.0, now - submitted_at)
-        if "cache" not in response:      # a reach set, or sampled trajectories
-            label = "trajectories" if "trajectories" in response else f"reach_set_{response['method']}"
-            self.metrics.observe_result(label, timing["total_s"], timing["queue_s"], False)
-            return response
-        self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
-                                    timing["queue_s"], response["cache"]["hit"])
+        timing["queue_s"] = max(0.0, raw.worker.started_at - submitted_at)
+        timing["total_s"] = max(0.0, time.time() - submitted_at)
+        if isinstance(raw, Answer):
+            self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
+                                        timing["queue_s"], raw.cache_hit)
+        elif isinstance(raw, ReachAnswer):
+            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"])
+        else:
+            self.metrics.observe_result("trajectories", timing["total_s"], timing["queue_s"])
         return response
 
     def failure(self, exc: BaseException) -> ApiError | InvalidRequest:
@@ -116,7 +126,7 @@ class Compute:
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
-    async def run(self, payload: dict[str, Any],
+    async def run(self, payload: Query | Reach | Trajectories,
                   disconnected: Callable[[], Awaitable[Any]] | None = None) -> dict[str, Any]:
         """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`.
 

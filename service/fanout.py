@@ -1,14 +1,15 @@
 """Work spread over several executor tasks: a large x0 batch in parts, and a reach set's rays.
 
-Both are a :class:`Composite` task: its future ends like a single task's (the worker
-result ``{"response", "worker"}``, or an exception), ``cancel()`` cancels every part, and
+Both are a :class:`Composite` task: its future ends like a single task's (an answer of
+:mod:`worker.tasks.payloads`, or an exception), ``cancel()`` cancels every part, and
 progress is the fraction of the parts' work done.  The steps run in a thread of their
 own (blocking waits on the parts' futures), never on the event loop; the numerics stay
-in the workers (:mod:`worker.entry`, :mod:`worker.reach_tasks`).
+in the workers (:mod:`worker.tasks`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -16,8 +17,11 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, CancelledError, Future, wait
 from typing import Any
 
-from worker import entry, reach_tasks
 from worker.execution import Executor, OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.tasks import query
+from worker.tasks import reach as reach_tasks
+from worker.tasks.payloads import Anchored, Answer, Finish, Query, Rays, RaysDone, Reach, ReachAnswer, WorkerInfo
+from worker.tasks.payloads import Task as Payload
 
 __all__ = ["Composite", "split_batch", "reach_set", "SPLIT_MIN"]
 
@@ -94,13 +98,13 @@ class _Runner:
         with self._lock:
             self._weights.update(weights)
 
-    def submit(self, fn: Callable[..., Any], payload: dict[str, Any], key: int, weight: float,
+    def submit(self, fn: Callable[..., Any], payload: Payload, key: int, weight: float,
                deadline: float | None = None, first: bool = False) -> Task:
         """Queue one part (retrying while the queue is full, until ``deadline``; ``first``: raise QueueFull)."""
         with self._lock:
             self._weights[key] = weight
         report = self.on_start is not None or self.on_progress is not None
-        timeout = payload["options"]["time_limit_s"] + self.grace_s
+        timeout = payload.seconds + self.grace_s
         while True:
             try:
                 task = self.executor.submit(
@@ -129,10 +133,10 @@ def _thread(target: Callable[[], None], composite: Composite) -> None:
 # --- a large batch ---------------------------------------------------------------------------------
 
 
-def split_batch(executor: Executor, grace_s: float, payload: dict[str, Any], task_id: str,
+def split_batch(executor: Executor, grace_s: float, payload: Query, task_id: str,
                 on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> Composite:
     """``payload``'s x0 batch in one part per worker (contiguous, so the results stay in order)."""
-    x0s = payload["x0"]
+    x0s = payload.x0
     parts = min(executor.workers, len(x0s))
     bounds = [round(i * len(x0s) / parts) for i in range(parts + 1)]
     composite = Composite(task_id)
@@ -140,10 +144,11 @@ def split_batch(executor: Executor, grace_s: float, payload: dict[str, Any], tas
     spans = list(zip(bounds, bounds[1:], strict=False))
     runner.expect({i: float(b - a) for i, (a, b) in enumerate(spans)})
     # the first part is queued now (a full queue is the caller's 503), the others from the thread
-    tasks = [runner.submit(entry.run, {**payload, "x0": x0s[:spans[0][1]]}, 0, spans[0][1], first=True)]
+    tasks = [runner.submit(query.solve_query, dataclasses.replace(payload, x0=x0s[:spans[0][1]]), 0, spans[0][1],
+                           first=True)]
 
     def join() -> None:
-        tasks.extend(runner.submit(entry.run, {**payload, "x0": x0s[a:b]}, i, b - a)
+        tasks.extend(runner.submit(query.solve_query, dataclasses.replace(payload, x0=x0s[a:b]), i, b - a)
                      for i, (a, b) in enumerate(spans) if i > 0)
         raws = []
         for i, t in enumerate(tasks):
@@ -155,52 +160,52 @@ def split_batch(executor: Executor, grace_s: float, payload: dict[str, Any], tas
     return composite
 
 
-def _merge(raws: list[dict[str, Any]]) -> dict[str, Any]:
-    """One response from the parts': results in order, the slowest part's times, a hit only if all hit."""
-    first = raws[0]["response"]
-    timing = {k: max(r["response"]["timing"][k] for r in raws) for k in first["timing"]}
-    response = {**first, "results": [x for r in raws for x in r["response"]["results"]], "timing": timing,
-                "cache": {"hit": all(r["response"]["cache"]["hit"] for r in raws), "key": first["cache"]["key"]}}
-    worker = {"pid": raws[0]["worker"]["pid"], "started_at": min(r["worker"]["started_at"] for r in raws),
-              "parts": len(raws)}
-    return {"response": response, "worker": worker}
+def _merge(raws: list[Answer]) -> Answer:
+    """One answer from the parts': results in order, the slowest part's times, a hit only if all hit."""
+    first = raws[0].body
+    timing = {k: max(r.body["timing"][k] for r in raws) for k in first["timing"]}
+    hit = all(r.cache_hit for r in raws)
+    body = {**first, "results": [x for r in raws for x in r.body["results"]], "timing": timing,
+            "cache": {"hit": hit, "key": first["cache"]["key"]}}
+    worker = WorkerInfo(raws[0].worker.pid, min(r.worker.started_at for r in raws), parts=len(raws))
+    return Answer(body, worker, hit)
 
 
 # --- a reach set ----------------------------------------------------------------------------------
 
 
-def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_id: str,
+def reach_set(executor: Executor, grace_s: float, payload: Reach, task_id: str,
               on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> Composite:
     """Anchor (one task), the rays (one task per group, on all workers), the hull (one task).
 
-    At ``options.time_limit_s`` the rays still running are cancelled and the hull of the
+    At the reach set's time limit (``payload.seconds``) the rays still running are cancelled and the hull of the
     vertices found so far is returned with status ``time_limit`` (each vertex is certified
     on its own, so the smaller hull still holds).  A ray part whose worker died or outran
-    its timeout contributes no vertex; any other failure fails the reach set.
+    its timeout contributes no vertex; any other failure fails the reach set.  The hull gets the
+    reach set's own time limit again (it runs after the rays, on the vertices they found).
     """
     composite = Composite(task_id)
     runner = _Runner(executor, grace_s, composite, on_start, on_progress)
     submitted = time.time()
-    deadline = submitted + payload["options"]["time_limit_s"]
+    deadline = submitted + payload.seconds
     first = runner.submit(reach_tasks.start, payload, -1, 0.0, first=True)
 
     def steps() -> None:
-        begun = first.future.result()
-        if "response" in begun:
-            composite.settle({"response": begun["response"], "worker": begun["worker"]})
+        begun: Anchored | ReachAnswer = first.future.result()
+        if isinstance(begun, ReachAnswer):        # nothing reaches the threshold: the empty set
+            composite.settle(begun)
             return
-        D = begun["directions"]
+        D = begun.directions
         K = len(D)
         n = min(K, 4 * max(executor.workers, 1))       # strided groups: each spans the circle of directions
         groups = [list(range(g, K, n)) for g in range(n)]
         runner.expect({gi: float(len(rays)) for gi, rays in enumerate(groups)})
         t_rays = time.time()
         left = max(deadline - t_rays, 1e-3)
-        base = {**payload, "anchor": begun["anchor"], "directions": D,
-                "options": {**payload["options"], "time_limit_s": left}}
         tasks: dict[Future[Any], tuple[int, list[int]]] = {}
         for gi, rays in enumerate(groups):
-            t = runner.submit(reach_tasks.rays, {**base, "rays": rays}, gi, float(len(rays)), deadline)
+            t = runner.submit(reach_tasks.rays, Rays(payload, begun.anchor, D, rays, left), gi, float(len(rays)),
+                              deadline)
             tasks[t.future] = (gi, rays)
         found: dict[int, dict[str, Any]] = {}
         timed_out = False
@@ -220,22 +225,19 @@ def reach_set(executor: Executor, grace_s: float, payload: dict[str, Any], task_
                 gi, rays = tasks[f]
                 runner.finished(gi)
                 try:
-                    part = f.result()
-                    vertices, cpu = part["vertices"], cpu + part["cpu_s"]
+                    part: RaysDone = f.result()
+                    vertices, cpu = part.vertices, cpu + part.cpu_s
                 except (WorkerDied, TaskTimeout, CancelledError) as exc:
                     log.warning("reach set %s: rays %s gave no vertex (%s)", composite.id, rays, exc)
                     timed_out = timed_out or not isinstance(exc, WorkerDied)
                     continue
                 found.update({i: v for i, v in zip(rays, vertices, strict=True) if v is not None})
                 timed_out = timed_out or None in vertices and time.time() > deadline
-        timing = {**begun["timing"], "rays_s": time.time() - t_rays, "rays_cpu_s": cpu}
-        last = runner.submit(reach_tasks.finish,
-                             {**payload, "anchor": begun["anchor"], "directions": D, "timing": timing,
-                              "vertices": [found[i] for i in sorted(found)], "timed_out": timed_out,
-                              "options": {**payload["options"], "time_limit_s": 60.0}},
-                             -2, 0.0, deadline=None)
-        response = last.future.result()
-        composite.settle({"response": response, "worker": begun["worker"]})
+        timing = {**begun.timing, "rays_s": time.time() - t_rays, "rays_cpu_s": cpu}
+        hull = Finish(payload, begun.anchor, D, [found[i] for i in sorted(found)], timed_out, timing, payload.seconds)
+        last = runner.submit(reach_tasks.finish, hull, -2, 0.0, deadline=None)
+        answer: ReachAnswer = last.future.result()
+        composite.settle(ReachAnswer(answer.body, begun.worker))
 
     _thread(steps, composite)
     return composite

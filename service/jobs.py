@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from worker.execution import Task
+from worker.tasks.payloads import Query, Reach
 
 from .compute import Compute
 from .db import open_db
@@ -182,7 +183,7 @@ class JobManager:
         """Whether the last write to the store failed (``/readyz`` reports it)."""
         return self._store_error is not None
 
-    def submit(self, payload: dict[str, Any]) -> str:
+    def submit(self, payload: Query | Reach) -> str:
         """Store and queue a job; its id.  :class:`ApiError` 503 when the queue is full or the job cannot be
         stored (nothing stored)."""
         settings = self.compute.settings
@@ -193,8 +194,8 @@ class JobManager:
             if self.store.count() - len(self._outcomes) >= settings.max_jobs:
                 raise ApiError(503, "jobs_full", f"{settings.max_jobs} unfinished jobs are stored (max_jobs); "
                                "retry later", headers=retry)
-            self._write(self.store.create, job_id, payload["method"], request_id.get(),
-                        payload.get("kind", "underapprox"))
+            self._write(self.store.create, job_id, payload.method, request_id.get(),
+                        "reach_set" if isinstance(payload, Reach) else "underapprox")
         except sqlite3.Error as exc:
             raise ApiError(503, "store_unavailable", f"the job store cannot take a new job ({exc}); retry later",
                            headers=retry) from None
@@ -243,7 +244,7 @@ class JobManager:
         if (exc := future.exception()) is None:
             raw = future.result()   # its start event may still be on its way: take the worker's clock
             return "succeeded", {"result": self.compute.finish(raw, submitted),
-                                 "started_at": raw["worker"]["started_at"]}
+                                 "started_at": raw.worker.started_at}
         err = self.compute.failure(exc)
         code = err.code if isinstance(err, ApiError) else "validation_error"
         return "failed", {"error": {"code": code, "message": str(err)}}

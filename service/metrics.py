@@ -41,10 +41,12 @@ class Metrics:
         self.jobs = Counter("reachavoid_jobs_finished_total", "Jobs finished, by final status.", ["status"],
                             registry=r)
 
-    def observe_result(self, method: str, compute_s: float, queue_s: float, cache_hit: bool) -> None:
+    def observe_result(self, method: str, compute_s: float, queue_s: float, cache_hit: bool | None = None) -> None:
+        """A finished computation; ``cache_hit`` None: it looked nothing up in the cache (a reach set)."""
         self.compute_seconds.labels(method).observe(compute_s)
         self.queue_seconds.observe(queue_s)
-        self.cache.labels("hit" if cache_hit else "miss").inc()
+        if cache_hit is not None:
+            self.cache.labels("hit" if cache_hit else "miss").inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -6,7 +6,7 @@ per problem found, each naming its field.  Three passes:
 
 1. shapes against n (from A), m (from B), p (from F or n) and the horizon, and
    the configured limits (no worker code involved);
-2. building the worker's dataclasses (:func:`worker.entry.build`), whose
+2. building the engine's objects (:func:`worker.tasks.query.build`), whose
    constructors check what needs arithmetic: a symmetric PSD covariance;
 3. on the built objects: non-empty sets (an LP for a polytope, at most
    ``max_validation_lps`` of them), the given input_sequence inside the input set,
@@ -16,6 +16,7 @@ per problem found, each naming its field.  Three passes:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -29,8 +30,9 @@ from worker.engine.model.options import Options as EngineOptions
 from worker.engine.model.sets import Polytope
 from worker.engine.solve import check_initial_states, check_input_sequence
 from worker.engine.support.sizes import JSON_NUMBER_BYTES, Need
-from worker.entry import Query, build
-from worker.reach_tasks import check_reach
+from worker.tasks.payloads import Query, Reach, Trajectories
+from worker.tasks.query import Built, build
+from worker.tasks.reach import check_reach
 
 from .models import (
     BoxSet,
@@ -321,7 +323,7 @@ def _check_options(e: _Errors, req: UnderapproxRequest, lim: Settings) -> None:
                 f"got {o.mc_samples}")
 
 
-def _check_built(q: Query, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
+def _check_built(q: Built, req: UnderapproxRequest, lim: Settings) -> list[dict[str, Any]]:
     e = _Errors()
     p = q.problem
     method = get(q.method)
@@ -361,7 +363,7 @@ def _loc(dotted: str) -> Loc:
     return tuple(dotted.split("."))
 
 
-def _check_counts(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
+def _check_counts(e: _Errors, method: Method, q: Built, lim: Settings) -> None:
     """The method's own checks and the counts it declares (DP: its grids) against the server's limits."""
     try:
         counts = method.counts(q.problem, q.options)
@@ -379,7 +381,7 @@ def _mb(n: float) -> str:
     return f"{n / 2**20:,.1f} MB"
 
 
-def _check_sizes(e: _Errors, method: Method, q: Query, lim: Settings) -> None:
+def _check_sizes(e: _Errors, method: Method, q: Built, lim: Settings) -> None:
     """The memory a worker would need and the size of the answer, against the budget and the limit."""
     batch = q.batch
     memory = sorted(method.memory(q.problem, q.options, batch, q.beliefs), key=lambda nd: -nd.bytes)
@@ -409,7 +411,7 @@ def _check_options_read(e: _Errors, options: Any, reads: frozenset[str], what: s
         e.items.extend({**item, "type": kind} for item in InvalidRequest.from_problem(exc).errors)
 
 
-def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -> dict[str, Any]:
+def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -> Query:
     """The worker payload for ``req``; :class:`InvalidRequest` naming every field at fault.
 
     ``reach``: ``req`` is a reach set's probe, whose options are those its method reads in a reach set.
@@ -424,8 +426,7 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -
     errors = e.items + _check_shapes(req, limits)
     if errors:
         raise InvalidRequest(errors)
-    payload = req.model_dump(mode="python")
-    payload["options"]["memory_mb"] = limits.worker_memory_mb
+    payload = Query.from_body(req.model_dump(mode="python"), memory_mb=float(limits.worker_memory_mb))
     try:
         query = build(payload)
     except InvalidProblem as exc:
@@ -433,10 +434,10 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -
     errors = _check_built(query, req, limits)
     if errors:
         raise InvalidRequest(errors)
-    return payload
+    return dataclasses.replace(payload, seconds=method.seconds(query.problem, query.options, query.batch))
 
 
-def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
+def prepare_reach(req: ReachSetRequest, limits: Settings) -> Reach:
     """The worker payload for a reach set; :class:`InvalidRequest` naming every field at fault.
 
     The problem is checked as the one-point query (same method and options) every ray
@@ -450,7 +451,7 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                                                                               "input_sequences", "policy"})
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": [0.0] * n})
     probe.options = req.options.model_copy()        # keeps which options the client set
-    payload = prepare(probe, limits, reach=True)
+    query = prepare(probe, limits, reach=True)
     e = _Errors()
     if req.slice is not None:
         for i, row in enumerate(req.slice.E):
@@ -466,9 +467,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> dict[str, Any]:
                 break
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["x0"], payload["input_sequence"], payload["input_sequences"], payload["policy"]
-    payload.update(kind="reach_set", threshold=req.threshold, directions=req.directions,
-                   slice=None if req.slice is None else req.slice.model_dump())
+    payload = Reach(query.problem, req.threshold, req.method, query.options, req.directions,
+                    None if req.slice is None else req.slice.model_dump(), query.seconds)
     try:
         answer = check_reach(payload)
     except InvalidProblem as exc:
@@ -503,7 +503,7 @@ def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) 
             return
 
 
-def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str, Any]:
+def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> Trajectories:
     """The worker payload for sampled trajectories; :class:`InvalidRequest` naming every field at fault.
 
     The problem, x0 and a given plan are checked as the one-point ``ftbu`` query certifying that plan
@@ -512,8 +512,8 @@ def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str
     fields = req.model_dump(include=set(ProblemSpec.model_fields))
     probe = UnderapproxRequest.model_validate({**fields, "system": req.system, "x0": req.x0,
                                                "input_sequence": req.input_sequence, "method": DEFAULT})
-    payload = prepare(probe, limits)
-    p = build(payload).problem
+    query = prepare(probe, limits)
+    p = build(query).problem
     e = _Errors()
     _check_policy(e, req, p.horizon, p.n, p.m)
     if req.samples > limits.max_trajectories:
@@ -530,7 +530,5 @@ def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> dict[str
                            runs)], limits)
     if e.items:
         raise InvalidRequest(e.items)
-    del payload["method"]
-    payload.update(kind="trajectories", policy=None if req.policy is None else req.policy.model_dump(),
-                   samples=req.samples, seed=req.seed, coordinates=coords)
-    return payload
+    return Trajectories(query.problem, query.x0, req.samples, coords, query.options, query.input_sequence,
+                        None if req.policy is None else req.policy.model_dump(), req.seed, query.seconds)

@@ -11,12 +11,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-from tests.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, X2, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, joint_bound
 from worker.engine.support.precompute import cached_precompute
+from worker.testing.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
 
 FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed
 
@@ -225,7 +225,7 @@ def _cwh_body(**options: object) -> dict:
 
 def test_api_end_to_end(tmp_path) -> None:
     from service.client import Client, InvalidRequestError, PolicyRunner
-    from tests.service_support import LiveServer, di_request
+    from service.testing.servers import LiveServer, di_request
 
     with LiveServer(tmp_path, workers=1) as server, Client(server.url, timeout=120) as client:
         body = _cwh_body(mc_samples=20_000, time_limit_s=20.0)

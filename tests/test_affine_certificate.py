@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tests.exact import closed_loop_1d, closed_loop_problem
 from worker import Options, solve
 from worker.engine.solvers import affine
+from worker.testing.exact import closed_loop_1d, closed_loop_problem
 
 X0 = np.array([0.3])
 ROUNDING = 1e-12          # the certificates subtract a few ulps per factor; far below every gap tested

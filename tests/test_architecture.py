@@ -3,7 +3,8 @@
 * no import cycle among the modules of service/ and worker/, counting imports inside functions;
 * no private name (``_x``) imported from another module;
 * a method's name is a string literal in at most 3 modules (its facts live in its registered object);
-* bench/ and tests/ do not import each other (shared helpers live in :mod:`worker.testing`);
+* bench/ and tests/ do not import each other (shared helpers live in :mod:`worker.testing` and
+  :mod:`service.testing`);
 * the numerics never import the web framework.
 """
 
@@ -128,7 +129,6 @@ def test_a_method_name_is_a_literal_in_at_most_three_modules(method: str) -> Non
     assert len(where) <= 3, where
 
 
-@pytest.mark.xfail(strict=True, reason="bench and tests still share helpers: moving them into the package")
 def test_bench_and_tests_do_not_import_each_other() -> None:
     for here, other in (("tests", "bench"), ("bench", "tests")):
         for name, (path, is_pkg) in _modules(here).items():

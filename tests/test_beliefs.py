@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import worker.engine.solvers.ftbu as ftbu
-from tests import exact
 from worker import Box, Laplace, Options, Problem, System, solve
 from worker.engine.model.belief import Belief
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import X1, double_integrator
+from worker.testing import exact
 
 
 def _simulated(case: exact.Decoupled, start: exact.GaussianStart, U: np.ndarray, samples: int,

@@ -15,7 +15,7 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from tests.service_support import LiveServer
+from service.testing.servers import LiveServer
 
 playwright = pytest.importorskip("playwright.sync_api", reason="the test extra's playwright is not installed")
 

@@ -13,10 +13,10 @@ from scipy import integrate, stats
 
 import worker.engine.estimators.sampled as sampled
 import worker.engine.solvers.ftbu as ftbu
-from tests import exact
 from worker import Box, Gaussian, Options, Polytope, Problem, QueryResult, System, solve
 from worker.engine.estimators.dense import Factor
 from worker.engine.model.errors import InvalidProblem
+from worker.testing import exact
 
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
           "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}

@@ -18,10 +18,11 @@ from distributed import LocalCluster
 
 from service.client import Client
 from service.models import UnderapproxRequest
-from tests.service_support import X40, LiveServer, di_request, timed_request
-from worker import entry
+from service.testing.servers import X40, LiveServer, di_request, timed_request
 from worker.execution import Executor, PoolExecutor, QueueFull, TaskTimeout, WorkerDied, ping
 from worker.execution.dask_cluster import DaskExecutor
+from worker.tasks import query
+from worker.tasks.payloads import Query
 
 
 def nap(seconds: float, progress: Callable[[float], None] | None = None) -> int:
@@ -108,13 +109,13 @@ def test_bounded_queue_and_cancellation(executor: Executor) -> None:
 
 
 def test_progress_and_start_are_relayed(executor: Executor) -> None:
-    payload = UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump()
+    payload = Query.from_body(UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump())
     seen: list[tuple[str, float]] = []
-    task = executor.submit(entry.run, payload, on_start=lambda pid: seen.append(("start", pid)),
+    task = executor.submit(query.solve_query, payload, on_start=lambda pid: seen.append(("start", pid)),
                            on_progress=lambda f: seen.append(("progress", f)))
     out = task.future.result(timeout=60)
-    assert len(out["response"]["results"]) == 2
-    assert seen[0] == ("start", out["worker"]["pid"])
+    assert len(out.body["results"]) == 2
+    assert seen[0] == ("start", out.worker.pid)
     time.sleep(0.2)
     assert ("progress", 0.5) in seen
     assert all(kind == "progress" and f in (0.5, 1.0) for kind, f in seen[1:])

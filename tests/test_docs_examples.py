@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service_support import ROOT, LiveServer
+from service.testing.servers import ROOT, LiveServer
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 ADDRESS = "http://127.0.0.1:8000"

@@ -19,12 +19,12 @@ from scipy.integrate import quad
 from scipy.special import ndtr
 from scipy.stats import multivariate_normal
 
-from tests.exact import gaussian, tube_probability
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.engine.model.reference import X1, X2, chain, chain_problem, double_integrator
 from worker.engine.solvers.dp import clear_cache, dp_policy, solve_dp
+from worker.testing.exact import gaussian, tube_probability
 
 CONVERGED = 0.479          # docs/method.md: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
 U21 = np.linspace(-1.0, 1.0, 21)   # the input grid input_spacing=0.1 must produce on [-1, 1]

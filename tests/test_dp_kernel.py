@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests import exact
 from worker import Box, Gaussian, Options, Problem, System, solve
+from worker.testing import exact
 
 SIGMA = 0.1
 

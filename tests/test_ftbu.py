@@ -7,9 +7,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tests.independent import brute_monte_carlo
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.model.reference import X1, X2, double_integrator
+from worker.testing.independent import brute_monte_carlo
 
 
 def test_double_integrator_reference_points():

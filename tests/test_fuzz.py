@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, Phase, settings
 
-from bench.fuzz import fuzz_app, load_schema, running, validate
+from service.testing.fuzz import fuzz_app, load_schema, running, validate
 
 DATA_DIR = Path(tempfile.mkdtemp(prefix="reachavoid-fuzz-"))
 APP = fuzz_app(DATA_DIR)

@@ -8,12 +8,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from tests.independent import brute_monte_carlo, tube_probability_1d
 from worker import Box, Gaussian, Polytope, Problem, System
 from worker.engine.estimators.dense import Factor, estimate_dense, prioritized, shifted, weights, weights_grad
 from worker.engine.estimators.gaussian import estimate, genz, point_set
 from worker.engine.model.reference import X1, double_integrator
 from worker.engine.support.precompute import precompute
+from worker.testing.independent import brute_monte_carlo, tube_probability_1d
 
 ORDERS = ["time", "prioritized"]
 

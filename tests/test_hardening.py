@@ -12,7 +12,7 @@ import socket
 import sqlite3
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,18 @@ import psutil
 import pytest
 
 from service import offload
-from tests.service_support import DI, X40_SLOW, LiveServer, ServerProcess, di_request, timed_request
+from service.testing.servers import (
+    DI,
+    X40_SLOW,
+    LimitedServer,
+    LiveServer,
+    ServerProcess,
+    big_system,
+    di_request,
+    healthz_worst,
+    timed_request,
+    wait_for,
+)
 from worker.engine.model.reference import as_request, chain_problem
 from worker.engine.support.cache import ByteCache
 
@@ -45,17 +56,6 @@ def http(server: LiveServer) -> Iterator[httpx.Client]:
 def _fields(response: httpx.Response) -> list[str]:
     assert response.status_code == 422, (response.status_code, response.text[:500])
     return [d["field"] for d in response.json()["detail"]]
-
-
-def big_system(n: int, m: int, horizon: int) -> dict[str, Any]:
-    """A random stable-ish n-state, m-input system with box sets (the size of the issue's examples)."""
-    rng = np.random.default_rng(0)
-    A = 0.9 * np.eye(n) + 0.01 * rng.standard_normal((n, n))
-    return {"system": {"A": A.round(4).tolist(), "B": (0.1 * rng.standard_normal((n, m))).round(4).tolist(),
-                       "disturbance": {"type": "gaussian", "mean": [0.0] * n, "cov": (0.01 * np.eye(n)).tolist()}},
-            "horizon": horizon, "input_set": {"lower": [-1.0] * m, "upper": [1.0] * m},
-            "safe_set": {"lower": [-10.0] * n, "upper": [10.0] * n},
-            "target_set": {"lower": [-5.0] * n, "upper": [5.0] * n}, "x0": [0.0] * n, "method": "ftbu"}
 
 
 # --- 1-3: memory -----------------------------------------------------------------------------
@@ -104,8 +104,8 @@ def test_3_a_large_job_result_is_stored_compactly_and_served_whole(server: LiveS
     """The 92 MB result row was stored as JSON text and decoded and re-encoded on every GET."""
     body = di_request("dp", grid_spacing=0.01, input_spacing=0.5, return_value_function=True)
     job = http.post("/v1/jobs", json=body).json()["id"]
-    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "queued", 30.0)
-    _wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "running", 60.0)
+    wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "queued", 30.0)
+    wait_for(lambda: http.get(f"/v1/jobs/{job}").json()["status"] != "running", 60.0)
     got = http.get(f"/v1/jobs/{job}")
     assert got.json()["status"] == "succeeded", got.text[:300]
     now = http.post("/v1/underapprox", json=body).json()          # the same grid DP, answered directly
@@ -132,24 +132,6 @@ def test_3_a_reach_set_whose_hull_cannot_be_answered_is_refused_at_once(http: ht
 
 # --- 4-5: the event loop and connections -----------------------------------------------------
 
-def _healthz_worst(url: str, busy: Callable[[], Any], probes: float = 3.0) -> tuple[float, list[Any]]:
-    """Worst /healthz latency (s) while ``busy`` runs three times at once in threads; their results."""
-    out: list[Any] = []
-    threads = [threading.Thread(target=lambda: out.append(busy())) for _ in range(3)]
-    for t in threads:
-        t.start()
-    worst, end = 0.0, time.monotonic() + probes
-    with httpx.Client(base_url=url, timeout=30) as probe:
-        while time.monotonic() < end and any(t.is_alive() for t in threads) or worst == 0.0:
-            t0 = time.monotonic()
-            assert probe.get("/healthz").status_code == 200
-            worst = max(worst, time.monotonic() - t0)
-            time.sleep(0.05)
-    for t in threads:
-        t.join()
-    return worst, out
-
-
 def test_4_huge_malformed_bodies_neither_block_the_loop_nor_answer_megabytes(tmp_path: Path) -> None:
     """x0 = [["a","b"]] * 200000 (2.4 MB) took 11.6 s and returned 51 MB; three at once stalled /healthz
     19.8 s.  Three x0 = [[0]] * 750000 (3 MB) still stalled it 2.1-2.6 s (garbage collection in the decoder)."""
@@ -160,7 +142,7 @@ def test_4_huge_malformed_bodies_neither_block_the_loop_nor_answer_megabytes(tmp
             def post(body: str = body) -> httpx.Response:
                 return httpx.post(s.url + "/v1/underapprox", content=body,
                                   headers={"content-type": "application/json"}, timeout=60)
-            worst, answers = _healthz_worst(s.url, post)
+            worst, answers = healthz_worst(s.url, post)
             assert worst < 1.0, worst          # 0.05-0.55 s on an idle machine (bench/hardening.py)
             for r in answers:
                 assert r.status_code == 422 and len(r.content) < 20_000 and len(r.json()["detail"]) <= 50
@@ -197,17 +179,9 @@ def test_4_validation_linear_programs_are_bounded(http: httpx.Client) -> None:
     assert time.monotonic() - t0 < 3.0
 
 
-class _LimitedServer(ServerProcess):
-    """``python -m service`` with a low open-file limit (as a small container has)."""
-
-    def __init__(self, data_dir: Path, nofile: int, *args: str, env: dict[str, str] | None = None) -> None:
-        super().__init__(data_dir, *args, env=env)
-        self.cmd = ["prlimit", f"--nofile={nofile}:{nofile}", *self.cmd]
-
-
 def test_5_idle_partial_connections_do_not_take_the_service_down(tmp_path: Path) -> None:
     """20,400 sockets that sent part of a request head and went silent took the service down."""
-    with _LimitedServer(tmp_path, 700, "--workers", "1", env={"REACHAVOID_HEADER_TIMEOUT_S": "2"}) as s:
+    with LimitedServer(tmp_path, 700, "--workers", "1", env={"REACHAVOID_HEADER_TIMEOUT_S": "2"}) as s:
         socks = []
         for _ in range(1000):                        # more than the server has file descriptors
             c = socket.create_connection(("127.0.0.1", s.port), timeout=5)
@@ -261,19 +235,11 @@ def _in_flight(http: httpx.Client) -> int:
     return http.get("/readyz").json()["in_flight"]
 
 
-def _wait_for(cond: Callable[[], bool], seconds: float) -> float:
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < seconds, "condition not reached"
-        time.sleep(0.05)
-    return time.monotonic() - t0
-
-
 def test_7_a_disconnected_client_frees_its_worker(server: LiveServer, http: httpx.Client) -> None:
     """Two abandoned time_limit_s = 600 requests held both workers for 10 minutes."""
     with pytest.raises(httpx.ReadTimeout):
         httpx.post(server.url + "/v1/underapprox", json=timed_request(60.0), timeout=1.5)
-    assert _wait_for(lambda: _in_flight(http) == 0, 10.0) < 10.0
+    assert wait_for(lambda: _in_flight(http) == 0, 10.0) < 10.0
     time.sleep(3.0)      # let the stopped worker's replacement start before the next test fills the pool
 
 
@@ -281,7 +247,7 @@ def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> Non
     """130 abandoned requests made every new request a 503 while /readyz said ready."""
     jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
     try:
-        _wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 20.0)
+        wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 20.0)
         t0 = time.monotonic()
         r = http.post("/v1/underapprox", json=di_request("chance"))
         assert r.status_code == 503 and r.json()["code"] == "queue_wait" and "Retry-After" in r.headers
@@ -293,7 +259,7 @@ def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> Non
     finally:
         for j in jobs:
             http.delete(f"/v1/jobs/{j}")
-    _wait_for(lambda: http.get("/readyz").status_code == 200, 10.0)
+    wait_for(lambda: http.get("/readyz").status_code == 200, 10.0)
 
 
 # --- 8: shutdown and crashes -----------------------------------------------------------------
@@ -306,7 +272,7 @@ def test_8_sigterm_with_requests_in_flight_exits_within_the_grace(tmp_path: Path
         client = threading.Thread(target=lambda: answers.append(
             httpx.post(s.url + "/v1/underapprox", json=timed_request(60.0), timeout=90)), daemon=True)
         client.start()
-        _wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 10.0)
+        wait_for(lambda: httpx.get(s.url + "/readyz").json()["in_flight"] == 1, 10.0)
         time.sleep(0.5)
         t0 = time.monotonic()
         s.terminate()
@@ -320,7 +286,7 @@ def test_8_workers_exit_when_the_service_is_killed(tmp_path: Path) -> None:
     with ServerProcess(tmp_path, "--workers", "2") as s:
         assert s.proc is not None
         job = httpx.post(s.url + "/v1/jobs", json=timed_request(60.0)).json()["id"]
-        _wait_for(lambda: httpx.get(f"{s.url}/v1/jobs/{job}").json()["status"] == "running", 20.0)
+        wait_for(lambda: httpx.get(f"{s.url}/v1/jobs/{job}").json()["status"] == "running", 20.0)
         children = psutil.Process(s.proc.pid).children(recursive=True)
         assert len(children) >= 3
         os.kill(s.proc.pid, signal.SIGKILL)          # the main process only, not its group
@@ -364,7 +330,7 @@ def test_11_jobs_and_systems_are_bounded_and_systems_can_be_deleted(http: httpx.
     ids = []
     for i in range(5):                               # max_jobs = 4
         ids.append(http.post("/v1/jobs", json=di_request("chance") | {"x0": [0.1, 0.9 - 0.01 * i]}).json()["id"])
-        _wait_for(lambda: http.get(f"/v1/jobs/{ids[-1]}").json()["status"] == "succeeded", 20.0)
+        wait_for(lambda: http.get(f"/v1/jobs/{ids[-1]}").json()["status"] == "succeeded", 20.0)
     assert http.get(f"/v1/jobs/{ids[0]}").status_code == 404 and http.get(f"/v1/jobs/{ids[-1]}").status_code == 200
     systems = [copy.deepcopy(DI["system"]) for _ in range(3)]
     for k, sysm in enumerate(systems):

@@ -19,7 +19,7 @@ import psutil
 import pytest
 
 from service.offload import decode
-from tests.service_support import ROOT, LiveServer, ServerProcess, di_request, free_port
+from service.testing.servers import ROOT, LiveServer, ServerProcess, di_request, free_port
 from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.engine.model.sets import Polytope
 from worker.engine.reach import coordinate_slice

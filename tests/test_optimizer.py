@@ -15,12 +15,12 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 from scipy.special import log_ndtr
 
-from tests.exact import Decoupled, gaussian
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.model.reference import chain
 from worker.engine.optimizers.chance import max_margin_plan
 from worker.engine.optimizers.inputs import frank_wolfe_gap, maximize
 from worker.engine.support.precompute import cached_precompute
+from worker.testing.exact import Decoupled, gaussian
 
 # --------------------------------------------------------------------------- the 4-D chain where it stopped short
 

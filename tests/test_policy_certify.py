@@ -19,11 +19,11 @@ import pytest
 from numpy.polynomial.legendre import leggauss
 from scipy.stats import norm
 
-from tests.exact import allowed
 from worker import Box, Gaussian, Options, Problem, System, solve
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
+from worker.testing.exact import allowed
 
 
 def _inside(s, x: np.ndarray) -> np.ndarray:
@@ -215,7 +215,7 @@ def test_coverage_of_the_policy_certificate_on_an_exact_1d_case() -> None:
 
 def test_api_certify_policy(tmp_path) -> None:
     from service.client import AsyncClient, Client, InvalidRequestError
-    from tests.service_support import LiveServer, di_request
+    from service.testing.servers import LiveServer, di_request
 
     problem = double_integrator()
     tr = lqr_tracking(problem, X1, 10.0)

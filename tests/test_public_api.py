@@ -40,7 +40,7 @@ def test_worker_names_live_in_the_engine() -> None:
         assert getattr(worker, name).__module__.startswith("worker.engine."), name
     with pytest.raises(AttributeError):
         worker.no_such_name  # noqa: B018
-    assert importlib.import_module("worker.entry").run is not None   # a submodule still imports as before
+    assert importlib.import_module("worker.tasks.query").solve_query is not None   # a submodule imports as such
 
 
 def test_the_client_does_not_import_the_numerics() -> None:

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tests import exact
 from worker import Options
 from worker.engine import reach
+from worker.testing import exact
 
 CASE = exact.Decoupled(np.array([1.0, 1.0]), np.array([0.3, 0.3]),
                        (exact.gaussian(0.0, 0.1), exact.gaussian(0.0, 0.12)),

@@ -19,12 +19,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.client import Client, blend_plan
-from tests.service_support import LiveServer
+from service.testing.servers import LiveServer
 from worker import Box, Options, Polytope, Problem, solve
 from worker.engine import reach
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import as_request, cwh, double_integrator
-from worker.reach_tasks import response
+from worker.tasks.payloads import PROBLEM_FIELDS, Reach
+from worker.tasks.reach import response
 
 THETA_CWH = 0.8
 THETA_DI = 0.4
@@ -328,14 +329,14 @@ def test_rays_run_on_a_dask_cluster() -> None:
     from service.fanout import reach_set
     from worker.execution.dask_cluster import DaskExecutor
 
-    payload = {**DI_REACH, "threshold": 0.4, "directions": 6, "method": "chance", "slice": None,
-               "kind": "reach_set", "options": {**Options().__dict__, "time_limit_s": 60.0}}
+    payload = Reach({k: DI_REACH.get(k) for k in PROBLEM_FIELDS}, 0.4, "chance", {**Options().__dict__,
+                    "time_limit_s": 60.0}, directions=6, seconds=60.0)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
         ex = DaskExecutor(cluster.scheduler_address)
         ex.start()
         try:
-            got = reach_set(ex, 10.0, payload, "dask-reach").future.result(timeout=120)["response"]
+            got = reach_set(ex, 10.0, payload, "dask-reach").future.result(timeout=120).body
         finally:
             ex.shutdown()
     here = reach.reach_set(double_integrator(), 0.4, directions=6, method="chance")

@@ -7,7 +7,6 @@ NaN or infinity.  Worker and service crashes are covered by ``test_service_live.
 from __future__ import annotations
 
 import asyncio
-import copy
 import json
 import math
 import time
@@ -26,9 +25,10 @@ from scipy.stats import norm
 
 from service.app import create_app
 from service.settings import Settings
-from tests.independent import brute_monte_carlo
-from tests.service_support import DI, X40, InlineExecutor, LiveServer, di_request, timed_request, with_value
-from worker.entry import build
+from service.testing.cases import PATHS, STRUCTURAL
+from service.testing.servers import DI, X40, InlineExecutor, LiveServer, di_request, timed_request, with_value
+from worker.tasks.query import build_problem
+from worker.testing.independent import brute_monte_carlo
 
 _LOOSE = {"ftbu": {"tolerance": 5e-3}, "chance": {}}     # chance (Boole's bound) has no sampling tolerance
 
@@ -66,11 +66,6 @@ def _is_422(response: httpx.Response) -> dict[str, Any]:
 # --- malformed payloads ----------------------------------------------------------------------
 
 BAD_NUMBERS = st.sampled_from([math.nan, math.inf, -math.inf, "1.0", True, False, None, [1.0], {"a": 1}])
-PATHS = [("system", "A", 0, 1), ("system", "B", 1, 0), ("system", "disturbance", "mean", 0),
-         ("system", "disturbance", "cov", 0, 0), ("input_set", "lower", 0), ("safe_set", "upper", 1),
-         ("target_set", "lower", 0), ("x0", 1), ("horizon",)]
-
-
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.sampled_from(PATHS), value=BAD_NUMBERS)
 def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any) -> None:
@@ -93,39 +88,6 @@ def test_extreme_finite_numbers_are_answered_or_rejected_never_500(api: TestClie
     if response.status_code == 200:
         for res in body["results"]:
             assert 0.0 <= res["lower_bound"] <= 1.0
-
-
-def _ragged(body: dict) -> dict:
-    return with_value(body, ("system", "A", 1), [0.0, 1.0, 2.0])
-
-
-STRUCTURAL = {
-    "ragged A": _ragged,
-    "A nested too deep": lambda b: with_value(b, ("system", "A"), [[[[1.0]]]]),
-    "A flat": lambda b: with_value(b, ("system", "A"), [1.0, 0.1]),
-    "x0 as a string": lambda b: with_value(b, ("x0",), "0.1, 0.9"),
-    "x0 nested three deep": lambda b: with_value(b, ("x0",), [[[0.1, 0.9]]]),
-    "empty x0": lambda b: with_value(b, ("x0",), []),
-    "zero-dimensional A": lambda b: with_value(b, ("system", "A"), []),
-    "A of empty rows": lambda b: with_value(b, ("system", "A"), [[]]),
-    "B with no columns": lambda b: with_value(b, ("system", "B"), [[], []]),
-    "asymmetric covariance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[0.01, 0.005], [0.0, 0.01]]),
-    "indefinite covariance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[0.01, 0.1], [0.1, 0.01]]),
-    "negative variance": lambda b: with_value(b, ("system", "disturbance", "cov"), [[-0.01, 0.0], [0.0, 0.01]]),
-    "empty box": lambda b: with_value(b, ("target_set",), {"lower": [0.5, 0.5], "upper": [-0.5, 0.5]}),
-    "empty polytope": lambda b: with_value(b, ("safe_set",), {"H": [[1.0, 0.0], [-1.0, 0.0]], "g": [-1.0, -1.0]}),
-    "polytope without rows": lambda b: with_value(b, ("safe_set",), {"H": [], "g": []}),
-    "horizon 0": lambda b: with_value(b, ("horizon",), 0),
-    "negative horizon": lambda b: with_value(b, ("horizon",), -3),
-    "huge horizon": lambda b: with_value(b, ("horizon",), 10**12),
-    "fractional horizon": lambda b: with_value(b, ("horizon",), 2.5),
-    "unknown method": lambda b: with_value(b, ("method",), "magic"),
-    "unknown field": lambda b: with_value(b, ("surprise",), 1),
-    "system missing": lambda b: {k: v for k, v in b.items() if k != "system"},
-    "a list instead of an object": lambda b: [b],
-    "confidence 1": lambda b: with_value(b, ("options",), {"confidence": 1.0}),
-    "time limit huge": lambda b: with_value(b, ("options",), {"time_limit_s": 1e9}),
-}
 
 
 @pytest.mark.parametrize("case", list(STRUCTURAL))
@@ -166,10 +128,7 @@ def _results(api: TestClient, body: dict) -> list[dict[str, Any]]:
 
 def _mc(body: dict, res: dict, samples: int = 200_000) -> tuple[float, float]:
     """Plain Monte Carlo written in the tests (not the engine's) of the returned plan."""
-    payload = copy.deepcopy(body)
-    payload.setdefault("options", {})
-    q = build(payload)
-    return brute_monte_carlo(q.problem, np.asarray(res["x0"]), np.asarray(res["input_sequence"]), samples, 1)
+    return brute_monte_carlo(build_problem(body), np.asarray(res["x0"]), np.asarray(res["input_sequence"]), samples, 1)
 
 
 def _honest(body: dict, res: dict) -> None:

@@ -23,11 +23,11 @@ from service.app import create_app
 from service.jobs import JobStore
 from service.models import Options as OptionsModel
 from service.settings import Settings
-from tests.service_support import InlineExecutor, di_request, free_port
-from worker import entry
+from service.testing.servers import InlineExecutor, di_request, free_port
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import Options, TimeLimitExceeded
 from worker.execution import QueueFull, TaskTimeout, WorkerDied
+from worker.tasks.query import plain
 
 
 def _app(tmp_path: Path, outcome: Any = None, **settings: Any) -> TestClient:
@@ -86,7 +86,7 @@ def test_batch_and_tube_form(client: TestClient) -> None:
 
 
 def test_plain_results_never_carry_nan_or_infinity() -> None:
-    out = entry.plain({"a": float("nan"), "b": [np.inf, np.float64(1.5)], "c": np.array([[1, 2]]),
+    out = plain({"a": float("nan"), "b": [np.inf, np.float64(1.5)], "c": np.array([[1, 2]]),
                        "d": np.bool_(True), "e": (np.int64(3), -math.inf)})
     assert out == {"a": None, "b": [None, 1.5], "c": [[1, 2]], "d": True, "e": [3, None]}
     assert json.dumps(out, allow_nan=False)

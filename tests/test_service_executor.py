@@ -12,9 +12,10 @@ from concurrent.futures import CancelledError
 import pytest
 
 from service.models import UnderapproxRequest
-from tests.service_support import X40, timed_request
-from worker import entry
+from service.testing.servers import X40, timed_request
 from worker.execution import PoolExecutor, QueueFull, Task, TaskTimeout, WorkerDied, ping
+from worker.tasks import query
+from worker.tasks.payloads import Query
 
 
 @pytest.fixture(scope="module")
@@ -77,14 +78,14 @@ def test_bounded_queue_and_cancellation(executor: PoolExecutor) -> None:
 
 
 def test_progress_and_start_are_relayed(executor: PoolExecutor) -> None:
-    payload = UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump()
+    payload = Query.from_body(UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump())
     seen: list[tuple[str, float]] = []
-    task = executor.submit(entry.run, payload, on_start=lambda pid: seen.append(("start", pid)),
+    task = executor.submit(query.solve_query, payload, on_start=lambda pid: seen.append(("start", pid)),
                            on_progress=lambda f: seen.append(("progress", f)))
     out = task.future.result(timeout=60)
-    assert len(out["response"]["results"]) == 2
+    assert len(out.body["results"]) == 2
     # events travel apart from the result: the last one may arrive after it and is then dropped
-    assert seen[0] == ("start", out["worker"]["pid"])
+    assert seen[0] == ("start", out.worker.pid)
     assert ("progress", 0.5) in seen
     assert all(kind == "progress" and f in (0.5, 1.0) for kind, f in seen[1:])
     assert executor.task_pid(task.id) is None       # forgotten once the task is done

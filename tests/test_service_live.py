@@ -23,7 +23,7 @@ from service.client import (
     OverloadedError,
     UnauthorizedError,
 )
-from tests.service_support import N40, X40, LiveServer, di_request, timed_request
+from service.testing.servers import N40, X40, LiveServer, di_request, timed_request
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from service.client import Client
-from tests.service_support import ServerProcess, di_request, timed_request
+from service.testing.servers import ServerProcess, di_request, timed_request
 
 
 def _wait_running(client: Client, job_id: str) -> None:

@@ -6,6 +6,7 @@ In-process (the app with an inline executor): validation happens before any work
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -18,7 +19,7 @@ from fastapi.testclient import TestClient
 from service import models
 from service.app import create_app
 from service.settings import Settings
-from tests.service_support import DI, InlineExecutor, di_request, with_value
+from service.testing.servers import DI, InlineExecutor, di_request, with_value
 from worker.engine.methods import REGISTRY
 
 
@@ -228,8 +229,9 @@ def test_a_valid_request_reaches_the_executor_as_plain_data(tmp_path: Path) -> N
         assert c.post("/v1/underapprox", json=body).status_code == 200
     payload, timeout = ex.submitted[0]
     assert timeout == pytest.approx(10.0)          # time limit + grace: the hard per-task timeout
-    assert payload["system"]["A"] == [[1.0, 0.1], [0.0, 1.0]]
-    assert json.loads(json.dumps(payload)) == payload   # plain JSON-able data only
+    assert payload.problem["system"]["A"] == [[1.0, 0.1], [0.0, 1.0]]
+    plain = dataclasses.asdict(payload)
+    assert json.loads(json.dumps(plain)) == plain   # plain JSON-able data only
 
 
 _DRAWS = np.round(0.1 * np.random.default_rng(7).standard_normal((2000, 2)), 4).tolist()   # 150 held out

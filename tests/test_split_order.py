@@ -19,8 +19,8 @@ import pytest
 from service import fanout
 from service.models import UnderapproxRequest
 from service.settings import Settings
+from service.testing.servers import di_request
 from service.validation import prepare
-from tests.service_support import di_request
 from worker import solve
 from worker.engine.model.reference import double_integrator
 from worker.execution import Task
@@ -59,8 +59,8 @@ def test_split_batch_results_follow_the_request_not_the_completion_order(workers
     payload = prepare(UnderapproxRequest.model_validate({**di_request("chance"), "x0": X}), Settings())
     composite = fanout.split_batch(ReverseBackend(workers), 1.0, payload, "batch")
     merged = composite.future.result(timeout=60)
-    results = merged["response"]["results"]
+    results = merged.body["results"]
     assert [r["x0"] for r in results] == X
-    assert merged["worker"]["parts"] == workers
+    assert merged.worker.parts == workers
     alone = solve(double_integrator(), np.array(X[::9]), "chance").results     # Boole's bound: deterministic
     assert [r["lower_bound"] for r in results[::9]] == pytest.approx([a.lower_bound for a in alone], abs=1e-12)

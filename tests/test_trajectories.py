@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.client import Client
 from service.settings import Settings
-from tests.service_support import DI, InlineExecutor, LiveServer
+from service.testing.servers import DI, InlineExecutor, LiveServer
 from worker.engine.estimators.montecarlo import monte_carlo
 from worker.engine.model.reference import X1, double_integrator
 from worker.engine.solvers.affine import Policy, closed_loop_monte_carlo, open_loop

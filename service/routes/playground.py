@@ -3,7 +3,7 @@
 The page and its script and style are files of this package (:data:`STATIC`), served under
 :data:`ASSETS`: no CDN, so it works offline.
 ``/playground/examples`` gives the reference problems as request bodies, built once by a worker
-(:func:`worker.playground_tasks.examples`) and kept.
+(:func:`worker.tasks.playground.examples`) and kept.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from worker import playground_tasks
 from worker.execution import QueueFull
+from worker.tasks import playground
 
 from ..deps import ComputeDep
 from ..errors import ApiError
@@ -41,7 +41,7 @@ async def examples(request: Request, compute: ComputeDep) -> Response:
     body: bytes | None = getattr(request.app.state, "playground_examples", None)
     if body is None:
         try:
-            task = compute.executor.submit(playground_tasks.examples, None, timeout=_EXAMPLES_TIMEOUT_S)
+            task = compute.executor.submit(playground.examples, None, timeout=_EXAMPLES_TIMEOUT_S)
         except QueueFull:
             raise ApiError(503, "queue_full", "the queue is full; retry later",
                            headers={"Retry-After": str(compute.settings.retry_after_s)}) from None

@@ -6,6 +6,8 @@ from typing import Any
 
 from fastapi import APIRouter, Request, Response
 
+from worker.tasks.payloads import Query, Reach, Trajectories
+
 from ..compute import Compute
 from ..deps import ComputeDep, OffloadDep
 from ..errors import ERROR_RESPONSES
@@ -35,10 +37,10 @@ async def _solve_now(body: UnderapproxRequest, compute: Compute, offload: Offloa
     return await offload.run_for(answer_size(size, payload), json_response, result)
 
 
-def answer_size(body_size: int, payload: dict[str, Any]) -> int:
+def answer_size(body_size: int, payload: Query | Reach | Trajectories) -> int:
     """What rendering the answer costs, in body-size terms: as the body, unless a DP value function
     (up to max_result_mb) comes back."""
-    return 1 << 62 if payload.get("options", {}).get("return_value_function") else body_size
+    return 1 << 62 if payload.options.get("return_value_function") else body_size
 
 
 async def disconnected(request: Request) -> None:

@@ -15,14 +15,16 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from service.app import create_app
 from service.server import Server, config
 from service.settings import Settings
+from worker.engine.methods import DEFAULT
 from worker.engine.model.reference import X1, as_request, chain_problem, double_integrator
 from worker.execution import QueueFull, Task
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 DI = as_request(double_integrator(), X1)
 """The reference double integrator (:mod:`worker.engine.model.reference`) from x1 = (0.1, 0.9), as a request body."""
@@ -53,7 +55,7 @@ X40_SLOW = [2.5] * N40    # W* ~ 0.9836 with a nonzero standard error: certifica
 
 def timed_request(seconds: float, x0: list[float] | None = None) -> dict[str, Any]:
     """An FTBU request on the n = 40 chain that keeps certifying until its time limit, ``seconds``."""
-    return as_request(chain_problem(N40, 10.0, 8.0), X40_SLOW if x0 is None else x0, method="ftbu",
+    return as_request(chain_problem(N40, 10.0, 8.0), X40_SLOW if x0 is None else x0, method=DEFAULT,
                       options={"time_limit_s": seconds, "tolerance": 1e-5, "max_points": 1 << 20})
 
 
@@ -67,7 +69,7 @@ class InlineExecutor:
     workers = 1
     capacity = 4
 
-    def __init__(self, outcome: Callable[[Callable, Any], Any] | None = None) -> None:
+    def __init__(self, outcome: Callable[[Callable[..., Any], Any], Any] | None = None) -> None:
         self.outcome = outcome or (lambda fn, payload: fn(payload))
         self.submitted: list[tuple[Any, float | None]] = []
         self.running = False
@@ -87,8 +89,8 @@ class InlineExecutor:
     def task_pid(self, task_id: str) -> int | None:
         return None
 
-    def submit(self, fn: Callable, payload: Any, *, timeout: float | None = None, task_id: str | None = None,
-               on_start: Callable | None = None, on_progress: Callable | None = None) -> Task:
+    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None, task_id: str | None = None,
+               on_start: Callable[..., Any] | None = None, on_progress: Callable[..., Any] | None = None) -> Task:
         task = Task(task_id or "inline")
         self.submitted.append((payload, timeout))
         try:
@@ -105,7 +107,7 @@ class InlineExecutor:
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
 
 
 class LiveServer:
@@ -146,7 +148,7 @@ class ServerProcess:
         self.url = f"http://127.0.0.1:{self.port}"
         self.cmd = [sys.executable, "-m", "service", "--port", str(self.port), "--data-dir", str(data_dir), *args]
         self.log = data_dir / f"server-{self.port}.log"
-        self.proc: subprocess.Popen | None = None
+        self.proc: subprocess.Popen[bytes] | None = None
 
     def __enter__(self) -> ServerProcess:
         self.log.parent.mkdir(parents=True, exist_ok=True)
@@ -186,3 +188,48 @@ class ServerProcess:
             except ProcessLookupError:
                 pass
 
+
+def big_system(n: int, m: int, horizon: int) -> dict[str, Any]:
+    """A random stable-ish n-state, m-input system with box sets (the size of the issue's examples)."""
+    rng = np.random.default_rng(0)
+    A = 0.9 * np.eye(n) + 0.01 * rng.standard_normal((n, n))
+    return {"system": {"A": A.round(4).tolist(), "B": (0.1 * rng.standard_normal((n, m))).round(4).tolist(),
+                       "disturbance": {"type": "gaussian", "mean": [0.0] * n, "cov": (0.01 * np.eye(n)).tolist()}},
+            "horizon": horizon, "input_set": {"lower": [-1.0] * m, "upper": [1.0] * m},
+            "safe_set": {"lower": [-10.0] * n, "upper": [10.0] * n},
+            "target_set": {"lower": [-5.0] * n, "upper": [5.0] * n}, "x0": [0.0] * n, "method": DEFAULT}
+
+
+def healthz_worst(url: str, busy: Callable[[], Any], probes: float = 3.0) -> tuple[float, list[Any]]:
+    """Worst /healthz latency (s) while ``busy`` runs three times at once in threads; their results."""
+    out: list[Any] = []
+    threads = [threading.Thread(target=lambda: out.append(busy())) for _ in range(3)]
+    for t in threads:
+        t.start()
+    worst, end = 0.0, time.monotonic() + probes
+    with httpx.Client(base_url=url, timeout=30) as probe:
+        while time.monotonic() < end and any(t.is_alive() for t in threads) or worst == 0.0:
+            t0 = time.monotonic()
+            assert probe.get("/healthz").status_code == 200
+            worst = max(worst, time.monotonic() - t0)
+            time.sleep(0.05)
+    for t in threads:
+        t.join()
+    return worst, out
+
+
+class LimitedServer(ServerProcess):
+    """``python -m service`` with a low open-file limit (as a small container has)."""
+
+    def __init__(self, data_dir: Path, nofile: int, *args: str, env: dict[str, str] | None = None) -> None:
+        super().__init__(data_dir, *args, env=env)
+        self.cmd = ["prlimit", f"--nofile={nofile}:{nofile}", *self.cmd]
+
+
+def wait_for(cond: Callable[[], bool], seconds: float) -> float:
+    """Poll ``cond`` every 50 ms until it holds (failing past ``seconds``); the seconds it took."""
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < seconds, "condition not reached"
+        time.sleep(0.05)
+    return time.monotonic() - t0

@@ -26,6 +26,7 @@ import numpy as np
 from scipy import stats
 
 from worker import Box, Gaussian, Laplace, Polytope, Problem, StudentT, System, Uniform
+from worker.engine.methods import DEFAULT
 
 __all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "belief_probability",
            "Decoupled"]
@@ -332,7 +333,7 @@ class Coverage:
 
 
 def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | None, confidence: float, seeds: int,
-             method: str = "ftbu", options: dict[str, float] | None = None) -> Coverage:
+             method: str = DEFAULT, options: dict[str, float] | None = None) -> Coverage:
     """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds; a
     :class:`GaussianStart` asks with a belief and compares with :meth:`Decoupled.belief_truth`."""
     import time
