@@ -4,11 +4,15 @@ The numbers are recomputed here from what the result reports (estimate, samples,
 with scipy, not taken from the engine: the saturated loop's bound is the exact Clopper-Pearson
 bound of its hit count, the joint event's the RQMC margin of docs/certificates.md.  When both
 certificates run, each must be at confidence 1 - (1 - c)/2 (so that the larger of the two holds
-at c); when one runs, at c.  A spy on the closed-loop simulations shows that the
-saturated certificate's normals are fresh: none was simulated before (search, validation).
+at c); when one runs, at c.  Spies on both certificate functions record the confidence each is
+asked for, so the one not reported is checked too.  A spy on the closed-loop simulations shows
+that the saturated certificate's normals are fresh: none was simulated before (search, validation).
 """
 
 from __future__ import annotations
+
+import inspect
+from typing import Any
 
 import numpy as np
 import pytest
@@ -57,6 +61,32 @@ def test_each_certificate_gets_its_share_of_the_risk(u_max: float) -> None:
     assert both == (2 if u_max == 5.0 else 0)
 
 
+@pytest.mark.parametrize("u_max", [5.0, 0.5])
+def test_the_confidence_each_certificate_is_computed_at(monkeypatch: pytest.MonkeyPatch, u_max: float) -> None:
+    """Both certificates, not only the one reported: spies on the joint-event bound and the
+    Clopper-Pearson bound record the confidence each was asked for."""
+    asked: dict[str, list[float]] = {"joint": [], "saturated_mc": []}
+    joint, cp = affine.joint_bound, affine.clopper_pearson_lower
+
+    def spy_joint(*args: Any, **kwargs: Any) -> Any:
+        asked["joint"].append(inspect.signature(joint).bind(*args, **kwargs).arguments["options"].confidence)
+        return joint(*args, **kwargs)
+
+    def spy_cp(*args: Any, **kwargs: Any) -> Any:
+        asked["saturated_mc"].append(inspect.signature(cp).bind(*args, **kwargs).arguments["confidence"])
+        return cp(*args, **kwargs)
+    monkeypatch.setattr(affine, "joint_bound", spy_joint)
+    monkeypatch.setattr(affine, "clopper_pearson_lower", spy_cp)
+    res = solve(closed_loop_problem(u_max), X0, "affine", Options(seed=1, confidence=0.9, tolerance=0.01,
+                                                                  time_limit_s=30.0)).results[0]
+    assert np.any(res.policy["feedback"])
+    if u_max == 5.0:         # both run: the union bound gives each half the risk
+        assert asked["joint"] == [pytest.approx(0.95, abs=1e-15)]
+        assert asked["saturated_mc"] == [pytest.approx(0.95, abs=1e-15)]
+    else:                    # the saturated loop's alone: the whole risk
+        assert asked["joint"] == [] and asked["saturated_mc"] == [pytest.approx(0.9, abs=1e-15)]
+
+
 def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
     """The trajectories behind the returned estimate were simulated for it alone: the last
     simulations, n trajectories in all, whose normals appear in no earlier simulation of the solve
@@ -64,8 +94,9 @@ def test_saturated_certificate_draws_fresh_trajectories(monkeypatch: pytest.Monk
     simulated: list[tuple[np.ndarray, int]] = []
     real = affine.hits
 
-    def spy(loop, x0, offsets, feedback, Z):  # type: ignore[no-untyped-def]
-        out = real(loop, x0, offsets, feedback, Z)
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        out = real(*args, **kwargs)
+        Z = inspect.signature(real).bind(*args, **kwargs).arguments["Z"]
         simulated.append((np.array(Z, copy=True), int(out[0].sum())))    # copied: buffers are reused
         return out
     monkeypatch.setattr(affine, "hits", spy)
