@@ -419,11 +419,12 @@ def affine_coverage(u_max: float, confidence: float, seeds: int) -> Coverage:
     import time
 
     from worker import Options, solve
+    from worker.engine.methods.affine import METHOD
     problem = closed_loop_problem(u_max)
     violations, close, times, sources = 0, 0, [], set()
     for s in range(seeds):
         t0 = time.perf_counter()
-        r = solve(problem, [LOOP_X0], "affine", Options(seed=s, confidence=confidence, tolerance=0.01)).results[0]
+        r = solve(problem, [LOOP_X0], METHOD.name, Options(seed=s, confidence=confidence, tolerance=0.01)).results[0]
         times.append(time.perf_counter() - t0)
         assert r.policy is not None
         truth = closed_loop_1d(np.array(r.policy["offsets"]), np.array(r.policy["feedback"]), u_max=u_max)
@@ -459,10 +460,11 @@ def reach_coverage(case: Decoupled, threshold: float, directions: int, confidenc
     from worker.engine import reach
     problem = case.problem()
     bad_sets = bad_vertices = total = close = 0
-    times, sources = [], set()
+    times: list[float] = []
+    sources: set[str] = set()
     for s in range(seeds):
         t0 = time.perf_counter()
-        rs = reach.reach_set(problem, threshold, directions=directions, method="ftbu",
+        rs = reach.reach_set(problem, threshold, directions=directions, method=DEFAULT,
                              options=Options(seed=s, confidence=confidence, tolerance=5e-3))
         times.append(time.perf_counter() - t0)
         truths = [case.truth(v.x0, v.input_sequence) for v in rs.vertices]
