@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tests import exact
 from worker import Options
 from worker.engine import reach
+from worker.testing import exact
 
 CASE = exact.reach_case()
 K = 4
