@@ -112,6 +112,51 @@ def test_returned_policy_recertified() -> None:
     assert again.lower_bound <= again.mc_estimate + 4 * again.mc_std_error
 
 
+def _pull(H: np.ndarray, g: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The radial pull of rows v toward the centre c into H u <= g (written here from docs/affine.md)."""
+    t = np.max((v - c) @ H.T / (g - H @ c), axis=1, keepdims=True)
+    u = np.where(t > 1.0, c + (v - c) / np.maximum(t, 1.0) * (1.0 - 1e-12), v)
+    return np.where(np.all(u @ H.T <= g, axis=1, keepdims=True), u, c)
+
+
+def test_tracking_with_a_polytope_input_set() -> None:
+    """A triangle of inputs (saturation: the pull toward its Chebyshev centre), time-varying gains:
+    the bound against a Monte Carlo with its own pull and its own centre (a linear program here)."""
+    from scipy.optimize import linprog
+
+    from worker import Polytope
+    A = np.array([[1.0, 0.2], [-0.1, 0.95]])
+    B = np.array([[0.1, 0.0], [0.05, 0.1]])
+    H = np.array([[1.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    g = np.array([0.6, 0.5, 0.5])
+    system = System(A, B, Gaussian(np.zeros(2), np.array([[0.004, 0.001], [0.001, 0.003]])))
+    N = 6
+    problem = Problem.reach_avoid(system, N, Polytope(H, g), Box([-1.0, -1.0], [1.0, 1.0]),
+                                  Box([-0.3, -0.3], [0.3, 0.3]))
+    x0 = np.array([0.6, -0.4])
+    rng = np.random.default_rng(4)
+    tr = Tracking(rng.uniform(-0.3, 0.2, (N, 2)), np.linspace(x0, [0.0, 0.0], N),
+                  -np.array([[[1.5, 0.3], [0.2, 1.2]]] * N) * rng.uniform(0.8, 1.5, (N, 1, 1)))
+    res = solve(problem, x0, "affine", Options(), policy=tr).results[0]
+    lp = linprog(np.r_[0.0, 0.0, -1.0], A_ub=np.c_[H, np.linalg.norm(H, axis=1)], b_ub=g,
+                 bounds=[(None, None)] * 2 + [(0, None)], method="highs")
+    c = lp.x[:2]
+    root = np.linalg.cholesky(system.disturbance.cov)
+    runs, hits, sat = 400_000, 0, 0.0
+    x = np.tile(x0, (runs, 1))
+    ok = np.ones(runs, bool)
+    for k in range(N):
+        v = tr.u_ref[k] + (x - tr.x_ref[k]) @ tr.gain[k].T
+        u = _pull(H, g, c, v)
+        sat += np.mean(np.any(u != v, axis=1))
+        x = x @ A.T + u @ B.T + rng.standard_normal((runs, 2)) @ root.T
+        ok &= np.all(np.abs(x) <= (1.0 if k < N - 1 else 0.3), axis=1)
+    hits = int(ok.sum())
+    p, se = hits / runs, np.sqrt(hits / runs * (1 - hits / runs) / runs)
+    assert sat > 0.05 and 0.05 < p < 0.95   # the pull acts (this is not the linear loop); p is informative
+    assert p - 0.01 <= res.lower_bound <= p + 4 * se, (res.lower_bound, p, se, res.bound_source)
+
+
 def test_given_policy_is_checked() -> None:
     problem = double_integrator()
     N, n, m = problem.horizon, problem.n, problem.m
