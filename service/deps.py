@@ -16,7 +16,7 @@ from .systems import SystemStore
 __all__ = ["ComputeDep", "JobsDep", "MetricsDep", "OffloadDep", "SystemsDep", "bearer"]
 
 bearer = HTTPBearer(auto_error=False, description="Required when the service runs with a token "
-                    "(`--token` / `REACHAVOID_TOKEN`); off by default.")
+                    "(`--token-file` or `REACHAVOID_TOKEN`); off by default.")
 """Declares bearer auth in the OpenAPI document; the check itself is in :mod:`service.middleware`."""
 
 

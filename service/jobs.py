@@ -44,7 +44,7 @@ from .db import open_db
 from .errors import ApiError
 from .logs import request_id
 
-__all__ = ["JobManager", "JobStore"]
+__all__ = ["JobManager", "JobStore", "iso"]
 
 log = logging.getLogger("reachavoid.jobs")
 
@@ -63,10 +63,13 @@ CREATE TABLE IF NOT EXISTS jobs (
     error       TEXT
 )
 """
+_EVICTED = "CREATE TABLE IF NOT EXISTS evicted (id TEXT PRIMARY KEY, evicted_at REAL NOT NULL)"
+"""Ids of the jobs :meth:`JobStore.prune` deleted and when (as many as jobs are kept, as long), so that a
+404 can say the job existed."""
 _UNFINISHED = "('queued', 'running')"
 
 
-def _iso(t: float | None) -> str | None:
+def iso(t: float | None) -> str | None:
     return None if t is None else datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds")
 
 
@@ -90,6 +93,8 @@ class JobStore:
         self._db = open_db(path)
         self._db.execute(_SCHEMA)
         self._db.execute("CREATE INDEX IF NOT EXISTS jobs_finished ON jobs (finished_at)")
+        self._db.execute(_EVICTED)
+        self._db.execute("CREATE INDEX IF NOT EXISTS evicted_at ON evicted (evicted_at)")
         if "kind" not in {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}:   # a store from before
             self._db.execute("ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'underapprox'")
 
@@ -126,13 +131,30 @@ class JobStore:
 
     def prune(self, older_than_s: float, keep: int) -> int:
         """Delete finished jobs that finished more than ``older_than_s`` ago, and the oldest finished ones
-        beyond ``keep`` jobs in all; how many were deleted."""
-        cur = self._exec(f"DELETE FROM jobs WHERE status NOT IN {_UNFINISHED} AND finished_at < ?",
-                         (time.time() - older_than_s,))
-        deleted = cur.rowcount
-        cur = self._exec(f"DELETE FROM jobs WHERE id IN (SELECT id FROM jobs WHERE status NOT IN {_UNFINISHED} "
-                         f"ORDER BY finished_at LIMIT MAX(0, (SELECT COUNT(*) FROM jobs) - ?))", (keep,))
-        return deleted + cur.rowcount
+        beyond ``keep`` jobs in all (their ids are kept as evicted, as long and as many); how many."""
+        now = time.time()
+        old = f"SELECT id FROM jobs WHERE status NOT IN {_UNFINISHED} AND finished_at < ?"
+        over = (f"SELECT id FROM jobs WHERE status NOT IN {_UNFINISHED} ORDER BY finished_at "
+                f"LIMIT MAX(0, (SELECT COUNT(*) FROM jobs) - ?)")
+        deleted = 0
+        for select, arg in ((old, now - older_than_s), (over, keep)):
+            with self._lock:
+                self._db.execute("BEGIN")
+                try:
+                    self._db.execute(f"INSERT OR REPLACE INTO evicted SELECT id, ? FROM ({select})", (now, arg))
+                    deleted += self._db.execute(f"DELETE FROM jobs WHERE id IN ({select})", (arg,)).rowcount
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+        self._exec("DELETE FROM evicted WHERE evicted_at < ? OR id IN (SELECT id FROM evicted ORDER BY evicted_at "
+                   "DESC LIMIT -1 OFFSET ?)", (now - older_than_s, max(keep, 1)))
+        return deleted
+
+    def evicted_at(self, job_id: str) -> float | None:
+        """When :meth:`prune` deleted the job, if it did (and still remembers)."""
+        row = self._exec("SELECT evicted_at FROM evicted WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else float(row[0])
 
     def count(self) -> int:
         return int(self._exec("SELECT COUNT(*) FROM jobs").fetchone()[0])
@@ -157,8 +179,8 @@ class JobStore:
             return None
         jid, status, progress, method, kind, created, started, finished, result, error = row
         head = json.dumps({"id": jid, "status": status, "progress": progress, "method": method, "kind": kind,
-                           "created_at": _iso(created), "started_at": _iso(started),
-                           "finished_at": _iso(finished)}, separators=(",", ":")).encode()
+                           "created_at": iso(created), "started_at": iso(started),
+                           "finished_at": iso(finished)}, separators=(",", ":")).encode()
         return b"".join((head[:-1], b',"result":', _json(result), b',"error":', _json(error), b"}"))
 
     def close(self) -> None:
@@ -262,6 +284,10 @@ class JobManager:
             self._outcomes[job_id] = {"status": "failed", "error": error, "finished_at": time.time()}
             return True
 
+    def evicted_at(self, job_id: str) -> float | None:
+        """When the job was deleted to keep ``max_jobs`` or ``job_retention_s``, if it was."""
+        return self.store.evicted_at(job_id)
+
     def render(self, job_id: str) -> bytes | None:
         """The job as the API's JSON, or None (an outcome kept in memory overrides the stored row)."""
         body = self.store.render(job_id)
@@ -269,7 +295,7 @@ class JobManager:
         if body is None or kept is None:
             return body
         job = json.loads(body)
-        job.update(status=kept["status"], error=kept["error"], result=None, finished_at=_iso(kept["finished_at"]))
+        job.update(status=kept["status"], error=kept["error"], result=None, finished_at=iso(kept["finished_at"]))
         return json.dumps(job, separators=(",", ":")).encode()
 
     def cancel(self, job_id: str) -> None:

@@ -261,3 +261,35 @@ def test_10_workers_are_warm_when_readyz_says_ready(tmp_path: Path) -> None:
         for method in ("affine", "dp", "ftbu", "chance"):      # two steps: ~1-40 ms warm, 0.2-1.2 s loading kernels
             timing = http.post("/v1/underapprox", json=di_request(method) | {"horizon": 2}).json()["timing"]
             assert timing["precompute_s"] + timing["solve_s"] < 0.12, (method, timing)
+
+
+# --- 11: the smaller ones ---------------------------------------------------------------------------------
+
+
+def test_11_evicted_jobs_long_ids_two_authorization_headers(tmp_path: Path) -> None:
+    with LiveServer(tmp_path, workers=1, max_jobs=2, token="s3cret") as server, \
+            httpx.Client(base_url=server.url, timeout=60, headers={"Authorization": "Bearer s3cret"}) as http:
+        ids = []
+        for i in range(3):
+            ids.append(http.post("/v1/jobs", json=di_request("chance") | {"x0": [0.1, 0.9 - 0.01 * i]}).json()["id"])
+            while http.get(f"/v1/jobs/{ids[-1]}").json()["status"] != "succeeded":
+                time.sleep(0.05)
+        gone = http.get(f"/v1/jobs/{ids[0]}")
+        assert gone.status_code == 404 and "evicted at 20" in gone.json()["message"]
+        assert "evicted" not in http.get("/v1/jobs/" + "0" * 32).json()["message"]
+        long = http.get("/v1/jobs/" + "a" * 7000)
+        assert long.status_code == 404 and len(long.json()["message"]) < 200
+        assert len(http.delete("/v1/systems/" + "b" * 7000).json()["message"]) < 200
+        two = httpx.get(server.url + "/v1/jobs/" + ids[1], headers=[("Authorization", "Bearer wrong"),
+                                                                   ("Authorization", "Bearer s3cret")])
+        assert two.status_code == 400 and "Authorization" in two.json()["message"]
+        scheme = http.get("/openapi.json").json()["components"]["securitySchemes"]["HTTPBearer"]["description"]
+        assert "--token-file" in scheme and "`--token`" not in scheme
+
+
+def test_11_a_threshold_close_to_one_is_reported_as_given(live: httpx.Client) -> None:
+    body = as_request(double_integrator(), [0.0, 0.0], method="chance")
+    del body["x0"]
+    r = live.post("/v1/reach_sets", json=body | {"threshold": 0.9999999, "directions": 4})
+    assert r.status_code == 200 and r.json()["status"] == "empty"
+    assert "< 0.9999999" in r.json()["message"] and "< 1" not in r.json()["message"]

@@ -8,22 +8,29 @@ from fastapi import APIRouter, Response
 
 from ..deps import ComputeDep, JobsDep, OffloadDep
 from ..errors import ERROR_RESPONSES, ApiError
-from ..jobs import JobManager
+from ..jobs import JobManager, iso
 from ..models import ErrorResponse, Job, JobCreated, JobRequest
 from ..offload import JSONBodyRoute
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
 
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id."}}
+    401: ERROR_RESPONSES[401], 404: {"model": ErrorResponse, "description": "No job with this id (the message "
+                                                                      "says when one was evicted)."}}
 
 
 def _job_response(jobs: JobManager, job_id: str, cancel: bool) -> Response:
     """The job as JSON (its stored result decompressed: run it off the loop)."""
+    if len(job_id) > 64:          # ids are 32 hex digits: not looked up, not echoed
+        raise ApiError(404, "not_found", f"no job with this id ({len(job_id)} characters; job ids have 32)")
     if cancel:
         jobs.cancel(job_id)
     body = jobs.render(job_id)
     if body is None:
+        evicted = jobs.evicted_at(job_id)
+        if evicted is not None:
+            raise ApiError(404, "not_found", f"job {job_id!r} was evicted at {iso(evicted)} (finished jobs are "
+                           "kept job_retention_s, at most max_jobs of them)")
         raise ApiError(404, "not_found", f"no job with id {job_id!r}")
     return Response(body, media_type="application/json")
 

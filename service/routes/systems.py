@@ -14,6 +14,11 @@ from ..validation import check_system
 router = APIRouter(prefix="/v1/systems", tags=["systems"], route_class=JSONBodyRoute)
 
 
+def shown(system_id: str) -> str:
+    """The id as a message shows it: quoted, or only its length when it cannot be an id (ids have 28)."""
+    return repr(system_id) if len(system_id) <= 64 else f"with this id ({len(system_id)} characters; ids have 28)"
+
+
 @router.post("", status_code=201, response_model=RegisteredSystem, responses=ERROR_RESPONSES,
              operation_id="register_system", summary="Register a system",
              description="Stores the system (the `system` object of a request) and returns its id, a content "
@@ -41,9 +46,9 @@ async def get_system(system_id: str, systems: SystemsDep, offload: OffloadDep) -
 
 
 def _system_response(systems: SystemStore, system_id: str) -> Response:
-    spec = systems.get(system_id)
+    spec = systems.get(system_id) if len(system_id) <= 64 else None
     if spec is None:
-        raise ApiError(404, "not_found", f"no registered system {system_id!r}")
+        raise ApiError(404, "not_found", f"no registered system {shown(system_id)}")
     return json_response({"id": system_id, "system": spec.model_dump(mode="json")})
 
 
@@ -51,6 +56,6 @@ def _system_response(systems: SystemStore, system_id: str) -> Response:
                responses={401: ERROR_RESPONSES[401],
                           404: {"model": ErrorResponse, "description": "No system with this id."}})
 async def delete_system(system_id: str, systems: SystemsDep, offload: OffloadDep) -> Response:
-    if not await offload.run(systems.delete, system_id):
-        raise ApiError(404, "not_found", f"no registered system {system_id!r}")
+    if len(system_id) > 64 or not await offload.run(systems.delete, system_id):
+        raise ApiError(404, "not_found", f"no registered system {shown(system_id)}")
     return Response(status_code=204)

@@ -511,7 +511,7 @@ def check(problem: Problem, threshold: float, method: str) -> None:
         raise InvalidProblem("system.disturbance", "reach sets need a Gaussian disturbance (the hull is "
                              "certified through the joint log-concavity of the probability)")
     if not 0.0 < threshold < 1.0:
-        raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold:g}")
+        raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold!r}")
     if method not in METHODS:
         raise InvalidProblem("method", f"must be one of {', '.join(METHODS)}")
 
@@ -523,9 +523,17 @@ def empty(problem: Problem, fr: Frame, threshold: float, method: str, options: O
         msg = "the slice E x0 = f does not meet the safe set: no initial state qualifies"
     else:
         msg = (f"no initial state of the slice reaches the threshold: the best certified bound "
-               f"(at the anchor) is {anchor.lower_bound:.4g} < {threshold:g}")
+               f"(at the anchor) is {_below(anchor.lower_bound, threshold)} < {threshold!r}")
     return ReachSet("empty", threshold, options.confidence, method, anchor, [], count, E=fr.E, f=fr.f,
                     message=msg, timing=timing)
+
+
+def _below(bound: float, threshold: float) -> str:
+    """``bound`` with the fewest digits (at least 4) that still tell it from ``threshold``."""
+    for digits in range(4, 18):
+        if f"{bound:.{digits}g}" != f"{threshold:.{digits}g}":
+            return f"{bound:.{digits}g}"
+    return repr(bound)
 
 
 def assemble(fr: Frame, threshold: float, method: str, options: Options, anchor: Anchor,
