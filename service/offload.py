@@ -11,7 +11,8 @@ heavy bodies cannot start unbounded threads.
 
 The body must be JSON (``Content-Type`` absent, ``application/json`` or
 ``application/*+json``; else 415), without duplicate keys (orjson keeps the last
-one silently: the keys are counted in the raw bytes and in the decoded value),
+one silently: the keys are counted in the raw bytes and in the decoded value
+encoded again),
 with integers of at most 4300 digits and nesting at most 1024 deep (orjson's
 limit); each of these is a 422 naming the body.
 """
@@ -148,9 +149,21 @@ def decode(body: bytes) -> Any:
         data = orjson.loads(body)
     except orjson.JSONDecodeError as exc:
         return _decode_slowly(body, exc)
-    if _keys(body) != _keys(orjson.dumps(data)):
+    if _has_duplicates(body, orjson.dumps(data)):
         _decode_slowly(body, None)      # names the key
     return data
+
+
+def _has_duplicates(body: bytes, written: bytes) -> bool:
+    """Whether decoding ``body`` dropped keys, from ``written`` (the decoded value encoded again).
+
+    Without a backslash in the body its strings are written back byte for byte, so the colons
+    (keys' and those inside strings) are as many in both exactly when no key was dropped (with its
+    value): a count at memory speed.  With escapes the keys themselves are counted.
+    """
+    if b"\\" not in body:
+        return body.count(b":") != written.count(b":")
+    return _keys(body) != _keys(written)
 
 
 def _decode_slowly(body: bytes, error: orjson.JSONDecodeError | None) -> Any:
