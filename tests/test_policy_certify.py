@@ -21,9 +21,9 @@ from scipy.stats import norm
 
 from tests.exact import allowed
 from worker import Box, Gaussian, Options, Problem, System, solve
-from worker.engine.methods.affine import Policy, Tracking, draw_normals, given_policy, simulate
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
+from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
 
 
 def _inside(s, x: np.ndarray) -> np.ndarray:
