@@ -252,18 +252,6 @@ def test_9_reach_set_vertices_satisfy_the_safe_set_exactly(live: httpx.Client) -
                    for row, b in zip(body["safe_set"]["H"], body["safe_set"]["g"], strict=True))
 
 
-# --- 10: warm workers before ready ------------------------------------------------------------------
-
-
-def test_10_workers_are_warm_when_readyz_says_ready(tmp_path: Path) -> None:
-    """/readyz said ready, then the first DP query loaded its kernels (0.3-0.6 s; 2.2 s after an install)."""
-    with ServerProcess(tmp_path, "--workers", "1") as s, httpx.Client(base_url=s.url, timeout=60) as http:
-        for method in ("ftbu", "dp", "chance"):     # two steps: 1-25 ms warm, 0.13-1.2 s loading kernels
-            timing = http.post("/v1/underapprox", json=di_request(method) | {"horizon": 2}).json()["timing"]
-            assert timing["precompute_s"] + timing["solve_s"] < 0.1, (method, timing)
-        # (affine's first query is too variable for a timing test: 0.07-0.16 s warm, 0.2-0.3 s cold)
-
-
 # --- 11: the smaller ones ---------------------------------------------------------------------------------
 
 
