@@ -29,13 +29,14 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy.special import ndtri
 
 from ..support.precompute import Precomputed
 from .gaussian import Estimate, PointSet
-from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw
+from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw, truncated_mass
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
-           "estimate_dense"]
+           "weights_grad_kernel", "estimate_dense"]
 
 MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
 _SINGULAR_TOL = 1e-10        # a residual variance (correlation units) below this times the stage: no new variable
@@ -233,9 +234,13 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray,
-                  pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray,
+                        pts: np.ndarray, per_sample: bool) -> tuple[np.ndarray, np.ndarray]:
     """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU.
+
+    ``per_sample``: the gradients as an (M, P) array; otherwise one row, the sum over the samples of
+    w d log w (the gradient of the mean weight times M, all an optimizer needs), skipping samples
+    whose d log w is not finite (a mass that underflowed).
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
     A row whose interval reaches past ``_LOOSE`` on both sides has mass 1 and the untruncated draw
@@ -246,7 +251,7 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
     n = L.shape[0]
     P = G.shape[1]
     out = np.zeros(M)
-    grad = np.zeros((M, P))
+    grad = np.zeros((M if per_sample else 1, P))
     y = np.empty(n)
     dy = np.empty((n, P))
     dacc = np.empty(P)
@@ -298,9 +303,16 @@ def _weights_grad(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: n
             active[na] = k
             na += 1
         out[s] = w
-        if w > 0.0:
+        if w > 0.0 and per_sample:
             for p in range(P):
                 grad[s, p] = dlogw[p]
+        elif w > 0.0:
+            finite = True
+            for p in range(P):
+                finite = finite and math.isfinite(dlogw[p])
+            if finite:
+                for p in range(P):
+                    grad[0, p] += w * dlogw[p]
     return out, grad
 
 
@@ -308,11 +320,14 @@ _BLOCK = 16   # samples advanced together through the rows of L (each row of L r
 
 
 @numba.njit(cache=True, fastmath=FAST)
-def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.ndarray) -> np.ndarray:
-    """The weights of :func:`_weights_grad` without gradients, ``_BLOCK`` samples at a time.
+def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.ndarray,
+             normals: np.ndarray) -> np.ndarray:
+    """The weights of :func:`weights_grad_kernel` without gradients, ``_BLOCK`` samples at a time.
 
     One sample at a time streams all of L (R^2 / 2 numbers) through the cache per sample; a block
-    takes each row of L for all its samples while the row is in the first-level cache.
+    takes each row of L for all its samples while the row is in the first-level cache.  ``normals``
+    are the points' normal quantiles: a row loose on both sides takes its draw from them (no special
+    function at all), and the last row, which no row after it depends on, needs no draw.
     """
     M = pts.shape[0]
     n = L.shape[0]
@@ -340,12 +355,19 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
                 else:
                     a = lo[k] - acc
                     b = hi[k] - acc
-                    z, mass = truncated_draw(a, b, pts[start + s, k])
+                    if a < -_LOOSE and b > _LOOSE:       # mass 1, the untruncated draw
+                        y[s, k] = normals[start + s, k]
+                        alive = True
+                        continue
+                    if k == n - 1:
+                        mass = truncated_mass(a, b)
+                    else:
+                        z, mass = truncated_draw(a, b, pts[start + s, k])
+                        y[s, k] = min(max(z, a), b)
                     if not mass > 0.0:
                         w[s] = 0.0
                         continue
                     w[s] *= mass
-                    y[s, k] = min(max(z, a), b)
                 alive = True
             if not alive:
                 break
@@ -354,21 +376,25 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
     return out
 
 
-def weights(factor: Factor, points: np.ndarray) -> np.ndarray:
-    """Weights (M,) at the factor's own plan."""
-    return _weights(factor.L, factor.lo, factor.hi, factor.rank, np.ascontiguousarray(points))
+def weights(factor: Factor, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """Weights (M,) at the factor's own plan; ``normals``, the points' normal quantiles, save work
+    when given (a cached point set keeps them)."""
+    pts = np.ascontiguousarray(points)
+    return _weights(factor.L, factor.lo, factor.hi, factor.rank, pts,
+                    np.ascontiguousarray(normals) if normals is not None else ndtri(pts))
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
                  points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weights (M,) and d log w / dU (N*m, M) at plan ``U`` in ``factor``'s fixed ordering."""
     lo, hi, G = shifted(pre, factor, U)
-    w, g = _weights_grad(factor.L, lo, hi, factor.rank, np.ascontiguousarray(G), np.ascontiguousarray(points))
+    w, g = weights_grad_kernel(factor.L, lo, hi, factor.rank, np.ascontiguousarray(G), np.ascontiguousarray(points),
+                               True)
     return w, g.T
 
 
 def estimate_dense(factor: Factor, ps: PointSet) -> Estimate:
     """RQMC estimate and standard error over the randomizations for a prioritized factor."""
-    w = weights(factor, ps.points)
+    w = weights(factor, ps.points, ps.normals)
     means = w.reshape(ps.randomizations, -1).mean(axis=1)
     return Estimate(float(means.mean()), float(means.std(ddof=1) / np.sqrt(ps.randomizations)), ps.size)

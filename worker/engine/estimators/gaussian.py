@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtri
 from scipy.stats import qmc
 from scipy.stats import t as student_t
 
@@ -31,26 +32,39 @@ _U_EPS = 1e-15
 
 @dataclass(frozen=True)
 class PointSet:
-    """``R`` randomizations of a scrambled Sobol set, stacked: shape (R * M, D)."""
+    """``R`` randomizations of a scrambled Sobol set, stacked: shape (R * M, D), and the points'
+    standard normal quantiles (the untruncated draws, computed once instead of per use)."""
 
     points: np.ndarray
     randomizations: int
+    normals: np.ndarray
 
     @property
     def size(self) -> int:
         return self.points.shape[0]
 
+    @property
+    def nbytes(self) -> int:
+        return self.points.nbytes + self.normals.nbytes
+
 
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
-    """Independent scrambled Sobol point sets (``per_randomization`` a power of two)."""
+    """Independent scrambled Sobol point sets of ``per_randomization`` points each.
+
+    A size that is not a power of two takes the first points of the next power of two: every
+    scrambled point is still uniform on the cube (the estimate stays unbiased and the randomizations
+    independent), only the balance of the full set is given up.
+    """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
+    full = int(np.ceil(np.log2(max(per_randomization, 1))))
     pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
     for i, child in enumerate(ss.spawn(randomizations)):
         block = pts[i * per_randomization:(i + 1) * per_randomization]
-        block[:] = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child)).random(per_randomization)
+        sobol = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child))
+        block[:] = sobol.random_base2(full)[:per_randomization]
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
-    return PointSet(pts, randomizations)
+    return PointSet(pts, randomizations, ndtri(pts))
 
 
 def genz(pre: Precomputed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,

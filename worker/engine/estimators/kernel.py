@@ -126,12 +126,20 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     """``(z, mass)``: the inverse-CDF draw at ``u`` of a standard normal restricted to ``[a, b]``, and ``P(a < Z < b)``.
 
     Both ends in the upper tail are mirrored into the lower one, where ``ndtr`` keeps its precision.
-    An interval reaching past ``_LOOSE`` on both sides (most safe-set rows of early steps) has the
-    mass 1 in double precision anyway (it is at least 1 - 2e-17, inside the rounding allowance per
-    factor) and the untruncated draw, without the two normal CDFs.
+    An end past ``_LOOSE`` (a tail below 1e-17) is left out when the mass is at least 1/2, so that
+    what is dropped stays below 2e-17 of the mass, inside the rounding allowance per factor: both
+    ends past it (most safe-set rows of early steps) give the mass 1 and the untruncated draw
+    without a normal CDF, one end past it one CDF instead of two.
     """
-    if a < -_LOOSE and b > _LOOSE:
-        return _ndtri(u), 1.0
+    if a < -_LOOSE:
+        if b > _LOOSE:
+            return _ndtri(u), 1.0
+        if b >= 0.0:
+            mass = _ndtr(b)
+            return _ndtri(u * mass), mass
+    elif b > _LOOSE and a <= 0.0:
+        mass = _ndtr(-a)
+        return -_ndtri((1.0 - u) * mass), mass
     if a > 0.0:
         pa = _ndtr(-b)
         mass = _ndtr(-a) - pa
@@ -139,6 +147,21 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     pa = _ndtr(a)
     mass = _ndtr(b) - pa
     return _ndtri(pa + u * mass), mass
+
+
+@numba.njit(cache=True)
+def truncated_mass(a: float, b: float) -> float:
+    """The mass of :func:`truncated_draw` alone (for a variable no later row depends on)."""
+    if a < -_LOOSE:
+        if b > _LOOSE:
+            return 1.0
+        if b >= 0.0:
+            return _ndtr(b)
+    elif b > _LOOSE and a <= 0.0:
+        return _ndtr(-a)
+    if a > 0.0:
+        return _ndtr(-a) - _ndtr(-b)
+    return _ndtr(b) - _ndtr(a)
 
 
 @numba.njit(cache=True, fastmath=FAST)

@@ -30,11 +30,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..estimators.dense import estimate_dense, prioritized, weights_grad
+from ..estimators.dense import estimate_dense, prioritized
 from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
 from ..model.problem import Options, Problem, QueryResult
+from ..model.sets import Box
+from ..optimizers.box import LOG_MEAN_WEIGHT, AffineRows, ascend, evaluate, limits
 from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
 from ..support.batch import run_batch
@@ -74,7 +76,7 @@ class _Points:
         key = ("points", dim, o.seed, o.randomizations, stream, per_randomization)
         seed = np.random.SeedSequence([o.seed, stream, per_randomization])
         ps, _ = CACHE.get_or_build(key, lambda: point_set(dim, per_randomization, o.randomizations, seed),
-                                   lambda p: p.points.nbytes)
+                                   lambda p: p.nbytes)
         return ps
 
 
@@ -130,16 +132,35 @@ def unseen_share(confidence: float, samples: int) -> float:
     return min(1.0, float(-np.log1p(-confidence) / samples))
 
 
-def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, target: float,
-                m0: int, cap: int) -> int:
-    """Smallest power of two M in [m0, cap] whose predicted margin, t * se * (m_pilot / M)^rate plus
-    the unseen share of R M points, meets ``target`` (else ``cap``); comparisons only, no overflow."""
+def _ladder(m0: int, cap: int) -> list[int]:
+    """Final set sizes per randomization, ascending from ``m0`` to ``cap`` (powers of two) in quarter
+    steps between powers of two: a set is at most 1.25x the smallest that meets the target, not 2x."""
+    sizes = {cap}
     M = m0
-    value = min(max(pilot.value, 0.0), 1.0)
-    while M < cap and tq * pilot.std_error * (m_pilot / M) ** rate + value * unseen_share(
-            options.confidence, M * options.randomizations) > target:
+    while M < cap:
+        sizes.update(M * (4 + j) // 4 for j in range(4))
         M *= 2
-    return M
+    return sorted(sizes)
+
+
+def _largest(ladder: list[int], room: float) -> int:
+    """The largest size on the ladder at most ``room``, never below its first (the small pilot's size,
+    since the t margin assumes roughly normal means)."""
+    fitting = [M for M in ladder if M <= room]
+    return fitting[-1] if fitting else ladder[0]
+
+
+def _margin(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, M: int) -> float:
+    """The margin predicted for M points per randomization: t * se * (m_pilot / M)^rate plus the unseen share."""
+    value = min(max(pilot.value, 0.0), 1.0)
+    return tq * pilot.std_error * (m_pilot / M) ** rate + value * unseen_share(options.confidence,
+                                                                                M * options.randomizations)
+
+
+def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, target: float,
+                ladder: list[int]) -> int:
+    """The smallest size on the ladder whose predicted margin meets ``target`` (else the largest)."""
+    return next((M for M in ladder if _margin(pilot, m_pilot, rate, tq, options, M) <= target), ladder[-1])
 
 
 def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
@@ -152,7 +173,7 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
     """
     tq = t_quantile(options.confidence, options.randomizations)
     m0 = _pow2(options.min_points)
-    cap = max(m0, _pow2(options.max_points))
+    ladder = _ladder(m0, max(m0, _pow2(options.max_points)))
     target = _SIZE_SAFETY * options.tolerance
     # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
     # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
@@ -162,22 +183,24 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
     first_s = time.perf_counter() - t0
     per_point = first_s / pilot.samples
     rate = 0.5                                              # the slowest plausible rate (plain Monte Carlo)
-    need = _final_size(pilot, m0, rate, tq, options, target, m0, cap)
+    need = _final_size(pilot, m0, rate, tq, options, target, ladder)
+    # measuring the rate (a second pilot of 4 m0) pays only when the fastest plausible rate would
+    # save more than that pilot costs
     if (pilot.std_error > 0.0 and need > _MEASURE_RATE_ABOVE * m0
-            and time.perf_counter() + 4.0 * first_s < deadline):   # worth measuring the rate
+            and need - _final_size(pilot, m0, _MAX_RATE, tq, options, target, ladder) > 4 * m0
+            and time.perf_counter() + 4.0 * first_s < deadline):
         small = pilot
         pilot, m_pilot = est(_PILOT2_STREAM, 4 * m0), 4 * m0
         rate = _MAX_RATE if pilot.std_error == 0.0 else float(
             np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
-        need = _final_size(pilot, m_pilot, rate, tq, options, target, m0, cap)
+        need = _final_size(pilot, m_pilot, rate, tq, options, target, ladder)
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, None
 
     def fits(per_point: float) -> int:
-        """The largest power of two per randomization that fits in the time left at ``per_point`` seconds
-        a point, never below the small pilot's size (the t margin assumes roughly normal means)."""
-        budget = max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9) / options.randomizations
-        return max(m0, _pow2(budget) // 2)
+        """The largest size that fits in the time left at ``per_point`` seconds a point."""
+        return _largest(ladder, max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9)
+                        / options.randomizations)
     by_time = fits(per_point)
     if by_time < need:
         # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
@@ -187,21 +210,25 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
         by_time = fits(min(per_point, (time.perf_counter() - t1) / (m0 * options.randomizations)))
     # and within the worker's memory budget (what the precomputation and its derived data leave)
     room = options.memory_mb * 2**20 - reserved_bytes
-    by_memory = max(m0, _pow2(room / point_set_bytes(factors, 1, options.randomizations) + 1) // 2)
+    by_memory = _largest(ladder, room / point_set_bytes(factors, 1, options.randomizations))
     size = min(need, by_time, by_memory)
     limit = None
     if size < need:
         limit = "time_limit" if by_time <= by_memory else "memory"
-    elif need == cap and _final_size(pilot, m_pilot, rate, tq, options, target, m0, 2 * cap) > cap:
+    elif need == ladder[-1] and _margin(pilot, m_pilot, rate, tq, options, need) > target:
         limit = "max_points"
     final = est(_FINAL_STREAM, size)
     margin = tq * final.std_error + final.value * unseen_share(options.confidence, final.samples) + rounding
     return final, max(0.0, final.value - margin), limit
 
 
+Objective = Callable[[np.ndarray], tuple[float, np.ndarray]]
+
+
 def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options,
-               points: _Points) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
-    """log of the fixed-sample estimate and its exact gradient, as a function of the plan.
+               points: _Points) -> tuple[Objective, AffineRows | None]:
+    """log of the fixed-sample estimate and its exact gradient, as a function of the plan; and the same
+    objective in the compiled ascent's form when it is the prioritized one.
 
     The prioritized recursion in the ordering chosen at ``U`` (a fixed ordering keeps it
     smooth in the plan; its variance is far lower, so fewer points do), else the
@@ -210,19 +237,15 @@ def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options
     factor = prioritized(pre, x0, U)
     if factor is not None:
         ps = points.get(factor.dims, _OPT_STREAM, _pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
-
-        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return weights_grad(pre, factor, Ux, ps.points)
-    else:
-        ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
-
-        def weights_and_grad(Ux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            w, grad = genz(pre, x0, Ux, ps.points, gradient=True)
-            assert grad is not None
-            return w, grad
+        G = np.ascontiguousarray(-factor.scale[:, None] * pre.rows.U_map[factor.perm])
+        shift = G @ factor.U
+        rows = AffineRows(LOG_MEAN_WEIGHT, factor.lo - shift, factor.hi - shift, G, factor.L, factor.rank, ps.points)
+        return (lambda Ux: evaluate(rows, Ux)), rows
+    ps = points.get(pre.dim, _OPT_STREAM, _pow2(options.optimizer_points))
 
     def objective(Ux: np.ndarray) -> tuple[float, np.ndarray]:
-        w, dlogw = weights_and_grad(Ux)
+        w, dlogw = genz(pre, x0, Ux, ps.points, gradient=True)
+        assert dlogw is not None
         total = w.sum()
         if total <= 0.0:
             return -1e300, np.zeros(Ux.size)
@@ -230,7 +253,7 @@ def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options
         used = (w > 0.0) & np.isfinite(dlogw).all(axis=0)
         return float(np.log(total / w.size)), (dlogw[:, used] @ w[used]) / total
 
-    return objective
+    return objective, None
 
 
 def _infeasible(x0: np.ndarray, U: np.ndarray) -> QueryResult:
@@ -276,16 +299,18 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, method: str, option
                 starts.append(lp[0])
         # the better start by the fixed-sample objective, each in the ordering chosen at it
         candidates = [(_surrogate(pre, x0, start, options, points), start) for start in starts]
-        objective, U0 = candidates[0] if len(candidates) == 1 else max(candidates, key=lambda c: c[0](c[1])[0])
+        (objective, rows), U0 = candidates[0] if len(candidates) == 1 else max(
+            candidates, key=lambda c: c[0][0](c[1])[0])
         remaining = deadline - time.perf_counter()
         opt_deadline = time.perf_counter() + (1.0 - _CERTIFY_SHARE) * remaining
-
-        def negligible(log_p: float, gain: float) -> bool:
-            # a gain in log p that moves p by less than a fraction of the tolerance is invisible to the
-            # certificate (whose margin is sized to the tolerance): stop there, not at scipy's ftol
-            return bool(np.exp(log_p) * np.expm1(gain) <= _NEGLIGIBLE * options.tolerance)
-
-        out = maximize(problem, objective, U0, options.max_iterations, opt_deadline, negligible=negligible)
+        # a gain in log p that moves p by less than a fraction of the tolerance is invisible to the
+        # certificate (whose margin is sized to the tolerance): stop there, not at scipy's ftol
+        allowed = _NEGLIGIBLE * options.tolerance
+        if rows is not None and isinstance(problem.input_set, Box):
+            out = ascend(rows, U0, *limits(problem), options.max_iterations, opt_deadline, allowed, True)
+        else:
+            out = maximize(problem, objective, U0, options.max_iterations, opt_deadline,
+                           negligible=lambda log_p, gain: bool(np.exp(log_p) * np.expm1(gain) <= allowed))
         U, timed_out = out.U, out.timed_out
         iterations += max(out.iterations, 0)
         converged = converged and out.converged

@@ -19,14 +19,17 @@ from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
 from ..model.problem import Problem
-from ..model.sets import Polytope
+from ..model.sets import Box, Polytope
 from ..support.precompute import Precomputed
+from .box import LOG_PRODUCT, VIOLATION_SUM, AffineRows, ascend
 from .inputs import Outcome, box_bounds, interior_point, make_feasible, maximize
 
 __all__ = ["boole_bound", "maximize_boole", "max_margin_plan"]
 
 _SMOOTH_STD = 1e-9   # stand-in for a zero std while optimizing (the bound itself uses the exact indicator)
 _MAX_MARGIN = 40.0   # normalized margins beyond this change nothing in double precision (Phi(-40) ~ 4e-350)
+_PRODUCT_TOL = 1e-6  # the first stage only starts the second: its log-product to this (the gap bounds the rest)
+_SUM_TOL = 1e-7      # the second stage to this in probability (below any tolerance, which is at least 1e-5)
 
 
 def _margins(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -73,18 +76,41 @@ def _objective(pre: Precomputed, x0: np.ndarray, U: np.ndarray, log_product: boo
     return value, dcm @ r.U_map
 
 
+def _standardized(pre: Precomputed) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's standard deviation (zeros smoothed) and -U_map / std: the rows in units of their spread."""
+    s = np.maximum(pre.rows.std, _SMOOTH_STD)
+    return s, np.ascontiguousarray(-pre.rows.U_map / s[:, None])
+
+
+def _rows(pre: Precomputed, x0: np.ndarray, kind: int) -> AffineRows:
+    """Boole's objectives in the compiled ascent's form: standardized bounds ``(lo - mean(U)) / s``."""
+    r = pre.rows
+    s, G = pre.derived("chance.standardized", lambda: _standardized(pre))
+    base = r.x0_map @ np.asarray(x0, float) + r.const
+    return AffineRows(kind, (r.lo - base) / s, (r.hi - base) / s, G)
+
+
 def maximize_boole(problem: Problem, pre: Precomputed, x0: np.ndarray, deadline: float,
                    max_iter: int = 200, start: np.ndarray | None = None) -> tuple[Outcome, float]:
     """Inputs maximizing Boole's bound: first the log-product of marginals (always informative
     gradients, log-concave), then Boole's sum itself.  Returns (outcome, bound).
 
-    ``start`` (N x m) warm-starts the ascent (e.g. the plan of a nearby initial state);
+    A box input set takes the compiled ascent (:mod:`worker.engine.optimizers.box`), a polytope
+    SLSQP.  ``start`` (N x m) warm-starts the ascent (e.g. the plan of a nearby initial state);
     the default is the input set's centre."""
     U0 = np.tile(interior_point(problem), (problem.horizon, 1)) if start is None else start
-    first = maximize(problem, lambda U: _objective(pre, x0, U, True), U0, max_iter, deadline)
-    if first.timed_out:
-        return first, boole_bound(pre, x0, first.U)
-    second = maximize(problem, lambda U: _objective(pre, x0, U, False), first.U, max_iter, deadline)
+    s = problem.input_set
+    if isinstance(s, Box):
+        lower, upper = np.tile(s.lower, (problem.horizon, 1)), np.tile(s.upper, (problem.horizon, 1))
+        first = ascend(_rows(pre, x0, LOG_PRODUCT), U0, lower, upper, max_iter, deadline, _PRODUCT_TOL, False)
+        if first.timed_out:
+            return first, boole_bound(pre, x0, first.U)
+        second = ascend(_rows(pre, x0, VIOLATION_SUM), first.U, lower, upper, max_iter, deadline, _SUM_TOL, False)
+    else:
+        first = maximize(problem, lambda U: _objective(pre, x0, U, True), U0, max_iter, deadline)
+        if first.timed_out:
+            return first, boole_bound(pre, x0, first.U)
+        second = maximize(problem, lambda U: _objective(pre, x0, U, False), first.U, max_iter, deadline)
     b1, b2 = boole_bound(pre, x0, first.U), boole_bound(pre, x0, second.U)
     # both 0: the violation sum (> 1) says nothing, the product of marginals still does
     if b2 >= b1 and b2 > 0.0:

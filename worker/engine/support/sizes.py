@@ -69,8 +69,9 @@ def tube_rows(problem: Problem) -> list[int]:
 
 
 def point_set_bytes(dim: int, per_randomization: int, randomizations: int) -> int:
-    """An RQMC point set of ``randomizations`` x ``per_randomization`` points in ``dim`` dimensions."""
-    return FLOAT * max(dim, 1) * per_randomization * randomizations
+    """An RQMC point set of ``randomizations`` x ``per_randomization`` points in ``dim`` dimensions
+    (the points and their normal quantiles)."""
+    return 2 * FLOAT * max(dim, 1) * per_randomization * randomizations
 
 
 def precompute_bytes(problem: Problem) -> int:
