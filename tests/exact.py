@@ -27,7 +27,8 @@ from scipy import stats
 
 from worker import Box, Gaussian, Laplace, Polytope, Problem, StudentT, System, Uniform
 
-__all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "Decoupled"]
+__all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "belief_probability",
+           "Decoupled"]
 
 
 @dataclass(frozen=True)
@@ -174,9 +175,25 @@ def tube_probability(a: float, b: float, x0: float, us: Sequence[float], noise: 
     lo, hi = tube[0]
     cur = _panels(lo, hi, a * x0 + shift + kinks, width, nodes)
     cur = _Panels(cur.edges, cur.nodes, cur.weights, noise.pdf(cur.nodes - a * x0 - shift))
-    for k in range(1, len(tube)):
-        lo, hi = tube[k]
-        shift = b * us[k]
+    return _propagate(cur, a, b, us[1:], noise, tube[1:], nodes, width)
+
+
+def belief_probability(a: float, b: float, mean: float, std: float, initial: tuple[float, float],
+                       us: Sequence[float], noise: Noise, tube: Sequence[tuple[float, float]], nodes: int = 20,
+                       panel: float = 1.0) -> float:
+    """P(x_0 in ``initial`` and x_k in [lo_k, hi_k] for k = 1..N) for x_0 ~ N(mean, std^2) (DESIGN 5e):
+    :func:`tube_probability` started from the Gaussian density restricted to ``initial``."""
+    start = _panels(initial[0], initial[1], np.zeros(0), panel * min(noise.scale, std), nodes)
+    start = _Panels(start.edges, start.nodes, start.weights, stats.norm(mean, std).pdf(start.nodes))
+    return _propagate(start, a, b, us, noise, tube, nodes, panel * noise.scale)
+
+
+def _propagate(cur: _Panels, a: float, b: float, us: Sequence[float], noise: Noise,
+               tube: Sequence[tuple[float, float]], nodes: int, width: float) -> float:
+    """The mass left after moving the density ``cur`` through the steps ``us`` and the sets ``tube``."""
+    kinks = np.asarray(noise.kinks, float)
+    for (lo, hi), u in zip(tube, us, strict=True):
+        shift = b * u
         cuts = (a * cur.edges[:, None] + shift + kinks[None, :]).reshape(-1)
         nxt = _panels(lo, hi, cuts, width, nodes)
         cur = _Panels(nxt.edges, nxt.nodes, nxt.weights, _step(cur, nxt, a, shift, noise, nodes))
@@ -238,6 +255,16 @@ class Decoupled:
             return 0.0
         return float(np.prod([self.coordinate(i, x0, U, nodes, panel) for i in range(self.n)]))
 
+    def belief_truth(self, mean: np.ndarray, std: np.ndarray, U: np.ndarray, nodes: int = 20,
+                     panel: float = 1.0) -> float:
+        """The exact probability of the plan ``U`` from x0 ~ N(mean, diag(std^2)), x0 in the safe box
+        included: a product over coordinates of :func:`belief_probability`."""
+        tube = [tuple(self.safe[i]) for i in range(self.n)]
+        return float(np.prod([belief_probability(
+            float(self.a[i]), float(self.b[i]), float(mean[i]), float(std[i]), tube[i], list(np.asarray(U)[:, i]),
+            self.noises[i], [tube[i]] * (self.horizon - 1) + [tuple(self.target[i])], nodes, panel)
+            for i in range(self.n)]))
+
 
 # --- coverage runs: the catalogue shared by tests/test_coverage.py and bench/certificate_coverage.py ---
 
@@ -249,6 +276,20 @@ def gaussian_case(n: int, std: tuple[float, float], target: float, coupled_row: 
                      tuple(gaussian(0.0, s) for s in rng.uniform(*std, n)), np.tile([-1.0, 1.0], (n, 1)),
                      np.tile([-target, target], (n, 1)), 10, coupled_row=coupled_row)
     return case, rng.uniform(-0.3, 0.3, n), rng.uniform(-0.1, 0.1, (10, n))
+
+
+@dataclass(frozen=True)
+class GaussianStart:
+    """An uncertain initial state x0 ~ N(mean, diag(std^2)) for :func:`coverage` (a belief query)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+
+def belief_case(seed: int = 5) -> tuple[Decoupled, GaussianStart, np.ndarray]:
+    """:func:`gaussian_case` (n = 3) from a Gaussian belief whose spreads (0.05-0.2) leave some mass outside S."""
+    case, x0, U = gaussian_case(3, (0.1, 0.15), 0.5, seed=seed)
+    return case, GaussianStart(x0, np.random.default_rng(seed + 1).uniform(0.05, 0.2, 3)), U
 
 
 def noise_free_case(seed: int = 5) -> tuple[Decoupled, np.ndarray, np.ndarray]:
@@ -283,19 +324,29 @@ class Coverage:
     limit: int
     median_s: float
     sources: set[str]
+    close: int = 0          # bounds within 0.01 of the truth
 
     @property
     def passed(self) -> bool:
         return self.violations <= self.limit
 
 
-def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: float, seeds: int,
+def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | None, confidence: float, seeds: int,
              method: str = "ftbu", options: dict[str, float] | None = None) -> Coverage:
-    """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds."""
+    """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds; a
+    :class:`GaussianStart` asks with a belief and compares with :meth:`Decoupled.belief_truth`."""
     import time
 
     from worker import Options, solve
+    from worker.engine.model.belief import Belief
     problem = case.problem()
+    start: np.ndarray | Belief = x0
+    truth: Callable[[np.ndarray], float] = lambda plan: case.truth(x0, plan)     # noqa: E731
+    if isinstance(x0, GaussianStart):
+        belief = x0
+        start = Belief(belief.mean, np.diag(belief.std ** 2))
+        truth = lambda plan: case.belief_truth(belief.mean, belief.std, plan)   # noqa: E731
+    close = 0
     truths: dict[bytes, float] = {}
     violations, times, sources = 0, [], set()
     for s in range(seeds):
@@ -303,12 +354,56 @@ def coverage(case: Decoupled, x0: np.ndarray, U: np.ndarray | None, confidence: 
         o = Options(seed=s, confidence=confidence)
         for k, v in (options or {}).items():
             setattr(o, k, v)
-        r = solve(problem, x0, method, o, input_sequence=U).results[0]
+        r = solve(problem, start, method, o, input_sequence=U).results[0]
         times.append(time.perf_counter() - t0)
         plan = np.asarray(r.input_sequence, float)
         key = plan.tobytes()
         if key not in truths:
-            truths[key] = case.truth(x0, plan)
+            truths[key] = truth(plan)
         violations += int(float(r.lower_bound or 0.0) > truths[key])
+        close += int(abs(float(r.lower_bound or 0.0) - truths[key]) <= 0.01)
         sources.add(str(r.bound_source))
-    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources)
+    return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources, close)
+
+
+# --- a 1-D closed loop: the affine policies' exact truth ---------------------------------------------
+
+LOOP_SIGMA, LOOP_SAFE, LOOP_TARGET, LOOP_X0 = 0.4, 1.0, 0.25, 0.3
+
+
+def closed_loop_problem(u_max: float = 0.5) -> Problem:
+    """``x_{k+1} = x_k + u_k + w_k``, w ~ N(0, 0.4^2), N = 3, |u| <= u_max, |x_1|, |x_2| <= 1, |x_3| <= 0.25."""
+    system = System([[1.0]], [[1.0]], Gaussian(np.zeros(1), np.array([[LOOP_SIGMA ** 2]])))
+    return Problem.reach_avoid(system, 3, Box([-u_max], [u_max]), Box([-LOOP_SAFE], [LOOP_SAFE]),
+                               Box([-LOOP_TARGET], [LOOP_TARGET]))
+
+
+def closed_loop_1d(offsets: np.ndarray, K: np.ndarray, joint: bool = False, u_max: float = 0.5,
+                   x0: float = LOOP_X0, nodes: int = 160) -> float:
+    """The exact probability of the saturated policy ``u_k = clip(d_k + sum_j K_kj e_j)`` on
+    :func:`closed_loop_problem` from ``x0``: Gauss-Legendre over (x_1, x_2) with the policy in the loop
+    (e_0, e_1 are functions of x_1, x_2) and the normal cdf for x_3.  ``joint`` also asks the
+    unsaturated inputs to lie in [-u_max, u_max] (the joint event of the affine certificate)."""
+    from numpy.polynomial.legendre import leggauss
+    norm = stats.norm
+    t, wts = leggauss(nodes)
+    x1, w1 = LOOP_SAFE * t, LOOP_SAFE * wts
+    d0 = offsets[0, 0]
+    u0 = np.clip(d0, -u_max, u_max)
+    if joint and abs(d0) > u_max:
+        return 0.0
+    e0 = x1 - x0 - u0
+    v1 = offsets[1, 0] + K[1, 0] * e0
+    u1 = np.clip(v1, -u_max, u_max)
+    X1g, X2g = np.meshgrid(x1, x1, indexing="ij")
+    e1 = X2g - X1g - u1[:, None]
+    v2 = offsets[2, 0] + K[2, 0] * e0[:, None] + K[2, 1] * e1
+    u2 = np.clip(v2, -u_max, u_max)
+    m3 = X2g + u2
+    s = LOOP_SIGMA
+    p3 = norm.cdf((LOOP_TARGET - m3) / s) - norm.cdf((-LOOP_TARGET - m3) / s)
+    dens = norm.pdf((x1 - x0 - u0) / s)[:, None] / s * norm.pdf(e1 / s) / s
+    integrand = dens * p3
+    if joint:
+        integrand = integrand * ((np.abs(v1) <= u_max)[:, None] & (np.abs(v2) <= u_max))
+    return float(w1 @ integrand @ w1)

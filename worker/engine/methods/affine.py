@@ -34,25 +34,27 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.special import expit, logsumexp
 from scipy.stats import norm
 
+from ..estimators.closedloop import Loop, hits, loop_data, smoothed
 from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
 from ..estimators.gaussian import Estimate
 from ..estimators.montecarlo import MonteCarlo
 from ..estimators.sampled import clopper_pearson_lower
 from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
-from ..model.sets import Box, Intervals, Polytope, intervals_of
+from ..model.sets import Box, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import _Points, certify_estimator, solve_open_loop
 
-__all__ = ["Policy", "open_loop", "saturate", "draw_innovations", "simulate", "closed_loop_monte_carlo",
+__all__ = ["Policy", "Tracking", "Given", "given_policy", "open_loop", "saturate", "draw_normals", "innovations",
+           "simulate", "closed_loop_monte_carlo",
            "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
            "solve_affine"]
 
@@ -63,7 +65,7 @@ _RHOS = 10.0 ** np.arange(-3.0, 3.25, 0.5)   # LQR input weights tried
 _OFFSET_RANGE = 5.0             # offsets searched within the input box's centre +- this many half-widths
 _SOFT_INPUT, _SOFT_ROWS = 0.05, 0.1   # smoothing widths: input half-widths, row noise scales
 _HALVINGS = 5                   # pattern-search step halvings
-_MIN_CERT, _MAX_CERT = 4_000, 1 << 18
+_MIN_CERT, _MAX_CERT = 4_000, 1 << 17   # 2^17: a Clopper-Pearson margin <= 0.0033 at p = 1/2, c = 0.99
 CHUNK = 1 << 15                 # simulated trajectories per batch
 _FTBU_SHARE, _SEARCH_SHARE = 0.35, 0.4   # of each query's budget (the rest certifies)
 _OPT_STREAM, _VAL_STREAM, _SAT_STREAM = 20, 23, 21
@@ -85,6 +87,59 @@ def open_loop(U: np.ndarray, n: int) -> Policy:
     """The open-loop plan U as a policy (K = 0)."""
     N, m = U.shape
     return Policy(np.array(U, float), np.zeros((N * m, N * n)))
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """A tracking controller ``u_k = sat(u_ref[k] + gain[k] (x_k - x_ref[k]))``, x_k the state reached."""
+
+    u_ref: np.ndarray       # (N, m)
+    x_ref: np.ndarray       # (N, n)
+    gain: np.ndarray        # (N, m, n)
+
+    def innovation_form(self, problem: Problem, x0: np.ndarray) -> Policy:
+        """The unsaturated law written exactly on innovations (DESIGN 5e): equal to it on every
+        trajectory on which no input saturates.  The reference's own drift
+        c_k = x_ref[k+1] - A_k x_ref[k] - B_k u_ref[k] enters the offsets, delta_0 = x0 - x_ref[0]."""
+        N = problem.horizon
+        drift = np.zeros((N, problem.n))
+        for k in range(N - 1):
+            drift[k] = self.x_ref[k + 1] - problem.As[k] @ self.x_ref[k] - problem.Bs[k] @ self.u_ref[k]
+        return _feedback_form(problem, list(self.gain), self.u_ref, drift, np.asarray(x0, float) - self.x_ref[0])
+
+
+Given = Policy | Tracking
+"""A policy to certify as given: innovation form, or a tracking controller."""
+
+
+def given_policy(problem: Problem, spec: dict[str, Any]) -> Given:
+    """``{"offsets", "feedback"}`` or ``{"u_ref", "x_ref", "gain"}`` as a policy of ``problem``;
+    :class:`InvalidProblem` naming ``policy.<field>`` for a wrong shape, a non-finite entry or a
+    non-causal feedback (a block K_{k,j} with j >= k that is not zero)."""
+    N, n, m = problem.horizon, problem.n, problem.m
+
+    def array(name: str, shape: tuple[int, ...], what: str) -> np.ndarray:
+        try:
+            a = np.asarray(spec[name], dtype=float)
+        except (ValueError, TypeError):
+            raise InvalidProblem(f"policy.{name}", f"expected {what}") from None
+        if a.shape != shape:
+            raise InvalidProblem(f"policy.{name}", f"expected {what}, got shape {' x '.join(map(str, a.shape))}")
+        if not np.isfinite(a).all():
+            raise InvalidProblem(f"policy.{name}", "entries must be finite")
+        return a
+
+    if "gain" in spec or "u_ref" in spec or "x_ref" in spec:
+        return Tracking(array("u_ref", (N, m), f"{N} x {m} (horizon x m)"),
+                        array("x_ref", (N, n), f"{N} x {n} (horizon x n)"),
+                        array("gain", (N, m, n), f"{N} x {m} x {n} (horizon x m x n)"))
+    offsets = array("offsets", (N, m), f"{N} x {m} (horizon x m)")
+    feedback = array("feedback", (N * m, N * n), f"{N * m} x {N * n} (horizon m x horizon n)")
+    causal = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
+    if np.any(feedback[~causal] != 0.0):
+        raise InvalidProblem("policy.feedback", "block (k, j) must be zero for j >= k (u_k can only react to "
+                             "the innovations e_0..e_{k-1} already observed)")
+    return Policy(offsets, feedback)
 
 
 def saturate(problem: Problem, V: np.ndarray) -> np.ndarray:
@@ -124,69 +179,61 @@ def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return c, np.maximum(half, 1e-12)
 
 
-def draw_innovations(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
-    """Innovations e_k = F_k w_k of ``samples`` trajectories: shape (S, N, n)."""
+def draw_normals(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
+    """Standard normals z of ``samples`` trajectories, shape (S, N, r): e_k = F_k (mean + L z_k)."""
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
-    L = d.sqrt()
-    z = rng.standard_normal((problem.horizon, samples, L.shape[1]))
-    E = np.empty((samples, problem.horizon, problem.n))
-    for k in range(problem.horizon):
-        G = problem.Fs[k] @ L
-        E[:, k] = z[k] @ G.T + problem.Fs[k] @ d.mean
-    return E
+    return rng.standard_normal((samples, problem.horizon, d.sqrt().shape[1]))
 
 
-def simulate(problem: Problem, x0: np.ndarray, policy: Policy, E: np.ndarray,
-             joint: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-    """The saturated closed loop on innovations E (S, N, n): (tube kept, joint event or None).
-
-    The joint event also asks every unsaturated input to lie in U (saturation inactive).
-    """
-    return _run(problem, [intervals_of(s) for s in problem.tube], x0, policy.offsets,
-                _linear_part(policy, E), E, joint)
+def innovations(problem: Problem, Z: np.ndarray) -> np.ndarray:
+    """The innovations e_k = F_k w_k of the normals Z (S, N, r): shape (S, N, n)."""
+    loop = _loop(problem)
+    return np.einsum("knr,skr->skn", loop.G, Z) + loop.ebar
 
 
-def _linear_part(policy: Policy, E: np.ndarray) -> np.ndarray:
-    S, N, n = E.shape
-    return (E.reshape(S, N * n) @ policy.feedback.T).reshape(S, N, -1)
+def _loop(problem: Problem) -> Loop:
+    """The problem's packed closed-loop data (built once per cached precomputation)."""
+    return cached_precompute(problem)[0].derived("affine.loop", lambda: loop_data(problem, _centre(problem)))
 
 
-def _run(problem: Problem, tube: list[Intervals], x0: np.ndarray, offsets: np.ndarray, KE: np.ndarray,
-         E: np.ndarray, joint: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    S = E.shape[0]
-    x = np.broadcast_to(np.asarray(x0, float), (S, problem.n))
-    ok = np.ones(S, bool)
-    both = np.ones(S, bool) if joint else None
-    for k in range(problem.horizon):
-        v = offsets[k] + KE[:, k]
-        u = saturate(problem, v)
-        if both is not None:
-            both &= np.all(u == v, axis=1)
-        x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
-        y = x @ tube[k].C.T
-        ok &= np.all((y >= tube[k].lo) & (y <= tube[k].hi), axis=1)
-    if both is not None:
-        both &= ok
-    return ok, both
+def simulate(problem: Problem, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The saturated closed loop on the normals Z (S, N, r) (:func:`draw_normals`), compiled
+    (:mod:`worker.engine.estimators.closedloop`): per trajectory (tube kept, joint event), the joint
+    event also asking every unsaturated input to lie in U (saturation inactive).  A tracking
+    controller runs as flown: its feedback acts on the state reached, saturation included."""
+    return _hits(_loop(problem), x0, policy, Z)
 
 
-def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Policy, samples: int,
+def _hits(loop: Loop, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(policy, Tracking):      # u = (u_ref - K x_ref) + K x
+        offsets = policy.u_ref - np.einsum("kij,kj->ki", policy.gain, policy.x_ref)
+        return hits(loop, x0, offsets, None, Z, policy.gain)
+    return hits(loop, x0, policy.offsets, policy.feedback, Z)
+
+
+def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Given, samples: int,
                             seed: int = 0) -> MonteCarlo:
     """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
-    hits = _count(problem, x0, policy, samples, np.random.default_rng(seed))
-    p = hits / samples
+    hits_ = _count(problem, x0, policy, samples, np.random.default_rng(seed))
+    p = hits_ / samples
     return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
 
 
-def _count(problem: Problem, x0: np.ndarray, policy: Policy, samples: int, rng: np.random.Generator) -> int:
+def _count(problem: Problem, x0: np.ndarray, policy: Given, samples: int, rng: np.random.Generator) -> int:
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return 0
-    hits = 0
-    for start in range(0, samples, CHUNK):
-        E = draw_innovations(problem, rng, min(CHUNK, samples - start))
-        hits += int(simulate(problem, x0, policy, E)[0].sum())
-    return hits
+    loop = _loop(problem)
+    # chunks of about 1 MB of normals, drawn into one reused buffer (a fresh array per chunk
+    # costs its page faults: measured 2.3x slower to fill)
+    size = int(min(CHUNK, samples, max(1024, (1 << 17) // (problem.horizon * loop.G.shape[2]))))
+    Z = np.empty((size, problem.horizon, loop.G.shape[2]))
+    total = 0
+    for start in range(0, samples, size):
+        chunk = Z[:min(size, samples - start)]
+        rng.standard_normal(out=chunk)
+        total += int(_hits(loop, x0, policy, chunk)[0].sum())
+    return total
 
 
 # --- the structured gain family ---------------------------------------------------------------
@@ -233,8 +280,15 @@ def lqr_gains(problem: Problem, Qs: list[np.ndarray], R: np.ndarray) -> list[np.
 
 def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_mean: np.ndarray) -> Policy:
     """The unsaturated policy ``u_k = U_k + K_k (x_k - xbar_k)`` (xbar the mean trajectory under U)
-    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k,
-    so block (k, j) = K_k M_{k-1} ... M_{j+1} (M_i = A_i + B_i K_i) and offsets absorb the noise mean."""
+    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k."""
+    return _feedback_form(problem, gains, U, e_mean, np.zeros(problem.n))
+
+
+def _feedback_form(problem: Problem, gains: list[np.ndarray], u_ref: np.ndarray, drift: np.ndarray,
+                   delta0: np.ndarray) -> Policy:
+    """``u_k = u_ref_k + K_k delta_k`` with delta_{k+1} = M_k delta_k + e_k - drift_k (M_k = A_k + B_k K_k)
+    on innovations: block (k, j) = K_k M_{k-1} ... M_{j+1}, offsets u_ref_k + K_k mu_k with the
+    deterministic part mu_0 = delta0, mu_{k+1} = M_k mu_k - drift_k."""
     N, n, m = problem.horizon, problem.n, problem.m
     feedback = np.zeros((N * m, N * n))
     for j in range(N - 1):
@@ -242,25 +296,29 @@ def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_
         for k in range(j + 1, N):
             feedback[k * m:(k + 1) * m, j * n:(j + 1) * n] = gains[k] @ T
             T = (problem.As[k] + problem.Bs[k] @ gains[k]) @ T
-    offsets = np.asarray(U, float) - (feedback @ e_mean.ravel()).reshape(N, m)
+    offsets = np.array(u_ref, float)
+    mu = np.asarray(delta0, float)
+    for k in range(N):
+        offsets[k] += gains[k] @ mu
+        mu = (problem.As[k] + problem.Bs[k] @ gains[k]) @ mu - drift[k]
     return Policy(offsets, feedback)
 
 
 @dataclass
 class _Search:
-    """The optimizer's common draws and the best policy found on them."""
+    """The optimizer's common draws (normals Z and their innovations E) and the best policy found on them."""
 
     problem: Problem
-    tube: list[Intervals]
     x0: np.ndarray
+    Z: np.ndarray
     E: np.ndarray
     best: Policy
     hits: int
     evaluations: int = 0
 
-    def score(self, offsets: np.ndarray, KE: np.ndarray) -> int:
+    def score(self, offsets: np.ndarray, feedback: np.ndarray) -> int:
         self.evaluations += 1
-        return int(_run(self.problem, self.tube, self.x0, offsets, KE, self.E, False)[0].sum())
+        return int(hits(_loop(self.problem), self.x0, offsets, feedback, self.Z)[0].sum())
 
     def consider(self, policy: Policy, hits: int) -> None:
         if hits > self.hits:
@@ -270,7 +328,6 @@ class _Search:
 def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centre: np.ndarray,
              deadline: float) -> tuple[Policy, int]:
     """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant)."""
-    KE = _linear_part(policy, search.E)
     d = policy.offsets.copy()
     step = np.tile(half, (d.shape[0], 1)).ravel()
     lo = np.tile(centre - _OFFSET_RANGE * half, d.shape[0])
@@ -288,7 +345,7 @@ def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centr
                     trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
                     if trial[i] == flat[i]:
                         continue
-                    c = search.score(trial.reshape(d.shape), KE)
+                    c = search.score(trial.reshape(d.shape), policy.feedback)
                     if c > hits:
                         hits, flat, improved = c, trial, True
                         break
@@ -302,21 +359,21 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
 
     log mean_s prod_i sigmoid(margin_si / h_i), with clipping replaced by the soft clip
     lo + h_u softplus((v - lo)/h_u) - h_u softplus((v - hi)/h_u); reverse-mode gradients
-    through the loop, K kept block strictly lower triangular by a mask.
+    through the loop (compiled: :func:`worker.engine.estimators.closedloop.smoothed`), K kept
+    block strictly lower triangular by a mask.
     """
     problem, E, x0 = search.problem, search.E, search.x0
-    s = problem.input_set
-    assert isinstance(s, Box)
+    assert isinstance(problem.input_set, Box)
+    loop = _loop(problem)
     N, n, m = problem.horizon, problem.n, problem.m
     S = E.shape[0]
-    Ef = E.reshape(S, N * n)
     mask = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
     hu = _SOFT_INPUT * half
-    lo_u, hi_u = s.lower, s.upper
-    tube = search.tube
     sd = np.sqrt(np.einsum("snk,snk->nk", E - E.mean(0), E - E.mean(0)) / S)   # (N, n) innovation scale
-    h_rows = [np.maximum(_SOFT_ROWS * np.sqrt((tube[k].C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
-              for k in range(N)]
+    h_rows = np.ones(loop.lo.shape)
+    for k in range(N):
+        C = loop.C[k, :loop.q[k]]
+        h_rows[k, :loop.q[k]] = np.maximum(_SOFT_ROWS * np.sqrt((C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
     nd = N * m
 
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -324,37 +381,12 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
         K[mask] = z[nd:]
         return z[:nd].reshape(N, m), K
 
-    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+    def neg(z: np.ndarray) -> tuple[float, np.ndarray]:
         if time.perf_counter() > deadline:
             raise _Stop
         d, K = unpack(z)
-        V = d.ravel() + Ef @ K.T                                     # (S, N m)
-        x = np.broadcast_to(x0, (S, n))
-        logp = np.zeros(S)
-        dsat, gy = [], []
-        for k in range(N):
-            v = V[:, k * m:(k + 1) * m]
-            a_, b_ = (v - lo_u) / hu, (v - hi_u) / hu
-            u = lo_u + hu * (np.logaddexp(0.0, a_) - np.logaddexp(0.0, b_))
-            u = np.where(np.isfinite(u), u, np.clip(v, lo_u, hi_u))
-            dsat.append(expit(a_) - expit(b_))
-            x = x @ problem.As[k].T + u @ problem.Bs[k].T + E[:, k]
-            y = x @ tube[k].C.T
-            ta, tb = (y - tube[k].lo) / h_rows[k], (tube[k].hi - y) / h_rows[k]
-            logp += np.where(np.isfinite(ta), -np.logaddexp(0.0, -ta), 0.0).sum(1)
-            logp += np.where(np.isfinite(tb), -np.logaddexp(0.0, -tb), 0.0).sum(1)
-            gy.append((np.where(np.isfinite(ta), expit(-ta), 0.0) - np.where(np.isfinite(tb), expit(-tb), 0.0))
-                      / h_rows[k])
-        value = float(logsumexp(logp) - np.log(S))
-        w = np.exp(logp - logsumexp(logp))[:, None]
-        lam = np.zeros((S, n))
-        gV = np.zeros((S, N * m))
-        for k in range(N - 1, -1, -1):
-            lam = lam + (w * gy[k]) @ tube[k].C                       # d f / d x_{k+1}
-            gV[:, k * m:(k + 1) * m] = (lam @ problem.Bs[k]) * dsat[k]
-            lam = lam @ problem.As[k]
-        grad = np.concatenate([gV.sum(0), (gV.T @ Ef)[mask]])
-        return value, grad
+        value, gd, gK = smoothed(loop, x0, d, K, E, hu, h_rows)
+        return -value, -np.concatenate([gd.ravel(), gK[mask]])
 
     z0 = np.concatenate([policy.offsets.ravel(), policy.feedback[mask]])
     bounds = ([(c - _OFFSET_RANGE * h, c + _OFFSET_RANGE * h) for c, h in zip(np.tile(centre, N), np.tile(half, N),
@@ -362,9 +394,7 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
               + [(None, None)] * int(mask.sum()))
     best = z0
     try:
-        res = minimize(lambda z: tuple(-t for t in fun(z)), z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                       options={"maxiter": max_iter})
-        best = res.x
+        best = minimize(neg, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter}).x
     except _Stop:
         pass
     d, K = unpack(best)
@@ -375,13 +405,12 @@ class _Stop(Exception):
     pass
 
 
-def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_mean: np.ndarray,
+def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_mean: np.ndarray,
               deadline: float) -> tuple[_Search, int, bool]:
     """(search state, open-loop hits on the same draws, timed out)."""
-    tube = [intervals_of(s) for s in problem.tube]
     base = open_loop(U, problem.n)
-    search = _Search(problem, tube, x0, E, base, 0)
-    ol_hits = search.score(base.offsets, np.zeros(E.shape[:2] + (problem.m,)))
+    search = _Search(problem, x0, Z, innovations(problem, Z), base, 0)
+    ol_hits = search.score(base.offsets, base.feedback)
     search.hits = ol_hits
     centre, half = input_box(problem)
     Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
@@ -389,17 +418,17 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, E: np.ndarray, e_
     scored = []
     for rho in _RHOS:
         pol = innovation_form(problem, lqr_gains(problem, Qs, rho * R), U, e_mean)
-        hits = search.score(pol.offsets, _linear_part(pol, E))
-        search.consider(pol, hits)
-        scored.append((hits, float(rho), pol))
+        hits_ = search.score(pol.offsets, pol.feedback)
+        search.consider(pol, hits_)
+        scored.append((hits_, float(rho), pol))
         if time.perf_counter() > deadline:
             return search, ol_hits, True
-    hits, _rho, start = max(scored, key=lambda t: t[0])
+    hits_, _rho, start = max(scored, key=lambda t: t[0])
     if isinstance(problem.input_set, Box):
         pol = _ascent(search, start, centre, half, deadline, _ASCENT_ITERATIONS)
-        search.consider(pol, search.score(pol.offsets, _linear_part(pol, E)))
+        search.consider(pol, search.score(pol.offsets, pol.feedback))
     else:
-        polished, h = _pattern(search, start, hits, half, centre, deadline)
+        polished, h = _pattern(search, start, hits_, half, centre, deadline)
         search.consider(polished, h)
     return search, ol_hits, time.perf_counter() > deadline
 
@@ -484,7 +513,7 @@ def _cert_samples(p_hat: float, options: Options, confidence: float) -> int:
     return int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
 
 
-def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Policy, options: Options, confidence: float,
+def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Given, options: Options, confidence: float,
                      p_hat: float, per_sample: float, deadline: float, index: int) -> tuple[float, float, int, bool]:
     """(Clopper-Pearson bound, estimate, trajectories, timed out) on fresh draws."""
     need = _cert_samples(p_hat, options, confidence)
@@ -514,27 +543,21 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
     e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
-    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
-                          _OPT_SAMPLES)
-    search, ol_hits, timed_out = _optimize(problem, x0, U, E, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
+                     _OPT_SAMPLES)
+    search, ol_hits, timed_out = _optimize(problem, x0, U, Z, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
-    E = draw_innovations(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
-                          VAL_SAMPLES)
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
+                     VAL_SAMPLES)
+    hit_ol = simulate(problem, x0, open_loop(U, problem.n), Z)[0]
     t0 = time.perf_counter()
-    hit_ol = simulate(problem, x0, open_loop(U, problem.n), E)[0]
+    hit_fb, hit_joint = simulate(problem, x0, search.best, Z)
     per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
-    hit_fb, hit_joint = simulate(problem, x0, search.best, E, joint=True)
-    assert hit_joint is not None
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
     noise = 3.0 * max(float(diff.std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
-    # predicted certified values (the saturated certificate's margin at the sample size it will get);
     # the open loop's own certificate is about p_ol, so feedback must beat that, not just p_ol's noise
-    alpha = 1.0 - options.confidence
-    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
-    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
-    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
-    pred_sat, pred_joint = p_sat - cp_margin, p_joint - options.tolerance
+    pred_sat, pred_joint = _predicted(options, p_sat, p_joint, per_sample, deadline)
     if max(pred_sat, pred_joint) - p_ol <= noise:
         ol.iterations = search.evaluations
         ol.message += (f"; feedback did not beat it by enough on the optimizer's draws "
@@ -544,12 +567,52 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         ol.solve_s = time.perf_counter() - t_start
         return ol
     policy = search.best
+    cert = _certify(pre, problem, x0, policy, policy, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
+                    per_sample)
+    return QueryResult(x0=x0.tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
+                       lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
+                       bound_source=cert.source, chance_bound=ol.chance_bound, samples=cert.samples,
+                       iterations=search.evaluations, policy=policy.as_dict(),
+                       message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
+                               f"{p_sat:.4f} vs open loop {p_ol:.4f}{cert.split}",
+                       solve_s=time.perf_counter() - t_start)
+
+
+def _predicted(options: Options, p_sat: float, p_joint: float, per_sample: float,
+               deadline: float) -> tuple[float, float]:
+    """Predicted certified values of the saturated (at the sample size it will get, half the risk)
+    and the joint certificate, from pilot estimates of their probabilities."""
+    alpha = 1.0 - options.confidence
+    room = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
+    n_pred = min(_cert_samples(p_sat, options, 1.0 - alpha / 2), max(_MIN_CERT, room))
+    cp_margin = float(norm.ppf(1.0 - alpha / 2)) * np.sqrt(max(p_sat * (1.0 - p_sat), 1.0 / n_pred) / n_pred)
+    return p_sat - cp_margin, p_joint - options.tolerance
+
+
+@dataclass(frozen=True)
+class _Certificate:
+    lower: float
+    estimate: float
+    std_error: float
+    samples: int
+    source: str
+    timed_out: bool
+    split: str              # a note for the message when both certificates ran
+
+
+def _certify(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy, flown: Given, options: Options,
+             deadline: float, index: int, p_sat: float, pred_sat: float, pred_joint: float, noise: float,
+             per_sample: float) -> _Certificate:
+    """The certificates worth running (decided from the pilot's predictions alone), on fresh samples:
+    the joint event of ``policy`` (the innovation form) and/or the saturated Monte Carlo of ``flown``
+    (the loop as it runs); both: each at half the risk, the larger reported."""
     use_sat = pred_sat + noise >= pred_joint
     use_joint = pred_joint + noise >= pred_sat
+    alpha = 1.0 - options.confidence
     conf = 1.0 - alpha / 2 if (use_sat and use_joint) else options.confidence
     half = dataclasses.replace(options, confidence=conf)
     candidates: list[tuple[float, float, float, int, str]] = []
-    cert_timed_out = False
+    timed_out = False
     if use_joint:
         share = 0.5 if use_sat else 1.0
         jb = joint_bound(pre, problem, x0, policy, half,
@@ -559,36 +622,68 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         elif not use_sat:          # too many rows: fall back on simulation at full confidence
             use_sat, conf = True, options.confidence
     if use_sat:
-        lb, est, n, cert_timed_out = _saturated_bound(problem, x0, policy, options, conf, p_sat, per_sample,
-                                                      deadline, index)
+        lb, est, n, timed_out = _saturated_bound(problem, x0, flown, options, conf, p_sat, per_sample, deadline,
+                                                 index)
         candidates.append((lb, est, float(np.sqrt(est * (1.0 - est) / n)), n, "saturated_mc"))
     lower, est_v, se, samples, source = max(candidates, key=lambda c: c[0])
-    status = "time_limit" if (timed_out or cert_timed_out) else "optimal"
     split = " (both certificates computed: each at half the risk)" if len(candidates) > 1 else ""
-    return QueryResult(x0=x0.tolist(), status=status, lower_bound=lower, estimate=est_v, std_error=se,
-                       bound_source=source, chance_bound=ol.chance_bound, samples=samples,
-                       iterations=search.evaluations, policy=policy.as_dict(),
-                       message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
-                               f"{p_sat:.4f} vs open loop {p_ol:.4f}{split}",
+    return _Certificate(lower, est_v, se, samples, source, timed_out, split)
+
+
+def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, options: Options, deadline: float,
+           index: int) -> QueryResult:
+    """Certify a given policy: a pilot on its own stream decides which certificates run, then
+    :func:`_certify` on fresh samples.  The answer's policy is the innovation form (for a tracking
+    controller: of its unsaturated law, the loops agree wherever no input saturates)."""
+    t_start = time.perf_counter()
+    policy = given.innovation_form(problem, x0) if isinstance(given, Tracking) else given
+    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+        return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
+                           bound_source="joint", samples=0, policy=policy.as_dict(),
+                           message="x0 lies outside the safe set: the probability is 0 for every policy")
+    Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM, index])),
+                     VAL_SAMPLES)
+    t0 = time.perf_counter()
+    hit, free = simulate(problem, x0, given, Z)
+    per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
+    p_sat, p_joint = float(hit.mean()), float(free.mean())
+    noise = 3.0 * max(float((hit.astype(float) - free).std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
+    pred_sat, pred_joint = _predicted(options, p_sat, p_joint, per_sample, deadline)
+    cert = _certify(pre, problem, x0, policy, given, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
+                    per_sample)
+    form = "tracking controller (state feedback, saturated as flown)" if isinstance(given, Tracking) else \
+        "innovation-form policy"
+    return QueryResult(x0=x0.tolist(), status="time_limit" if cert.timed_out else "checked",
+                       lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
+                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(),
+                       message=f"given {form}: pilot {p_sat:.4f} saturated, {p_joint:.4f} without saturation"
+                               f"{cert.split}",
                        solve_s=time.perf_counter() - t_start)
 
 
 def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
-                 progress: Callable[[float], None] | None = None) -> tuple[list[QueryResult], bool, float]:
-    """Affine disturbance-feedback policies and their certified bounds for a batch of initial states."""
+                 progress: Callable[[float], None] | None = None,
+                 policy: Given | None = None) -> tuple[list[QueryResult], bool, float]:
+    """Affine disturbance-feedback policies and their certified bounds for a batch of initial states
+    (``policy``: certify that one instead of optimizing)."""
     if not isinstance(problem.system.disturbance, Gaussian):
         raise InvalidProblem("method", "'affine' needs a Gaussian disturbance")
     _centre(problem)
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
     pre_s = 0.0 if hit else pre.seconds
-    results = run_batch(problem, x0s, options, start,
-                        lambda i, x0, deadline: _one(problem, pre, x0, options, deadline, i), progress)
+    if policy is None:
+        results = run_batch(problem, x0s, options, start,
+                            lambda i, x0, deadline: _one(problem, pre, x0, options, deadline, i), progress)
+    else:
+        given = policy
+        results = run_batch(problem, x0s, options, start,
+                            lambda i, x0, deadline: _given(problem, pre, x0, given, options, deadline, i), progress)
     if options.mc_samples > 0:
         for x0, res in zip(x0s, results, strict=True):
             pol = res.policy
             assert pol is not None
-            mc = closed_loop_monte_carlo(problem, x0, Policy(np.array(pol["offsets"]), np.array(pol["feedback"])),
-                                         options.mc_samples, seed=options.seed + 7)
+            flown = policy or Policy(np.array(pol["offsets"]), np.array(pol["feedback"]))
+            mc = closed_loop_monte_carlo(problem, x0, flown, options.mc_samples, seed=options.seed + 7)
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
     return results, hit, pre_s
