@@ -29,16 +29,17 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy.special import ndtri
+from scipy import special
 
 from ..support.precompute import Precomputed
+from ..support.sizes import MAX_ROWS
 from .gaussian import Estimate, PointSet
-from .kernel import _LOOSE, FAST, _ndtr, _ndtri, _pdf, truncated_draw, truncated_mass
+from .kernel import FAST, LOOSE, ndtr, ndtri, pdf, truncated_draw, truncated_mass
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
-           "weights_grad_kernel", "estimate_dense"]
+           "weights_grad_kernel",
+           "estimate_dense"]
 
-MAX_ROWS = 800          # above this the O(R^3) factorization per plan costs more than it saves
 _SINGULAR_TOL = 1e-10        # a residual variance (correlation units) below this times the stage: no new variable
 _SHRINK_SD = 9.0             # exact checks hold except with probability 2 Phi(-9) ~ 2e-19 per row
 _RESIDUAL_FLOOR = 1e-12      # the smallest residual variance assumed (rounding of the elimination)
@@ -116,7 +117,7 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
             ci = math.sqrt(c[i, i])
             la = (a[i] - s) / ci
             lb = (b[i] - s) / ci
-            mass = _ndtr(lb) - _ndtr(la) if la <= 0.0 else _ndtr(-la) - _ndtr(-lb)
+            mass = ndtr(lb) - ndtr(la) if la <= 0.0 else ndtr(-la) - ndtr(-lb)
             if mass < best_mass:
                 best_mass = mass
                 best = i
@@ -139,7 +140,7 @@ def _factor(cov: np.ndarray, lo: np.ndarray,
                 c[i, j] -= cik * c[j, k]
         mass = best_mass
         if mass > 1e-300:
-            y[k] = (_pdf(la) - _pdf(lb)) / mass
+            y[k] = (pdf(la) - pdf(lb)) / mass
         elif la > 0.0:
             y[k] = la
         else:
@@ -247,7 +248,7 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
     whose d log w is not finite (a mass that underflowed).
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
-    A row whose interval reaches past ``_LOOSE`` on both sides has mass 1 and the untruncated draw
+    A row whose interval reaches past ``LOOSE`` on both sides has mass 1 and the untruncated draw
     (:func:`~worker.engine.estimators.kernel.truncated_draw`): nothing of it depends on the plan (its terms are
     below 1e-15), so its gradient is not formed and later rows sum only over the other rows.
     """
@@ -280,8 +281,8 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
             a = lo[k] - acc
             b = hi[k] - acc
             u = pts[s, k]
-            if a < -_LOOSE and b > _LOOSE:
-                y[k] = min(max(_ndtri(u), a), b)
+            if a < -LOOSE and b > LOOSE:
+                y[k] = min(max(ndtri(u), a), b)
                 continue
             for p in range(P):
                 dacc[p] = 0.0
@@ -297,9 +298,9 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
             w *= mass
             z = min(max(z, a), b)
             y[k] = z
-            fa = _pdf(a)
-            fb = _pdf(b)
-            fz = _pdf(z)
+            fa = pdf(a)
+            fb = pdf(b)
+            fz = pdf(z)
             for p in range(P):
                 d = G[k, p] - dacc[p]            # d a / dU = d b / dU
                 dlogw[p] += (fb - fa) * d / mass
@@ -359,7 +360,7 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
                 else:
                     a = lo[k] - acc
                     b = hi[k] - acc
-                    if a < -_LOOSE and b > _LOOSE:       # mass 1, the untruncated draw
+                    if a < -LOOSE and b > LOOSE:       # mass 1, the untruncated draw
                         y[s, k] = normals[start + s, k]
                         alive = True
                         continue
@@ -385,7 +386,7 @@ def weights(factor: Factor, points: np.ndarray, normals: np.ndarray | None = Non
     when given (a cached point set keeps them)."""
     pts = np.ascontiguousarray(points)
     return _weights(factor.L, factor.lo, factor.hi, factor.rank, pts,
-                    np.ascontiguousarray(normals) if normals is not None else ndtri(pts))
+                    np.ascontiguousarray(normals) if normals is not None else special.ndtri(pts))
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,

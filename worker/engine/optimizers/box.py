@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from ..estimators.dense import weights_grad_kernel
-from ..estimators.kernel import FAST, _ndtr, _pdf
+from ..estimators.kernel import FAST, ndtr, pdf
 from ..model.problem import Problem
 from ..model.sets import Box
 from .inputs import Outcome
@@ -62,9 +62,9 @@ class AffineRows:
 def _log_ndtr(x: float) -> float:
     """log Phi(x), accurate in both tails (asymptotic series below -30, where erfc underflows soon)."""
     if x > 6.0:
-        return math.log1p(-_ndtr(-x))
+        return math.log1p(-ndtr(-x))
     if x > -30.0:
-        return math.log(_ndtr(x))
+        return math.log(ndtr(x))
     r = 1.0 / (x * x)
     return -0.5 * x * x - math.log(-x) - _LOG_SQRT2PI + math.log1p(-r * (1.0 - 3.0 * r * (1.0 - 5.0 * r)))
 
@@ -114,8 +114,8 @@ def _evaluate(kind: int, x: np.ndarray, lo0: np.ndarray, hi0: np.ndarray, G: np.
                 value += lb
                 d += _mills(b, lb)
         else:
-            value -= _ndtr(a) + _ndtr(-b)
-            d = _pdf(b) - _pdf(a)
+            value -= ndtr(a) + ndtr(-b)
+            d = pdf(b) - pdf(a)
         if d != 0.0:
             for p in range(P):
                 g[p] += d * G[i, p]
