@@ -1,6 +1,6 @@
 """Test-session setup: one BLAS thread, as in the service's worker processes (2-core machines), and the
 compiled kernels loaded (or, in a fresh checkout, compiled) before the first test, as a worker does at
-start (:func:`worker.entry.initialize`), so that no test's time limit pays for compilation."""
+start (:func:`worker.tasks.initialize`), so that no test's time limit pays for compilation."""
 
 import pytest
 
@@ -11,5 +11,5 @@ _LIMITS = limit_blas_threads()
 
 @pytest.fixture(scope="session", autouse=True)
 def _compiled_kernels() -> None:
-    from worker.entry import initialize
+    from worker.tasks import initialize
     initialize()
