@@ -38,7 +38,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from tests.service_support import ServerProcess
+from service.testing.servers import ServerProcess
 from worker.engine.model.reference import X1, as_request, chain_problem, double_integrator
 
 KEYS = {"planner": "tok-planner", "bulk": "tok-bulk", "flood": "tok-flood"}

@@ -12,7 +12,7 @@ from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
-from worker import entry
+from worker import tasks
 from worker.execution import Executor, PoolExecutor
 
 from .compute import Compute
@@ -55,8 +55,8 @@ def lanes(settings: Settings, executor: Executor | None = None) -> Scheduler:
     interactive = settings.interactive_workers or settings.workers
 
     def pool(workers: int, nice: int) -> PoolExecutor:
-        return PoolExecutor(workers, workers, settings.mp_context, initializer=entry.initialize,
-                            preload=entry.ENGINE_MODULES, nice=nice, stop_grace_s=settings.timeout_grace_s)
+        return PoolExecutor(workers, workers, settings.mp_context, initializer=tasks.initialize,
+                            preload=tasks.ENGINE_MODULES, nice=nice, stop_grace_s=settings.timeout_grace_s)
     return Scheduler({INTERACTIVE: (pool(interactive, 0), interactive), BULK: (pool(settings.workers, 10),
                                                                                settings.workers)}, capacity)
 

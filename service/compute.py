@@ -10,13 +10,14 @@ import time
 import uuid
 from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
-from typing import Any
+from typing import Any, overload
 
-from worker import entry, playground_tasks
 from worker.engine.methods import get
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.execution import OnProgress, OnStart, QueueFull, Task, TaskTimeout, WorkerDied
+from worker.tasks import playground, query
+from worker.tasks.payloads import Answer, Query, Reach, ReachAnswer, Trajectories, TrajectoriesAnswer
 
 from . import fanout
 from .errors import ApiError
@@ -34,8 +35,8 @@ __all__ = ["Compute"]
 log = logging.getLogger("reachavoid.compute")
 
 STOP_ALLOWANCE_S = 0.25
-"""The engine's task deadline: ``time_limit_s`` plus this (the methods answer at their own limit; it
-stops loops that have none)."""
+"""The engine's task deadline: the payload's ``seconds`` plus this (the methods answer at their own limit;
+it stops loops that have none)."""
 
 
 class Compute:
@@ -49,7 +50,14 @@ class Compute:
         self.calibration = Calibration()
         self.systems: SystemStore | None = None     # set by the app's lifespan
 
-    def prepare(self, req: UnderapproxRequest | ReachSetRequest | TrajectoriesRequest) -> dict[str, Any]:
+    @overload
+    def prepare(self, req: ReachSetRequest) -> Reach: ...
+    @overload
+    def prepare(self, req: TrajectoriesRequest) -> Trajectories: ...
+    @overload
+    def prepare(self, req: UnderapproxRequest) -> Query: ...
+
+    def prepare(self, req: UnderapproxRequest | ReachSetRequest | TrajectoriesRequest) -> Query | Reach | Trajectories:
         """The worker payload (a registered system resolved), or :class:`InvalidRequest` (422)."""
         if isinstance(req.system, str):
             spec = self.systems.get(req.system) if self.systems is not None else None
@@ -63,16 +71,17 @@ class Compute:
             return prepare_trajectories(req, self.settings)
         return prepare(req, self.settings)
 
-    def lane(self, payload: dict[str, Any]) -> str:
-        """The lane of a computation: its predicted seconds (the engine's model, scaled by what the workers
-        measured for its method) against ``interactive_max_s``."""
-        predicted = payload.get("cost_s", payload["options"]["time_limit_s"]) * self.calibration.scale(_kind(payload))
+    def lane(self, payload: Query | Reach | Trajectories) -> str:
+        """The lane of a computation: its predicted seconds (the method's model, scaled by what the workers
+        measured for its kind) against ``interactive_max_s``."""
+        predicted = getattr(payload, "cost_s", payload.seconds) * self.calibration.scale(_kind(payload))
         return INTERACTIVE if predicted < self.settings.interactive_max_s else BULK
 
-    def submit(self, payload: dict[str, Any], *, task_id: str | None = None, on_start: OnStart | None = None,
-               on_progress: OnProgress | None = None) -> tuple[Task, float]:
-        """Queue the computation in its lane for the current client, with the engine's deadline (time limit +
-        :data:`STOP_ALLOWANCE_S`) and the hard timeout (time limit + grace); ``(task, submitted_at)``.
+    def submit(self, payload: Query | Reach | Trajectories, *, task_id: str | None = None,
+               on_start: OnStart | None = None, on_progress: OnProgress | None = None) -> tuple[Task, float]:
+        """Queue the computation in its lane for the current client, with the engine's deadline (its
+        ``seconds`` + :data:`STOP_ALLOWANCE_S`) and the hard timeout (its ``seconds`` + grace);
+        ``(task, submitted_at)``.
 
         :class:`ApiError` 429 past the client's limit of computations in flight, 503 when the queue is full.
         """
@@ -85,17 +94,17 @@ class Compute:
             raise ApiError(429, "too_many_in_flight", f"{exc}; retry later",
                            headers={"Retry-After": str(exc.retry_after)}) from None
         try:
-            if payload.get("kind") == "reach_set":          # anchor, rays on every worker, hull
+            if isinstance(payload, Reach):          # anchor, rays on every worker, hull
                 task: Task = fanout.reach_set(self.executor, route, payload, task_id, on_start, on_progress)
-            elif payload.get("kind") == "trajectories":
-                task = self.executor.submit(playground_tasks.trajectories, payload, task_id=task_id,
-                                            on_start=on_start, on_progress=on_progress, **route.limits(payload))
-            elif get(payload["method"]).splittable and len(payload["x0"]) >= fanout.SPLIT_MIN \
-                    and self.executor.workers > 1 and isinstance(payload["x0"][0], list | dict):   # points or beliefs
+            elif isinstance(payload, Trajectories):
+                task = self.executor.submit(playground.trajectories, payload, task_id=task_id, on_start=on_start,
+                                            on_progress=on_progress, **route.limits(payload.seconds))
+            elif payload.many and len(payload.x0) >= fanout.SPLIT_MIN and self.executor.workers > 1 \
+                    and get(payload.method).splittable and payload.input_sequences is None:   # one part per worker
                 task = fanout.split_batch(self.executor, route, payload, task_id, on_start, on_progress)
             else:
-                task = self.executor.submit(entry.run, payload, task_id=task_id, on_start=on_start,
-                                            on_progress=on_progress, **route.limits(payload))
+                task = self.executor.submit(query.solve_query, payload, task_id=task_id, on_start=on_start,
+                                            on_progress=on_progress, **route.limits(payload.seconds))
         except QueueFull as exc:
             self.limits.leave(who)
             raise ApiError(503, "queue_full", f"{exc}; retry later",
@@ -110,30 +119,33 @@ class Compute:
         task.future.add_done_callback(lambda f: self._ended(f, payload, who, label, submitted))
         return task, submitted
 
-    def _ended(self, future: Any, payload: dict[str, Any], who: str, label: str, submitted: float) -> None:
+    def _ended(self, future: Any, payload: Query | Reach | Trajectories, who: str, label: str,
+               submitted: float) -> None:
         """A computation ended: the client's count, its seconds, and the measured time for the lanes' model."""
         self.limits.leave(who)
         self.metrics.key_compute_seconds.labels(label).inc(max(0.0, time.time() - submitted))
-        if future.cancelled() or future.exception() is not None or "cost_s" not in payload:
+        if future.cancelled() or future.exception() is not None or isinstance(payload, Trajectories):
             return
-        timing = future.result()["response"]["timing"]
+        timing = future.result().body["timing"]
         measured = timing.get("precompute_s", 0.0) + timing.get("solve_s", 0.0) if "solve_s" in timing \
             else timing.get("anchor_s", 0.0) + timing.get("rays_s", 0.0) + timing.get("hull_s", 0.0)
-        self.calibration.observe(_kind(payload), payload["cost_s"], measured)
+        self.calibration.observe(_kind(payload), payload.cost_s, measured)
 
-    def finish(self, raw: dict[str, Any], submitted_at: float) -> dict[str, Any]:
-        """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission."""
-        response: dict[str, Any] = raw["response"]
+    def finish(self, raw: Answer | ReachAnswer | TrajectoriesAnswer, submitted_at: float) -> dict[str, Any]:
+        """The response body: the worker's, with ``queue_s`` and ``total_s`` measured from submission.
+
+        Only a query looks up the per-problem cache, so only an :class:`Answer` counts a hit or a miss."""
+        response = raw.body
         timing = response["timing"]
-        now = time.time()
-        timing["queue_s"] = max(0.0, raw["worker"]["started_at"] - submitted_at)
-        timing["total_s"] = max(0.0, now - submitted_at)
-        if "cache" not in response:      # a reach set, or sampled trajectories
-            label = "trajectories" if "trajectories" in response else f"reach_set_{response['method']}"
-            self.metrics.observe_result(label, timing["total_s"], timing["queue_s"], False)
-            return response
-        self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
-                                    timing["queue_s"], response["cache"]["hit"])
+        timing["queue_s"] = max(0.0, raw.worker.started_at - submitted_at)
+        timing["total_s"] = max(0.0, time.time() - submitted_at)
+        if isinstance(raw, Answer):
+            self.metrics.observe_result(response["method"], timing["precompute_s"] + timing["solve_s"],
+                                        timing["queue_s"], raw.cache_hit)
+        elif isinstance(raw, ReachAnswer):
+            self.metrics.observe_result(f"reach_set_{response['method']}", timing["total_s"], timing["queue_s"])
+        else:
+            self.metrics.observe_result("trajectories", timing["total_s"], timing["queue_s"])
         return response
 
     def failure(self, exc: BaseException) -> ApiError | InvalidRequest:
@@ -161,7 +173,7 @@ class Compute:
         return ApiError(500, "compute_error", f"the computation failed ({type(exc).__name__}); the server log "
                         "has details")
 
-    async def run(self, payload: dict[str, Any],
+    async def run(self, payload: Query | Reach | Trajectories,
                   disconnected: Callable[[], Awaitable[Any]] | None = None) -> dict[str, Any]:
         """Compute now and wait: the response body, or an :class:`ApiError` / :class:`InvalidRequest`.
 
@@ -210,11 +222,12 @@ class Compute:
         return self.finish(raw, submitted)
 
 
-def _kind(payload: dict[str, Any]) -> str:
+def _kind(payload: Query | Reach | Trajectories) -> str:
     """What the lanes' calibration tells apart: the method (reach sets by theirs) and the order of magnitude
     of the prediction (a 10 ms query and a 10 s one of the same method err differently)."""
-    what = f"reach_set_{payload['method']}" if payload.get("kind") == "reach_set" else str(payload["method"])
-    predicted = payload.get("cost_s", payload["options"]["time_limit_s"])
+    what = "trajectories" if isinstance(payload, Trajectories) else \
+        f"reach_set_{payload.method}" if isinstance(payload, Reach) else payload.method
+    predicted = getattr(payload, "cost_s", payload.seconds)
     return f"{what}:1e{round(math.log10(max(predicted, 1e-4)))}"
 
 

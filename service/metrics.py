@@ -66,10 +66,12 @@ class Metrics:
         """Gauges read at each scrape: the lanes' running and queued tasks, each client's computations in flight."""
         self.registry.register(_Live(lanes, in_flight, self.client_label))
 
-    def observe_result(self, method: str, compute_s: float, queue_s: float, cache_hit: bool) -> None:
+    def observe_result(self, method: str, compute_s: float, queue_s: float, cache_hit: bool | None = None) -> None:
+        """A finished computation; ``cache_hit`` None: it looked nothing up in the cache (a reach set)."""
         self.compute_seconds.labels(method).observe(compute_s)
         self.queue_seconds.observe(queue_s)
-        self.cache.labels("hit" if cache_hit else "miss").inc()
+        if cache_hit is not None:
+            self.cache.labels("hit" if cache_hit else "miss").inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

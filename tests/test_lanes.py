@@ -20,7 +20,7 @@ import httpx
 import pytest
 
 from service.keys import read_keys
-from tests.service_support import LiveServer, di_request, timed_request
+from service.testing.servers import LiveServer, di_request, timed_request
 
 KEYS = {"alice": "tok-alice-1", "bob": "tok-bob-2", "slow": "tok-slow-3"}
 

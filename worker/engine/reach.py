@@ -17,17 +17,21 @@ construction:
    whose input set also holds "x_p + Z y in S", so the ordinary FTBU (or
    Boole) solver does the joint optimization and its certificate.
 3. **Rays** (:func:`shoot`): along each direction d, the largest step t with a
-   bound >= theta at anchor + t d, by bisection to ``RESOLUTION`` of the ray's
-   length inside S (the set is convex: each ray leaves it once).  Method
-   ``chance`` bisects on Boole's bound (exact: no sampling error), each trial's
-   maximization warm-started from the last plan.  Method ``ftbu`` first finds
-   that Boole step t_B, then steps out from it (doubling, then bisecting) with
-   Boole's plan scored by its FTBU estimate on *search* point sets (less two
-   standard errors and the margin the final certificate will subtract), and
-   finally certifies the chosen point's plan once, on fresh point sets, at the
-   per-vertex confidence 1 - (1 - c)/K.  Should that certificate fall below
-   theta, the Boole vertex at t_B (exact) is used instead, so no ray ends
-   short of chance's.
+   bound >= theta at anchor + t d, to ``RESOLUTION`` of the ray's length inside
+   S (the set is convex: each ray leaves it once), the bracket narrowed by ITP
+   (:func:`_largest`: regula falsi kept near the midpoint, never more than one
+   trial beyond bisection).  Method ``chance`` searches on Boole's bound (exact:
+   no sampling error), each trial's maximization warm-started from the last
+   plan.  Method ``ftbu`` first finds that Boole step t_B, then steps out from
+   it (steps that at least double, stretched to the secant's estimate of the
+   end) with Boole's plan scored by its FTBU estimate on *search* point sets
+   (less two standard errors and the margin the final certificate will
+   subtract), and finally certifies the chosen point's plan once, on fresh
+   point sets, at the per-vertex confidence 1 - (1 - c)/K.  Should that
+   certificate fall below theta, the Boole vertex at t_B (exact) is used
+   instead, so no ray ends short of chance's.  Rays shot in turn start both
+   searches where the previous one ended (``Vertex.hint``, scaled to the new
+   ray), and Boole's maximum at the anchor is computed once per worker.
 4. **Hull** (:func:`hull`): ``H x <= g`` within ``E x = f`` from qhull in the
    slice coordinates (an interval in one dimension; a hull of lower dimension
    adds equality rows and has volume 0).
@@ -372,6 +376,23 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
     return lo, evaluations, False
 
 
+_STARTS: dict[bytes, _Trial] = {}
+"""Boole's maximum at recent anchors (every ray starts there: computed once per worker, not per ray)."""
+
+
+def _start(ray: _Ray, problem: Problem, anchor: Anchor) -> _Trial:
+    key = b"".join([problem.key().encode(), anchor.x0.tobytes(), np.asarray(anchor.input_sequence).tobytes(),
+                    str(ray.options.max_iterations).encode()])
+    if key not in _STARTS:
+        if len(_STARTS) >= 8:
+            _STARTS.clear()
+        _STARTS[key] = ray.boole(0.0)
+    start = _STARTS[key]
+    if start.boole > 0.0:
+        ray.plan = start.plan
+    return start
+
+
 def _secant_step(prev: _Trial, lo: _Trial, threshold: float, tol: float) -> float:
     """A step past ``lo`` a little beyond where the secant through ``prev`` and ``lo`` meets theta
     (scores that fall ever faster put the end before it: one more trial then closes the bracket)."""
@@ -434,7 +455,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     if not np.isfinite(length):
         length, edge = _bracket(ray, threshold, method)
     tol = RESOLUTION * max(length, 1e-12)
-    start = ray.boole(0.0)
+    start = _start(ray, problem, anchor)
     evaluations, timed_out = 1, False
     best_b: _Trial | None = None
     if start.score >= threshold:
@@ -572,7 +593,7 @@ def check(problem: Problem, threshold: float, method: str, options: Options) -> 
         raise InvalidProblem("system.disturbance", "reach sets need a Gaussian disturbance (the hull is "
                              "certified through the joint log-concavity of the probability)")
     if not 0.0 < threshold < 1.0:
-        raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold:g}")
+        raise InvalidProblem("threshold", f"must lie strictly between 0 and 1, got {threshold!r}")
     reads = get(method).reach_options
     if reads is None:
         builders = [m.name for m in REGISTRY.values() if m.reach_options is not None]
@@ -587,9 +608,17 @@ def empty(problem: Problem, fr: Frame, threshold: float, method: str, options: O
         msg = "the slice E x0 = f does not meet the safe set: no initial state qualifies"
     else:
         msg = (f"no initial state of the slice reaches the threshold: the best certified bound "
-               f"(at the anchor) is {anchor.lower_bound:.4g} < {threshold:g}")
+               f"(at the anchor) is {_below(anchor.lower_bound, threshold)} < {threshold!r}")
     return ReachSet("empty", threshold, options.confidence, method, anchor, [], count, E=fr.E, f=fr.f,
                     message=msg, timing=timing)
+
+
+def _below(bound: float, threshold: float) -> str:
+    """``bound`` with the fewest digits (at least 4) that still tell it from ``threshold``."""
+    for digits in range(4, 18):
+        if f"{bound:.{digits}g}" != f"{threshold:.{digits}g}":
+            return f"{bound:.{digits}g}"
+    return repr(bound)
 
 
 def assemble(fr: Frame, threshold: float, method: str, options: Options, anchor: Anchor,

@@ -59,7 +59,7 @@ METHOD = register(Method(
     given_policy=True,
     solve=_solve,
     memory=memory,
-    seconds=costs.affine,
+    cost=costs.affine,
     result_size=result_size,
     order=3,
 ))

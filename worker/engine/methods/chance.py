@@ -36,6 +36,6 @@ METHOD = register(Method(
     reach_options=frozenset({"time_limit_s", "max_iterations", "confidence"}),
     solve=_solve,
     memory=memory,
-    seconds=costs.chance,
+    cost=costs.chance,
     order=1,
 ))

@@ -72,6 +72,6 @@ METHOD = register(Method(
     reach_options=frozenset({"time_limit_s"}) | SAMPLING - {"mc_samples"},
     solve=_solve,
     memory=memory,
-    seconds=costs.ftbu,
+    cost=costs.ftbu,
     order=0,
 ))

@@ -95,6 +95,7 @@ class Method:
     ``solve(problem, x0s, options, plans, policy, progress) -> Solved``;
     ``memory`` / ``result_size`` ``(problem, options, batch) -> [Need]``: bytes of working memory and of
     the response; ``seconds(problem, options, batch)``: how long it may run (it stops itself then);
+    ``cost(problem, options, batch)``: how long it is predicted to run (its lane: the service's scheduler);
     ``counts(problem, options) -> [Count]``: its own checks before solving (InvalidProblem) and the
     counts the server bounds.
     """
@@ -114,6 +115,7 @@ class Method:
     reach_options: frozenset[str] | None = None
     result_size: Sizes = _results_only
     seconds: Callable[[Problem, Options, int], float] = _time_limit
+    cost: Callable[[Problem, Options, int], float] = _time_limit
     counts: Callable[[Problem, Options], list[Count]] = _no_counts
     order: int = field(default=100, compare=False)   # position in listings (the default method first)
 
