@@ -102,12 +102,14 @@ def test_a_cancelled_job_stops_cooperatively_and_its_worker_lives_on(server: Liv
         assert pid is not None
         t0 = time.monotonic()
         assert alice.delete(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
-        # the worker is free again at once (the issue asks 0.5 s; a loaded machine adds its slack), not replaced
-        again = alice.post("/v1/jobs", json=timed_request(0.2)).json()["id"]
-        _wait(alice, again, ("running", "succeeded"))
+        # the worker is free again at once (the issue asks 0.5 s; a loaded machine adds its slack), not replaced:
+        # the same request again (so the same lane) runs on the same process
+        again = alice.post("/v1/jobs", json=timed_request(60.0)).json()["id"]
+        _wait(alice, again, ("running",))
         assert time.monotonic() - t0 < 5.0          # a kill would come only timeout_grace_s = 10 s later
-        assert _alive(pid) and server.jobs.task_pid(again) in (pid, None)
-        assert _wait(alice, again, ("succeeded",))["result"]["results"][0]["lower_bound"] > 0.9
+        assert _alive(pid) and server.jobs.task_pid(again) == pid
+        alice.delete(f"/v1/jobs/{again}")
+        assert alice.post("/v1/underapprox", json=di_request("ftbu")).json()["results"][0]["lower_bound"] > 0.1
 
 
 def test_dp_stops_inside_a_step_at_its_deadline(server: LiveServer) -> None:
@@ -153,8 +155,10 @@ def test_logs_name_the_key_never_the_token(server: LiveServer, caplog: pytest.Lo
 
     with caplog.at_level("INFO", logger="reachavoid.http"), _http(server, "alice") as alice:
         alice.post("/v1/underapprox", json=di_request())
-    records = [r for r in caplog.records if r.name == "reachavoid.http"]
-    assert records
+        end = time.monotonic() + 5          # the access line is written just after the response is sent
+        while not (records := [r for r in caplog.records if r.name == "reachavoid.http"]):
+            assert time.monotonic() < end
+            time.sleep(0.02)
     for record in records:
         line = json.loads(JsonFormatter().format(record))
         assert line["key"] == "alice" and "tok-alice" not in json.dumps(line)
