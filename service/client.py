@@ -150,7 +150,10 @@ class BaseClient:
             else dict(request)
         body.pop("input_sequence", None)
         body.pop("input_sequences", None)
-        return {**body, "method": "affine", "policy": _jsonable(policy)}
+        given = _jsonable(policy)
+        if isinstance(given, dict):     # an answer's policy: its saturation map is the request's input set's
+            given = {k: v for k, v in given.items() if k not in ("saturation", "centre")}
+        return {**body, "method": "affine", "policy": given}
 
     @staticmethod
     def _decode(response: httpx.Response) -> Any:
@@ -393,9 +396,9 @@ class PolicyRunner:
             x = plant(x, u)              # the real system moves (disturbed)
 
     ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the innovations ``e_j = x_{j+1} - A_j x_j - B_j u_j``
-    computed from the observed states and the inputs actually applied; ``sat`` is clipping for a
-    box input set and, for a polytope, the pull toward its Chebyshev centre (the map the
-    certificate assumes).  Needs numpy (and scipy for a polytope), imported here.
+    computed from the observed states and the inputs actually applied; ``sat`` is the map the
+    answer certifies (its ``saturation``): clipping for a box input set, for a polytope the pull
+    toward the ``centre`` the answer gives.  Needs numpy, imported here.
     """
 
     def __init__(self, policy: BaseModel | Mapping[str, Any], A: Any, B: Any,
@@ -415,12 +418,11 @@ class PolicyRunner:
         s = input_set.model_dump() if isinstance(input_set, BaseModel) else input_set
         self._H: np.ndarray | None
         if s.get("H") is not None:
-            from scipy.optimize import linprog
+            if body.get("centre") is None:
+                raise ValueError("policy.centre: a policy for a polytope input set carries its centre (the answer "
+                                 "of this service does)")
             self._H, self._g = np.asarray(s["H"], dtype=float), np.asarray(s["g"], dtype=float)
-            norms = np.linalg.norm(self._H, axis=1)
-            res = linprog(np.r_[np.zeros(m), -1.0], A_ub=np.c_[self._H, norms], b_ub=self._g,
-                          bounds=[(None, None)] * m + [(0, 1e6)], method="highs")
-            self._centre = res.x[:m]
+            self._centre = np.asarray(body["centre"], dtype=float)
         else:
             self._lo = np.array([-np.inf if v is None else v for v in s["lower"]], dtype=float)
             self._hi = np.array([np.inf if v is None else v for v in s["upper"]], dtype=float)

@@ -401,6 +401,11 @@ class Policy(BaseModel):
 
     offsets: list[list[float]] = Field(description="N rows of m: d_k.")
     feedback: list[list[float]] = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k.")
+    saturation: Literal["clip", "radial"] = Field("clip", description="The map into the input set the bound is "
+                                                  "certified with: clipping (a box) or the radial pull toward "
+                                                  "`centre` (a polytope).")
+    centre: list[float] | None = Field(None, description="The polytope's Chebyshev centre the radial map pulls "
+                                       "toward (null for a box).")
 
 
 class QueryResult(BaseModel):

@@ -164,7 +164,7 @@ class QueryResult:
     mc_std_error: float | None = None
     value: float | None = None            # DP only
     first_input: list[float] | None = None  # DP only
-    policy: dict[str, list] | None = None   # affine only: {"offsets", "feedback"}
+    policy: dict[str, Any] | None = None    # affine only: {"offsets", "feedback", "saturation", "centre"}
     x0_cov: list[list[float]] | None = None  # a belief's covariance (x0 is its mean)
     candidate: int | None = None          # with candidate plans: the index of this one
     solve_s: float = 0.0

@@ -85,8 +85,12 @@ class Policy:
     offsets: np.ndarray     # (N, m)
     feedback: np.ndarray    # (N m, N n), block strictly lower triangular
 
-    def as_dict(self) -> dict[str, list]:
-        return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist()}
+    def as_dict(self, problem: Problem) -> dict[str, Any]:
+        """The policy as the answer gives it, with the saturation map it is certified with (:func:`saturate`):
+        ``"clip"`` for a box input set, ``"radial"`` toward ``centre`` for a polytope."""
+        radial = isinstance(problem.input_set, Polytope)
+        return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist(),
+                "saturation": "radial" if radial else "clip", "centre": _centre(problem).tolist() if radial else None}
 
 
 def open_loop(U: np.ndarray, n: int) -> Policy:
@@ -543,7 +547,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         ol.message = "no open-loop plan within this initial state's share of the time limit"
         return ol
     U = np.asarray(ol.input_sequence, float)
-    ol.policy = open_loop(U, problem.n).as_dict()
+    ol.policy = open_loop(U, problem.n).as_dict(problem)
     ol.message = f"open-loop FTBU plan (K = 0), certificate: {ol.bound_source}"
     ol.bound_source = "joint"
     ol.input_sequence = None
@@ -581,7 +585,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     return QueryResult(x0=x0.tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
                        lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
                        bound_source=cert.source, chance_bound=ol.chance_bound, samples=cert.samples,
-                       iterations=search.evaluations, policy=policy.as_dict(),
+                       iterations=search.evaluations, policy=policy.as_dict(problem),
                        message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
                                f"{p_sat:.4f} vs open loop {p_ol:.4f}{cert.split}",
                        solve_s=time.perf_counter() - t_start)
@@ -648,7 +652,7 @@ def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, opt
     policy = given.innovation_form(problem, x0) if isinstance(given, Tracking) else given
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
-                           bound_source="joint", samples=0, policy=policy.as_dict(),
+                           bound_source="joint", samples=0, policy=policy.as_dict(problem),
                            message="x0 lies outside the safe set: the probability is 0 for every policy")
     Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM, index])),
                      VAL_SAMPLES)
@@ -664,7 +668,7 @@ def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, opt
         "innovation-form policy"
     return QueryResult(x0=x0.tolist(), status="time_limit" if cert.timed_out else "checked",
                        lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
-                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(),
+                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(problem),
                        message=f"given {form}: pilot {p_sat:.4f} saturated, {p_joint:.4f} without saturation"
                                f"{cert.split}",
                        solve_s=time.perf_counter() - t_start)
