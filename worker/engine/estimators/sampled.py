@@ -51,6 +51,7 @@ from ..model.problem import Options, Problem, QueryResult, System
 from ..model.sets import intervals_of, stack_intervals
 from ..optimizers.chance import maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..optimizers.pattern import pattern_search
 from ..support.batch import Plans, given_plan, run_batch
 from ..support.cache import CACHE
 from ..support.precompute import cached_precompute, with_belief
@@ -209,30 +210,19 @@ def _smoothed(draws: _Draws, x0: np.ndarray, h: np.ndarray) -> Callable[[np.ndar
 
 
 def _polish(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, deadline: float) -> tuple[np.ndarray, bool]:
-    """Pattern search on the empirical hit count: +-step per coordinate, halving the step when stuck."""
+    """Pattern search on the empirical hit count from U (steps of 0.05 input widths, each trial made feasible)."""
     box = problem.input_set.bounding_box()
     width = np.where(np.isfinite(box.upper - box.lower), box.upper - box.lower, 1.0)
     step = np.tile(0.05 * np.maximum(width, 1e-12), problem.horizon)
-    best = hit_count(draws.rows, draws.noise, x0, U)
-    flat = U.ravel().copy()
-    halvings = 0
-    while halvings < _POLISH_HALVINGS:
-        improved = False
-        for i in range(flat.size):
-            for sign in (1.0, -1.0):
-                if time.perf_counter() > deadline:
-                    return flat.reshape(U.shape), True
-                trial = flat.copy()
-                trial[i] += sign * step[i]
-                trial = make_feasible(problem, trial.reshape(U.shape)).ravel()
-                c = hit_count(draws.rows, draws.noise, x0, trial.reshape(U.shape))
-                if c > best:
-                    best, flat, improved = c, trial, True
-                    break
-        if not improved:
-            step = 0.5 * step
-            halvings += 1
-    return flat.reshape(U.shape), False
+
+    def score(flat: np.ndarray) -> float:
+        return hit_count(draws.rows, draws.noise, x0, flat.reshape(U.shape))
+
+    def feasible(trial: np.ndarray, _i: int) -> np.ndarray:
+        return make_feasible(problem, trial.reshape(U.shape)).ravel()
+
+    out, _, timed_out = pattern_search(U, score, score(U.ravel()), step, feasible, _POLISH_HALVINGS, deadline)
+    return out, timed_out
 
 
 def _optimize(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options, deadline: float,

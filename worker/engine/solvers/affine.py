@@ -55,6 +55,7 @@ from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
 from ..model.sets import Box, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
+from ..optimizers.pattern import pattern_search
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import Points, certify_estimator, solve_open_loop
@@ -337,30 +338,21 @@ class _Search:
 
 def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centre: np.ndarray,
              deadline: float) -> tuple[Policy, int]:
-    """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant)."""
-    d = policy.offsets.copy()
-    step = np.tile(half, (d.shape[0], 1)).ravel()
+    """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant), each
+    offset kept within the input box's centre +- ``_OFFSET_RANGE`` half-widths."""
+    d = policy.offsets
     lo = np.tile(centre - _OFFSET_RANGE * half, d.shape[0])
     hi = np.tile(centre + _OFFSET_RANGE * half, d.shape[0])
-    flat = d.ravel()
-    for _ in range(_HALVINGS):
-        improved = True
-        while improved:
-            improved = False
-            for i in range(flat.size):
-                for sign in (1.0, -1.0):
-                    if time.perf_counter() > deadline:
-                        return Policy(flat.reshape(d.shape), policy.feedback), hits
-                    trial = flat.copy()
-                    trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
-                    if trial[i] == flat[i]:
-                        continue
-                    c = search.score(trial.reshape(d.shape), policy.feedback)
-                    if c > hits:
-                        hits, flat, improved = c, trial, True
-                        break
-        step = 0.5 * step
-    return Policy(flat.reshape(d.shape), policy.feedback), hits
+
+    def within(trial: np.ndarray, i: int) -> np.ndarray:
+        trial[i] = np.clip(trial[i], lo[i], hi[i])
+        return trial
+
+    def score(flat: np.ndarray) -> float:
+        return search.score(flat.reshape(d.shape), policy.feedback)
+
+    offsets, best, _ = pattern_search(d, score, hits, np.tile(half, (d.shape[0], 1)), within, _HALVINGS, deadline)
+    return Policy(offsets, policy.feedback), int(best)
 
 
 def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarray, deadline: float,
