@@ -13,6 +13,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from service.metrics import FAILURE_REASONS
 from worker.engine.methods import REGISTRY
 from worker.engine.model.options import CONSTRAINTS, SERVER_OPTIONS, Flag, Interval, Options, Spacings
 
@@ -86,7 +87,13 @@ def reach_options() -> str:
     return _table(["method", "options a reach set reads"], rows)
 
 
-TABLES: dict[str, Callable[[], str]] = {"methods": methods, "options": options, "reach_options": reach_options}
+def failure_reasons() -> str:
+    """The reasons of ``reachavoid_compute_failures_total``."""
+    return _table(["reason", "counted when"], [[f"`{k}`", v] for k, v in FAILURE_REASONS.items()])
+
+
+TABLES: dict[str, Callable[[], str]] = {"methods": methods, "options": options, "reach_options": reach_options,
+                                        "failure_reasons": failure_reasons}
 """Each generated table by the name its markers carry."""
 
 

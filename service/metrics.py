@@ -6,7 +6,16 @@ from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-__all__ = ["Metrics"]
+__all__ = ["FAILURE_REASONS", "Metrics"]
+
+FAILURE_REASONS = {
+    "timeout": "no result within the time limit plus timeout_grace_s (the worker was stopped), or a DP past its limit",
+    "worker_died": "the worker process died under the computation",
+    "error": "the computation raised anything but the engine's InvalidProblem (a 500 compute_error)",
+    "client_gone": "the client closed the connection before the answer; the computation was cancelled",
+    "queue_wait": "no worker became free within max_queue_wait_s (a 503)",
+}
+"""The reasons ``reachavoid_compute_failures_total`` counts, and when."""
 
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 300)
 
@@ -36,7 +45,7 @@ class Metrics:
                              "Per-system precomputation cache lookups, by result (hit or miss).", ["result"],
                              registry=r)
         self.failures = Counter("reachavoid_compute_failures_total",
-                                "Computations that failed, by reason (timeout, worker_died, error).", ["reason"],
+                                f"Computations that failed, by reason ({', '.join(FAILURE_REASONS)}).", ["reason"],
                                 registry=r)
         self.jobs = Counter("reachavoid_jobs_finished_total", "Jobs finished, by final status.", ["status"],
                             registry=r)
