@@ -21,7 +21,7 @@ from numba.extending import get_cython_function_address
 
 from ..support.precompute import Precomputed
 
-__all__ = ["FAST", "LOOSE", "Packed", "ndtr", "ndtri", "packed", "pdf", "run", "truncated_draw"]
+__all__ = ["FAST", "LOOSE", "Packed", "ndtr", "ndtri", "packed", "pdf", "run", "truncated_draw", "truncated_mass"]
 
 llvm.add_symbol("reachavoid_cephes_ndtri", get_cython_function_address("scipy.special.cython_special", "ndtri"))
 _cephes_ndtri: Any = numba.types.ExternalFunction("reachavoid_cephes_ndtri",
@@ -126,12 +126,20 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     """``(z, mass)``: the inverse-CDF draw at ``u`` of a standard normal restricted to ``[a, b]``, and ``P(a < Z < b)``.
 
     Both ends in the upper tail are mirrored into the lower one, where ``ndtr`` keeps its precision.
-    An interval reaching past ``LOOSE`` on both sides (most safe-set rows of early steps) has the
-    mass 1 in double precision anyway (it is at least 1 - 2e-17, inside the rounding allowance per
-    factor) and the untruncated draw, without the two normal CDFs.
+    An end past ``LOOSE`` (a tail below 1e-17) is left out when the mass is at least 1/2, so that
+    what is dropped stays below 2e-17 of the mass, inside the rounding allowance per factor: both
+    ends past it (most safe-set rows of early steps) give the mass 1 and the untruncated draw
+    without a normal CDF, one end past it one CDF instead of two.
     """
-    if a < -LOOSE and b > LOOSE:
-        return ndtri(u), 1.0
+    if a < -LOOSE:
+        if b > LOOSE:
+            return ndtri(u), 1.0
+        if b >= 0.0:
+            mass = ndtr(b)
+            return ndtri(u * mass), mass
+    elif b > LOOSE and a <= 0.0:
+        mass = ndtr(-a)
+        return -ndtri((1.0 - u) * mass), mass
     if a > 0.0:
         pa = ndtr(-b)
         mass = ndtr(-a) - pa
@@ -139,6 +147,21 @@ def truncated_draw(a: float, b: float, u: float) -> tuple[float, float]:
     pa = ndtr(a)
     mass = ndtr(b) - pa
     return ndtri(pa + u * mass), mass
+
+
+@numba.njit(cache=True)
+def truncated_mass(a: float, b: float) -> float:
+    """The mass of :func:`truncated_draw` alone (for a variable no later row depends on)."""
+    if a < -LOOSE:
+        if b > LOOSE:
+            return 1.0
+        if b >= 0.0:
+            return ndtr(b)
+    elif b > LOOSE and a <= 0.0:
+        return ndtr(-a)
+    if a > 0.0:
+        return ndtr(-a) - ndtr(-b)
+    return ndtr(b) - ndtr(a)
 
 
 @numba.njit(cache=True, fastmath=FAST)
