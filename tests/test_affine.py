@@ -18,6 +18,8 @@ from worker.engine.solvers.affine import Policy, joint_bound
 from worker.engine.support.precompute import cached_precompute
 from worker.testing.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed
 
 

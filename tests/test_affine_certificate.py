@@ -22,6 +22,8 @@ from worker import Options, solve
 from worker.engine.solvers import affine
 from worker.testing.exact import closed_loop_1d, closed_loop_problem
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 X0 = np.array([0.3])
 ROUNDING = 1e-12          # the certificates subtract a few ulps per factor; far below every gap tested
 

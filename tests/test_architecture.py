@@ -104,6 +104,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+@pytest.mark.slow
 def test_no_import_cycle_even_through_imports_inside_functions() -> None:
     assert _cycles(_graph()) == []
 
@@ -114,6 +115,7 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
     assert _cycles(graph) == [["service.app", "service.compute"]]
 
 
+@pytest.mark.slow
 def test_no_private_name_is_imported_from_another_module() -> None:
     private = [(name, source, imported) for name, (_, is_pkg) in MODULES.items()
                for source, imported in _imports(name, is_pkg, TREES[name])
@@ -121,6 +123,7 @@ def test_no_private_name_is_imported_from_another_module() -> None:
     assert private == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", list(REGISTRY))
 def test_a_method_name_is_a_literal_in_at_most_three_modules(method: str) -> None:
     where = sorted(name for name, tree in TREES.items()
@@ -129,6 +132,7 @@ def test_a_method_name_is_a_literal_in_at_most_three_modules(method: str) -> Non
     assert len(where) <= 3, where
 
 
+@pytest.mark.slow
 def test_bench_and_tests_do_not_import_each_other() -> None:
     for here, other in (("tests", "bench"), ("bench", "tests")):
         for name, (path, is_pkg) in _modules(here).items():

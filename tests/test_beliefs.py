@@ -20,6 +20,8 @@ from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import X1, double_integrator
 from worker.testing import exact
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 def _simulated(case: exact.Decoupled, start: exact.GaussianStart, U: np.ndarray, samples: int,
                seed: int = 0) -> tuple[float, float]:

@@ -22,8 +22,8 @@ playwright = pytest.importorskip("playwright.sync_api", reason="the test extra's
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
-                                reason="no Chromium here (Debian: apt-get install chromium; .ci/run installs it)")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                reason="no Chromium here (Debian: apt-get install chromium; .ci/run installs it)")]
 
 
 @pytest.fixture(scope="module")

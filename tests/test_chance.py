@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from scipy.stats import norm
 
 from worker.engine.model.reference import X1, double_integrator
@@ -46,6 +47,7 @@ def test_boole_bound_matches_an_independent_propagation() -> None:
         assert b <= _boole_by_hand(x0, U)                   # rounded down, never up
 
 
+@pytest.mark.slow
 def test_boole_bound_is_below_the_monte_carlo_truth_and_its_maximizer_improves_it() -> None:
     pre = precompute(DI)
     start = boole_bound(pre, X1, np.zeros((10, 1)))

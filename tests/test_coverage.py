@@ -18,6 +18,8 @@ from worker.engine.estimators.dense import Factor
 from worker.engine.model.errors import InvalidProblem
 from worker.testing import exact
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 NOISES = {"gaussian": exact.gaussian(0.0, 0.3), "laplace": exact.laplace(0.05, 0.2),
           "uniform": exact.uniform(-0.4, 0.5), "student_t": exact.student_t(0.0, 0.09, 3.0)}
 

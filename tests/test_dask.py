@@ -24,6 +24,8 @@ from worker.execution.dask_cluster import DaskExecutor
 from worker.tasks import query
 from worker.tasks.payloads import Query
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 def nap(seconds: float, progress: Callable[[float], None] | None = None) -> int:
     """Sleep in two halves (reporting 0.5 and 1.0 when asked); the worker's pid."""

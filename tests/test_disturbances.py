@@ -148,6 +148,7 @@ def test_clopper_pearson_matches_scipy_exact():
 
 # --------------------------------------------------------------------------- sampled FTBU
 
+@pytest.mark.slow
 def test_gaussian_through_sampled_path_agrees_with_genz():
     problem = double_integrator()
     opts = Options(seed=4, tolerance=2e-3)
@@ -160,6 +161,7 @@ def test_gaussian_through_sampled_path_agrees_with_genz():
     assert r.lower_bound >= 0.425                   # near W* = 0.434 (reference values, docs/method.md)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(TYPES))
 def test_certified_bound_below_truth(name):
     d = TYPES[name]
@@ -178,6 +180,7 @@ def test_certified_bound_below_truth(name):
         assert r.bound_source == "clopper_pearson" and abs(r.estimate - p) <= 4 * np.hypot(se, r.std_error)
 
 
+@pytest.mark.slow
 def test_given_plan_infeasible_x0_and_time_limit():
     problem = _double_integrator(TYPES["laplace"])
     U = np.zeros((10, 1))
@@ -205,6 +208,7 @@ def test_too_few_samples_for_horizon():
 
 # --------------------------------------------------------------------------- DP
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(ONE_D))
 def test_dp_value_above_ftbu_bound_one_d(name):
     problem = _one_d(ONE_D[name])
@@ -218,6 +222,7 @@ def test_dp_value_above_ftbu_bound_one_d(name):
         assert v.value <= 1.0
 
 
+@pytest.mark.slow
 def test_dp_exact_and_monte_carlo_kernels_agree():
     """Diagonal F uses exact CDF differences, a rotated-then-unrotated F the histogram: same DP value."""
     d = Laplace([0.0, 0.0], [0.07, 0.07])
@@ -234,6 +239,7 @@ def test_dp_exact_and_monte_carlo_kernels_agree():
     assert mc.results[0].value == pytest.approx(exact.results[0].value, abs=5e-3)
 
 
+@pytest.mark.slow
 def test_dp_gaussian_path_unchanged_against_mixture_of_one():
     """A one-component mixture (histogram kernel) reproduces the Gaussian DP (quadrature kernel)."""
     g = _double_integrator(Gaussian(np.zeros(2), 0.01 * np.eye(2)))
@@ -260,6 +266,7 @@ def test_disturbance_from_json_spec():
         disturbance_from_spec({"type": "student_t", "mean": [0.0], "scale": [[1.0]]})
 
 
+@pytest.mark.slow
 def test_polytope_inputs_time_varying_and_rectangular_F():
     """SLSQP path, LTV A, F of 2 x 1 (p = 1 < n): bound honest, plan exactly feasible, warm start used."""
     A = [np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[1.0, 0.1], [0.0, 0.95]])] * 3

@@ -21,6 +21,8 @@ import pytest
 
 from service.testing.servers import ROOT, LiveServer
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 ADDRESS = "http://127.0.0.1:8000"
 FENCE = re.compile(r"^```([A-Za-z]+)([^\n]*)\n(.*?)^```\s*$", re.M | re.S)

@@ -61,6 +61,7 @@ def test_one_step_matches_closed_form() -> None:
         assert v == pytest.approx(want, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_two_step_time_varying_matches_quadrature() -> None:
     """N = 2, LTV: V_1 in closed form, V_0 = max_u0 integral of V_1 against the Gaussian density."""
     a, b, std = (0.9, 1.1), (0.5, 0.3), 0.2
@@ -108,6 +109,7 @@ def _chain_1d(input_set: Box) -> Problem:
     return Problem(system, STEPS, input_set, tube, initial_set=Box([SAFE[0]], [SAFE[1]]))
 
 
+@pytest.mark.slow
 def test_single_input_value_is_the_exact_open_loop_probability() -> None:
     """U = {u}: every policy is the constant plan, so V*(x0) is its probability, computed exactly by
     Gauss-Legendre density propagation (tests/exact.py, ~1e-15); the intermediate safe sets matter."""
@@ -147,6 +149,7 @@ def _value_iteration(x0s: np.ndarray, per_unit: int) -> np.ndarray:
     return np.max([G[start + s + K] for s in shifts], axis=0)
 
 
+@pytest.mark.slow
 def test_value_matches_an_independent_value_iteration() -> None:
     """A real input set: the DP against a numpy value iteration written here (no engine code)."""
     x0s = np.array([-0.7, 0.0, 0.35, 0.8])
@@ -159,12 +162,14 @@ def test_value_matches_an_independent_value_iteration() -> None:
 
 # --------------------------------------------------------------------------- double integrator
 
+@pytest.mark.slow
 def test_symmetric_and_converged(fine: tuple[float, float]) -> None:
     v1, v2 = fine
     assert v1 == pytest.approx(v2, abs=1e-6)
     assert v1 == pytest.approx(CONVERGED, abs=0.005)
 
 
+@pytest.mark.slow
 def test_coarse_grids_converge_to_fine_value(fine: tuple[float, float]) -> None:
     problem = double_integrator()
     errors = [abs(_values(problem, X1, grid_spacing=h, input_spacing=0.1)[0] - fine[0])
@@ -173,6 +178,7 @@ def test_coarse_grids_converge_to_fine_value(fine: tuple[float, float]) -> None:
     assert errors[-1] < 2e-3
 
 
+@pytest.mark.slow
 def test_simulated_policy_achieves_dp_value() -> None:
     """Consistency check: closed-loop Monte Carlo of the DP's own policy (the engine's per-step
     matrices) achieves the DP value; the truth here is the converged value 0.479."""
@@ -254,6 +260,7 @@ def test_oblique_polytope_target_matches_rotated_box() -> None:
     assert _values(problem, X0, grid_spacing=0.01)[0] == pytest.approx(want, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_polytopes_equal_to_boxes_give_the_box_values() -> None:
     """Consistency check: a polytope equal to a box takes the polytope path to the box path's values."""
     box = double_integrator()

@@ -26,6 +26,7 @@ def _wide(correlated: bool) -> Problem:
     return Problem.reach_avoid(system, 3, Box(-0.1 * np.ones(2), 0.1 * np.ones(2)), box, box)
 
 
+@pytest.mark.slow
 def test_the_exact_value_is_one() -> None:
     """The truth used below, for the decoupled case: a product of exact 1-D values."""
     case = exact.Decoupled(np.ones(2), np.ones(2), (exact.gaussian(0.0, SIGMA),) * 2,

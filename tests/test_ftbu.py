@@ -12,6 +12,7 @@ from worker.engine.model.reference import X1, X2, double_integrator
 from worker.testing.independent import brute_monte_carlo
 
 
+@pytest.mark.slow
 def test_double_integrator_reference_points():
     """reference values (docs/method.md): W* is about 0.434 at x1 and x2; the bound must be honest and near it."""
     problem = double_integrator()
@@ -72,6 +73,7 @@ def test_x0_outside_safe_set_is_zero_with_status():
     assert r.status == "infeasible" and r.lower_bound == 0.0 and "outside" in r.message
 
 
+@pytest.mark.slow
 def test_given_plan_is_certified_not_optimized():
     problem = double_integrator()
     U = np.zeros((10, 1))
@@ -123,6 +125,7 @@ def test_boole_bound_never_rounds_up_to_one_under_noise():
     assert r.lower_bound < 1.0 and r.lower_bound > 1.0 - 1e-12
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("cap", "reason"), [({"max_points": 256}, "options.max_points"),
                                              ({"memory_mb": 0.5}, "worker memory budget")])
 def test_a_capped_final_set_says_why_its_margin_misses_the_tolerance(cap, reason):

@@ -15,6 +15,8 @@ from hypothesis import HealthCheck, Phase, settings
 
 from service.testing.fuzz import fuzz_app, load_schema, running, validate
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 DATA_DIR = Path(tempfile.mkdtemp(prefix="reachavoid-fuzz-"))
 APP = fuzz_app(DATA_DIR)
 schema = load_schema(APP)      # at module level: schemathesis' fixture mode breaks on pytest 9

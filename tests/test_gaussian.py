@@ -55,6 +55,7 @@ def test_one_dimensional_tube_against_quadrature(a, b, x0, std, seed, order):
     assert abs(e.value - truth) <= 4 * e.std_error + 2e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_independent_coordinates_factorize(order):
     """Diagonal dynamics, diagonal covariance, box sets: r is the product of 1-D probabilities."""
@@ -121,6 +122,7 @@ def test_noise_free_exact_zero_and_one():
     assert e.value == 0.0 and e.std_error == 0.0
 
 
+@pytest.mark.slow
 def test_noise_in_one_direction_only():
     """F w moves only the second coordinate: the first is a deterministic check (a fixed row)."""
     system = System(np.eye(2), np.eye(2), Gaussian([0.0], [[0.09]]), F=[[0.0], [1.0]])

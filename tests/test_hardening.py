@@ -37,6 +37,8 @@ from service.testing.servers import (
 from worker.engine.model.reference import as_request, chain_problem
 from worker.engine.support.cache import ByteCache
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 MEMORY_MB = 512
 
 
@@ -240,11 +242,11 @@ def test_7_a_disconnected_client_frees_its_worker(server: LiveServer, http: http
     with pytest.raises(httpx.ReadTimeout):
         httpx.post(server.url + "/v1/underapprox", json=timed_request(60.0), timeout=1.5)
     assert wait_for(lambda: _in_flight(http) == 0, 10.0) < 10.0
-    time.sleep(3.0)      # let the stopped worker's replacement start before the next test fills the pool
 
 
 def test_7_queue_wait_is_bounded_and_readyz_says_full(http: httpx.Client) -> None:
-    """130 abandoned requests made every new request a 503 while /readyz said ready."""
+    """130 abandoned requests made every new request a 503 while /readyz said ready.  (Both jobs must be
+    running first: a worker stopped by an earlier test is replaced meanwhile, so no fixed wait is needed.)"""
     jobs = [http.post("/v1/jobs", json=timed_request(20.0)).json()["id"] for _ in range(2)]
     try:
         wait_for(lambda: all(http.get(f"/v1/jobs/{j}").json()["status"] == "running" for j in jobs), 20.0)

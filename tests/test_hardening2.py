@@ -24,6 +24,8 @@ from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.engine.model.sets import Polytope
 from worker.engine.reach import coordinate_slice
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:

@@ -6,6 +6,7 @@ import dataclasses
 import time
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -35,6 +36,7 @@ def test_interior_point_is_the_centre_of_a_box_and_of_the_triangle_incircle() ->
     assert np.allclose(interior_point(tri), [r, r], atol=1e-7)
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None)
 @given(U=arrays(float, (10, 2), elements=st.floats(-3, 3)))
 def test_make_feasible_lands_exactly_inside(U: np.ndarray) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from service.jobs import JobStore
 
 
@@ -29,6 +31,7 @@ def test_a_job_goes_through_its_states_and_keeps_its_result(tmp_path: Path) -> N
     store.close()
 
 
+@pytest.mark.slow
 def test_reopening_keeps_finished_jobs_and_interrupts_the_rest(tmp_path: Path) -> None:
     path = tmp_path / "jobs.sqlite3"
     store = JobStore(path)

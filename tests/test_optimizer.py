@@ -54,6 +54,7 @@ def _chain_monte_carlo(plans: list[np.ndarray], samples: int, seed: int) -> np.n
     return ok
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_four_d_chain_reaches_the_better_plan(seed: int) -> None:
     """Boole's bound is 0 for every plan; the returned plan is at least as good as the better plan

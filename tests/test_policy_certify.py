@@ -25,6 +25,8 @@ from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
 from worker.testing.exact import allowed
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 def _inside(s, x: np.ndarray) -> np.ndarray:
     if isinstance(s, Box):

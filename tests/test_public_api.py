@@ -43,6 +43,7 @@ def test_worker_names_live_in_the_engine() -> None:
     assert importlib.import_module("worker.tasks.query").solve_query is not None   # a submodule imports as such
 
 
+@pytest.mark.slow
 def test_the_client_does_not_import_the_numerics() -> None:
     code = "import sys, service.client; print(sorted(m for m in ('scipy', 'numba') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -22,6 +22,8 @@ from worker import Options
 from worker.engine import reach
 from worker.testing import exact
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 CASE = exact.reach_case()
 K = 4
 

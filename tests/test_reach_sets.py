@@ -27,6 +27,8 @@ from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.tasks.payloads import PROBLEM_FIELDS, Reach
 from worker.tasks.reach import response
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 THETA_CWH = 0.8
 THETA_DI = 0.4
 SLICE = reach.coordinate_slice(4, {2: 0.0, 3: 0.0})     # vx = vy = 0

@@ -66,6 +66,7 @@ def _is_422(response: httpx.Response) -> dict[str, Any]:
 # --- malformed payloads ----------------------------------------------------------------------
 
 BAD_NUMBERS = st.sampled_from([math.nan, math.inf, -math.inf, "1.0", True, False, None, [1.0], {"a": 1}])
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.sampled_from(PATHS), value=BAD_NUMBERS)
 def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any) -> None:
@@ -78,6 +79,7 @@ def test_a_bad_number_anywhere_is_a_422(api: TestClient, path: tuple, value: Any
     assert any(f.startswith(path[0]) for f in fields), (path, fields)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.sampled_from(PATHS[:-1]), magnitude=st.sampled_from([1e308, -1e308, 1e200, 1e-308]))
 def test_extreme_finite_numbers_are_answered_or_rejected_never_500(api: TestClient, path: tuple,
@@ -104,6 +106,7 @@ def test_unparseable_json_is_a_client_error(api: TestClient) -> None:
         assert "Traceback" not in response.text
 
 
+@pytest.mark.slow
 def test_unbounded_polytopes_are_valid_for_ftbu_and_chance_not_dp(api: TestClient) -> None:
     slab = {"H": [[1.0, 0.0], [-1.0, 0.0]], "g": [1.0, 1.0]}           # |x1| <= 1, x2 free
     half_open = {"lower": [-0.5, None], "upper": [0.5, None]}
@@ -155,6 +158,7 @@ def test_probability_zero(api: TestClient, method: str) -> None:
         assert res["estimate"] is None or res["estimate"] < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["chance", "ftbu"])
 def test_nearly_singular_covariance(api: TestClient, method: str) -> None:
     body = di_request(method, **_LOOSE[method])
@@ -178,6 +182,7 @@ def test_tiny_probability_is_not_overstated(api: TestClient) -> None:
         assert 0.0 <= res["lower_bound"] <= truth * (1 + 1e-6) + 1e-12, (method, res, truth)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["chance", "ftbu"])
 def test_huge_state_magnitudes(api: TestClient, method: str) -> None:
     """The double integrator in units a million times smaller: the same probability (~0.43)."""
@@ -197,6 +202,7 @@ def test_huge_state_magnitudes(api: TestClient, method: str) -> None:
 # --- overload --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_burst_of_ten_times_the_capacity(tmp_path: Path) -> None:
     with LiveServer(tmp_path, workers=2, queue_size=2, retry_after_s=2) as server:
         capacity = server.app.state.compute.executor.capacity

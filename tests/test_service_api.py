@@ -68,6 +68,7 @@ def test_underapprox_response_shape(client: TestClient) -> None:
         assert key in res
 
 
+@pytest.mark.slow
 def test_alias_path_gives_the_same_answer(client: TestClient) -> None:
     a = client.post("/v1/underapprox", json=di_request("chance")).json()
     b = client.post("/underapprox", json=di_request("chance")).json()
@@ -75,6 +76,7 @@ def test_alias_path_gives_the_same_answer(client: TestClient) -> None:
     assert strip[0] == strip[1]
 
 
+@pytest.mark.slow
 def test_batch_and_tube_form(client: TestClient) -> None:
     body = di_request("chance")
     body["x0"] = [[0.1, 0.9], [-0.1, -0.9], [2.0, 0.0]]
@@ -102,6 +104,7 @@ def test_api_options_match_the_engine_options() -> None:
 # --- error mapping ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("exc,status,code", [
     (TaskTimeout(3.0), 504, "timeout"),
     (TimeLimitExceeded("the DP did not finish within time_limit_s = 1 s"), 504, "timeout"),
@@ -124,6 +127,7 @@ def test_worker_failures_map_to_clear_errors(tmp_path: Path, exc: BaseException,
         assert "signal 9" in body["message"]
 
 
+@pytest.mark.slow
 def test_queue_full_is_503_with_retry_after(tmp_path: Path) -> None:
     with _app(tmp_path, _raises(QueueFull(3)), retry_after_s=2) as c:
         for path in ("/v1/underapprox", "/v1/jobs"):
@@ -135,6 +139,7 @@ def test_queue_full_is_503_with_retry_after(tmp_path: Path) -> None:
     assert 'reachavoid_rejections_total{reason="overloaded"} 2.0' in metrics
 
 
+@pytest.mark.slow
 def test_an_unexpected_exception_is_a_bare_500(tmp_path: Path) -> None:
     ex = InlineExecutor()
 
@@ -149,6 +154,7 @@ def test_an_unexpected_exception_is_a_bare_500(tmp_path: Path) -> None:
     assert response.headers["x-request-id"] == "req-42"
 
 
+@pytest.mark.slow
 def test_unknown_route_and_job(client: TestClient) -> None:
     assert client.get("/nope").json()["code"] == "not_found"
     response = client.get("/v1/jobs/does-not-exist")
@@ -159,6 +165,7 @@ def test_unknown_route_and_job(client: TestClient) -> None:
 # --- request ids, auth, CORS -----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_request_id_is_echoed_or_generated(client: TestClient) -> None:
     assert client.get("/healthz", headers={"X-Request-ID": "abc-123"}).headers["x-request-id"] == "abc-123"
     generated = client.get("/healthz").headers["x-request-id"]
@@ -166,10 +173,12 @@ def test_request_id_is_echoed_or_generated(client: TestClient) -> None:
     assert client.get("/healthz", headers={"X-Request-ID": "x" * 500}).headers["x-request-id"] != "x" * 500
 
 
+@pytest.mark.slow
 def test_auth_off_by_default(client: TestClient) -> None:
     assert client.post("/v1/underapprox", json=di_request("chance")).status_code == 200
 
 
+@pytest.mark.slow
 def test_bearer_token_when_configured(tmp_path: Path) -> None:
     with _app(tmp_path, token="s3cret") as c:
         for method, path in (("POST", "/v1/underapprox"), ("POST", "/underapprox"), ("POST", "/v1/jobs"),
@@ -187,6 +196,7 @@ def test_bearer_token_when_configured(tmp_path: Path) -> None:
             assert c.get(path).status_code == 200, path
 
 
+@pytest.mark.slow
 def test_cors_off_by_default_and_configurable(tmp_path: Path) -> None:
     preflight = {"Origin": "https://planner.example", "Access-Control-Request-Method": "POST"}
     with _app(tmp_path) as c:
@@ -200,6 +210,7 @@ def test_cors_off_by_default_and_configurable(tmp_path: Path) -> None:
 # --- health, metrics -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_health_ready_metrics(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready", "workers": 1, "in_flight": 0, "capacity": 4,
@@ -219,6 +230,7 @@ def test_health_ready_metrics(client: TestClient) -> None:
         assert line in text, line
 
 
+@pytest.mark.slow
 def test_not_ready_before_start(tmp_path: Path) -> None:
     ex = InlineExecutor()
     with TestClient(create_app(Settings(data_dir=tmp_path), executor=ex)) as c:
@@ -230,6 +242,7 @@ def test_not_ready_before_start(tmp_path: Path) -> None:
 # --- jobs and the store ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_job_lifecycle_in_process(client: TestClient) -> None:
     response = client.post("/v1/jobs", json=di_request("chance"))
     assert response.status_code == 202
@@ -241,6 +254,7 @@ def test_job_lifecycle_in_process(client: TestClient) -> None:
     assert client.delete(f"/v1/jobs/{job_id}").json()["status"] == "succeeded"   # finished: unchanged
 
 
+@pytest.mark.slow
 def test_failed_job_records_the_error(tmp_path: Path) -> None:
     with _app(tmp_path, _raises(WorkerDied(-9))) as c:
         job_id = c.post("/v1/jobs", json=di_request("chance")).json()["id"]
@@ -249,6 +263,7 @@ def test_failed_job_records_the_error(tmp_path: Path) -> None:
     assert job["error"]["code"] == "worker_died"
 
 
+@pytest.mark.slow
 def test_restart_keeps_finished_jobs_and_interrupts_unfinished_ones(tmp_path: Path) -> None:
     with _app(tmp_path) as c:
         done = c.post("/v1/jobs", json=di_request("chance")).json()["id"]
@@ -270,6 +285,7 @@ def test_restart_keeps_finished_jobs_and_interrupts_unfinished_ones(tmp_path: Pa
 # --- registered systems ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_register_a_system_and_refer_to_it(tmp_path: Path) -> None:
     inline = di_request("chance")
     with _app(tmp_path) as c:
@@ -289,6 +305,7 @@ def test_register_a_system_and_refer_to_it(tmp_path: Path) -> None:
         assert c.get(f"/v1/systems/{system_id}").status_code == 200
 
 
+@pytest.mark.slow
 def test_registered_system_errors(client: TestClient) -> None:
     unknown = client.post("/v1/underapprox", json=di_request("chance") | {"system": "sys_" + "0" * 24})
     assert unknown.status_code == 422 and unknown.json()["detail"][0]["field"] == "system"
@@ -342,12 +359,14 @@ def test_command_line_flags_override_the_environment(monkeypatch: pytest.MonkeyP
         cli.main(["--workers", "0"])
 
 
+@pytest.mark.slow
 def test_committed_openapi_document_matches_the_app() -> None:
     assert openapi.PATH.exists(), "run python -m service.openapi"
     assert openapi.PATH.read_text() == openapi.render(), "openapi/openapi.json drifted: run python -m service.openapi"
     assert openapi.main(["--check"]) == 0
 
 
+@pytest.mark.slow
 def test_openapi_documents_the_contract() -> None:
     doc = openapi.document()
     paths = doc["paths"]

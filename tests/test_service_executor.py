@@ -1,5 +1,7 @@
-"""The process-pool executor on its own: results, hard timeouts, dying workers, a broken pool
-healing itself, the bounded queue, and cancellation.  Stdlib functions stand in for real work."""
+"""What only the process-pool executor does: hard timeouts that stop the worker, dying workers, a broken
+pool healing itself, shutdown.  The contract every backend keeps (results, timeouts, the bounded queue,
+cancellation, progress) is written once in ``test_dask.py``, parametrized over the pool and Dask.
+Stdlib functions stand in for real work."""
 
 from __future__ import annotations
 
@@ -7,15 +9,12 @@ import os
 import signal
 import time
 from collections.abc import Iterator
-from concurrent.futures import CancelledError
 
 import pytest
 
-from service.models import UnderapproxRequest
-from service.testing.servers import X40, timed_request
-from worker.execution import PoolExecutor, QueueFull, Task, TaskTimeout, WorkerDied, ping
-from worker.tasks import query
-from worker.tasks.payloads import Query
+from worker.execution import PoolExecutor, Task, TaskTimeout, WorkerDied, ping
+
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
 
 @pytest.fixture(scope="module")
@@ -59,36 +58,6 @@ def test_a_worker_killed_while_idle_does_not_break_the_pool(executor: PoolExecut
     results = [executor.submit(abs, -k).future.result(timeout=60) for k in range(1, 4)]
     assert results == [1, 2, 3]
     assert pid not in {executor.submit(ping, None).future.result(timeout=10) for _ in range(4)}
-
-
-def test_bounded_queue_and_cancellation(executor: PoolExecutor) -> None:
-    tasks = [executor.submit(time.sleep, 30) for _ in range(executor.capacity)]
-    assert executor.in_flight() == executor.capacity
-    with pytest.raises(QueueFull):
-        executor.submit(abs, -1)
-    _wait_running(tasks[0])
-    t0 = time.monotonic()
-    for task in tasks:
-        assert task.cancel()
-        with pytest.raises(CancelledError):
-            task.future.result(timeout=1)
-    assert executor.in_flight() == 0
-    assert executor.submit(abs, -5).future.result(timeout=30) == 5    # cancelled workers were replaced
-    assert time.monotonic() - t0 < 20
-
-
-def test_progress_and_start_are_relayed(executor: PoolExecutor) -> None:
-    payload = Query.from_body(UnderapproxRequest.model_validate(timed_request(1.0, x0=[X40, X40[::-1]])).model_dump())
-    seen: list[tuple[str, float]] = []
-    task = executor.submit(query.solve_query, payload, on_start=lambda pid: seen.append(("start", pid)),
-                           on_progress=lambda f: seen.append(("progress", f)))
-    out = task.future.result(timeout=60)
-    assert len(out.body["results"]) == 2
-    # events travel apart from the result: the last one may arrive after it and is then dropped
-    assert seen[0] == ("start", out.worker.pid)
-    assert ("progress", 0.5) in seen
-    assert all(kind == "progress" and f in (0.5, 1.0) for kind, f in seen[1:])
-    assert executor.task_pid(task.id) is None       # forgotten once the task is done
 
 
 def test_shutdown_cancels_what_is_left() -> None:

@@ -25,6 +25,8 @@ from service.client import (
 )
 from service.testing.servers import N40, X40, LiveServer, di_request, timed_request
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:

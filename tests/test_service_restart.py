@@ -7,8 +7,12 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
+
 from service.client import Client
 from service.testing.servers import ServerProcess, di_request, timed_request
+
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
 
 def _wait_running(client: Client, job_id: str) -> None:

@@ -221,6 +221,7 @@ def test_box_sides_may_be_unbounded(client: TestClient) -> None:
     assert 0.0 < response.json()["results"][0]["lower_bound"] <= 1.0
 
 
+@pytest.mark.slow
 def test_a_valid_request_reaches_the_executor_as_plain_data(tmp_path: Path) -> None:
     ex = InlineExecutor()
     with TestClient(create_app(Settings(data_dir=tmp_path, timeout_grace_s=7.0), executor=ex)) as c:
@@ -237,6 +238,7 @@ def test_a_valid_request_reaches_the_executor_as_plain_data(tmp_path: Path) -> N
 _DRAWS = np.round(0.1 * np.random.default_rng(7).standard_normal((2000, 2)), 4).tolist()   # 150 held out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("disturbance,source", [
     ({"type": "laplace", "mean": [0.0, 0.0], "scale": [0.07, 0.07]}, "clopper_pearson"),
     ({"type": "student_t", "mean": [0.0, 0.0], "scale": [[0.006, 0.0], [0.0, 0.006]], "dof": 5}, "clopper_pearson"),
@@ -276,6 +278,7 @@ def test_an_option_the_method_does_not_read_is_a_422(client: TestClient, method:
     assert f"method {method!r}" in response.json()["detail"][0]["msg"]
 
 
+@pytest.mark.slow
 def test_every_option_is_read_by_some_method_and_defaults_are_never_refused(client: TestClient) -> None:
     request_options = set(models.Options.model_fields)
     reads = {name: m.options for name, m in REGISTRY.items()}
@@ -287,6 +290,7 @@ def test_every_option_is_read_by_some_method_and_defaults_are_never_refused(clie
         assert response.status_code == 200, response.text
 
 
+@pytest.mark.slow
 def test_a_reach_set_refuses_dp_options_and_keeps_confidence_for_chance(client: TestClient) -> None:
     body = {k: DI[k] for k in ("system", "horizon", "input_set", "safe_set", "target_set")} | {
         "threshold": 0.4, "directions": 4, "method": "chance"}

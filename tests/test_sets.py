@@ -19,6 +19,7 @@ quarter = st.integers(-20, 20).map(lambda i: i / 4)
 bound = st.one_of(quarter, st.just(-math.inf))     # a lower bound; the upper is lo + width or inf
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None)
 @given(lo=arrays(float, 3, elements=bound), width=arrays(float, 3, elements=st.integers(0, 16).map(lambda i: i / 4)),
        pts=arrays(float, (20, 3), elements=st.integers(-32, 32).map(lambda i: i / 4)))

@@ -25,6 +25,8 @@ from worker import solve
 from worker.engine.model.reference import double_integrator
 from worker.execution import Task
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 GAP_S = 0.3
 
 

@@ -21,6 +21,8 @@ from worker.engine.model.reference import X1, double_integrator
 from worker.engine.solvers.affine import Policy, closed_loop_monte_carlo, open_loop
 from worker.engine.trajectories import sample_trajectories
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 # a feasible plan for the double integrator from x1 (the optimal one is about u_0..u_8 = -1, u_9 = 0.76)
 PLAN = np.array([[-1.0]] * 9 + [[0.76]])
 
