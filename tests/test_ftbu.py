@@ -52,6 +52,7 @@ def _random_case(seed: int, polytope_input: bool):
     return Problem.reach_avoid(system, N, inputs, safe, target), rng.uniform(-1, 1, n)
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), polytope_input=st.booleans())
 def test_certified_bound_is_below_monte_carlo_truth(seed, polytope_input):

@@ -40,6 +40,7 @@ def test_one_step_closed_form(order):
     assert abs(e.value - truth) < 1e-12
 
 
+@pytest.mark.slow
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(a=st.floats(0.5, 1.2), b=st.floats(0.2, 1.0), x0=st.floats(-0.5, 0.5),
        std=st.floats(0.1, 0.5), seed=st.integers(0, 10_000), order=st.sampled_from(ORDERS))
@@ -101,6 +102,7 @@ def _random_problem(seed: int, ltv: bool, polytope: bool, f_shape: bool, singula
     return problem, 0.2 * rng.standard_normal(n), rng.uniform(-0.5, 0.5, (N, m))
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), ltv=st.booleans(), polytope=st.booleans(), f_shape=st.booleans(),
        singular=st.booleans(), order=st.sampled_from(ORDERS))

@@ -185,6 +185,7 @@ def _input_problem(N: int, polytope: bool) -> Problem:
     return Problem.reach_avoid(system, N, inputs, Box([-5, -5], [5, 5]), Box([-4, -4], [4, 4]))
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), polytope=st.booleans(), N=st.integers(1, 6))
 def test_maximize_is_never_worse_than_its_start_and_stops_within_the_rule(seed: int, polytope: bool, N: int) -> None:
@@ -229,6 +230,7 @@ def test_frank_wolfe_gap_of_a_box_against_its_vertices() -> None:
 
 # --------------------------------------------------------------------------- FTBU against exact truths
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), width=st.floats(0.15, 0.5))
 def test_optimized_plan_is_never_worse_than_its_starts(seed: int, width: float) -> None:
