@@ -51,7 +51,7 @@ from ..model.problem import Options, Problem, QueryResult, System
 from ..model.sets import intervals_of, stack_intervals
 from ..optimizers.chance import maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
-from ..support.batch import Plans, given_plan, run_batch
+from ..support.batch import Plans, given_plan, run_batch, x0_stream
 from ..support.cache import CACHE
 from ..support.precompute import cached_precompute, with_belief
 
@@ -262,7 +262,7 @@ def _optimize(problem: Problem, draws: _Draws, x0: np.ndarray, options: Options,
 
 
 def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, options: Options, deadline: float,
-             p_hat: float, all_rows: bool, index: int) -> tuple[int, int, bool]:
+             p_hat: float, all_rows: bool, stream: int) -> tuple[int, int, bool]:
     """(hits, trajectories, timed_out) on trajectories independent of the optimizer's."""
     d = problem.system.disturbance
     N, p = problem.horizon, problem.p
@@ -271,7 +271,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
         assert data is not None       # Samples disturbances always hold rows out
         n = data.shape[0] // N
         W = data[:n * N].reshape(n, N, p)
-        Z = _x0_draws(draws.rows, np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, index])),
+        Z = _x0_draws(draws.rows, np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, stream])),
                       n)
         return hit_count(draws.rows, _noise_rows(problem, draws.rows, W, Z), x0, U), n, False
     alpha = 1.0 - options.confidence
@@ -283,7 +283,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
     need = int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
     budget = max(deadline - time.perf_counter(), 0.0) / max(2.0 * draws.seconds_per_sample, 1e-9)
     n = int(min(need, max(_MIN_CERT, budget)))
-    rng = np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, index]))
+    rng = np.random.default_rng(np.random.SeedSequence([options.seed, _CERT_STREAM, stream]))
     hits = 0
     for start in range(0, n, CHUNK):
         size = min(CHUNK, n - start)
@@ -294,7 +294,7 @@ def _certify(problem: Problem, draws: _Draws, x0: np.ndarray, U: np.ndarray, opt
 
 
 def _one(problem: Problem, draws: _Draws, start: InitialState, options: Options, given: np.ndarray | None,
-         deadline: float, index: int) -> QueryResult:
+         deadline: float, stream: int) -> QueryResult:
     belief = start if isinstance(start, Belief) else None
     x0 = mean_of(start)
     if belief is not None:
@@ -312,7 +312,7 @@ def _one(problem: Problem, draws: _Draws, start: InitialState, options: Options,
         opt_deadline = time.perf_counter() + 0.7 * max(deadline - time.perf_counter(), 0.0)
         U, iterations, timed_out = _optimize(problem, draws, x0, options, opt_deadline, belief)
     p_hat = hit_count(draws.rows, draws.noise, x0, U) / draws.noise.shape[0]
-    hits, n, cert_timed_out = _certify(problem, draws, x0, U, options, deadline, p_hat, given is not None, index)
+    hits, n, cert_timed_out = _certify(problem, draws, x0, U, options, deadline, p_hat, given is not None, stream)
     est = hits / n
     status = "time_limit" if (timed_out or cert_timed_out) else ("checked" if given is not None else "optimal")
     message = None
@@ -337,6 +337,7 @@ def solve_sampled(problem: Problem, x0s: Collection[InitialState], options: Opti
     draws, hit = _draws(problem, options)
     pre_s = 0.0 if hit else time.perf_counter() - start
     results = run_batch(problem, x0s, options, start,
-                        lambda i, x0, deadline: _one(problem, draws, x0, options, given_plan(given, i), deadline, i),
+                        lambda i, x0, deadline: _one(problem, draws, x0, options, given_plan(given, i), deadline,
+                                                     x0_stream(x0)),
                         progress)
     return results, hit, pre_s

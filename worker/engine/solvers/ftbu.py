@@ -25,6 +25,7 @@ Per initial state:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Collection
 
@@ -369,5 +370,7 @@ def solve_open_loop(problem: Problem, x0s: Collection[InitialState], options: Op
     results = run_batch(problem, x0s, options, start,
                         lambda i, x0, deadline: _one(problem, pre, x0, boole_only, options, given_plan(given, i),
                                                      points, deadline),
-                        progress)
+                        progress,
+                        # past the limit: Boole's bound alone (a fraction of a millisecond), never less
+                        lambda i, x0: _one(problem, pre, x0, True, options, given_plan(given, i), points, math.inf))
     return results, hit, pre_s
