@@ -5,7 +5,8 @@
 - recovery after ``kill -9`` of the worker running a job: seconds until the next request succeeds;
 - throughput of FTBU double-integrator requests (reference values, docs/method.md) on a Dask
   ``LocalCluster`` with 1 and 2 worker processes (1 thread each), at concurrency 8;
-- the hardening reproductions of issue 10, one line per item (:mod:`bench.hardening`).
+- the hardening reproductions of issue 10, one line per item (:mod:`bench.hardening`), and of issue 20
+  (:mod:`bench.hardening2`).
 
 Usage: python -m bench.reliability [--malformed 300] [--requests 40] [--idle 10000]
 """
@@ -28,7 +29,7 @@ from typing import Any
 import httpx
 from distributed import LocalCluster
 
-from bench import hardening
+from bench import hardening, hardening2
 from service.testing.cases import PATHS, STRUCTURAL
 from service.testing.servers import DI, LiveServer, di_request, timed_request, with_value
 
@@ -103,6 +104,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"speed-up 1 -> 2 workers: {rates[2] / rates[1]:.2f}x")
         print("# hardening (issue 10), one line per item")
         hardening.report(Path(tmp), idle=args.idle)
+        print("# hardening, second round (issue 20), one line per item")
+        hardening2.report(Path(tmp))
 
 
 if __name__ == "__main__":
