@@ -2,10 +2,12 @@
 
 A ``python -m service`` process on loopback (``--workers 1``) gets ``--requests`` small
 chance-method requests on the double integrator, one at a time over one keep-alive connection.
-For each, the client's wall time minus the worker's compute (``timing.precompute_s + solve_s``)
-is the service's cost: HTTP parsing, decoding and validation, dispatch to the worker and back,
-rendering.  It is split into the HTTP side (client time minus ``timing.total_s``, which the
-service measures from submission to result) and dispatch (``total_s`` minus the compute).
+For each, the server's own time (its access log's ``duration_ms``: from the request's head to the
+last byte of the answer handed to the socket) minus the worker's compute (``timing.precompute_s +
+solve_s``) is the service's cost: decoding and validation, dispatch to the worker and back,
+rendering.  The client's wall time minus the compute is printed too (it adds the client and the
+loopback), and the part of the server's time outside ``timing.total_s`` (which the service measures
+from submission to result): the HTTP side.
 
 Usage: python -m bench.service_cost [--requests 400]
 """
@@ -26,10 +28,11 @@ from service.testing.servers import ServerProcess, di_request
 __all__ = ["measure"]
 
 
-def measure(url: str, requests: int) -> dict[str, float]:
-    """Median milliseconds per request: client wall time, the service's cost, its HTTP and dispatch parts."""
+def measure(url: str, requests: int, log: Path) -> dict[str, float]:
+    """Median milliseconds per request: client wall time and its excess over the compute, the server's cost,
+    its HTTP and dispatch parts (``log``: the server's JSON access log)."""
     body = json.dumps(di_request("chance")).encode()
-    wall, cost, http_side, dispatch = [], [], [], []
+    wall, cost, computes, totals = [], [], [], []
     with httpx.Client(base_url=url, timeout=30, headers={"content-type": "application/json"}) as client:
         for i in range(requests + 20):
             t0 = time.perf_counter()
@@ -42,10 +45,16 @@ def measure(url: str, requests: int) -> dict[str, float]:
             compute = timing["precompute_s"] + timing["solve_s"]
             wall.append(dt)
             cost.append(dt - compute)
-            http_side.append(dt - timing["total_s"])
-            dispatch.append(timing["total_s"] - compute)
+            computes.append(compute)
+            totals.append(timing["total_s"])
+    time.sleep(0.5)
+    served = [json.loads(line)["duration_ms"] / 1000 for line in log.read_text().splitlines()
+              if '"POST /v1/underapprox' in line][20:]
+    server = [s - c for s, c in zip(served, computes, strict=True)]
+    http_side = [s - t for s, t in zip(served, totals, strict=True)]
+    dispatch = [t - c for t, c in zip(totals, computes, strict=True)]
     return {name: 1000 * statistics.median(v) for name, v in
-            (("wall", wall), ("cost", cost), ("http", http_side), ("dispatch", dispatch))}
+            (("wall", wall), ("client", cost), ("cost", server), ("http", http_side), ("dispatch", dispatch))}
 
 
 def main() -> None:
@@ -53,11 +62,12 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=400)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d, ServerProcess(Path(d), "--workers", "1",
-                                                           env={"REACHAVOID_LOG_LEVEL": "warning"}) as s:
-        m = measure(s.url, args.requests)
+                                                           env={"REACHAVOID_LOG_LEVEL": "info"}) as s:
+        m = measure(s.url, args.requests, s.log)
     print(f"{args.requests} chance requests (double integrator, ~1 KB body), concurrency 1, keep-alive, "
-          f"medians: wall {m['wall']:.2f} ms; service cost (wall - compute) {m['cost']:.2f} ms = HTTP side "
-          f"{m['http']:.2f} ms + dispatch to the worker and back {m['dispatch']:.2f} ms")
+          f"medians: client wall {m['wall']:.2f} ms ({m['client']:.2f} ms over the compute); the server's "
+          f"own cost (its time - compute) {m['cost']:.2f} ms: HTTP side {m['http']:.2f} ms, dispatch to the "
+          f"worker and back {m['dispatch']:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -108,6 +108,7 @@ def install_handlers(app: FastAPI) -> None:
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorResponse, "description": "Missing or wrong bearer token (when auth is on)."},
     413: {"model": ErrorResponse, "description": "The body is over max_body_bytes."},
+    415: {"model": ErrorResponse, "description": "The body is not JSON (Content-Type)."},
     422: {"model": ErrorResponse, "description": "Invalid request; `detail` names each field at fault."},
     503: {"model": ErrorResponse, "description": "The queue is full; retry after `Retry-After` seconds."},
 }
