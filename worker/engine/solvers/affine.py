@@ -56,6 +56,7 @@ from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
 from ..model.sets import Box, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
+from ..optimizers.pattern import pattern_search
 from ..support import stop
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
@@ -87,8 +88,12 @@ class Policy:
     offsets: np.ndarray     # (N, m)
     feedback: np.ndarray    # (N m, N n), block strictly lower triangular
 
-    def as_dict(self) -> dict[str, list]:
-        return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist()}
+    def as_dict(self, problem: Problem) -> dict[str, Any]:
+        """The policy as the answer gives it, with the saturation map it is certified with (:func:`saturate`):
+        ``"clip"`` for a box input set, ``"radial"`` toward ``centre`` for a polytope."""
+        radial = isinstance(problem.input_set, Polytope)
+        return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist(),
+                "saturation": "radial" if radial else "clip", "centre": _centre(problem).tolist() if radial else None}
 
 
 def open_loop(U: np.ndarray, n: int) -> Policy:
@@ -340,30 +345,21 @@ class _Search:
 
 def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centre: np.ndarray,
              deadline: float) -> tuple[Policy, int]:
-    """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant)."""
-    d = policy.offsets.copy()
-    step = np.tile(half, (d.shape[0], 1)).ravel()
+    """Coordinate pattern search on the offsets for fixed feedback (the count is piecewise constant), each
+    offset kept within the input box's centre +- ``_OFFSET_RANGE`` half-widths."""
+    d = policy.offsets
     lo = np.tile(centre - _OFFSET_RANGE * half, d.shape[0])
     hi = np.tile(centre + _OFFSET_RANGE * half, d.shape[0])
-    flat = d.ravel()
-    for _ in range(_HALVINGS):
-        improved = True
-        while improved:
-            improved = False
-            for i in range(flat.size):
-                for sign in (1.0, -1.0):
-                    if stop.past(deadline):
-                        return Policy(flat.reshape(d.shape), policy.feedback), hits
-                    trial = flat.copy()
-                    trial[i] = np.clip(trial[i] + sign * step[i], lo[i], hi[i])
-                    if trial[i] == flat[i]:
-                        continue
-                    c = search.score(trial.reshape(d.shape), policy.feedback)
-                    if c > hits:
-                        hits, flat, improved = c, trial, True
-                        break
-        step = 0.5 * step
-    return Policy(flat.reshape(d.shape), policy.feedback), hits
+
+    def within(trial: np.ndarray, i: int) -> np.ndarray:
+        trial[i] = np.clip(trial[i], lo[i], hi[i])
+        return trial
+
+    def score(flat: np.ndarray) -> float:
+        return search.score(flat.reshape(d.shape), policy.feedback)
+
+    offsets, best, _ = pattern_search(d, score, hits, np.tile(half, (d.shape[0], 1)), within, _HALVINGS, deadline)
+    return Policy(offsets, policy.feedback), int(best)
 
 
 def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarray, deadline: float,
@@ -550,7 +546,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         ol.message = "no open-loop plan within this initial state's share of the time limit"
         return ol
     U = np.asarray(ol.input_sequence, float)
-    ol.policy = open_loop(U, problem.n).as_dict()
+    ol.policy = open_loop(U, problem.n).as_dict(problem)
     ol.message = f"open-loop FTBU plan (K = 0), certificate: {ol.bound_source}"
     ol.bound_source = "joint"
     ol.input_sequence = None
@@ -588,7 +584,7 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     return QueryResult(x0=x0.tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
                        lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
                        bound_source=cert.source, chance_bound=ol.chance_bound, samples=cert.samples,
-                       iterations=search.evaluations, policy=policy.as_dict(),
+                       iterations=search.evaluations, policy=policy.as_dict(problem),
                        message=f"open-loop certified {ol.lower_bound:.6g}; feedback on the optimizer's draws "
                                f"{p_sat:.4f} vs open loop {p_ol:.4f}{cert.split}",
                        solve_s=time.perf_counter() - t_start)
@@ -655,7 +651,7 @@ def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, opt
     policy = given.innovation_form(problem, x0) if isinstance(given, Tracking) else given
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
         return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
-                           bound_source="joint", samples=0, policy=policy.as_dict(),
+                           bound_source="joint", samples=0, policy=policy.as_dict(problem),
                            message="x0 lies outside the safe set: the probability is 0 for every policy")
     Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM, index])),
                      VAL_SAMPLES)
@@ -671,7 +667,7 @@ def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, opt
         "innovation-form policy"
     return QueryResult(x0=x0.tolist(), status="time_limit" if cert.timed_out else "checked",
                        lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
-                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(),
+                       bound_source=cert.source, samples=cert.samples, policy=policy.as_dict(problem),
                        message=f"given {form}: pilot {p_sat:.4f} saturated, {p_joint:.4f} without saturation"
                                f"{cert.split}",
                        solve_s=time.perf_counter() - t_start)
