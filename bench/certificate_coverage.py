@@ -3,7 +3,7 @@
     python -m bench.certificate_coverage [--seeds 200] [--jobs 2] [--only NAME ...] [--confidence 0.9 0.99]
 
 A violation is a returned ``lower_bound`` above the exact probability of the
-*returned* plan (tests/exact.py: Gauss-Legendre density propagation, products
+*returned* plan (worker/testing/exact.py: Gauss-Legendre density propagation, products
 over decoupled coordinates).  A configuration passes when its violations are
 consistent with the nominal rate 1 - confidence: at most the binomial 99.9%
 upper limit (34 of 200 at 0.9, 8 of 200 at 0.99); the column "<=0.01" is the share of

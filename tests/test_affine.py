@@ -168,7 +168,8 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
     at most about 10% of the time (with no margin they would about half the time); feedback helps.
-    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`tests.exact.closed_loop_1d`.)"""
+    (worker/testing/exact.py propagates open-loop plans; the closed-loop quadrature is
+    :func:`worker.testing.exact.closed_loop_1d`.)"""
     problem = closed_loop_problem()
     x0 = np.array([X0_1D])
     seeds = range(24)

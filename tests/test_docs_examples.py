@@ -99,11 +99,10 @@ def mismatch(printed: str, expected: str, wiggle: int = 0) -> str | None:
     m = pattern.fullmatch(_squeeze(printed))
     if m is None:
         return f"printed\n{printed.strip()}\nbut the docs show\n{expected.strip()}"
-    for got, want in zip(m.groups(), shown, strict=True):
-        allowed = (0.5 + wiggle) * _unit(want)
-        if not math.isclose(float(got), float(want), abs_tol=allowed * (1 + 1e-9)):
-            return f"printed {got} where the docs show {want} (allowed: +-{allowed:g})\n{printed.strip()}"
-    return None
+    wrong = [f"printed {got} where the docs show {want} (allowed: +-{(0.5 + wiggle) * _unit(want):g})"
+             for got, want in zip(m.groups(), shown, strict=True)
+             if not math.isclose(float(got), float(want), abs_tol=(0.5 + wiggle) * _unit(want) * (1 + 1e-9))]
+    return "\n".join([*wrong, printed.strip()]) if wrong else None
 
 
 def _shell_script(sh: list[Block]) -> str:

@@ -1,7 +1,7 @@
 """Reach-set vertices: one fresh final certificate each, at confidence 1 - (1 - c)/K, and coverage.
 
 The system is decoupled (diagonal dynamics, independent noise, boxes), so the probability of a
-vertex's plan is the product of exact 1-D values (tests/exact.py), and the construction's
+vertex's plan is the product of exact 1-D values (worker/testing/exact.py), and the construction's
 certificates can be checked against the truth.  A spy on the FTBU solves the construction
 makes shows which certificate each vertex carries: the test recomputes the RQMC margin at the
 per-vertex confidence from that certificate's own estimate, std_error and samples, and checks

@@ -459,7 +459,7 @@ def reach_coverage(case: Decoupled, threshold: float, directions: int, confidenc
     from worker import Options
     from worker.engine import reach
     problem = case.problem()
-    bad_sets = bad_vertices = total = close = 0
+    bad_sets = bad_vertices = total = close = close_sets = 0
     times: list[float] = []
     sources: set[str] = set()
     for s in range(seeds):
@@ -472,9 +472,11 @@ def reach_coverage(case: Decoupled, threshold: float, directions: int, confidenc
         bad_sets += any(above)
         bad_vertices += sum(above)
         total += len(above)
-        close += sum(abs(v.lower_bound - t) <= 0.01 for v, t in zip(rs.vertices, truths, strict=True))
+        near = [abs(v.lower_bound - t) <= 0.01 for v, t in zip(rs.vertices, truths, strict=True)]
+        close += sum(near)
+        close_sets += all(near)
         sources.update(str(v.bound_source) for v in rs.vertices)
     per_vertex = 1.0 - (1.0 - confidence) / directions
     median = float(np.median(times))
-    return ReachCoverage(Coverage(bad_sets, seeds, allowed(seeds, confidence), median, sources),
+    return ReachCoverage(Coverage(bad_sets, seeds, allowed(seeds, confidence), median, sources, close_sets),
                          Coverage(bad_vertices, total, allowed(total, per_vertex), median, sources, close))
