@@ -40,6 +40,7 @@ def test_one_step_closed_form(order):
     assert abs(e.value - truth) < 1e-12
 
 
+@pytest.mark.slow
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(a=st.floats(0.5, 1.2), b=st.floats(0.2, 1.0), x0=st.floats(-0.5, 0.5),
        std=st.floats(0.1, 0.5), seed=st.integers(0, 10_000), order=st.sampled_from(ORDERS))
@@ -55,6 +56,7 @@ def test_one_dimensional_tube_against_quadrature(a, b, x0, std, seed, order):
     assert abs(e.value - truth) <= 4 * e.std_error + 2e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_independent_coordinates_factorize(order):
     """Diagonal dynamics, diagonal covariance, box sets: r is the product of 1-D probabilities."""
@@ -100,6 +102,7 @@ def _random_problem(seed: int, ltv: bool, polytope: bool, f_shape: bool, singula
     return problem, 0.2 * rng.standard_normal(n), rng.uniform(-0.5, 0.5, (N, m))
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 100_000), ltv=st.booleans(), polytope=st.booleans(), f_shape=st.booleans(),
        singular=st.booleans(), order=st.sampled_from(ORDERS))
@@ -121,6 +124,7 @@ def test_noise_free_exact_zero_and_one():
     assert e.value == 0.0 and e.std_error == 0.0
 
 
+@pytest.mark.slow
 def test_noise_in_one_direction_only():
     """F w moves only the second coordinate: the first is a deterministic check (a fixed row)."""
     system = System(np.eye(2), np.eye(2), Gaussian([0.0], [[0.09]]), F=[[0.0], [1.0]])
