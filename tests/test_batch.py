@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from worker import Box, Laplace, Options, Problem, System, solve
 from worker.engine.model.problem import QueryResult
@@ -60,6 +61,7 @@ def _bounds(problem: Problem, x0s: np.ndarray, options: Options) -> list[float]:
     return [float(r.lower_bound or 0.0) for r in solve(problem, x0s, "ftbu", options).results]
 
 
+@pytest.mark.slow
 def test_bounds_do_not_depend_on_order_or_split() -> None:
     """Gaussian (RQMC point sets per stream) and Laplace (sampled certificates, a seed per x0): the
     whole batch, its two parts and its reverse give every x0 the same bound (the limit does not bind)."""
