@@ -22,6 +22,8 @@ import pytest
 from service.keys import read_keys
 from service.testing.servers import LiveServer, di_request, timed_request
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 KEYS = {"alice": "tok-alice-1", "bob": "tok-bob-2", "slow": "tok-slow-3"}
 
 
