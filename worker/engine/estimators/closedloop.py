@@ -1,16 +1,16 @@
 """Compiled simulation of a saturated affine closed loop (numba): hit flags, and the smoothed objective.
 
 The loop is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j + S_k x_k)`` (S a state feedback: tracking
-controllers), ``e_k = G_k z_k + ebar_k`` (z standard
-normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``, success when every x_{k+1} keeps the interval
-rows of its tube set.  In numpy every step is a dozen array passes over all trajectories;
-here one scalar loop per trajectory does the whole horizon, stops at the first violated row
-and never materializes the innovations (measured on a shared machine, against the numpy loop
-given the innovations: 1.8-1.9x on CWH and the double integrator, 1.1x on the 10-state chain;
-the search's objective with its reverse pass 1.6-2.7x).  Saturation is exactly :func:`worker.engine.solvers.affine.saturate`:
-clipping for a box, the radial pull toward the centre for a polytope (with the same final
-check, so every input used satisfies the constraints exactly).  Single-threaded on purpose,
-like the other kernels (one worker process per core).
+controllers), ``e_k = G_k z_k + ebar_k`` (z standard normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``,
+success when every x_{k+1} keeps the interval rows of its tube set.  In numpy every step is a
+dozen array passes over all trajectories; here one scalar loop per trajectory does the whole
+horizon, stops at the first violated row and never materializes the innovations (measured on a
+shared machine, against the numpy loop given the innovations: 1.8-1.9x on CWH and the double
+integrator, 1.1x on the 10-state chain; the search's objective with its reverse pass 1.6-2.7x).
+Saturation is exactly :func:`worker.engine.solvers.affine.saturate`: clipping for a box, the
+radial pull toward the centre for a polytope (with the same final check, so every input used
+satisfies the constraints exactly).  Single-threaded on purpose, like the other kernels (one
+worker process per core).
 """
 
 from __future__ import annotations
