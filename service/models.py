@@ -291,10 +291,15 @@ class ProblemSpec(_Model):
 
 
 class FeedbackPolicy(_Model):
-    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`)."""
+    """An affine disturbance-feedback policy, as method `affine` returns it (`Policy`): a returned policy
+    can be sent back as is.  The saturation is always the input set's own (the fields saying which are
+    checked against it)."""
 
     offsets: Matrix = Field(description="N rows of m: d_k.")
     feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+    saturation: Literal["clip", "radial"] | None = Field(None, description="As returned: `clip` (a box input "
+                                                         "set) or `radial` (a polytope); must match the input set.")
+    centre: Vector | None = Field(None, description="As returned: the polytope's Chebyshev centre (m entries).")
 
 
 class TrackingPolicy(_Model):

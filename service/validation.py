@@ -40,6 +40,7 @@ from worker.tasks.reach import check_reach
 
 from .models import (
     BoxSet,
+    FeedbackPolicy,
     GaussianBelief,
     PolytopeSet,
     ProblemSpec,
@@ -213,6 +214,13 @@ def _check_given_policy(e: _Errors, req: UnderapproxRequest, N: int, n: int, m: 
     if m is None:
         return
     pol = req.policy
+    if isinstance(pol, FeedbackPolicy):
+        box = isinstance(req.input_set, BoxSet)
+        if pol.saturation is not None and pol.saturation != ("clip" if box else "radial"):
+            e.add(("policy", "saturation"), f"the input set is a {'box' if box else 'polytope'}: its saturation is "
+                  f"{'clip' if box else 'radial'}")
+        if pol.centre is not None and len(pol.centre) != m:
+            e.add(("policy", "centre"), f"expected {m} entries (m), got {len(pol.centre)}")
     shapes: dict[str, tuple[int, ...]] = (
         {"u_ref": (N, m), "x_ref": (N, n), "gain": (N, m, n)} if isinstance(pol, TrackingPolicy)
         else {"offsets": (N, m), "feedback": (N * m, N * n)})

@@ -292,6 +292,14 @@ def test_api_certify_policy(tmp_path) -> None:
         with pytest.raises(InvalidRequestError) as err:
             client.certify_policy(body, {**tracking, "x_ref": [["a", 0.0]] * 10})
         assert err.value.detail[0]["field"] == "policy.x_ref[0][0]"
+        # a returned policy sent back as is over plain HTTP (its saturation fields included, and checked)
+        import httpx
+        raw = {**body, "options": {}, "policy": opt.policy.model_dump()}
+        assert raw["policy"]["saturation"] == "clip"
+        assert httpx.post(server.url + "/v1/underapprox", json=raw, timeout=120).status_code == 200
+        raw["policy"]["saturation"] = "radial"
+        r = httpx.post(server.url + "/v1/underapprox", json=raw, timeout=120)
+        assert r.status_code == 422 and r.json()["detail"][0]["field"] == "policy.saturation"
         noncausal = {"offsets": opt.policy.offsets, "feedback": np.ones((10, 20)).tolist()}
         with pytest.raises(InvalidRequestError) as err:
             client.certify_policy(body, noncausal)
