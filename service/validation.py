@@ -33,6 +33,7 @@ from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.options import Options as EngineOptions
 from worker.engine.model.sets import Polytope
 from worker.engine.solve import check_initial_states, check_input_sequence
+from worker.engine.support.costs import reach_seconds
 from worker.engine.support.sizes import JSON_NUMBER_BYTES, Need
 from worker.tasks.payloads import Query, Reach, Trajectories
 from worker.tasks.query import Built, build
@@ -441,9 +442,9 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -
     body = req.model_dump(mode="python")
     payload = Query.from_body(body, memory_mb=float(limits.worker_memory_mb))
     key = _PASSED.key(body, reach, limits)
-    seconds = _PASSED.get(key)
-    if seconds is not None:
-        return dataclasses.replace(payload, seconds=seconds)
+    passed = _PASSED.get(key)
+    if passed is not None:
+        return dataclasses.replace(payload, seconds=passed[0], cost_s=passed[1])
     try:
         query = build(payload)
     except InvalidProblem as exc:
@@ -452,13 +453,14 @@ def prepare(req: UnderapproxRequest, limits: Settings, *, reach: bool = False) -
     if errors:
         raise InvalidRequest(errors)
     seconds = method.seconds(query.problem, query.options, query.batch)
-    _PASSED.put(key, seconds)
-    return dataclasses.replace(payload, seconds=seconds)
+    cost = min(method.cost(query.problem, query.options, query.batch), seconds)
+    _PASSED.put(key, (seconds, cost))
+    return dataclasses.replace(payload, seconds=seconds, cost_s=cost)
 
 
 class _Passed:
     """The requests whose checks on the built problem passed, by a digest of all but their points, with
-    the method's time estimate.
+    the method's time estimates (how long it may run, how long it is predicted to run).
 
     Those checks (the covariance's eigenvalues, the polytopes' linear programs, the sizes) depend on
     the problem, the method, the options and the batch size, not on where the points are (their
@@ -471,7 +473,7 @@ class _Passed:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._seen: OrderedDict[bytes, float] = OrderedDict()
+        self._seen: OrderedDict[bytes, tuple[float, float]] = OrderedDict()     # (seconds, cost)
 
     @staticmethod
     def key(body: dict[str, Any], reach: bool, limits: Settings) -> bytes:
@@ -484,18 +486,18 @@ class _Passed:
             return b""
         return hashlib.blake2b(text, digest_size=20).digest()
 
-    def get(self, key: bytes) -> float | None:
+    def get(self, key: bytes) -> tuple[float, float] | None:
         with self._lock:
-            seconds = self._seen.get(key) if key else None
-            if seconds is not None:
+            passed = self._seen.get(key) if key else None
+            if passed is not None:
                 self._seen.move_to_end(key)
-            return seconds
+            return passed
 
-    def put(self, key: bytes, seconds: float) -> None:
+    def put(self, key: bytes, passed: tuple[float, float]) -> None:
         if not key:
             return
         with self._lock:
-            self._seen[key] = seconds
+            self._seen[key] = passed
             if len(self._seen) > self.size:
                 self._seen.popitem(last=False)
 
@@ -550,7 +552,8 @@ def prepare_reach(req: ReachSetRequest, limits: Settings) -> Reach:
     _check_answer(e, answer, limits)
     if e.items:
         raise InvalidRequest(e.items)
-    return payload
+    count = req.directions if isinstance(req.directions, int) else len(req.directions)
+    return dataclasses.replace(payload, cost_s=reach_seconds(query.cost_s, count, EngineOptions(**query.options)))
 
 
 def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) -> None:

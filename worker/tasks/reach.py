@@ -21,8 +21,9 @@ import numpy as np
 from ..engine import reach
 from ..engine.methods import get
 from ..engine.model.problem import Options, Problem
+from ..engine.support import stop
 from ..engine.support.sizes import Need, reach_result_bytes
-from .context import TaskContext, running
+from .context import TaskContext, left_until, running
 from .payloads import Anchored, Finish, Rays, RaysDone, Reach, ReachAnswer
 from .query import build_problem, plain
 
@@ -109,7 +110,7 @@ def _shoot(problem: Problem, payload: Reach, options: Options, anchor: reach.Anc
     out: list[dict[str, Any] | None] = []
     hint: tuple[float, float] | None = None
     for j, i in enumerate(indices):
-        if time.perf_counter() > deadline:       # out of time: the remaining rays give no vertex
+        if stop.past(deadline):       # out of time (or told to stop): the remaining rays give no vertex
             out.extend([None] * (len(indices) - j))
             break
         v = reach.shoot(problem, anchor, D[i], payload.threshold, payload.method, options, len(D), deadline, hint)
@@ -124,7 +125,8 @@ def rays(payload: Rays, progress: Progress | None = None) -> RaysDone:
     """The vertices of the rays ``payload.rays`` (indices into ``payload.directions``), in order, each
     stopped at ``payload.seconds`` (what is left of the whole construction's budget)."""
     problem, _, options = _parts(payload.reach)
-    with running(options, payload.seconds, _working(problem, payload.reach, options)) as task:
+    seconds = left_until(payload.seconds, payload.deadline_at)
+    with running(options, seconds, _working(problem, payload.reach, options)) as task:
         cpu = time.process_time()
         vertices = _shoot(problem, payload.reach, options, _anchor_from(payload.anchor),
                           np.asarray(payload.directions, float), payload.rays, task, progress)

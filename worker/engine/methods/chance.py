@@ -7,6 +7,7 @@ from typing import Any
 from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support import costs
 from ..support.batch import Plans
 from ..support.sizes import Need, precompute_bytes
 from .registry import Method, Progress, Solved, register
@@ -35,5 +36,6 @@ METHOD = register(Method(
     reach_options=frozenset({"time_limit_s", "max_iterations", "confidence"}),
     solve=_solve,
     memory=memory,
+    cost=costs.chance,
     order=1,
 ))
