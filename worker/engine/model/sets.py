@@ -68,7 +68,7 @@ class Polytope:
     """The H-polytope ``H x <= g`` (possibly unbounded, e.g. a slab).
 
     Each row is scaled by a power of two (exactly: the set is unchanged) so that its largest entry
-    is in [0.5, 1): a row given as ``[1e300, 0] x <= 1e300`` is ``|x1| <= 1`` to the emptiness LP,
+    is in [1, 2): a row given as ``[1e300, 0] x <= 1e300`` is ``|x1| <= 1`` to the emptiness LP,
     the bounding box and every check after them, not a row of numbers near overflow.
     """
 
@@ -86,8 +86,9 @@ class Polytope:
         if not (np.isfinite(H).all() and not np.isnan(g).any()):
             raise InvalidProblem("H" if not np.isfinite(H).all() else "g", "H must be finite and g not NaN")
         if H.size:
-            _, exp = np.frexp(np.max(np.abs(H), axis=1))       # 0 for a zero row: left as it is
-            H, g = np.ldexp(H, -exp[:, None]), np.ldexp(g, -exp)
+            _, exp = np.frexp(np.max(np.abs(H), axis=1))       # largest entry m 2^exp, m in [0.5, 1)
+            shift = np.where(exp != 0, 1 - exp, 0)              # to [1, 2): unit rows (boxes) stay as given
+            H, g = np.ldexp(H, shift[:, None]), np.ldexp(g, shift)
         object.__setattr__(self, "H", H)
         object.__setattr__(self, "g", g)
 
