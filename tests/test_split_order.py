@@ -25,6 +25,8 @@ from worker import solve
 from worker.engine.model.reference import double_integrator
 from worker.execution import Task
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 GAP_S = 0.3
 
 
@@ -35,8 +37,7 @@ class ReverseBackend:
         self.workers, self.capacity = workers, 4 * workers
         self._held: list[tuple[Task, Any]] = []
 
-    def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None,
-               task_id: str | None = None, on_start: Any = None, on_progress: Any = None) -> Task:
+    def submit(self, fn: Callable[..., Any], payload: Any, *, task_id: str | None = None, **_lane: Any) -> Task:
         task = Task(task_id or "part")
         self._held.append((task, fn(payload)))
         if len(self._held) == self.workers:
@@ -57,7 +58,8 @@ def test_split_batch_results_follow_the_request_not_the_completion_order(workers
     X = [[float(a), float(b)] for a in axis for b in axis]          # 64 states: a batch that is split
     assert len(X) >= fanout.SPLIT_MIN
     payload = prepare(UnderapproxRequest.model_validate({**di_request("chance"), "x0": X}), Settings())
-    composite = fanout.split_batch(ReverseBackend(workers), 1.0, payload, "batch")
+    composite = fanout.split_batch(ReverseBackend(workers), fanout.Route(1.0, 0.25, "bulk", "test"),  # type: ignore[arg-type]
+                                   payload, "batch")
     merged = composite.future.result(timeout=60)
     results = merged.body["results"]
     assert [r["x0"] for r in results] == X

@@ -21,7 +21,7 @@ from ..engine.support.sizes import Need
 from ..execution.threads import limit_blas_threads
 from .payloads import WorkerInfo
 
-__all__ = ["TaskContext", "running"]
+__all__ = ["TaskContext", "left_until", "running"]
 
 _BLAS: Any = None        # this process's threadpoolctl limits (kept alive; set once)
 
@@ -40,6 +40,12 @@ class TaskContext:
     def left(self) -> float:
         """Seconds left before the deadline (at least 1 ms: a step always gets a chance to end cleanly)."""
         return max(self.deadline - time.perf_counter(), 1e-3)
+
+
+def left_until(seconds: float, deadline_at: float | None) -> float:
+    """``seconds``, cut to what is left until ``deadline_at`` (a ``time.time()`` the service sets on the parts
+    of a split computation, which may start late in their lane; at least 1 ms)."""
+    return seconds if deadline_at is None else max(min(seconds, deadline_at - time.time()), 1e-3)
 
 
 @contextmanager

@@ -37,6 +37,7 @@ The search space and its stages are measured choices: see ``docs/affine.md``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -56,6 +57,7 @@ from ..model.problem import Gaussian, Options, Problem, QueryResult
 from ..model.sets import Box, Polytope, intervals_of
 from ..optimizers.inputs import interior_point
 from ..optimizers.pattern import pattern_search
+from ..support import stop
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import Points, certify_estimator, solve_open_loop
@@ -224,27 +226,32 @@ def _hits(loop: Loop, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.
 
 
 def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Given, samples: int,
-                            seed: int = 0) -> MonteCarlo:
-    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check)."""
-    hits_ = _count(problem, x0, policy, samples, np.random.default_rng(seed))
-    p = hits_ / samples
-    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / samples)), samples)
+                            seed: int = 0, deadline: float = math.inf) -> MonteCarlo:
+    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check); past ``deadline`` it
+    stops after the current chunk and reports the trajectories drawn."""
+    hits_, done = _count(problem, x0, policy, samples, np.random.default_rng(seed), deadline)
+    p = hits_ / max(done, 1)
+    return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / max(done, 1))), done)
 
 
-def _count(problem: Problem, x0: np.ndarray, policy: Given, samples: int, rng: np.random.Generator) -> int:
+def _count(problem: Problem, x0: np.ndarray, policy: Given, samples: int, rng: np.random.Generator,
+           deadline: float = math.inf) -> tuple[int, int]:
+    """(hits, trajectories simulated): ``samples``, or fewer when stopped (past ``deadline`` or the task's
+    stop, after at least one chunk; the stopping time never depends on the hits)."""
     if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
-        return 0
+        return 0, samples
     loop = _loop(problem)
     # chunks of about 1 MB of normals, drawn into one reused buffer (a fresh array per chunk
     # costs its page faults: measured 2.3x slower to fill)
     size = int(min(CHUNK, samples, max(1024, (1 << 17) // (problem.horizon * loop.G.shape[2]))))
     Z = np.empty((size, problem.horizon, loop.G.shape[2]))
-    total = 0
-    for start in range(0, samples, size):
-        chunk = Z[:min(size, samples - start)]
+    total = done = 0
+    while done < samples and not (done and stop.past(deadline)):
+        chunk = Z[:min(size, samples - done)]
         rng.standard_normal(out=chunk)
         total += int(_hits(loop, x0, policy, chunk)[0].sum())
-    return total
+        done += chunk.shape[0]
+    return total, done
 
 
 # --- the structured gain family ---------------------------------------------------------------
@@ -384,7 +391,7 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
         return z[:nd].reshape(N, m), K
 
     def neg(z: np.ndarray) -> tuple[float, np.ndarray]:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             raise _Stop
         d, K = unpack(z)
         value, gd, gK = smoothed(loop, x0, d, K, E, hu, h_rows)
@@ -423,7 +430,7 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_
         hits_ = search.score(pol.offsets, pol.feedback)
         search.consider(pol, hits_)
         scored.append((hits_, float(rho), pol))
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return search, ol_hits, True
     hits_, _rho, start = max(scored, key=lambda t: t[0])
     if isinstance(problem.input_set, Box):
@@ -432,7 +439,7 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_
     else:
         polished, h = _pattern(search, start, hits_, half, centre, deadline)
         search.consider(polished, h)
-    return search, ol_hits, time.perf_counter() > deadline
+    return search, ol_hits, stop.past(deadline)
 
 
 # --- certificates --------------------------------------------------------------------------------
@@ -522,7 +529,7 @@ def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Given, options: O
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
     n = int(min(need, max(_MIN_CERT, budget)))
     rng = np.random.default_rng(np.random.SeedSequence([options.seed, _SAT_STREAM, index]))
-    hits = _count(problem, x0, policy, n, rng)
+    hits, n = _count(problem, x0, policy, n, rng, deadline)
     return clopper_pearson_lower(hits, n, confidence), hits / n, n, n < need
 
 
@@ -687,6 +694,10 @@ def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
             pol = res.policy
             assert pol is not None
             flown = policy or Policy(np.array(pol["offsets"]), np.array(pol["feedback"]))
-            mc = closed_loop_monte_carlo(problem, x0, flown, options.mc_samples, seed=options.seed + 7)
+            mc = closed_loop_monte_carlo(problem, x0, flown, options.mc_samples, seed=options.seed + 7,
+                                         deadline=start + options.time_limit_s)
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
+            if mc.samples < options.mc_samples:
+                res.message = (f"{res.message or ''}; the Monte Carlo check stopped at the time limit after "
+                               f"{mc.samples} of {options.mc_samples} trajectories").lstrip("; ")
     return results, hit, pre_s
