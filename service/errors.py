@@ -26,7 +26,7 @@ MAX_ERRORS = 50
 
 _CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
           413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error",
-          500: "internal_error", 503: "unavailable", 504: "timeout"}
+          429: "rate_limited", 500: "internal_error", 503: "unavailable", 504: "timeout"}
 
 
 class ApiError(Exception):
@@ -110,6 +110,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     413: {"model": ErrorResponse, "description": "The body is over max_body_bytes."},
     415: {"model": ErrorResponse, "description": "The body is not JSON (Content-Type)."},
     422: {"model": ErrorResponse, "description": "Invalid request; `detail` names each field at fault."},
+    429: {"model": ErrorResponse, "description": "A per-client limit (requests per second, computations in "
+                                                 "flight) is reached; retry after `Retry-After` seconds."},
     503: {"model": ErrorResponse, "description": "The queue is full; retry after `Retry-After` seconds."},
 }
 """The error responses every computing endpoint documents."""
