@@ -51,7 +51,7 @@ def test_operations_endpoints(server: LiveServer) -> None:
     with httpx.Client(base_url=server.url) as http:
         assert http.get("/healthz").json() == {"status": "ok"}
         ready = http.get("/readyz").json()
-        assert ready == {"status": "ready", "workers": 2, "in_flight": 0, "capacity": 130}
+        assert ready == {"status": "ready", "workers": 2, "in_flight": 0, "capacity": 130, "store": "ok"}
         metrics = http.get("/metrics")
         assert metrics.headers["content-type"].startswith("text/plain")
         assert "reachavoid_queue_depth" in metrics.text
