@@ -60,6 +60,7 @@ from .model.problem import Gaussian, Options, Problem, QueryResult, System
 from .model.sets import Polytope
 from .optimizers.chance import maximize_boole
 from .solvers.ftbu import SIZE_SAFETY, solve_open_loop
+from .support import stop
 from .support.precompute import cached_precompute
 
 __all__ = ["RESOLUTION", "Frame", "ReachSet", "Vertex", "Anchor", "directions_for", "find_anchor", "frame",
@@ -70,6 +71,7 @@ MAX_DIRECTIONS = 1024
 _RANK_TOL = 1e-9           # relative singular-value cut for slice ranks and degenerate hulls
 _SEARCH_POINTS = 256       # points per randomization for the search bounds (the final certificate has its own)
 _UNBOUNDED_DOUBLINGS = 40  # a ray leaving no bounded S is doubled this often before being declared unbounded
+_FINAL_MIN_S = 0.5         # a vertex found at the deadline still gets this long for its certificate
 _ITP_K1, _ITP_SLACK = 0.2, 1   # ITP's truncation constant (times 1 / bracket) and evaluations allowed beyond bisection
 
 
@@ -331,7 +333,7 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
         else:
             hi, hi_score, gallop = first.t, first.score, False
     while gallop and lo.t + step < hi:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return lo, evaluations, True
         out = trial(lo.t + step)
         evaluations += 1
@@ -352,7 +354,7 @@ def _largest(trial: Callable[[float], _Trial], threshold: float, lo: _Trial, hi:
     k1 = _ITP_K1 / max(hi - lo.t, 1e-300)
     j = 0
     while hi - lo.t > tol:
-        if time.perf_counter() > deadline:
+        if stop.past(deadline):
             return lo, evaluations, True
         a, b = lo.t, hi
         fa, fb = lo.score - threshold, hi_score - threshold
@@ -482,7 +484,7 @@ def shoot(problem: Problem, anchor: Anchor, direction: np.ndarray, threshold: fl
     plan = best.plan
     final_opts = dataclasses.replace(_seeded(options, 2), confidence=vertex_confidence(options.confidence, count))
     final = _evaluate(problem, anchor.x0 + best.t * d, final_opts,
-                      max(deadline, time.perf_counter() + 1.0), plan)
+                      max(deadline, time.perf_counter() + _FINAL_MIN_S), plan)
     evaluations += 1
     if (final.lower_bound or 0.0) >= threshold:
         return vertex(_Trial(best.t, 0.0, plan, 0.0), float(final.lower_bound or 0.0), final.bound_source,
@@ -497,7 +499,7 @@ def _bracket(ray: _Ray, threshold: float, method: str) -> tuple[float, str]:
     the last one tried (status "unbounded": the set may go on)."""
     t = 1.0 + float(np.abs(ray.a).max())
     for _ in range(_UNBOUNDED_DOUBLINGS):
-        if time.perf_counter() > ray.deadline:
+        if stop.past(ray.deadline):
             break
         if (ray.boole(t) if get(method).analytic else ray.ftbu(t)).score < threshold:
             return t, "boundary"
@@ -568,7 +570,7 @@ def reach_set(problem: Problem, threshold: float, E: Any = None, f: Any = None,
     last: list[tuple[float, float] | None] = [None]     # the previous ray's hint (in turn: its neighbour)
 
     def ray(i: int) -> Vertex | None:
-        if time.perf_counter() > deadline:       # out of time: no vertex on this ray
+        if stop.past(deadline):       # out of time: no vertex on this ray
             return None
         v = shoot(problem, anchor, D[i], threshold, method, options, len(D), deadline, last[0])
         if v is not None and v.hint is not None:

@@ -13,6 +13,7 @@ import numpy as np
 from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support import costs
 from ..support.batch import Plans
 from ..support.sizes import FLOAT, JSON_NUMBER_BYTES, MAX_ROWS, Need, tube_rows
 from . import ftbu
@@ -58,6 +59,7 @@ METHOD = register(Method(
     given_policy=True,
     solve=_solve,
     memory=memory,
+    cost=costs.affine,
     result_size=result_size,
     order=3,
 ))

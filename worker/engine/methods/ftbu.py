@@ -14,6 +14,7 @@ from ..model.disturbances import Gaussian
 from ..model.options import Options
 from ..model.problem import Problem
 from ..model.sets import intervals_of
+from ..support import costs
 from ..support.batch import Plans
 from ..support.sizes import FLOAT, MAX_ROWS, Need, point_set_bytes, pow2, precompute_bytes, tube_rows
 from . import chance
@@ -71,5 +72,6 @@ METHOD = register(Method(
     reach_options=frozenset({"time_limit_s"}) | SAMPLING - {"mc_samples"},
     solve=_solve,
     memory=memory,
+    cost=costs.ftbu,
     order=0,
 ))

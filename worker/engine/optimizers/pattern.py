@@ -7,10 +7,11 @@ Used where gradients say nothing: the sampled FTBU's polish of a plan
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import numpy as np
+
+from ..support import stop
 
 __all__ = ["pattern_search"]
 
@@ -32,7 +33,7 @@ def pattern_search(x: np.ndarray, score: Callable[[np.ndarray], float], best: fl
             improved = False
             for i in range(flat.size):
                 for sign in (1.0, -1.0):
-                    if time.perf_counter() > deadline:
+                    if stop.past(deadline):
                         return flat.reshape(x.shape), best, True
                     trial = flat.copy()
                     trial[i] += sign * step[i]

@@ -36,11 +36,12 @@ from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set,
 from ..model.belief import Belief, InitialState, mean_of
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
-from ..model.problem import Options, Problem, QueryResult
+from ..model.problem import Options, Problem, QueryResult, TimeLimitExceeded
 from ..model.sets import Box
 from ..optimizers.box import LOG_MEAN_WEIGHT, AffineRows, ascend, evaluate, limits
 from ..optimizers.chance import boole_bound, max_margin_plan, maximize_boole
 from ..optimizers.inputs import interior_point, make_feasible, maximize
+from ..support import stop
 from ..support.batch import Plans, given_plan, run_batch
 from ..support.cache import CACHE
 from ..support.precompute import Precomputed, cached_precompute, held_bytes, with_belief
@@ -197,7 +198,7 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
 
     def fits(per_point: float) -> int:
         """The largest size that fits in the time left at ``per_point`` seconds a point."""
-        return _largest(ladder, max(deadline - time.perf_counter(), 0.0) / max(per_point, 1e-9)
+        return _largest(ladder, stop.left(deadline) / max(per_point, 1e-9)
                         / options.randomizations)
     by_time = fits(per_point)
     if by_time < need:
@@ -295,11 +296,14 @@ def _one(problem: Problem, pre: Precomputed, start: InitialState, boole_only: bo
     if given is None and chance < 1.0 - options.tolerance:
         starts = [U_c]
         if chance == 0.0:           # Boole's bound carries no information: also start from the LP plan
-            lp = max_margin_plan(problem, pre, x0)
+            lp = max_margin_plan(problem, pre, x0, deadline)
             if lp is not None:
                 starts.append(lp[0])
         # the better start by the fixed-sample objective, each in the ordering chosen at it
-        candidates = [(_surrogate(pre, x0, start, options, points), start) for start in starts]
+        try:
+            candidates = [(_surrogate(pre, x0, start, options, points), start) for start in starts]
+        except TimeLimitExceeded:      # drawing the point sets outlasted the task: Boole's exact bound stands
+            return _boole_result(x0, U_c, chance, chance, iterations, "time_limit", True)
         (objective, rows), U0 = candidates[0] if len(candidates) == 1 else max(
             candidates, key=lambda c: c[0][0](c[1])[0])
         remaining = deadline - time.perf_counter()
@@ -319,7 +323,11 @@ def _one(problem: Problem, pre: Precomputed, start: InitialState, boole_only: bo
     if time.perf_counter() >= deadline:     # no time left to sample: the better exact Boole bound
         U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
         return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
-    est, sampled, limit = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+    try:
+        est, sampled, limit = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+    except TimeLimitExceeded:          # the same for the certificate's point sets
+        U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
+        return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
     timed_out = timed_out or limit == "time_limit"
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
     message = None
