@@ -27,9 +27,9 @@ def _sleeping(need: list[float], calls: list[tuple[int, float]]):
 
 
 def test_time_a_quick_point_leaves_goes_to_the_slow_ones() -> None:
-    """Two slow points (0.15 s) among eight quick ones (5 ms) in 1 s: an equal share (0.1 s) would cut
-    the first slow one; the second pass gives both what the quick ones left, and all finish in time."""
-    need = [0.15, 0.005, 0.005, 0.005, 0.15, 0.005, 0.005, 0.005, 0.005, 0.005]
+    """Two slow points (0.2 s) among eight quick ones (5 ms) in 1 s: their equal shares (0.1-0.15 s) cut
+    them; the second pass gives both what the quick ones after them left, and all finish in time."""
+    need = [0.2, 0.005, 0.005, 0.005, 0.2, 0.005, 0.005, 0.005, 0.005, 0.005]
     calls: list[tuple[int, float]] = []
     t0 = time.perf_counter()
     results = run_batch(double_integrator(), np.zeros((len(need), 2)), Options(time_limit_s=1.0), t0,

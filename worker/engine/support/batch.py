@@ -17,7 +17,6 @@ from ..model.problem import Options, Problem, QueryResult
 __all__ = ["Plans", "given_plan", "run_batch", "x0_stream"]
 
 _SLACK = 0.1   # of time_limit_s: past the limit by more than this, initial states are no longer started
-_FIRST_PASS = 0.5   # of an equal share: the first pass's budget per initial state (the rest refines)
 
 S = TypeVar("S", bound=InitialState)
 Plans = np.ndarray | Sequence[np.ndarray] | None
@@ -48,10 +47,10 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
     """Solve every x0 (a point or a :class:`~worker.engine.model.belief.Belief`) by
     ``solve_one(index, x0, deadline)`` within ``options.time_limit_s``, sharing the time adaptively.
 
-    A first pass gives each initial state half of an equal share of the time left (all of it when
-    there is one), so the time a quick one leaves passes to the ones after it; a second pass
-    spends what is left on those the first pass cut short (status ``time_limit``), weakest bound
-    first, each solved again with an equal share of the rest, and keeps the better answer.  A
+    A first pass gives each initial state an equal share of the time left, so the time a quick one
+    leaves passes to the ones after it; a second pass spends what the last ones leave on those the
+    first pass cut short (status ``time_limit``), weakest bound first, each solved again with an
+    equal share of the rest, and keeps the better answer.  A
     solve is deterministic given its deadline, so a batch whose limit does not bind gives the
     same answers however it is ordered or split.  An initial state reached just after the time
     limit still gets the quick answer of a zero budget (Boole's bound at the warm start); once
@@ -62,7 +61,6 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
     end = start + options.time_limit_s
     items = list(x0s)
     n = len(items)
-    first = 1.0 if n == 1 else _FIRST_PASS
     results: list[QueryResult] = []
     for i, x0 in enumerate(items):
         now = time.perf_counter()
@@ -80,7 +78,7 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
             res.x0_cov = x0.cov.tolist() if isinstance(x0, Belief) else None
             results.append(res)
             continue
-        results.append(_solved(problem, options, solve_one, i, x0, now + first * max(end - now, 0.0) / (n - i)))
+        results.append(_solved(problem, options, solve_one, i, x0, now + max(end - now, 0.0) / (n - i)))
         if progress is not None:
             progress((i + 1) / n)
     cut = sorted((i for i, r in enumerate(results) if r.status == "time_limit" and r.solve_s is not None),
