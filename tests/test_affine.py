@@ -18,6 +18,8 @@ from worker.engine.solvers.affine import Policy, joint_bound
 from worker.engine.support.precompute import cached_precompute
 from worker.testing.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 FAST = {"time_limit_s": 60.0, "tolerance": 0.01}   # generous: these tests check bounds, not speed
 
 
@@ -168,7 +170,8 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
     at most about 10% of the time (with no margin they would about half the time); feedback helps.
-    (tests/exact.py propagates open-loop plans; the closed-loop quadrature is :func:`tests.exact.closed_loop_1d`.)"""
+    (worker/testing/exact.py propagates open-loop plans; the closed-loop quadrature is
+    :func:`worker.testing.exact.closed_loop_1d`.)"""
     problem = closed_loop_problem()
     x0 = np.array([X0_1D])
     seeds = range(24)

@@ -97,5 +97,6 @@ def test_a_method_declares_only_real_options_and_a_time_estimate() -> None:
         assert m.options <= names and "time_limit_s" in m.options
         assert m.reach_options is None or m.reach_options <= names
         assert m.seconds(p, Options(), 1) == Options().time_limit_s
+        assert 0.0 < m.cost(p, Options(), 1) <= Options().time_limit_s       # the lanes' time model
         assert all(nd.bytes >= 0 for nd in m.memory(p, Options(), 2))
         assert sum(nd.bytes for nd in m.result_size(p, Options(), 2)) > 0

@@ -27,6 +27,8 @@ from worker.engine.model.reference import as_request, cwh, double_integrator
 from worker.tasks.payloads import PROBLEM_FIELDS, Reach
 from worker.tasks.reach import response
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 THETA_CWH = 0.8
 THETA_DI = 0.4
 SLICE = reach.coordinate_slice(4, {2: 0.0, 3: 0.0})     # vx = vy = 0
@@ -326,19 +328,23 @@ def test_large_batch_is_split_across_the_pool_with_results_in_order(server: Live
 def test_rays_run_on_a_dask_cluster() -> None:
     from distributed import LocalCluster
 
-    from service.fanout import reach_set
+    from service.app import lanes
+    from service.fanout import Route, reach_set
+    from service.scheduler import BULK
+    from service.settings import Settings
     from worker.execution.dask_cluster import DaskExecutor
 
     payload = Reach({k: DI_REACH.get(k) for k in PROBLEM_FIELDS}, 0.4, "chance", {**Options().__dict__,
                     "time_limit_s": 60.0}, directions=6, seconds=60.0)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
-        ex = DaskExecutor(cluster.scheduler_address)
+        ex = lanes(Settings(), DaskExecutor(cluster.scheduler_address))
         ex.start()
         try:
-            got = reach_set(ex, 10.0, payload, "dask-reach").future.result(timeout=120).body
+            got = reach_set(ex, Route(10.0, 0.25, BULK, "test"), payload, "dask-reach").future.result(timeout=120)
         finally:
             ex.shutdown()
+        got = got.body
     here = reach.reach_set(double_integrator(), 0.4, directions=6, method="chance")
     assert got["status"] == "ok" and len(got["vertices"]) == 6
     # the same rays; each search starts from the ray before it in its group (a different one on the

@@ -25,6 +25,8 @@ from service.client import (
 )
 from service.testing.servers import N40, X40, LiveServer, di_request, timed_request
 
+pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
@@ -49,7 +51,7 @@ def test_operations_endpoints(server: LiveServer) -> None:
     with httpx.Client(base_url=server.url) as http:
         assert http.get("/healthz").json() == {"status": "ok"}
         ready = http.get("/readyz").json()
-        assert ready == {"status": "ready", "workers": 2, "in_flight": 0, "capacity": 130}
+        assert ready == {"status": "ready", "workers": 2, "in_flight": 0, "capacity": 130, "store": "ok"}
         metrics = http.get("/metrics")
         assert metrics.headers["content-type"].startswith("text/plain")
         assert "reachavoid_queue_depth" in metrics.text
@@ -132,9 +134,9 @@ def test_cancel_a_running_job(server: LiveServer, client: Client) -> None:
     t0 = time.monotonic()
     job = client.cancel_job(job_id)
     assert job.status == "cancelled" and job.error.code == "cancelled"
-    while _alive(pid):                       # its worker process is stopped, not left computing
-        assert time.monotonic() - t0 < 10
-        time.sleep(0.05)
+    time.sleep(1.0)
+    assert _alive(pid)                       # told to stop through its cancel flag: the worker lives on
+    assert time.monotonic() - t0 < 5
     assert client.get_job(job_id).status == "cancelled"
     assert client.underapprox(di_request("chance")).results[0].lower_bound > 0.1
 

@@ -90,7 +90,8 @@ class InlineExecutor:
         return None
 
     def submit(self, fn: Callable[..., Any], payload: Any, *, timeout: float | None = None, task_id: str | None = None,
-               on_start: Callable[..., Any] | None = None, on_progress: Callable[..., Any] | None = None) -> Task:
+               on_start: Callable[..., Any] | None = None, on_progress: Callable[..., Any] | None = None,
+               deadline_s: float | None = None, priority: int = 0) -> Task:
         task = Task(task_id or "inline")
         self.submitted.append((payload, timeout))
         try:
@@ -98,8 +99,10 @@ class InlineExecutor:
         except QueueFull:
             raise
         except BaseException as exc:  # delivered like a worker's exception
+            task.free()
             task.future.set_exception(exc)
         else:
+            task.free()
             task.future.set_result(result)
         return task
 
@@ -123,7 +126,7 @@ class LiveServer:
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
-        end = time.monotonic() + 60
+        end = time.monotonic() + 120      # two lanes of workers, each importing the engine, on a loaded machine
         while not self.server.started:
             if time.monotonic() > end or not self.thread.is_alive():
                 raise RuntimeError("the server did not start")

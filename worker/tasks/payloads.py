@@ -42,6 +42,8 @@ class Query:
     input_sequences: list[list[list[float]]] | None = None   # candidate plans for one x0
     policy: Plain | None = None          # a closed-loop policy to certify ({"offsets", "feedback"} or tracking)
     seconds: float = 0.0                 # how long it may run (the method's estimate: it stops itself then)
+    cost_s: float = 0.0                  # how long it is predicted to run (its lane: docs/operations.md)
+    deadline_at: float | None = None     # a part of a split batch: the batch's time.time() deadline
 
     @classmethod
     def from_body(cls, body: Mapping[str, Any], **options: Any) -> Query:
@@ -69,6 +71,7 @@ class Reach:
     directions: int | list[list[float]] = 20
     slice: Plain | None = None           # {"E", "f"}, or None for all of R^n
     seconds: float = 0.0
+    cost_s: float = 0.0                  # how long it is predicted to run (its lane)
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,7 @@ class Rays:
     directions: list[list[float]]
     rays: list[int]
     seconds: float
+    deadline_at: float | None = None     # the reach set's time.time() deadline (a part may start late)
 
 
 @dataclass(frozen=True)

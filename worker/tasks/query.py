@@ -24,7 +24,7 @@ from ..engine.model.problem import Options, Problem, System
 from ..engine.model.sets import Box, ConvexSet, Polytope
 from ..engine.solve import solve
 from ..engine.solvers.affine import Given, given_policy
-from .context import running
+from .context import left_until, running
 from .payloads import Answer, Query
 
 __all__ = ["Built", "build", "build_problem", "build_set", "plain", "solve_query"]
@@ -112,8 +112,10 @@ def plain(value: Any) -> Any:
 def solve_query(payload: Query, progress: Callable[[float], None] | None = None) -> Answer:
     """Build and solve ``payload``: the response body ``{"method", "results", "timing", "cache", "grid"}``."""
     q = build(payload)
+    seconds = left_until(payload.seconds, payload.deadline_at)
+    q.options.time_limit_s = min(q.options.time_limit_s, seconds)
     working = get(q.method).memory(q.problem, q.options, q.batch, q.beliefs)
-    with running(q.options, payload.seconds, working, keep=("precompute", q.problem.key())) as task:
+    with running(q.options, seconds, working, keep=("precompute", q.problem.key())) as task:
         res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences, q.policy)
     body = {
         "method": res.method,

@@ -14,6 +14,7 @@ import numpy as np
 from ..model.belief import InitialState
 from ..model.options import Options
 from ..model.problem import Problem
+from ..support import costs
 from ..support.batch import Plans
 from ..support.sizes import JSON_NUMBER_BYTES, Need
 from .registry import Count, Method, Progress, Solved, register, result_bytes
@@ -65,6 +66,7 @@ METHOD = register(Method(
     bounded_sets=True,
     solve=_solve,
     memory=memory,
+    cost=costs.dp,
     result_size=result_size,
     counts=counts,
     order=2,
