@@ -207,7 +207,7 @@ def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> No
             Client(server.url, timeout=60) as client:
         with httpx.Client(base_url=server.url) as http:
             assert http.get("/readyz").json() == {"status": "ready", "workers": 2, "in_flight": 0,
-                                                  "capacity": 6}
+                                                  "capacity": 6, "store": "ok"}
             answer = http.post("/v1/underapprox", json=di_request("ftbu", tolerance=5e-3))
         assert answer.status_code == 200, answer.text
         res = answer.json()["results"][0]
