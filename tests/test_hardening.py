@@ -225,12 +225,13 @@ def test_6_a_batch_past_its_time_limit_answers_what_is_done(http: httpx.Client) 
     assert r.status_code == 200, r.text[:300]
     results = r.json()["results"]
     assert len(results) == 32 and elapsed < 2.0 + 4.0
-    done = [q for q in results if q["lower_bound"] is not None]
-    # finished answers are kept with their Monte Carlo check (cut at the deadline, so few samples);
-    # one reached with no time left has Boole's bound at the warm start, which may be 0
-    assert done and all(0.0 <= q["lower_bound"] <= 1.0 and q["mc_estimate"] is not None for q in done)
-    skipped = [q for q in results if q["lower_bound"] is None]
-    assert all(q["status"] == "time_limit" and "not started" in q["message"] for q in skipped)
+    # every x0 has a bound: the ones not refined in time keep their quick first-pass answer (Boole's
+    # bound at least, which may be 0); finished answers keep their Monte Carlo check (cut at the deadline)
+    assert all(q["lower_bound"] is not None and 0.0 <= q["lower_bound"] <= 1.0 for q in results)
+    checked = [q for q in results if q["mc_estimate"] is not None]
+    quick = [q for q in results if q["mc_estimate"] is None]
+    assert checked
+    assert all(q["status"] == "time_limit" and "quick answer" in q["message"] for q in quick)
 
 
 def _in_flight(http: httpx.Client) -> int:

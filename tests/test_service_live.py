@@ -246,7 +246,15 @@ def test_full_queue_and_auth(tmp_path_factory: pytest.TempPathFactory) -> None:
                 assert response.status_code == 503 and response.headers["retry-after"] == "1"
                 assert response.json()["code"] == "queue_full"
             assert c.cancel_job(busy).status == "cancelled"
-            assert c.underapprox(di_request("chance")).results[0].status == "optimal"
+            # the stop is cooperative: the worker is free again within 1.5 s, not killed
+            end = time.monotonic() + 1.5
+            while True:
+                try:
+                    assert c.underapprox(di_request("chance")).results[0].status == "optimal"
+                    break
+                except OverloadedError:
+                    assert time.monotonic() < end, "the cancelled job still holds the worker"
+                    time.sleep(0.05)
 
 
 def _alive(pid: int) -> bool:
