@@ -284,3 +284,21 @@ def test_11_a_threshold_close_to_one_is_reported_as_given(live: httpx.Client) ->
     r = live.post("/v1/reach_sets", json=body | {"threshold": 0.9999999, "directions": 4})
     assert r.status_code == 200 and r.json()["status"] == "empty"
     assert "< 0.9999999" in r.json()["message"] and "< 1" not in r.json()["message"]
+
+
+# --- 10: warm workers before ready ----------------------------------------------------------------------
+
+
+def test_10_the_first_query_after_ready_pays_no_kernel_loading(tmp_path: Path) -> None:
+    """After an install /readyz said ready at 26 s, then the first query took 2.2 s (solve_s 2.18: kernels
+    loaded in the worker on first use).  Ready now means warm: a fresh server's first query of each
+    cheap method solves in well under that."""
+    with LiveServer(tmp_path, workers=1) as server, httpx.Client(base_url=server.url, timeout=60) as http:
+        end = time.monotonic() + 120
+        while http.get("/readyz").status_code != 200:
+            assert time.monotonic() < end, "never ready"
+            time.sleep(0.05)
+        for method in ("ftbu", "chance"):
+            r = http.post("/v1/underapprox", json=di_request(method))
+            assert r.status_code == 200, r.text[:300]
+            assert r.json()["timing"]["solve_s"] < 0.3, (method, r.json()["timing"])
