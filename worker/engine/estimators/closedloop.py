@@ -92,6 +92,20 @@ def hits(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray |
     return ok, unsat
 
 
+@numba.njit(cache=True, fastmath=FAST, inline="always")
+def _advance(A: np.ndarray, B: np.ndarray, e: np.ndarray, x: np.ndarray, u: np.ndarray, xn: np.ndarray) -> None:
+    """One step of the loop in place: ``x <- A x + B u + e`` (``xn`` is scratch)."""
+    n, m = B.shape
+    for h in range(n):
+        acc = e[h]
+        for j in range(n):
+            acc += A[h, j] * x[j]
+        for j in range(m):
+            acc += B[h, j] * u[j]
+        xn[h] = acc
+    x[:] = xn
+
+
 @numba.njit(cache=True, fastmath=FAST)
 def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.ndarray, lo: np.ndarray,
           hi: np.ndarray, q: np.ndarray, box: bool, ulo: np.ndarray, uhi: np.ndarray, H: np.ndarray, g: np.ndarray,
@@ -155,14 +169,7 @@ def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.n
                 for t_ in range(r):
                     acc += G[k, h, t_] * Z[s, k, t_]
                 e[k, h] = acc
-            for h in range(n):
-                acc = e[k, h]
-                for j in range(n):
-                    acc += A[k, h, j] * x[j]
-                for j in range(m):
-                    acc += B[k, h, j] * u[j]
-                xn[h] = acc
-            x[:] = xn
+            _advance(A[k], B[k], e[k], x, u, xn)
             for i in range(q[k]):
                 y = 0.0
                 for j in range(n):
@@ -245,14 +252,7 @@ def _smoothed(A: np.ndarray, B: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: n
                 else:
                     u[i] = v[i]
                     dsat[s, k, i] = 1.0
-            for h in range(n):
-                acc = E[s, k, h]
-                for j in range(n):
-                    acc += A[k, h, j] * x[j]
-                for j in range(m):
-                    acc += B[k, h, j] * u[j]
-                xn[h] = acc
-            x[:] = xn
+            _advance(A[k], B[k], E[s, k], x, u, xn)
             for i in range(q[k]):
                 y = 0.0
                 for j in range(n):
