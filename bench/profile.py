@@ -60,7 +60,7 @@ def in_process(queries: int, seed: int) -> dict[str, float]:
         return wrapper
 
     originals = {name: getattr(ftbu, name) for names in _STAGES.values() for name in names}
-    originals |= {"estimate_dense": ftbu.estimate_dense, "estimate": ftbu.estimate}
+    originals |= {"estimate_points": ftbu.estimate_points}
     get = ftbu.Points.get
 
     def spy_get(self: Any, dim: int, which: int, per: int) -> Any:
@@ -70,8 +70,7 @@ def in_process(queries: int, seed: int) -> dict[str, float]:
         for stage, names in _STAGES.items():
             for name in names:
                 setattr(ftbu, name, timed(stage, originals[name]))
-        ftbu.estimate_dense = timed("sets", originals["estimate_dense"])
-        ftbu.estimate = timed("sets", originals["estimate"])
+        ftbu.estimate_points = timed("sets", originals["estimate_points"])
         ftbu.Points.get = spy_get           # type: ignore[method-assign]
         problem = double_integrator()
         solve(problem, np.array([0.1, 0.9]), "ftbu", Options())       # warm: caches, point sets

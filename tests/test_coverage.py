@@ -7,6 +7,8 @@ margin floor (docs/certificates.md has the before/after table).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from scipy import integrate, stats
@@ -14,7 +16,6 @@ from scipy import integrate, stats
 import worker.engine.estimators.sampled as sampled
 import worker.engine.solvers.ftbu as ftbu
 from worker import Box, Gaussian, Options, Polytope, Problem, QueryResult, System, solve
-from worker.engine.estimators.dense import Factor
 from worker.engine.model.errors import InvalidProblem
 from worker.testing import exact
 
@@ -169,14 +170,16 @@ def test_rqmc_certificate_uses_points_the_optimizer_never_saw(monkeypatch: pytes
         ps = get(self, dim, stream, per)
         handed.append((stream, ps.points))
         return ps
-    real_dense = ftbu.estimate_dense
+    real = ftbu.estimate_points
 
-    def spy_dense(factor: Factor, ps: ftbu.PointSet) -> ftbu.Estimate:
-        e = real_dense(factor, ps)
-        estimates.append((e.value, ps.points))
+    def spy_estimate(f: ftbu.Integrand, points: ftbu.Points, stream: int, size: int, *args: Any,
+                     **kwargs: Any) -> ftbu.Estimate | None:
+        e = real(f, points, stream, size, *args, **kwargs)
+        if e is not None:
+            estimates.append((e.value, points.get(f.dims, stream, size).points))
         return e
     monkeypatch.setattr(ftbu.Points, "get", spy_get)
-    monkeypatch.setattr(ftbu, "estimate_dense", spy_dense)
+    monkeypatch.setattr(ftbu, "estimate_points", spy_estimate)
     case, x0, _ = exact.gaussian_case(3, (0.1, 0.15), 0.5)
     r = solve(case.problem(), x0, "ftbu", Options(seed=11, confidence=0.9)).results[0]
     assert r.bound_source == "sampled" and (r.iterations or 0) > 0

@@ -127,15 +127,28 @@ def test_boole_bound_never_rounds_up_to_one_under_noise():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("cap", "reason"), [({"max_points": 256}, "options.max_points"),
-                                             ({"memory_mb": 0.5}, "worker memory budget")])
-def test_a_capped_final_set_says_why_its_margin_misses_the_tolerance(cap, reason):
-    """max_points or the memory budget can keep the final set below what the tolerance asks: the margin is then
-    over the tolerance, the bound still honest, and the result says which cap did it."""
+def test_a_capped_final_set_says_why_its_margin_misses_the_tolerance():
+    """max_points can keep the final set below what the tolerance asks: the margin is then over the tolerance,
+    the bound still honest, and the result says that cap did it."""
     problem = double_integrator()
     U = np.asarray(solve(problem, X1, "ftbu", Options(seed=0)).results[0].input_sequence)     # P about 0.43
-    r = solve(problem, X1, "ftbu", Options(seed=1, tolerance=1e-4, **cap), input_sequence=U).results[0]
+    r = solve(problem, X1, "ftbu", Options(seed=1, tolerance=1e-4, max_points=256), input_sequence=U).results[0]
     assert r.estimate - r.lower_bound > 1e-4 and r.status == "checked"
-    assert reason in r.message and f"{r.samples:,} points" in r.message
+    assert "options.max_points" in r.message and f"{r.samples:,} points" in r.message
     full = solve(problem, X1, "ftbu", Options(seed=1, tolerance=1e-3), input_sequence=U).results[0]
     assert full.estimate - full.lower_bound <= 1e-3 and full.message is None
+
+
+@pytest.mark.parametrize(("tolerance", "per_randomization"), [(1e-4, 4096), (8e-4, 640)])
+def test_a_final_set_over_the_memory_budget_is_drawn_piece_by_piece_not_capped(tolerance, per_randomization):
+    """The same points drawn in pieces instead of kept: the same estimate and bound, to the last bit (16 blocks
+    of 256 points per randomization; 2 and a half)."""
+    problem = double_integrator()
+    U = np.asarray(solve(problem, X1, "ftbu", Options(seed=0)).results[0].input_sequence)
+    kept = solve(problem, X1, "ftbu", Options(seed=1, tolerance=tolerance), input_sequence=U).results[0]
+    drawn = solve(problem, X1, "ftbu", Options(seed=1, tolerance=tolerance, memory_mb=0.5),
+                  input_sequence=U).results[0]
+    assert kept.samples == 8 * per_randomization
+    assert (drawn.lower_bound, drawn.estimate, drawn.std_error, drawn.samples) == \
+        (kept.lower_bound, kept.estimate, kept.std_error, kept.samples)
+    assert drawn.status == kept.status == "checked" and drawn.message is None

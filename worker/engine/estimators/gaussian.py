@@ -15,6 +15,7 @@ prioritized estimator of :mod:`worker.engine.estimators.dense` does not apply.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ from ..support import stop
 from ..support.precompute import Precomputed
 from .kernel import packed, run
 
-__all__ = ["PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
+__all__ = ["Draws", "PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
 
 _U_EPS = 1e-15
 
@@ -49,28 +50,63 @@ class PointSet:
         return self.points.nbytes + self.normals.nbytes
 
 
+def _sobol(dim: int, child: np.random.SeedSequence) -> qmc.Sobol:
+    """One randomization's scrambled Sobol engine (every point set and every :class:`Draws` builds it so)."""
+    return qmc.Sobol(max(dim, 1), scramble=True, seed=np.random.default_rng(child))
+
+
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
     """Independent scrambled Sobol point sets of ``per_randomization`` points each.
 
     A size that is not a power of two takes the first points of the next power of two: every
     scrambled point is still uniform on the cube (the estimate stays unbiased and the randomizations
-    independent), only the balance of the full set is given up.  Scrambling costs about 0.7 s per
+    independent), only the balance of the full set is given up.  Scrambling costs about 0.5 s per
     randomization at 10,000 dimensions: the task's stop is checked between randomizations
-    (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed).
+    (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed), and each randomization's
+    normal quantiles are computed with it.
     """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
     full = int(np.ceil(np.log2(max(per_randomization, 1))))
     pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
+    normals = np.empty_like(pts)
     for i, child in enumerate(ss.spawn(randomizations)):
         if stop.past():
             raise stop.stopped(f"the point sets ({randomizations} x {per_randomization} points in {d} dimensions) "
                                "were not drawn within the time limit")
-        block = pts[i * per_randomization:(i + 1) * per_randomization]
-        sobol = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child))
-        block[:] = sobol.random_base2(full)[:per_randomization]
+        rows = slice(i * per_randomization, (i + 1) * per_randomization)
+        block = pts[rows]
+        block[:] = _sobol(d, child).random_base2(full)[:per_randomization]
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
-    return PointSet(pts, randomizations, ndtri(pts))
+        ndtri(block, out=normals[rows])
+    return PointSet(pts, randomizations, normals)
+
+
+class Draws:
+    """The points of ``point_set(dim, per_randomization, randomizations, seed)``, drawn piece by piece
+    instead of kept: :meth:`next` continues randomization ``r`` where its last piece ended.
+
+    For point sets too large to keep (the final certificate of a large problem): memory is one
+    piece's, and the work between two looks at the task's stop is one piece (an engine is built,
+    0.5 s at 10,000 dimensions, when its randomization is first drawn).
+    """
+
+    def __init__(self, dim: int, randomizations: int, seed: np.random.SeedSequence, normals: bool) -> None:
+        self.dim = max(dim, 1)
+        self._children = seed.spawn(randomizations)
+        self._engines: list[qmc.Sobol | None] = [None] * randomizations
+        self._normals = normals
+
+    def next(self, r: int, count: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The next ``count`` points of randomization ``r`` and (when asked for) their normal quantiles."""
+        engine = self._engines[r]
+        if engine is None:
+            engine = self._engines[r] = _sobol(self.dim, self._children[r])
+        with warnings.catch_warnings():     # a piece need not be a power of two: the whole set's balance is kept
+            warnings.simplefilter("ignore", UserWarning)
+            block = engine.random(count)
+        np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
+        return block, (ndtri(block) if self._normals else None)
 
 
 def genz(pre: Precomputed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,

@@ -48,8 +48,7 @@ from scipy.optimize import minimize
 from scipy.stats import norm
 
 from ..estimators.closedloop import Loop, hits, loop_data, smoothed
-from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
-from ..estimators.gaussian import Estimate
+from ..estimators.dense import MAX_ROWS, factor_rows, weights
 from ..estimators.montecarlo import MonteCarlo
 from ..estimators.sampled import clopper_pearson_lower
 from ..model.errors import InvalidProblem
@@ -60,7 +59,7 @@ from ..optimizers.pattern import pattern_search
 from ..support import stop
 from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
-from .ftbu import Points, certify_estimator, solve_open_loop
+from .ftbu import Integrand, Points, certify_estimator, solve_open_loop
 
 __all__ = ["Policy", "Tracking", "Given", "given_policy", "open_loop", "saturate", "draw_normals", "innovations",
            "simulate", "closed_loop_monte_carlo",
@@ -508,9 +507,8 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
     mean, L, lo, hi = mean[keep], L[keep], lo[keep], hi[keep]
     factor = factor_rows(L @ L.T, lo - mean, hi - mean, np.zeros(0))
     points = Points(dataclasses.replace(options, seed=options.seed ^ _JOINT_SEED))
-    def estimator(stream: int, size: int) -> Estimate:
-        return estimate_dense(factor, points.get(factor.dims, stream, size))
-    est, bound, _ = certify_estimator(estimator, R, options, deadline, held_bytes(pre))
+    joint = Integrand(factor.dims, R, lambda pts, normals: weights(factor, pts, normals))
+    est, bound, _, _ = certify_estimator(joint, points, options, deadline, held_bytes(pre))
     return bound, est.value, est.std_error, est.samples
 
 

@@ -28,11 +28,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Collection
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimators.dense import MAX_ROWS, estimate_dense, prioritized
-from ..estimators.gaussian import Estimate, PointSet, estimate, genz, point_set, t_quantile
+from ..estimators.dense import MAX_ROWS, prioritized, weights
+from ..estimators.gaussian import Draws, Estimate, PointSet, genz, point_set, t_quantile
 from ..model.belief import Belief, InitialState, mean_of
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
@@ -47,7 +48,8 @@ from ..support.cache import CACHE
 from ..support.precompute import Precomputed, cached_precompute, held_bytes, with_belief
 from ..support.sizes import point_set_bytes, pow2
 
-__all__ = ["ROUNDING", "SIZE_SAFETY", "Points", "certify", "certify_estimator", "solve_open_loop", "unseen_share"]
+__all__ = ["ROUNDING", "SIZE_SAFETY", "Integrand", "Points", "certify", "certify_estimator", "estimate_points",
+           "integrand", "solve_open_loop", "unseen_share"]
 
 _OPT_STREAM, _PILOT_STREAM, _PILOT2_STREAM, _FINAL_STREAM, _REPORT_STREAM = 0, 1, 2, 3, 4
 _CERTIFY_SHARE = 0.3   # of each query's time budget kept for certification
@@ -57,6 +59,10 @@ _MEASURE_RATE_ABOVE = 8   # a second pilot (4x the first) pays off only for fina
 ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
 _DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
 _NEGLIGIBLE = 0.1      # stop optimizing when what is left to gain moves p by less than this times the tolerance
+_BLOCK = 256           # points per randomization summed on their own: an estimate never depends on how it was split
+_PIECE_S = 0.05        # seconds of weights between two looks at the task's stop
+_KEEP_BYTES = 256 * 2**20   # larger final sets (or larger than the memory budget left) are drawn piece by piece
+_OVERRUN = 0.5         # a final set may run past the query's deadline by this share of its predicted time
 
 
 class Points:
@@ -78,26 +84,113 @@ class Points:
                                    lambda p: p.nbytes)
         return ps
 
+    def draws(self, dim: int, stream: int, per_randomization: int, normals: bool) -> Draws:
+        """The points of :meth:`get` with the same arguments, drawn piece by piece and not kept."""
+        o = self.options
+        return Draws(dim, o.randomizations, np.random.SeedSequence([o.seed, stream, per_randomization]), normals)
 
-def _estimator(pre: Precomputed, x0: np.ndarray, U: np.ndarray,
-               points: Points) -> tuple[Callable[[int, int], Estimate], int]:
-    """``(stream, points per randomization) -> Estimate`` for the plan: the prioritized estimator
-    (far lower variance) when the stacked rows allow it, else the time-ordered recursion.
-    Also the number of truncated-normal factors in each weight (for the rounding allowance)."""
+
+@dataclass(frozen=True)
+class Integrand:
+    """One plan's weights on the unit cube of ``dims`` dimensions: ``weigh(points, normals)`` (the points'
+    normal quantiles, None unless ``normals``), each weight a product of ``factors`` truncated-normal
+    masses (for the rounding allowance).  Their mean over uniform points is the probability."""
+
+    dims: int
+    factors: int
+    weigh: Callable[[np.ndarray, np.ndarray | None], np.ndarray]
+    normals: bool = True
+
+
+def integrand(pre: Precomputed, x0: np.ndarray, U: np.ndarray) -> Integrand:
+    """The plan's integrand: the prioritized one (far lower variance) when the stacked rows allow it,
+    else the time-ordered recursion (which draws its own normals)."""
     factor = prioritized(pre, x0, U)
     if factor is None:
-        return (lambda stream, size: estimate(pre, x0, U, points.get(pre.dim, stream, size))), pre.dim
-    return (lambda stream, size: estimate_dense(factor, points.get(factor.dims, stream, size))), factor.rows
+        return Integrand(pre.dim, pre.dim, lambda pts, _: genz(pre, x0, U, pts)[0], normals=False)
+    return Integrand(factor.dims, factor.rows, lambda pts, nrm: weights(factor, pts, nrm))
+
+
+def _block_sums(w: np.ndarray, out: np.ndarray, first: int) -> None:
+    """Sums of ``w`` (k rows of points from a block boundary on) per block of ``_BLOCK`` points, into
+    ``out[:, first:]`` (k rows)."""
+    full = w.shape[1] // _BLOCK
+    if full:
+        out[:, first:first + full] = w[:, :full * _BLOCK].reshape(w.shape[0], full, _BLOCK).sum(axis=2)
+    if w.shape[1] > full * _BLOCK:
+        out[:, first + full] = w[:, full * _BLOCK:].sum(axis=1)
+
+
+def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_point: float = 0.0,
+                    deadline: float | None = None, keep: bool = True) -> Estimate | None:
+    """The RQMC estimate of ``f`` on ``size`` points per randomization of ``stream``.
+
+    Computed in pieces of about ``_PIECE_S`` seconds (``per_point``: the predicted seconds a point; a
+    set predicted quicker than that is one call), the task's stop looked at between pieces: a cancel
+    raises :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the task's own), the
+    estimate of the points finished in every randomization (the first m of each, m a multiple of
+    ``_BLOCK``), or None when not one block is; with no ``deadline``, :func:`~.stop.stopped` is raised
+    instead.  The weights are summed per block of ``_BLOCK`` points and the block sums added in one
+    fixed order, so an estimate depends on ``size`` and the points counted alone, never on the pieces.
+    ``keep``: the set comes from the point cache; otherwise it is drawn piece by piece (:class:`Draws`).
+    """
+    R = points.options.randomizations
+    blocks = -(-size // _BLOCK)
+    sums = np.zeros((R, blocks))
+    ps = points.get(f.dims, stream, size) if keep else None
+    if ps is not None and size * R * per_point <= _PIECE_S:      # the small sets of quick queries: one call
+        w = f.weigh(ps.points, ps.normals if f.normals else None)
+        _block_sums(w.reshape(R, size), sums, 0)
+        return _estimate(sums, size)
+    draws = None if ps is not None else points.draws(f.dims, stream, size, f.normals)
+    step = max(1, int(_PIECE_S / (max(per_point, 1e-9) * _BLOCK)))     # blocks per piece
+    done = 0
+    while done < blocks:
+        end = min(blocks, done + step)
+        lo, hi = done * _BLOCK, min(size, end * _BLOCK)
+        t0 = time.perf_counter()
+        for r in range(R):
+            if stop.past(math.inf if deadline is None else deadline):
+                if deadline is None or stop.cancelled():
+                    raise stop.stopped(f"the estimate on {R} x {size} points was stopped")
+                return _estimate(sums, done * _BLOCK) if done else None
+            if ps is not None:
+                rows = slice(r * size + lo, r * size + hi)
+                w = f.weigh(ps.points[rows], ps.normals[rows] if f.normals else None)
+            else:
+                assert draws is not None
+                w = f.weigh(*draws.next(r, hi - lo))
+            _block_sums(w[None, :], sums[r:r + 1], done)
+        done = end
+        measured = (time.perf_counter() - t0) / (R * (hi - lo))        # seconds a point, drawing included
+        step = max(1, int(_PIECE_S / (max(measured, 1e-9) * _BLOCK)))
+    return _estimate(sums, size)
+
+
+def keeps(f: Integrand, size: int, options: Options, reserved_bytes: int) -> bool:
+    """Whether ``size`` points per randomization of ``f`` are drawn through the point cache: not a set
+    the memory budget left (``reserved_bytes`` are taken) cannot hold, nor one too large to be worth
+    keeping (those are drawn piece by piece: the same points, not kept)."""
+    room = options.memory_mb * 2**20 - reserved_bytes
+    return point_set_bytes(f.dims, size, options.randomizations) <= min(_KEEP_BYTES, room)
+
+
+def _estimate(sums: np.ndarray, counted: int) -> Estimate:
+    """The estimate and its standard error over the randomizations from the block sums of their first
+    ``counted`` points."""
+    R = sums.shape[0]
+    means = sums[:, :-(-counted // _BLOCK)].sum(axis=1) / counted
+    return Estimate(float(means.mean()), float(means.std(ddof=1) / np.sqrt(R)), R * counted)
 
 
 def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, points: Points,
-            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
-    """Certified (estimate, lower bound, limit) for the plan ``U`` on fresh point sets.
+            deadline: float, floor: float = 0.0) -> tuple[Estimate, float, str | None, float]:
+    """Certified (estimate, lower bound, limit, seconds a point) for the plan ``U`` on fresh point sets.
 
     Pilot sets size the final set; the final set alone gives the bound, so the
     sizing never biases it.  The final set is the smallest whose predicted margin
     (t times the standard error plus :func:`unseen_share`) meets 0.8 times the
-    tolerance, within ``max_points``, the time left and the memory budget.  A small
+    tolerance, within ``max_points`` and the time left.  A small
     pilot (m points per randomization) predicts the standard error at the slowest
     plausible rate (1/sqrt(M)); when that asks for
     more than 8m, a second pilot of 4m first measures how fast the standard
@@ -106,10 +199,9 @@ def certify(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options, p
     size can beat ``floor`` (an exact bound already in hand) by the tolerance,
     the pilot is returned with a sampled bound of 0 and the caller keeps ``floor``.
     ``limit`` says what kept the final set below the size the tolerance asks for:
-    ``"time_limit"``, ``"max_points"``, ``"memory"`` (the worker's budget), or None.
+    ``"time_limit"`` (also when the final set was stopped before its end) or ``"max_points"``, or None.
     """
-    est, factors = _estimator(pre, x0, U, points)
-    return certify_estimator(est, factors, options, deadline, held_bytes(pre), floor)
+    return certify_estimator(integrand(pre, x0, U), points, options, deadline, held_bytes(pre), floor)
 
 
 def unseen_share(confidence: float, samples: int) -> float:
@@ -162,23 +254,34 @@ def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: 
     return next((M for M in ladder if _margin(pilot, m_pilot, rate, tq, options, M) <= target), ladder[-1])
 
 
-def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options: Options, deadline: float,
-                      reserved_bytes: int, floor: float = 0.0) -> tuple[Estimate, float, str | None]:
-    """:func:`certify` for any ``(stream, points per randomization) -> Estimate`` whose weights
-    multiply ``factors`` truncated-normal masses (the affine policies' joint event uses it too);
-    ``reserved_bytes`` of the memory budget are taken already (the precomputation).
+def certify_estimator(f: Integrand, points: Points, options: Options, deadline: float, reserved_bytes: int,
+                      floor: float = 0.0) -> tuple[Estimate, float, str | None, float]:
+    """:func:`certify` for any :class:`Integrand` (the affine policies' joint event uses it too) on
+    ``points``; ``reserved_bytes`` of the memory budget are taken already (the precomputation).
 
     The bound is ``estimate * (1 - unseen_share(conf, samples)) - t_{R-1, conf} * std_error - rounding``.
+    The final set is computed in pieces (:func:`estimate_points`): a cancel stops it at once, and
+    one running past the deadline (the time a point takes was mispredicted, the machine got busy)
+    is stopped there; its bound then comes from the points finished in every randomization (an
+    independent set of R randomizations of fewer points; docs/certificates.md), or, with not one
+    block finished, is 0 (the caller keeps its exact bound).  A set too large to keep in the
+    memory budget is drawn piece by piece instead of capped.
     """
     tq = t_quantile(options.confidence, options.randomizations)
+    R = options.randomizations
     m0 = pow2(options.min_points)
     ladder = _ladder(m0, max(m0, pow2(options.max_points)))
     target = SIZE_SAFETY * options.tolerance
     # each weight multiplies `factors` masses computed in double precision (a mass of 1 - 1e-17
     # rounds to 1): subtract that rounding error so that even an exact-looking result is a bound
-    rounding = factors * ROUNDING
+    rounding = f.factors * ROUNDING
+
+    def pilot_on(stream: int, size: int, per_point: float = 0.0) -> Estimate:
+        est = estimate_points(f, points, stream, size, per_point)
+        assert est is not None       # without a deadline a stop raises
+        return est
     t0 = time.perf_counter()
-    pilot, m_pilot = est(_PILOT_STREAM, m0), m0
+    pilot, m_pilot = pilot_on(_PILOT_STREAM, m0), m0
     first_s = time.perf_counter() - t0
     per_point = first_s / pilot.samples
     rate = 0.5                                              # the slowest plausible rate (plain Monte Carlo)
@@ -189,36 +292,38 @@ def certify_estimator(est: Callable[[int, int], Estimate], factors: int, options
             and need - _final_size(pilot, m0, _MAX_RATE, tq, options, target, ladder) > 4 * m0
             and time.perf_counter() + 4.0 * first_s < deadline):
         small = pilot
-        pilot, m_pilot = est(_PILOT2_STREAM, 4 * m0), 4 * m0
+        pilot, m_pilot = pilot_on(_PILOT2_STREAM, 4 * m0, per_point), 4 * m0
         rate = _MAX_RATE if pilot.std_error == 0.0 else float(
             np.clip(np.log(small.std_error / pilot.std_error) / np.log(4.0), 0.5, _MAX_RATE))
         need = _final_size(pilot, m_pilot, rate, tq, options, target, ladder)
     if pilot.value - floor < 2.0 * options.tolerance:
-        return pilot, 0.0, None
+        return pilot, 0.0, None, per_point
 
     def fits(per_point: float) -> int:
         """The largest size that fits in the time left at ``per_point`` seconds a point."""
-        return _largest(ladder, stop.left(deadline) / max(per_point, 1e-9)
-                        / options.randomizations)
+        return _largest(ladder, stop.left(deadline) / max(per_point, 1e-9) / R)
     by_time = fits(per_point)
     if by_time < need:
         # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
         # pays one-time costs, imports and point generation: a 5 s query stopped after 0.96 s)
         t1 = time.perf_counter()
-        est(_PILOT_STREAM, m0)
-        by_time = fits(min(per_point, (time.perf_counter() - t1) / (m0 * options.randomizations)))
-    # and within the worker's memory budget (what the precomputation and its derived data leave)
-    room = options.memory_mb * 2**20 - reserved_bytes
-    by_memory = _largest(ladder, room / point_set_bytes(factors, 1, options.randomizations))
-    size = min(need, by_time, by_memory)
+        pilot_on(_PILOT_STREAM, m0, per_point)
+        per_point = min(per_point, (time.perf_counter() - t1) / (m0 * R))
+        by_time = fits(per_point)
+    size = min(need, by_time)
     limit = None
     if size < need:
-        limit = "time_limit" if by_time <= by_memory else "memory"
+        limit = "time_limit"
     elif need == ladder[-1] and _margin(pilot, m_pilot, rate, tq, options, need) > target:
         limit = "max_points"
-    final = est(_FINAL_STREAM, size)
+    final = estimate_points(f, points, _FINAL_STREAM, size, per_point,
+                            deadline + _OVERRUN * size * R * per_point, keeps(f, size, options, reserved_bytes))
+    if final is None:          # stopped before one block of every randomization was done: no sampled bound
+        return pilot, 0.0, "time_limit", per_point
+    if final.samples < size * R:
+        limit = "time_limit"
     margin = tq * final.std_error + final.value * unseen_share(options.confidence, final.samples) + rounding
-    return final, max(0.0, final.value - margin), limit
+    return final, max(0.0, final.value - margin), limit, per_point
 
 
 Objective = Callable[[np.ndarray], tuple[float, np.ndarray]]
@@ -324,22 +429,25 @@ def _one(problem: Problem, pre: Precomputed, start: InitialState, boole_only: bo
         U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
         return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
     try:
-        est, sampled, limit = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
+        est, sampled, limit, per_point = certify(pre, x0, U, options, points, deadline, max(boole_U, chance))
     except TimeLimitExceeded:          # the same for the certificate's point sets
         U, bound = (U, boole_U) if boole_U >= chance else (U_c, chance)
         return _boole_result(x0, U, bound, chance, iterations, "time_limit", True)
     timed_out = timed_out or limit == "time_limit"
     lower, source = (sampled, "sampled") if sampled >= boole_U else (boole_U, "boole")
     message = None
-    if source == "sampled" and limit in ("max_points", "memory") and est.value - lower > options.tolerance:
+    if source == "sampled" and limit == "max_points" and est.value - lower > options.tolerance:
         message = (f"the certificate's margin {est.value - lower:.3g} is over the tolerance {options.tolerance:g}: "
-                   + ("options.max_points" if limit == "max_points" else "the worker memory budget")
-                   + f" capped the final point set at {est.samples:,} points")
+                   f"options.max_points capped the final point set at {est.samples:,} points")
     if chance > lower:
         # Boole's exact bound at the warm start beats the sampled certificate of the optimum
         # (near-certain events, where Boole is tight): return the warm start with its bound.
         U, lower, source = U_c, chance, "boole"
-        est = _estimator(pre, x0, U, points)[0](_REPORT_STREAM, max(est.samples // options.randomizations, 1))
+        size = max(est.samples // options.randomizations, 1)
+        f = integrand(pre, x0, U)
+        report = estimate_points(f, points, _REPORT_STREAM, size, per_point, deadline + _OVERRUN * est.samples
+                                 * per_point, keeps(f, size, options, held_bytes(pre)))
+        est = Estimate(chance, 0.0, 0) if report is None else report      # out of time: Boole's bound stands alone
         message = "Boole's analytic bound at the chance-constrained inputs exceeds the sampled certificate"
     status = "time_limit" if timed_out else ("checked" if given is not None else
                                              ("optimal" if converged else "iteration_limit"))
