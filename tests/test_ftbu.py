@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy import stats
 
 from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.model.reference import X1, X2, double_integrator
+from worker.engine.support import stop
+from worker.testing import exact
 from worker.testing.independent import brute_monte_carlo
 
 
@@ -152,3 +157,43 @@ def test_a_final_set_over_the_memory_budget_is_drawn_piece_by_piece_not_capped(t
     assert (drawn.lower_bound, drawn.estimate, drawn.std_error, drawn.samples) == \
         (kept.lower_bound, kept.estimate, kept.std_error, kept.samples)
     assert drawn.status == kept.status == "checked" and drawn.message is None
+
+
+def _sized_for_30_s() -> tuple[Problem, np.ndarray, np.ndarray, Options, float]:
+    """A given plan whose tolerance asks for a final set far longer than the stops below allow (several seconds),
+    and its truth; solved once quickly first (compiled kernels, the pilots' point sets)."""
+    case, x0, U = exact.gaussian_case(3, (0.1, 0.15), 0.5)
+    solve(case.problem(), x0, "ftbu", Options(seed=2), input_sequence=U)
+    return case.problem(), x0, U, Options(seed=2, tolerance=1e-5, max_points=1 << 22), case.truth(x0, U)
+
+
+def test_a_final_set_cut_by_the_task_deadline_is_certified_on_the_points_finished():
+    """The task's deadline stops the final set in the middle: the bound comes from the first m points of every
+    randomization (m whole blocks), with the margin of those points, and stays below the exact truth."""
+    problem, x0, U, o, truth = _sized_for_30_s()
+    stop.begin(1.0)
+    try:
+        t0 = time.perf_counter()
+        r = solve(problem, x0, "ftbu", o, input_sequence=U).results[0]
+        took = time.perf_counter() - t0
+    finally:
+        stop.end()
+    assert took < 1.0 + 1.0          # a piece is ~50 ms of weights; the rest is a loaded machine's slack
+    assert r.status == "time_limit" and r.bound_source == "sampled"
+    R = o.randomizations
+    assert r.samples > 0 and r.samples % (R * 256) == 0 and r.samples < R * 2**22
+    t = stats.t.ppf(o.confidence, R - 1)
+    unseen = np.log(1.0 / (1.0 - o.confidence)) / r.samples
+    assert 0.0 < r.lower_bound <= r.estimate * (1.0 - unseen) - t * r.std_error <= truth
+
+
+def test_a_cancel_stops_the_final_set_at_once() -> None:
+    problem, x0, U, o, _ = _sized_for_30_s()
+    t0 = time.perf_counter()
+    stop.begin(None, lambda: time.perf_counter() > t0 + 0.3)
+    try:
+        with pytest.raises(stop.Cancelled):
+            solve(problem, x0, "ftbu", o, input_sequence=U)
+    finally:
+        stop.end()
+    assert time.perf_counter() - t0 < 0.3 + 1.0

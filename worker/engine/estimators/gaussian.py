@@ -15,6 +15,7 @@ prioritized estimator of :mod:`worker.engine.estimators.dense` does not apply.
 
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -27,7 +28,7 @@ from ..support import stop
 from ..support.precompute import Precomputed
 from .kernel import packed, run
 
-__all__ = ["Draws", "PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
+__all__ = ["DRAW_COST", "Draws", "PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
 
 _U_EPS = 1e-15
 
@@ -83,12 +84,12 @@ def point_set(dim: int, per_randomization: int, randomizations: int, seed: int |
 
 
 class Draws:
-    """The points of ``point_set(dim, per_randomization, randomizations, seed)``, drawn piece by piece
-    instead of kept: :meth:`next` continues randomization ``r`` where its last piece ended.
+    """The points of ``point_set(dim, per_randomization, randomizations, seed)``, drawn piece by piece:
+    :meth:`next` continues randomization ``r`` where its last piece ended.
 
-    For point sets too large to keep (the final certificate of a large problem): memory is one
-    piece's, and the work between two looks at the task's stop is one piece (an engine is built,
-    0.5 s at 10,000 dimensions, when its randomization is first drawn).
+    For point sets too large to draw at once (the final certificate of a large problem): the work
+    between two looks at the task's stop is one piece (an engine is built, 0.5 s at 10,000
+    dimensions, when its randomization is first drawn).  :data:`DRAW_COST` learns what a value costs.
     """
 
     def __init__(self, dim: int, randomizations: int, seed: np.random.SeedSequence, normals: bool) -> None:
@@ -102,11 +103,31 @@ class Draws:
         engine = self._engines[r]
         if engine is None:
             engine = self._engines[r] = _sobol(self.dim, self._children[r])
+        t0 = time.perf_counter()
         with warnings.catch_warnings():     # a piece need not be a power of two: the whole set's balance is kept
             warnings.simplefilter("ignore", UserWarning)
             block = engine.random(count)
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
-        return block, (ndtri(block) if self._normals else None)
+        normals = ndtri(block) if self._normals else None
+        DRAW_COST.observe(self._normals, (time.perf_counter() - t0) / block.size)
+        return block, normals
+
+
+class _DrawCost:
+    """Seconds to draw one coordinate of a point (with or without its normal quantile), as measured by
+    :class:`Draws` in this process (a tenth of the way to each new measurement)."""
+
+    def __init__(self) -> None:
+        self._seconds = {False: 1e-8, True: 4e-8}     # until measured: the idle 2-core machine's figures
+
+    def observe(self, normals: bool, seconds: float) -> None:
+        self._seconds[normals] += 0.1 * (seconds - self._seconds[normals])
+
+    def per_point(self, dim: int, normals: bool) -> float:
+        return max(dim, 1) * self._seconds[normals]
+
+
+DRAW_COST = _DrawCost()
 
 
 def genz(pre: Precomputed, x0: np.ndarray, U: np.ndarray, points: np.ndarray,

@@ -29,11 +29,12 @@ import math
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..estimators.dense import MAX_ROWS, prioritized, weights
-from ..estimators.gaussian import Draws, Estimate, PointSet, genz, point_set, t_quantile
+from ..estimators.gaussian import DRAW_COST, Draws, Estimate, PointSet, genz, point_set, t_quantile
 from ..model.belief import Belief, InitialState, mean_of
 from ..model.disturbances import Gaussian
 from ..model.errors import InvalidProblem
@@ -62,7 +63,7 @@ _NEGLIGIBLE = 0.1      # stop optimizing when what is left to gain moves p by le
 _BLOCK = 256           # points per randomization summed on their own: an estimate never depends on how it was split
 _PIECE_S = 0.05        # seconds of weights between two looks at the task's stop
 _KEEP_BYTES = 256 * 2**20   # larger final sets (or larger than the memory budget left) are drawn piece by piece
-_OVERRUN = 0.5         # a final set may run past the query's deadline by this share of its predicted time
+_OVERRUN_S = 0.25      # seconds a final set may run past the query's deadline (the time a point takes is noisy)
 
 
 class Points:
@@ -76,18 +77,32 @@ class Points:
     def __init__(self, options: Options) -> None:
         self.options = options
 
-    def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
+    def _key(self, dim: int, stream: int, per_randomization: int) -> tuple[Any, ...]:
         o = self.options
-        key = ("points", dim, o.seed, o.randomizations, stream, per_randomization)
-        seed = np.random.SeedSequence([o.seed, stream, per_randomization])
-        ps, _ = CACHE.get_or_build(key, lambda: point_set(dim, per_randomization, o.randomizations, seed),
+        return ("points", dim, o.seed, o.randomizations, stream, per_randomization)
+
+    def _seed(self, stream: int, per_randomization: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence([self.options.seed, stream, per_randomization])
+
+    def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
+        R = self.options.randomizations
+        ps, _ = CACHE.get_or_build(self._key(dim, stream, per_randomization),
+                                   lambda: point_set(dim, per_randomization, R, self._seed(stream, per_randomization)),
                                    lambda p: p.nbytes)
         return ps
 
+    def cached(self, dim: int, stream: int, per_randomization: int) -> PointSet | None:
+        """The set :meth:`get` would return, if it is drawn already."""
+        ps: PointSet | None = CACHE.get(self._key(dim, stream, per_randomization))
+        return ps
+
+    def keep(self, dim: int, stream: int, per_randomization: int, ps: PointSet) -> None:
+        """Keep a set drawn piece by piece (:meth:`draws`, with normals) for :meth:`get`."""
+        CACHE.put(self._key(dim, stream, per_randomization), ps, ps.nbytes)
+
     def draws(self, dim: int, stream: int, per_randomization: int, normals: bool) -> Draws:
-        """The points of :meth:`get` with the same arguments, drawn piece by piece and not kept."""
-        o = self.options
-        return Draws(dim, o.randomizations, np.random.SeedSequence([o.seed, stream, per_randomization]), normals)
+        """The points of :meth:`get` with the same arguments, drawn piece by piece."""
+        return Draws(dim, self.options.randomizations, self._seed(stream, per_randomization), normals)
 
 
 @dataclass(frozen=True)
@@ -125,25 +140,30 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
                     deadline: float | None = None, keep: bool = True) -> Estimate | None:
     """The RQMC estimate of ``f`` on ``size`` points per randomization of ``stream``.
 
-    Computed in pieces of about ``_PIECE_S`` seconds (``per_point``: the predicted seconds a point; a
-    set predicted quicker than that is one call), the task's stop looked at between pieces: a cancel
-    raises :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the task's own), the
-    estimate of the points finished in every randomization (the first m of each, m a multiple of
-    ``_BLOCK``), or None when not one block is; with no ``deadline``, :func:`~.stop.stopped` is raised
-    instead.  The weights are summed per block of ``_BLOCK`` points and the block sums added in one
-    fixed order, so an estimate depends on ``size`` and the points counted alone, never on the pieces.
-    ``keep``: the set comes from the point cache; otherwise it is drawn piece by piece (:class:`Draws`).
+    Computed in pieces of about ``_PIECE_S`` seconds (``per_point``: the predicted seconds a point's
+    weight takes; a set predicted quicker than that is one call), the task's stop looked at between
+    pieces: a cancel raises :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the
+    task's own), the estimate of the points finished in every randomization (the first m of each, m
+    a multiple of ``_BLOCK``), or None when not one block is; with no ``deadline``,
+    :func:`~.stop.stopped` is raised instead.  The weights are summed per block of ``_BLOCK`` points
+    and the block sums added in one fixed order, so an estimate depends on ``size`` and the points
+    counted alone, never on the pieces.  A set not in the point cache is drawn piece by piece too,
+    and then kept there (``keep``) or not.
     """
     R = points.options.randomizations
     blocks = -(-size // _BLOCK)
     sums = np.zeros((R, blocks))
-    ps = points.get(f.dims, stream, size) if keep else None
-    if ps is not None and size * R * per_point <= _PIECE_S:      # the small sets of quick queries: one call
-        w = f.weigh(ps.points, ps.normals if f.normals else None)
-        _block_sums(w.reshape(R, size), sums, 0)
-        return _estimate(sums, size)
-    draws = None if ps is not None else points.draws(f.dims, stream, size, f.normals)
-    step = max(1, int(_PIECE_S / (max(per_point, 1e-9) * _BLOCK)))     # blocks per piece
+    ps = points.cached(f.dims, stream, size)
+    drawing = per_point + (0.0 if ps is not None else DRAW_COST.per_point(f.dims, keep or f.normals))
+    if size * R * drawing <= _PIECE_S:          # the small sets of quick queries: one call
+        ps = ps if ps is not None else points.get(f.dims, stream, size) if keep else None
+        if ps is not None:
+            w = f.weigh(ps.points, ps.normals if f.normals else None)
+            _block_sums(w.reshape(R, size), sums, 0)
+            return _estimate(sums, size)
+    draws = None if ps is not None else points.draws(f.dims, stream, size, keep or f.normals)
+    kept = np.empty((2, R * size, max(f.dims, 1))) if draws is not None and keep else None   # points, normals
+    step = max(1, int(_PIECE_S / (max(drawing, 1e-9) * _BLOCK)))     # blocks per piece
     done = 0
     while done < blocks:
         end = min(blocks, done + step)
@@ -154,16 +174,20 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
                 if deadline is None or stop.cancelled():
                     raise stop.stopped(f"the estimate on {R} x {size} points was stopped")
                 return _estimate(sums, done * _BLOCK) if done else None
+            rows = slice(r * size + lo, r * size + hi)
             if ps is not None:
-                rows = slice(r * size + lo, r * size + hi)
-                w = f.weigh(ps.points[rows], ps.normals[rows] if f.normals else None)
+                piece, normals = ps.points[rows], ps.normals[rows]
             else:
                 assert draws is not None
-                w = f.weigh(*draws.next(r, hi - lo))
-            _block_sums(w[None, :], sums[r:r + 1], done)
+                piece, normals = draws.next(r, hi - lo)
+                if kept is not None:
+                    kept[0, rows], kept[1, rows] = piece, normals
+            _block_sums(f.weigh(piece, normals if f.normals else None)[None, :], sums[r:r + 1], done)
         done = end
         measured = (time.perf_counter() - t0) / (R * (hi - lo))        # seconds a point, drawing included
         step = max(1, int(_PIECE_S / (max(measured, 1e-9) * _BLOCK)))
+    if kept is not None:
+        points.keep(f.dims, stream, size, PointSet(kept[0], R, kept[1]))
     return _estimate(sums, size)
 
 
@@ -299,9 +323,13 @@ def certify_estimator(f: Integrand, points: Points, options: Options, deadline: 
     if pilot.value - floor < 2.0 * options.tolerance:
         return pilot, 0.0, None, per_point
 
+    drawn = points.cached(f.dims, _FINAL_STREAM, need) is not None
+
     def fits(per_point: float) -> int:
-        """The largest size that fits in the time left at ``per_point`` seconds a point."""
-        return _largest(ladder, stop.left(deadline) / max(per_point, 1e-9) / R)
+        """The largest size that fits in the time left at ``per_point`` seconds a point's weight (and
+        what drawing a point costs, unless the set is drawn already)."""
+        cost = per_point + (0.0 if drawn else DRAW_COST.per_point(f.dims, True))
+        return _largest(ladder, stop.left(deadline) / max(cost, 1e-9) / R)
     by_time = fits(per_point)
     if by_time < need:
         # the time left binds: time the first pilot again, warm (in a fresh worker its first run also
@@ -317,7 +345,7 @@ def certify_estimator(f: Integrand, points: Points, options: Options, deadline: 
     elif need == ladder[-1] and _margin(pilot, m_pilot, rate, tq, options, need) > target:
         limit = "max_points"
     final = estimate_points(f, points, _FINAL_STREAM, size, per_point,
-                            deadline + _OVERRUN * size * R * per_point, keeps(f, size, options, reserved_bytes))
+                            deadline + _OVERRUN_S, keeps(f, size, options, reserved_bytes))
     if final is None:          # stopped before one block of every randomization was done: no sampled bound
         return pilot, 0.0, "time_limit", per_point
     if final.samples < size * R:
@@ -445,8 +473,8 @@ def _one(problem: Problem, pre: Precomputed, start: InitialState, boole_only: bo
         U, lower, source = U_c, chance, "boole"
         size = max(est.samples // options.randomizations, 1)
         f = integrand(pre, x0, U)
-        report = estimate_points(f, points, _REPORT_STREAM, size, per_point, deadline + _OVERRUN * est.samples
-                                 * per_point, keeps(f, size, options, held_bytes(pre)))
+        report = estimate_points(f, points, _REPORT_STREAM, size, per_point, deadline + _OVERRUN_S,
+                                 keeps(f, size, options, held_bytes(pre)))
         est = Estimate(chance, 0.0, 0) if report is None else report      # out of time: Boole's bound stands alone
         message = "Boole's analytic bound at the chance-constrained inputs exceeds the sampled certificate"
     status = "time_limit" if timed_out else ("checked" if given is not None else

@@ -13,6 +13,7 @@ import numpy as np
 from ..estimators.montecarlo import monte_carlo
 from ..model.belief import Belief, InitialState, mean_of
 from ..model.problem import Options, Problem, QueryResult
+from . import stop
 
 __all__ = ["Plans", "given_plan", "run_batch", "x0_stream"]
 
@@ -85,7 +86,7 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
                  key=lambda i: results[i].lower_bound or 0.0)
     for j, i in enumerate(cut):
         now = time.perf_counter()
-        if now >= end:
+        if now >= end or stop.past():       # out of time, or the task was told to stop
             break
         again = _solved(problem, options, solve_one, i, items[i], now + (end - now) / (len(cut) - j))
         if (again.lower_bound or 0.0) >= (results[i].lower_bound or 0.0):
