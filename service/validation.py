@@ -349,8 +349,8 @@ def _check_built(q: Built, req: UnderapproxRequest, lim: Settings) -> list[dict[
         e.limit(named[1][:1], f"{len(polytopes)} distinct polytopes need {lps} linear programs to check, over "
                 f"the server limit max_validation_lps = {lim.max_validation_lps}; use boxes or fewer distinct sets")
         return e.items
-    for loc, s in polytopes.values():
-        if s.is_empty():
+    for loc, poly in polytopes.values():
+        if poly.is_empty():
             e.add(loc, "the polytope H x <= g is empty")
     if e.items:
         return e.items

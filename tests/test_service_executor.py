@@ -53,7 +53,7 @@ def test_a_dying_worker_fails_only_its_task(executor: PoolExecutor) -> None:
 def test_a_worker_killed_while_idle_does_not_break_the_pool(executor: PoolExecutor) -> None:
     pid = executor.submit(ping, None).future.result(timeout=10)
     os.kill(pid, signal.SIGKILL)
-    time.sleep(0.5)   # pebble notices and gives up on the whole pool; the executor replaces it
+    time.sleep(0.5)   # the monitor notices and starts a replacement
     assert executor.ready()
     results = [executor.submit(abs, -k).future.result(timeout=60) for k in range(1, 4)]
     assert results == [1, 2, 3]

@@ -2,8 +2,8 @@
 
 The service only sees :class:`Executor`: ``submit(fn, payload, timeout=...)``
 returns a :class:`Task` whose ``future`` is a :class:`concurrent.futures.Future`.
-Backends: :class:`worker.execution.pool.PoolExecutor` (a local pebble process
-pool, the default) and :class:`worker.execution.dask_cluster.DaskExecutor`.
+Backends: :class:`worker.execution.pool.PoolExecutor` (local worker processes,
+the default) and :class:`worker.execution.dask_cluster.DaskExecutor`.
 
 A task's future ends in one of::
 
@@ -79,7 +79,7 @@ class Task:
     def __init__(self, task_id: str) -> None:
         self.id = task_id
         self.future: Future[Any] = Future()
-        self.inner: Any = None          # the backend's own future (pebble's or Dask's), once submitted
+        self.inner: Any = None          # the backend's own handle (Dask's future), once submitted
         self.started = False
         self.freed: Future[None] = Future()
 

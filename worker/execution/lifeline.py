@@ -2,7 +2,7 @@
 
 When the service's main process is killed (SIGKILL, a forced second Ctrl-C) its
 workers would otherwise keep computing for as long as their tasks run.  Every
-helper process (pool worker, event-queue manager) calls :func:`die_with`
+helper process (a pool worker) calls :func:`die_with`
 first: on Linux the kernel sends it SIGKILL when its parent exits
 (``prctl(PR_SET_PDEATHSIG)`` through ctypes; with forkserver the parent is the
 fork server, which exits with the service), and a daemon thread also checks

@@ -1,27 +1,36 @@
-"""The local backend: a pebble process pool with a bounded queue, hard timeouts, crash recovery.
+"""The local backend: worker processes, each on a pipe of its own, with hard timeouts, crash recovery
+and cooperative stops.
 
-Implements :class:`worker.execution.base.Executor`; the outcomes a task's
-future can end in are listed there.
+Implements :class:`worker.execution.base.Executor`; the outcomes a task's future can end in are
+listed there.  A task costs one pickled message to an idle worker and one back: the submitting
+thread writes it straight to the worker's pipe, and one monitor thread reads every worker's
+answers, starts and progress, and watches the processes (their sentinels) and the hard timeouts.
+A general-purpose pool (pebble, which this replaced) puts a dispatcher thread, a pipe shared by
+all workers with a lock and an acknowledgement, and a separate event queue in between: measured
+2.0 ms against 0.8 ms for the round trip of a small query (``bench/service_cost.py``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import logging
+import math
 import multiprocessing
 import os
 import signal
 import threading
+import time
+import traceback
+from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
-from concurrent.futures.process import BrokenProcessPool
-from multiprocessing.managers import SyncManager
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
-from pebble import ProcessExpired, ProcessPool
-
 from ..engine.support import stop
-from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied, ping
+from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied
 from .lifeline import die_with
 from .threads import limit_blas_threads
 
@@ -29,75 +38,100 @@ __all__ = ["PoolExecutor"]
 
 log = logging.getLogger("reachavoid.executor")
 
+_READY, _DONE = "ready", "done"     # besides START and PROGRESS, what a worker sends
+_POLL_S = 0.1                        # the monitor's longest wait: how late a timeout or a stop's last resort fires
+_STOPPING_S = 0.5                    # at a shutdown, how long tasks already cancelled get to stop
+_RESTART_DELAY_S = 1.0               # a worker that died before it was ready is replaced after this
+
 # --- the worker side -------------------------------------------------------------------------
 
-_EVENTS: Any = None      # a Manager queue proxy: (task_id, kind, value) events to the parent
-_LIMITS: Any = None      # keeps the threadpoolctl limits alive
-_FLAGS: Any = None       # the service's cancel flags: shared memory, one byte per task slot
 
+def _serve(conn: Connection, flags: Any, initializer: Callable[[], None] | None, service_pid: int,
+           nice: int) -> None:
+    """A worker process: set up, say it is ready, then run one task at a time until the pipe closes.
 
-def _worker_init(events: Any, flags: Any, initializer: Callable[[], None] | None, service_pid: int,
-                 nice: int) -> None:
-    """Runs once in every worker process: exit with the service, at once on SIGTERM, the CPU priority
-    (``nice``), one BLAS thread, the event queue and cancel flags, the user initializer.
-
-    pebble's worker handles SIGTERM in Python, which runs only between bytecodes: a worker inside
-    a long numpy or numba call ignored it, and pebble waited 3 s before its SIGKILL on every
-    cancel, timeout and shutdown.  A worker holds nothing to clean up, so the default action is right.
+    Setup: exit with the service, at once on SIGTERM (a worker holds nothing to clean up, and
+    Python-level handlers do not run inside a long native call), the CPU priority (``nice``), one
+    BLAS thread, the user initializer.  Each task runs under its stop (its deadline and its cancel
+    flag, one byte of ``flags``; :mod:`worker.engine.support.stop`).
     """
-    global _EVENTS, _LIMITS, _FLAGS
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with(service_pid)
     if nice:
         os.nice(nice)
-    _LIMITS = limit_blas_threads()
-    _EVENTS = events
-    _FLAGS = flags
+    limits = limit_blas_threads()   # noqa: F841  (kept alive for the process's life)
     if initializer is not None:
         initializer()
+    pid = os.getpid()
+    conn.send((_READY, None, pid))
+    while True:
+        try:
+            fn, payload, task_id, report, slot, deadline_s = conn.recv()
+        except (EOFError, OSError):
+            return
+        stop.begin(deadline_s, _flag(flags, slot))
+        try:
+            if report:
+                conn.send((START, task_id, pid))
+                value = fn(payload, progress=Reporter(task_id, lambda t, kind, v: conn.send((kind, t, v))))
+            else:
+                value = fn(payload)
+            reply: tuple[Any, ...] = (_DONE, task_id, True, value)
+        except Exception as exc:        # the task's own error goes back to the caller, with its traceback
+            exc.traceback = traceback.format_exc()      # type: ignore[attr-defined]
+            reply = (_DONE, task_id, False, exc)
+        finally:
+            stop.end()
+        try:
+            conn.send(reply)
+        except Exception as exc:        # an answer that cannot be pickled
+            conn.send((_DONE, task_id, False, RuntimeError(f"the task's answer could not be sent back: {exc!r}")))
 
 
-def _send(task_id: str, kind: str, value: Any) -> None:
-    try:
-        _EVENTS.put((task_id, kind, value))
-    except Exception:  # progress is best effort: never fail a computation over it
-        log.debug("progress event lost", exc_info=True)
-
-
-def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool, slot: int,
-            deadline_s: float | None) -> Any:
-    """Runs in the worker: ``fn(payload)``, or ``fn(payload, progress=...)`` when reporting, under the
-    task's stop (its deadline, ``deadline_s`` from now, and its cancel flag)."""
-    flags = _FLAGS
-    stop.begin(deadline_s, (lambda: flags[slot] != 0) if slot >= 0 and flags is not None else None)
-    try:
-        if not report:
-            return fn(payload)
-        _send(task_id, START, os.getpid())
-        return fn(payload, progress=Reporter(task_id, _send))
-    finally:
-        stop.end()
+def _flag(flags: Any, slot: int) -> Callable[[], bool] | None:
+    """The task's cancel check: its byte of the shared flags."""
+    return (lambda: flags[slot] != 0) if slot >= 0 else None
 
 
 # --- the parent side -------------------------------------------------------------------------
 
 
+@dataclass(eq=False)
+class _Worker:
+    """A worker process, its pipe, and the task it runs."""
+
+    process: BaseProcess
+    conn: Connection
+    ready: bool = False
+    task: Task | None = None
+    slot: int = -1
+    timeout: float | None = None
+    timeout_at: float = math.inf     # monotonic: its task's hard timeout
+    kill_at: float = math.inf        # monotonic: the last resort for a cancelled task still running
+    killed: str = ""                 # why the parent killed it: "timeout" or "stopped"
+    gone: bool = False               # its pipe reached its end
+
+
+@dataclass(eq=False)
+class _Pending:
+    task: Task
+    message: bytes
+    timeout: float | None
+    slot: int
+
+
 class PoolExecutor(TaskBook):
-    """A pebble process pool with a bounded queue, hard timeouts, crash recovery and progress relay.
+    """``workers`` processes (default ``os.cpu_count()``) started by ``start()`` with the ``context``
+    start method ("forkserver" or "spawn"; never fork, which can deadlock a threaded server).
 
-    ``workers`` processes (default ``os.cpu_count()``) are started by ``start()``
-    with the ``context`` start method ("forkserver" or "spawn"; never fork, which
-    can deadlock a threaded server).  With forkserver, ``preload`` modules are
-    imported once in the fork server so a replaced worker starts warm.
-    ``capacity = workers + queue_size`` tasks may be queued or running at once.
-    Progress and start events travel through a ``multiprocessing`` Manager queue
-    (per-process connections: a worker killed mid-message breaks nobody else).
+    With forkserver, ``preload`` modules are imported once in the fork server so a replaced worker
+    starts warm.  ``capacity = workers + queue_size`` tasks may be queued or running at once.
 
-    Cancelling a running task sets its byte in a shared-memory array (one slot per task
-    in flight) that the engine checks (:mod:`worker.engine.support.stop`): the task
-    returns within a fraction of a second and its worker keeps its caches.  A task
-    still running ``stop_grace_s`` later has its worker killed and replaced.  ``nice``
-    lowers the workers' CPU priority (the bulk lane's pool runs at ``nice`` 10).
+    Cancelling a running task sets its byte in a shared-memory array (one slot per task in flight)
+    that the engine checks (:mod:`worker.engine.support.stop`): the task returns within a fraction
+    of a second and its worker keeps its caches.  A task still running ``stop_grace_s`` later has
+    its worker killed and replaced.  ``nice`` lowers the workers' CPU priority (the bulk lane's
+    pool runs at ``nice`` 10).
     """
 
     def __init__(self, workers: int | None = None, queue_size: int = 128, context: str = "forkserver",
@@ -108,37 +142,37 @@ class PoolExecutor(TaskBook):
         super().__init__()
         self.workers = workers or os.cpu_count() or 1
         self.capacity = self.workers + max(0, queue_size)
-        self._ctx = multiprocessing.get_context(context)
+        self._ctx: Any = multiprocessing.get_context(context)
         self._preload = list(preload)
         self._initializer = initializer
-        self._pool: ProcessPool | None = None
-        self._manager: Any = None
-        self._events: Any = None
-        self._relay: threading.Thread | None = None
         self.nice = nice
         self.stop_grace_s = stop_grace_s
         self._flags: Any = self._ctx.RawArray(ctypes.c_ubyte, self.capacity)
         self._free_slots = list(range(self.capacity))
-        self._slots: dict[str, int] = {}
+        self._pool: list[_Worker] = []
+        self._pending: deque[_Pending] = deque()
+        self._on: dict[str, _Worker] = {}           # task id -> the worker running it
+        self._restarts: list[float] = []            # monotonic times at which to start a replacement
+        self._started = False
+        self._monitor: threading.Thread | None = None
 
     # lifecycle
 
     def start(self) -> None:
-        """Start the event relay and the pool, and wait until a worker answers (again after a shutdown)."""
-        with self._lock:
-            self._closed = False
-            self._pool = None
+        """Start the workers and the monitor, and wait until every worker is ready (again after a shutdown)."""
         if self._preload and self._ctx.get_start_method() == "forkserver":
             self._ctx.set_forkserver_preload(self._preload)
-        self._manager = SyncManager(ctx=self._ctx)
-        self._manager.start(die_with, (os.getpid(),))
-        self._events = self._manager.Queue()
-        self._relay = threading.Thread(target=self._relay_events, name="executor-events", daemon=True)
-        self._relay.start()
         with self._lock:
-            pool = self._ensure_pool()
-        for f in [pool.schedule(ping) for _ in range(self.workers)]:
-            f.result(timeout=300)
+            self._closed = False
+            self._pool = [self._spawn() for _ in range(self.workers)]
+        for w in list(self._pool):
+            if not w.conn.poll(300):
+                raise RuntimeError("a worker process did not start within 300 s")
+            self._receive(w)
+        with self._lock:
+            self._started = True
+        self._monitor = threading.Thread(target=self._watch, name="executor-monitor", daemon=True)
+        self._monitor.start()
 
     def shutdown(self, grace_s: float = 0.0) -> None:
         """Stop accepting tasks, let running ones finish for up to ``grace_s``, then stop the workers.
@@ -147,31 +181,46 @@ class PoolExecutor(TaskBook):
         """
         with self._lock:
             self._closed = True
-            pool = self._pool
-        if pool is not None:
-            pool.close()
-            try:
-                pool.join(timeout=grace_s)
-            except TimeoutError:
-                pool.stop()
-                pool.join()
+            pending = [p.task for p in self._pending]
+        for task in pending:
+            task.future.cancel()
+        end = time.monotonic() + grace_s
+        while time.monotonic() < end and self._on:
+            if all(t.future.done() for t in self._on_tasks()):    # only cancelled ones, stopping
+                end = min(end, time.monotonic() + _STOPPING_S)
+            time.sleep(0.02)
+        with self._lock:
+            self._started = False
+            workers = list(self._pool)
+        for w in workers:
+            _kill(w.process)
+        if self._monitor is not None:
+            self._monitor.join(timeout=5.0)
+            self._monitor = None
+        for w in workers:
+            w.process.join(timeout=5.0)
+            w.conn.close()
+        with self._lock:
+            self._pool, self._restarts = [], []
+            stopped = [(w.task, w.slot) for w in workers if w.task is not None]
+            for task, slot in stopped:
+                self._release(task, slot)
+        for task, _ in stopped:
+            task.future.cancel()
+            task.free()
         self.cancel_all()
-        if self._events is not None:
-            try:
-                self._events.put(None)
-            except Exception:
-                log.debug("event queue already gone", exc_info=True)
-        if self._relay is not None:
-            self._relay.join(timeout=2.0)
-        if self._manager is not None:
-            self._manager.shutdown()
+
+    def _on_tasks(self) -> list[Task]:
+        with self._lock:
+            return [w.task for w in self._on.values() if w.task is not None]
 
     def ready(self) -> bool:
-        """Whether tasks can be accepted now (a broken pool is replaced on the spot)."""
+        """Whether tasks can be accepted now."""
         with self._lock:
-            if self._closed or self._pool is None:
-                return False
-            return self._ensure_pool().active
+            return self._started and not self._closed
+
+    def _running(self) -> bool:
+        return self._started
 
     # tasks
 
@@ -183,7 +232,7 @@ class PoolExecutor(TaskBook):
         engine's own ``deadline_s`` (the same; ``priority`` is the scheduler's business here).
 
         With ``on_start`` or ``on_progress`` the call is ``fn(payload, progress=cb)``, and
-        ``on_start(pid)`` / ``on_progress(fraction)`` run in a parent thread; events still in
+        ``on_start(pid)`` / ``on_progress(fraction)`` run in the monitor thread; events still in
         flight when the task finishes are dropped.  ``fn`` and ``payload`` must be picklable
         and ``fn`` importable by the workers.
         """
@@ -192,102 +241,175 @@ class PoolExecutor(TaskBook):
         with self._lock:
             self._admit(task, on_start, on_progress)
             slot = self._free_slots.pop() if self._free_slots else -1
-            if slot >= 0:
-                self._flags[slot] = 0
-                self._slots[task.id] = slot
             try:
-                self._schedule(task, (fn, payload, task.id, report, slot, deadline_s), timeout, retry=True)
+                message = bytes(ForkingPickler.dumps((fn, payload, task.id, report, slot, deadline_s)))
             except BaseException:
                 self._forget(task.id)
+                if slot >= 0:
+                    self._free_slots.append(slot)
                 raise
-        task.future.add_done_callback(lambda f: self._stop(task, slot) if f.cancelled() else None)
+            self._pending.append(_Pending(task, message, timeout, slot))
+            dropped = self._assign()
+        _free(dropped)
+        task.future.add_done_callback(lambda f: self._stop(task) if f.cancelled() else None)
         return task
 
-    def _stop(self, task: Task, slot: int) -> None:
-        """A cancelled task: drop it if it waits in the pool, else set its flag and arm the last resort."""
-        inner = task.inner
-        if inner is None or inner.done():
-            return
-        if slot < 0 or not (task.started or inner.running()):
-            inner.cancel()
-            return
-        self._flags[slot] = 1
-        timer = threading.Timer(self.stop_grace_s, lambda: None if inner.done() else inner.cancel())
-        timer.daemon = True
-        timer.start()
+    def _assign(self) -> list[Task]:
+        """Hand queued tasks to idle workers (the caller holds the lock); the cancelled ones it dropped,
+        to :meth:`Task.free` once the lock is released (freeing one may submit the next task)."""
+        dropped = []
+        while self._pending:
+            idle = next((w for w in self._pool if w.ready and w.task is None and not w.killed), None)
+            if idle is None:
+                break
+            item = self._pending.popleft()
+            if item.task.future.done():          # cancelled while it waited
+                self._release(item.task, item.slot)
+                dropped.append(item.task)
+                continue
+            if item.slot >= 0:
+                self._flags[item.slot] = 0
+            try:
+                idle.conn.send_bytes(item.message)
+            except OSError:                      # the worker just died: the monitor replaces it
+                idle.ready = False
+                self._pending.appendleft(item)
+                continue
+            idle.task, idle.slot, idle.timeout = item.task, item.slot, item.timeout
+            idle.timeout_at = math.inf if item.timeout is None else time.monotonic() + item.timeout
+            item.task.started = True
+            self._pids[item.task.id] = idle.process.pid or 0
+            self._on[item.task.id] = idle
+        return dropped
 
-    def _forget(self, task_id: str) -> None:
-        """Drop the task's bookkeeping and free its cancel slot (the caller holds the lock)."""
-        super()._forget(task_id)
-        slot = self._slots.pop(task_id, None)
-        if slot is not None:
+    def _stop(self, task: Task) -> None:
+        """A cancelled task: drop it if it waits, else set its flag and arm the last resort."""
+        with self._lock:
+            queued = next((p for p in self._pending if p.task is task), None)
+            if queued is not None:
+                self._pending.remove(queued)
+                self._release(task, queued.slot)
+            elif (w := self._on.get(task.id)) is not None:
+                self._flags[w.slot] = 1
+                w.kill_at = time.monotonic() + self.stop_grace_s
+        if queued is not None:
+            task.free()
+
+    def _release(self, task: Task, slot: int) -> None:
+        """The task is no longer queued or running: its bookkeeping and cancel slot go (the caller holds
+        the lock, and calls ``task.free()`` once it has let go of it)."""
+        self._forget(task.id)
+        self._on.pop(task.id, None)
+        if slot >= 0:
             self._free_slots.append(slot)
 
-    def _running(self) -> bool:
-        return self._pool is not None
+    # the monitor thread
 
-    def _schedule(self, task: Task, args: tuple[Any, ...], timeout: float | None, retry: bool) -> None:
-        """Hand the task to the current pool (the caller holds the lock)."""
-        try:
-            inner = self._ensure_pool().schedule(_invoke, args=args, timeout=timeout)
-        except RuntimeError:  # the pool broke since the check: replace it once
-            inner = self._ensure_pool().schedule(_invoke, args=args, timeout=timeout)
-        task.inner = inner
-        inner.add_done_callback(lambda f: self._done(task, f, args, timeout, retry))
+    def _spawn(self) -> _Worker:
+        parent, child = self._ctx.Pipe()
+        process = self._ctx.Process(target=_serve, name="reachavoid-worker", daemon=True,
+                                    args=(child, self._flags, self._initializer, os.getpid(), self.nice))
+        process.start()
+        child.close()
+        return _Worker(process, parent)
 
-    def _done(self, task: Task, inner: Future[Any], args: tuple[Any, ...], timeout: float | None, retry: bool) -> None:
-        """Pool thread: map the backend's outcome onto the task's future."""
-        error = None if inner.cancelled() else inner.exception()
-        if isinstance(error, BrokenProcessPool) and retry and not task.started and not task.future.done():
-            # pebble gives up on the whole pool when a worker dies while no task runs;
-            # the tasks it dropped never started, so they go to a fresh pool once.
-            with self._lock:
-                if not self._closed:
-                    log.warning("process pool broken; retrying task %s on a new pool", task.id)
-                    self._schedule(task, args, timeout, retry=False)
-                    return
-        with self._lock:
-            self._forget(task.id)
-        task.free()
-        outer = task.future
-        if outer.done():
-            return
-        if inner.cancelled() or (self._closed and isinstance(error, BrokenProcessPool)):
-            outer.cancel()   # cancelled, or dropped by a shutdown
-        elif error is None:
-            outer.set_result(inner.result())
-        elif isinstance(error, TimeoutError):
-            outer.set_exception(TaskTimeout(timeout or 0.0))
-        elif isinstance(error, ProcessExpired):
-            outer.set_exception(WorkerDied(error.exitcode))
-        else:
-            outer.set_exception(error)
-
-    def _ensure_pool(self) -> ProcessPool:
-        """The running pool, replacing one that pebble marked broken (the caller holds the lock)."""
-        pool = self._pool
-        if pool is not None and pool.active:
-            return pool
-        if pool is not None:
-            log.warning("process pool broken (a worker died while idle); starting a new one")
-            threading.Thread(target=_stop_pool, args=(pool,), daemon=True).start()
-        self._pool = ProcessPool(max_workers=self.workers, initializer=_worker_init,
-                                 initargs=(self._events, self._flags, self._initializer, os.getpid(), self.nice),
-                                 context=self._ctx)
-        return self._pool
-
-    def _relay_events(self) -> None:
-        """Parent thread: deliver the workers' start/progress events to the listeners."""
+    def _watch(self) -> None:
+        """Read the workers' messages, notice dead workers, enforce timeouts and last resorts, replace workers."""
         while True:
-            try:
-                event = self._events.get()
-            except (EOFError, OSError):
+            with self._lock:
+                if not self._started:
+                    return
+                workers = list(self._pool)
+                now = time.monotonic()
+                due = min([_POLL_S] + [min(w.timeout_at, w.kill_at) - now for w in workers]
+                          + [t - now for t in self._restarts])
+            ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers], max(due, 0.0))
+            for w in workers:
+                if w.conn in ready and not w.gone:
+                    self._receive(w)
+            for w in workers:
+                if w.process.sentinel in ready:
+                    while not w.gone and w.conn.poll():     # what it sent before it died
+                        self._receive(w)
+                    self._died(w)
+            now = time.monotonic()
+            with self._lock:
+                for w in self._pool:
+                    if not w.killed and (now >= w.timeout_at or now >= w.kill_at):
+                        w.killed = "timeout" if now >= w.timeout_at else "stopped"
+                        _kill(w.process)
+                while self._restarts and self._restarts[0] <= now and not self._closed:
+                    self._restarts.pop(0)
+                    self._pool.append(self._spawn())
+
+    def _receive(self, w: _Worker) -> None:
+        """One message from worker ``w``: ready, a task's start, progress or answer."""
+        try:
+            kind, task_id, value, *rest = w.conn.recv()
+        except (EOFError, OSError):
+            w.gone = True               # it died: its sentinel says so
+            return
+        except Exception as exc:        # an answer that does not unpickle here
+            kind, task_id, value, rest = _DONE, w.task.id if w.task else None, False, [
+                RuntimeError(f"the task's answer could not be read: {exc!r}")]
+        if kind == _READY:
+            with self._lock:
+                w.ready = True
+                dropped = self._assign()
+            _free(dropped)
+        elif kind == _DONE:
+            with self._lock:
+                task = w.task
+                if task is None or task.id != task_id:
+                    return
+                self._release(task, w.slot)
+                w.task, w.slot, w.timeout_at, w.kill_at = None, -1, math.inf, math.inf
+                dropped = self._assign()
+            if not task.future.done():
+                if value:
+                    task.future.set_result(rest[0])
+                else:
+                    task.future.set_exception(rest[0])
+            _free([task, *dropped])
+        else:                           # START or PROGRESS
+            self._deliver(task_id, kind, value)
+
+    def _died(self, w: _Worker) -> None:
+        """A worker process ended: its task's outcome, and a replacement."""
+        w.process.join()
+        with self._lock:
+            if w not in self._pool:
                 return
-            if event is None:
-                return
-            self._deliver(*event)
+            self._pool.remove(w)
+            task = w.task
+            if task is not None:
+                self._release(task, w.slot)
+            if not self._closed:
+                if not w.ready:
+                    log.error("a worker process exited (code %s) before it was ready; retrying in %g s",
+                              w.process.exitcode, _RESTART_DELAY_S)
+                self._restarts.append(time.monotonic() + (0.0 if w.ready else _RESTART_DELAY_S))
+                self._restarts.sort()
+        w.conn.close()
+        if task is None:
+            return
+        if not task.future.done():
+            if w.killed == "timeout":
+                task.future.set_exception(TaskTimeout(w.timeout or 0.0))
+            elif self._closed:
+                task.future.cancel()
+            else:
+                task.future.set_exception(WorkerDied(w.process.exitcode))
+        task.free()
 
 
-def _stop_pool(pool: ProcessPool) -> None:
-    pool.stop()
-    pool.join()
+def _free(tasks: list[Task]) -> None:
+    for task in tasks:
+        task.free()
+
+
+def _kill(process: BaseProcess) -> None:
+    try:
+        process.kill()
+    except (OSError, ValueError):   # already gone, or already closed
+        pass
