@@ -232,6 +232,6 @@ def _kind(payload: Query | Reach | Trajectories) -> str:
 
 
 def _remote_traceback(exc: BaseException) -> str:
-    """The worker-side traceback a process pool attaches to an exception it pickled back (the local pool: ``traceback``)."""
+    """The worker-side traceback the local pool attaches to an exception it sends back (``traceback``)."""
     remote = getattr(exc, "traceback", None)
     return f"\nworker traceback:\n{remote}" if isinstance(remote, str) and remote else ""

@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import ndtri
-from scipy.stats import qmc
 from scipy.stats import t as student_t
 
 from ..support import stop
 from ..support.precompute import Precomputed
 from .kernel import packed, run
+from .sobol import scrambled_sobol
 
 __all__ = ["PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
 
@@ -50,25 +50,22 @@ class PointSet:
 
 
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
-    """Independent scrambled Sobol point sets of ``per_randomization`` points each.
+    """Independent scrambled Sobol point sets of ``per_randomization`` points each (:mod:`.sobol`).
 
     A size that is not a power of two takes the first points of the next power of two: every
     scrambled point is still uniform on the cube (the estimate stays unbiased and the randomizations
-    independent), only the balance of the full set is given up.  Scrambling costs about 0.7 s per
-    randomization at 10,000 dimensions: the task's stop is checked between randomizations
-    (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed).
+    independent), only the balance of the full set is given up.  The task's stop is checked between
+    randomizations (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed).
     """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
-    full = int(np.ceil(np.log2(max(per_randomization, 1))))
     pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
     for i, child in enumerate(ss.spawn(randomizations)):
         if stop.past():
             raise stop.stopped(f"the point sets ({randomizations} x {per_randomization} points in {d} dimensions) "
                                "were not drawn within the time limit")
         block = pts[i * per_randomization:(i + 1) * per_randomization]
-        sobol = qmc.Sobol(d, scramble=True, seed=np.random.default_rng(child))
-        block[:] = sobol.random_base2(full)[:per_randomization]
+        scrambled_sobol(block, np.random.default_rng(child))
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
     return PointSet(pts, randomizations, ndtri(pts))
 
