@@ -16,17 +16,16 @@ prioritized estimator of :mod:`worker.engine.estimators.dense` does not apply.
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import ndtri
-from scipy.stats import qmc
 from scipy.stats import t as student_t
 
 from ..support import stop
 from ..support.precompute import Precomputed
 from .kernel import packed, run
+from .sobol import Sobol, scrambled_sobol
 
 __all__ = ["DRAW_COST", "Draws", "PointSet", "point_set", "genz", "Estimate", "estimate", "t_quantile"]
 
@@ -51,24 +50,17 @@ class PointSet:
         return self.points.nbytes + self.normals.nbytes
 
 
-def _sobol(dim: int, child: np.random.SeedSequence) -> qmc.Sobol:
-    """One randomization's scrambled Sobol engine (every point set and every :class:`Draws` builds it so)."""
-    return qmc.Sobol(max(dim, 1), scramble=True, seed=np.random.default_rng(child))
-
-
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
-    """Independent scrambled Sobol point sets of ``per_randomization`` points each.
+    """Independent scrambled Sobol point sets of ``per_randomization`` points each (:mod:`.sobol`).
 
     A size that is not a power of two takes the first points of the next power of two: every
     scrambled point is still uniform on the cube (the estimate stays unbiased and the randomizations
-    independent), only the balance of the full set is given up.  Scrambling costs about 0.5 s per
-    randomization at 10,000 dimensions: the task's stop is checked between randomizations
-    (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed), and each randomization's
-    normal quantiles are computed with it.
+    independent), only the balance of the full set is given up.  The task's stop is checked between
+    randomizations (:class:`~worker.engine.model.problem.TimeLimitExceeded` when it passed); each
+    randomization's normal quantiles are computed with it.
     """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
-    full = int(np.ceil(np.log2(max(per_randomization, 1))))
     pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
     normals = np.empty_like(pts)
     for i, child in enumerate(ss.spawn(randomizations)):
@@ -77,7 +69,7 @@ def point_set(dim: int, per_randomization: int, randomizations: int, seed: int |
                                "were not drawn within the time limit")
         rows = slice(i * per_randomization, (i + 1) * per_randomization)
         block = pts[rows]
-        block[:] = _sobol(d, child).random_base2(full)[:per_randomization]
+        scrambled_sobol(block, np.random.default_rng(child))
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
         ndtri(block, out=normals[rows])
     return PointSet(pts, randomizations, normals)
@@ -88,25 +80,25 @@ class Draws:
     :meth:`next` continues randomization ``r`` where its last piece ended.
 
     For point sets too large to draw at once (the final certificate of a large problem): the work
-    between two looks at the task's stop is one piece (an engine is built, 0.5 s at 10,000
-    dimensions, when its randomization is first drawn).  :data:`DRAW_COST` learns what a value costs.
+    between two looks at the task's stop is one piece.  :data:`DRAW_COST` learns what a point costs.
     """
 
-    def __init__(self, dim: int, randomizations: int, seed: np.random.SeedSequence, normals: bool) -> None:
+    def __init__(self, dim: int, per_randomization: int, randomizations: int, seed: np.random.SeedSequence,
+                 normals: bool) -> None:
         self.dim = max(dim, 1)
+        self._size = per_randomization
         self._children = seed.spawn(randomizations)
-        self._engines: list[qmc.Sobol | None] = [None] * randomizations
+        self._sets: list[Sobol | None] = [None] * randomizations
         self._normals = normals
 
     def next(self, r: int, count: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The next ``count`` points of randomization ``r`` and (when asked for) their normal quantiles."""
-        engine = self._engines[r]
-        if engine is None:
-            engine = self._engines[r] = _sobol(self.dim, self._children[r])
         t0 = time.perf_counter()
-        with warnings.catch_warnings():     # a piece need not be a power of two: the whole set's balance is kept
-            warnings.simplefilter("ignore", UserWarning)
-            block = engine.random(count)
+        sobol = self._sets[r]
+        if sobol is None:
+            sobol = self._sets[r] = Sobol(self.dim, self._size, np.random.default_rng(self._children[r]))
+        block = np.empty((count, self.dim))
+        sobol.fill(block)
         np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
         normals = ndtri(block) if self._normals else None
         DRAW_COST.observe(self._normals, (time.perf_counter() - t0) / block.size)

@@ -102,7 +102,8 @@ class Points:
 
     def draws(self, dim: int, stream: int, per_randomization: int, normals: bool) -> Draws:
         """The points of :meth:`get` with the same arguments, drawn piece by piece."""
-        return Draws(dim, self.options.randomizations, self._seed(stream, per_randomization), normals)
+        return Draws(dim, per_randomization, self.options.randomizations, self._seed(stream, per_randomization),
+                     normals)
 
 
 @dataclass(frozen=True)
