@@ -11,6 +11,7 @@ policy or matrices) and are not counted as truths.
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -23,7 +24,9 @@ from worker import Box, Gaussian, Options, Polytope, Problem, System, solve
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.problem import TimeLimitExceeded
 from worker.engine.model.reference import X1, X2, chain, chain_problem, double_integrator
+from worker.engine.solvers import dp
 from worker.engine.solvers.dp import clear_cache, dp_policy, solve_dp
+from worker.engine.support import stop
 from worker.testing.exact import gaussian, tube_probability
 
 CONVERGED = 0.479          # docs/method.md: V*(x1) = V*(x2), simulated fine-grid policy 0.4792 +- 0.0005
@@ -337,3 +340,67 @@ def test_time_limit_stops_the_dp_with_a_clear_error():
     """DP has no anytime answer: past time_limit_s it stops instead of running on."""
     with pytest.raises(TimeLimitExceeded, match="time_limit_s"):
         solve(double_integrator(), X1, "dp", Options(grid_spacing=0.0025, time_limit_s=0.05))
+
+
+def _scalar_problem() -> Problem:
+    """x_{k+1} = 0.9 x_k + u_k + w_k, w ~ N(0, 0.04): a 1-D grid (its blur blocks overlap by the filter)."""
+    system = System(np.array([[0.9]]), np.array([[1.0]]), Gaussian(np.zeros(1), np.array([[0.04]])))
+    return Problem.reach_avoid(system, 4, Box([-0.3], [0.3]), Box([-1.0], [1.0]), Box([-0.4], [0.4]))
+
+
+@pytest.mark.parametrize("case", ["separable 2-D", "correlated 2-D", "1-D", "4-D"])
+def test_blocks_of_grid_rows_give_the_same_values_to_the_last_bit(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Consistency check: a grid stepped, blurred and covered block of rows by block of rows (what lets a
+    large grid stop inside a step) gives exactly the values of the grid in one piece."""
+    problem, x0, options = {
+        "separable 2-D": (double_integrator(), X1, {"grid_spacing": 0.02, "input_spacing": 0.25}),
+        "correlated 2-D": (Problem(System(*chain(2), Gaussian(np.zeros(2), 0.01 * np.array([[1.0, 0.6], [0.6, 1.0]]))),
+                                   3, Box([-1.0], [1.0]), (Box([-1.0, -1.0], [1.0, 1.0]),) * 2
+                                   + (Box([-0.5, -0.5], [0.5, 0.5]),)), X0, {"grid_spacing": 0.02}),
+        "1-D": (_scalar_problem(), np.array([0.2]), {"grid_spacing": 0.001, "input_spacing": 0.05}),
+        "4-D": (chain_problem(4, 1.0, 0.5, horizon=3), np.zeros(4), {"grid_spacing": 0.2, "input_spacing": 1.0}),
+    }[case]
+    whole = solve_dp(problem, x0[None], Options(return_value_function=True, **options), None)
+    clear_cache()
+    monkeypatch.setattr(dp, "_BLOCK_CELLS", 97)        # a few grid rows per block, the last one partial
+    blocked = solve_dp(problem, x0[None], Options(return_value_function=True, **options), None)
+    clear_cache()
+    assert whole[0][0].first_input == blocked[0][0].first_input
+    a, b = (np.array(r[1].value_function["values"]) for r in (whole, blocked))
+    if case in ("correlated 2-D", "1-D"):      # blocks that overlap by the kernel: FFTs of other sizes
+        assert whole[0][0].value == pytest.approx(blocked[0][0].value, abs=1e-12)
+        assert np.abs(a - b).max() <= 1e-12
+    else:                                      # blocks across the filtered axis: the same arithmetic
+        assert whole[0][0].value == blocked[0][0].value and np.array_equal(a, b)
+
+
+def test_a_cancel_stops_the_dp_inside_a_value_iteration_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stop is looked at between blocks of grid rows: told to stop ten looks before its first
+    value-iteration step would be over (the last blocks of its interpolations), the DP stops inside that
+    step, with no progress reported, with Cancelled."""
+    monkeypatch.setattr(dp, "_BLOCK_CELLS", 97)
+    problem, options = double_integrator(), Options(grid_spacing=0.02, input_spacing=0.25)
+    looks: list[int] = []
+    steps: list[int] = []
+
+    def look(at: float = math.inf) -> bool:
+        looks.append(1)
+        return len(looks) > at
+    stop.begin(None, look)
+    try:
+        solve_dp(problem, X1[None], options, lambda _f: steps.append(len(looks)))
+    finally:
+        stop.end()
+        clear_cache()
+    first = steps[0]               # the looks until the first step was over
+    assert first > 100
+    looks.clear()
+    steps.clear()
+    stop.begin(None, lambda: look(first - 10))
+    try:
+        with pytest.raises(stop.Cancelled):
+            solve_dp(problem, X1[None], options, lambda _f: steps.append(len(looks)))
+    finally:
+        stop.end()
+        clear_cache()
+    assert steps == [] and first - 10 < len(looks) < first

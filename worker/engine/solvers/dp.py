@@ -62,6 +62,7 @@ _KERNEL_NODES = 1 << 20      # quadrature nodes for a non-diagonal disturbance k
 _CHUNK_POINTS = 1 << 20      # interpolation points per map_coordinates call
 _GRID_ARRAYS = 8             # full-grid float64 equivalents alive during a step (with FFT temporaries)
 _FFT_ARRAYS = 6              # extra full-grid float64 equivalents for an n-D FFT blur
+_BLOCK_CELLS = 1 << 19       # grid cells per block of rows: a grid past this is stepped and blurred block by block
 
 Progress = Callable[[float], None]
 
@@ -174,19 +175,55 @@ class _Kernel:
     full: np.ndarray | None
     radius: np.ndarray          # cells per axis
 
-    def blur(self, V: np.ndarray) -> np.ndarray:
-        """``out[i] = sum_d mass[d] V[i + d]`` (a correlation), zero outside the grid."""
+    def blur(self, V: np.ndarray, deadline: float = math.inf) -> np.ndarray | None:
+        """``out[i] = sum_d mass[d] V[i + d]`` (a correlation), zero outside the grid; None when stopped
+        (past ``deadline`` or cancelled: looked at between the blocks of a large grid, :func:`_blocked`)."""
+        out: np.ndarray | None
         if self.full is not None:
-            out = fftconvolve(V, self.full[(slice(None, None, -1),) * V.ndim], mode="same")
+            full = self.full[(slice(None, None, -1),) * V.ndim]
+            out = _blocked(V, lambda W: fftconvolve(W, full, mode="same"), 0, int(self.radius[0]), deadline)
         else:
-            out = V.copy()
+            out = V
             assert self.axes is not None      # separable when there is no full kernel
             for i, w in enumerate(self.axes):
-                if w.size > 1:
+                if w.size > 1 and out is not None:
                     shape = [1] * V.ndim
                     shape[i] = w.size
-                    out = fftconvolve(out, w[::-1].reshape(shape), mode="same", axes=i)
-        return np.clip(out, 0.0, 1.0, out=out)    # FFT round-off
+                    # the lines along axis i are filtered one by one: blocks across another axis need no overlap
+                    # (a 1-D grid has none: its blocks overlap by the filter's radius)
+                    across, overlap = ((1 if i == 0 else 0), 0) if V.ndim > 1 else (0, int(self.radius[0]))
+                    out = _blocked(out, _filter(w[::-1].reshape(shape), i), across, overlap, deadline)
+            if out is V:          # a delta kernel: nothing filtered
+                out = V.copy()
+        return None if out is None else np.clip(out, 0.0, 1.0, out=out)    # FFT round-off
+
+
+def _filter(f: np.ndarray, axis: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The correlation of a grid with the 1-D filter ``f`` (shaped along ``axis``), zero outside."""
+    return lambda W: fftconvolve(W, f, mode="same", axes=axis)
+
+
+def _blocked(V: np.ndarray, f: Callable[[np.ndarray], np.ndarray], axis: int, overlap: int,
+             deadline: float) -> np.ndarray | None:
+    """``f(V)`` for an ``f`` that is local along ``axis`` (an output row reads the input rows within ``overlap``
+    of it), computed by blocks of about ``_BLOCK_CELLS`` cells along ``axis`` (each from its rows and
+    ``overlap`` more on each side), the stop looked at between blocks: None when stopped.  A grid within
+    one block is one call."""
+    G = V.shape[axis]
+    step = max(1, _BLOCK_CELLS // max(V.size // max(G, 1), 1))
+    if step >= G:
+        return f(V)
+    out = np.empty_like(V)
+
+    def rows(a: int, b: int) -> tuple[slice, ...]:
+        return (slice(None),) * axis + (slice(a, b),)
+    for a in range(0, G, step):
+        if stop.past(deadline):
+            return None
+        b = min(G, a + step)
+        lo, hi = max(0, a - overlap), min(G, b + overlap)
+        out[rows(a, b)] = f(V[rows(lo, hi)])[rows(a - lo, b - lo)]
+    return out
 
 
 def _cell_masses_1d(std: float, h: float, J: int) -> np.ndarray:
@@ -287,23 +324,32 @@ def _disturbance_kernel(dist: Disturbance, F: np.ndarray, h: np.ndarray, sigmas:
 
 # --------------------------------------------------------------------------- sets on the grid
 
-def _coverage(s: ConvexSet, grid: _Grid) -> np.ndarray:
-    """Fraction of each grid cell inside ``s``, per interval row ``lo <= c x <= hi``.
+def _coverage(s: ConvexSet, grid: _Grid, deadline: float = math.inf) -> np.ndarray | None:
+    """Fraction of each grid cell inside ``s``, per interval row ``lo <= c x <= hi``; None when stopped
+    (looked at between blocks of about ``_BLOCK_CELLS`` cells).
 
     Each row contributes the overlap of the cell's projection [c x - w/2, c x + w/2]
     (w = sum |c_i| h_i) with [lo, hi]; the product over rows is exact for boxes.
     """
     iv = intervals_of(s)
     n = grid.origin.size
-    out = np.ones(grid.counts)
-    for c, lo, hi in zip(iv.C, iv.lo, iv.hi, strict=True):
-        w = float(np.abs(c) @ grid.spacing)
-        proj = sum(c[i] * grid.axis(i).reshape([-1 if j == i else 1 for j in range(n)]) for i in range(n))
-        if w == 0.0:
-            out *= float(lo <= 0.0 <= hi)
-            continue
-        frac = (np.minimum(hi, proj + 0.5 * w) - np.maximum(lo, proj - 0.5 * w)) / w
-        out *= np.clip(frac, 0.0, 1.0)
+    out = np.empty(grid.counts)
+    axes = [grid.axis(i) for i in range(n)]
+    step = max(1, _BLOCK_CELLS // max(grid.cells // grid.counts[0], 1))
+    for a in range(0, grid.counts[0], step):
+        if stop.past(deadline):
+            return None
+        block = out[a:a + step]
+        block.fill(1.0)
+        local = [axes[0][a:a + step], *axes[1:]]
+        for c, lo, hi in zip(iv.C, iv.lo, iv.hi, strict=True):
+            w = float(np.abs(c) @ grid.spacing)
+            proj = sum(c[i] * local[i].reshape([-1 if j == i else 1 for j in range(n)]) for i in range(n))
+            if w == 0.0:
+                block *= float(lo <= 0.0 <= hi)
+                continue
+            frac = (np.minimum(hi, proj + 0.5 * w) - np.maximum(lo, proj - 0.5 * w)) / w
+            block *= np.clip(frac, 0.0, 1.0)
     return out
 
 
@@ -312,34 +358,45 @@ def _coverage(s: ConvexSet, grid: _Grid) -> np.ndarray:
 def _step(Vb: np.ndarray, weight: np.ndarray, grid: _Grid, A: np.ndarray, B: np.ndarray, shift: np.ndarray,
           inputs: np.ndarray, deadline: float = math.inf) -> np.ndarray | None:
     """``weight(x) * max_u Vb(A x + B u + shift)`` on the grid, computed on the box where weight > 0;
-    None when stopped inside the step (past ``deadline`` or cancelled: checked after each input's pass
-    over the grid, one interpolation of the step's box)."""
+    None when stopped inside the step (past ``deadline`` or cancelled: looked at after each input's
+    pass over a block of about ``_BLOCK_CELLS`` cells of the box, one interpolation each)."""
     out = np.zeros(grid.counts)
-    nz = np.nonzero(weight)
-    if nz[0].size == 0:
+    inside = weight != 0.0
+    spans = [np.flatnonzero(inside.any(axis=tuple(j for j in range(weight.ndim) if j != i)))
+             for i in range(weight.ndim)]
+    if spans[0].size == 0:
         return out
-    first = np.array([a.min() for a in nz])
-    last = np.array([a.max() for a in nz])
+    first = np.array([a[0] for a in spans])
+    last = np.array([a[-1] for a in spans])
     sub = tuple(slice(int(a), int(b) + 1) for a, b in zip(first, last, strict=True))
     shape = tuple(int(v) for v in last - first + 1)
     h = grid.spacing
     matrix = A * h[None, :] / h[:, None]                       # index-space linear map
     base = grid.index(A @ (grid.origin + first * h) + shift)
-    acc = np.zeros(shape)
-    tmp = np.empty(shape)
-    for u in inputs:
-        if stop.past(deadline):
-            return None
-        ndimage.affine_transform(Vb, matrix, offset=base + (B @ u) / h, output_shape=shape, output=tmp,
-                                 order=1, mode="constant", cval=0.0, prefilter=False)
-        np.maximum(acc, tmp, out=acc)
-    out[sub] = acc * weight[sub]
+    rows = max(1, _BLOCK_CELLS // max(int(np.prod(shape[1:])), 1))      # of the box, per block
+    acc = np.empty((min(rows, shape[0]), *shape[1:]))
+    tmp = np.empty_like(acc)
+    offsets = [base + (B @ u) / h for u in inputs]
+    for a in range(0, shape[0], rows):
+        b = min(shape[0], a + rows)
+        best, block = acc[:b - a], tmp[:b - a]
+        best.fill(0.0)
+        for offset in offsets:
+            if stop.past(deadline):
+                return None
+            # row a + i of the box reads the input at matrix (a + i, ...) + offset
+            ndimage.affine_transform(Vb, matrix, offset=offset + matrix[:, 0] * a, output_shape=block.shape,
+                                     output=block, order=1, mode="constant", cval=0.0, prefilter=False)
+            np.maximum(best, block, out=best)
+        rows_in_grid = (slice(int(first[0]) + a, int(first[0]) + b), *sub[1:])
+        np.multiply(best, weight[rows_in_grid], out=out[rows_in_grid])
     return out
 
 
 def _q_values(Vb: np.ndarray, grid: _Grid, A: np.ndarray, B: np.ndarray, shift: np.ndarray,
               inputs: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """``Q[p, j] = Vb(A X[p] + B inputs[j] + shift)`` by multilinear interpolation, zero off the grid."""
+    """``Q[p, j] = Vb(A X[p] + B inputs[j] + shift)`` by multilinear interpolation, zero off the grid (the task's
+    stop looked at between chunks of ``_CHUNK_POINTS`` interpolations)."""
     X = np.atleast_2d(X)
     M = inputs.shape[0]
     ys = X @ A.T + shift
@@ -347,6 +404,8 @@ def _q_values(Vb: np.ndarray, grid: _Grid, A: np.ndarray, B: np.ndarray, shift: 
     out = np.empty((X.shape[0], M))
     step = max(1, _CHUNK_POINTS // M)
     for s in range(0, X.shape[0], step):
+        if s and stop.past():
+            raise stop.stopped("the DP's values were not interpolated within the time limit")
         coords = grid.index(ys[s:s + step, None, :] + Bu[None, :, :]).reshape(-1, grid.origin.size)
         vals = ndimage.map_coordinates(Vb, coords.T, order=1, mode="constant", cval=0.0, prefilter=False)
         out[s:s + step] = vals.reshape(-1, M)
@@ -435,23 +494,27 @@ def _solve(problem: Problem, options: Options, keep_all: bool, progress: Progres
     step_kernels = [kernels[F.tobytes()] for F in problem.Fs]
     shifts = problem.Fs @ dist.mean_vector()
     blurred: list[np.ndarray | None] = [None] * N
-    V = _coverage(problem.tube[N - 1], grid)
-    weight_key, weight = None, None
     deadline = t0 + options.time_limit_s
+
     def stopped(k: int) -> Exception:
         return stop.stopped(f"the DP did not finish within time_limit_s = {options.time_limit_s:g} s "
                             f"({N - 1 - k} of {N} steps done); use a coarser grid or a longer limit")
+    V = _coverage(problem.tube[N - 1], grid, deadline)
+    if V is None:
+        raise stopped(N - 1)
+    weight_key, weight = None, None
     for k in range(N - 1, -1, -1):
-        if stop.past(deadline):
+        Vb = step_kernels[k].blur(V, deadline)
+        if Vb is None:
             raise stopped(k)
-        Vb = step_kernels[k].blur(V)
         if keep_all or k == 0:
             blurred[k] = Vb
         if k > 0:
             s = problem.tube[k - 1]
             if s.key() != weight_key:
-                weight_key, weight = s.key(), _coverage(s, grid)
-            assert weight is not None
+                weight_key, weight = s.key(), _coverage(s, grid, deadline)
+            if weight is None:
+                raise stopped(k)
             stepped = _step(Vb, weight, grid, problem.As[k], problem.Bs[k], shifts[k], inputs, deadline)
             if stepped is None:
                 raise stopped(k)

@@ -176,6 +176,7 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
                     raise stop.stopped(f"the estimate on {R} x {size} points was stopped")
                 return _estimate(sums, done * _BLOCK) if done else None
             rows = slice(r * size + lo, r * size + hi)
+            normals: np.ndarray | None
             if ps is not None:
                 piece, normals = ps.points[rows], ps.normals[rows]
             else:
