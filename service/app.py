@@ -49,7 +49,7 @@ def lanes(settings: Settings, executor: Executor | None = None) -> Scheduler:
     if executor is None and settings.scheduler:
         from worker.execution.dask_cluster import DaskExecutor
 
-        executor = DaskExecutor(settings.scheduler, settings.queue_size)
+        executor = DaskExecutor(settings.scheduler, settings.queue_size, stop_grace_s=settings.timeout_grace_s)
     if executor is not None:
         return Scheduler({INTERACTIVE: (executor, executor.workers), BULK: (executor, executor.workers)}, capacity)
     interactive = settings.interactive_workers or settings.workers

@@ -45,6 +45,14 @@ def stoppable_nap(seconds: float, progress: Callable[[float], None] | None = Non
     return time.monotonic() - t0
 
 
+def slow_to_stop(linger: float, progress: Callable[[float], None] | None = None) -> int:
+    """Sleep until told to stop, then ``linger`` seconds more (a native call that takes its time to return)."""
+    while not stop.past():
+        time.sleep(0.01)
+    time.sleep(linger)
+    return os.getpid()
+
+
 def die(code: int) -> None:
     os._exit(code)
 
@@ -193,6 +201,23 @@ def test_a_task_that_keeps_killing_workers_fails_with_worker_died(dask_executor:
     assert isinstance(fine.future.result(timeout=60), int)
     _until_workers(dask_executor, 2)
     assert dask_executor.submit(abs, -2).future.result(timeout=30) == 2
+
+
+def test_a_cancelled_task_holds_its_worker_until_it_stopped_and_new_work_goes_to_a_free_one(
+        dask_executor: DaskExecutor) -> None:
+    """Told to stop, a task that takes 3 s to return keeps its worker (its slot is not freed, the scheduler
+    still counts the worker busy): a task submitted right after the cancel runs on the other worker at once."""
+    _until_workers(dask_executor, 2)
+    pids: list[int] = []
+    lingering = dask_executor.submit(slow_to_stop, 3.0, on_start=pids.append)
+    _wait(pids)                               # its start event also told where it runs
+    t0 = time.monotonic()
+    assert lingering.cancel()
+    quick = dask_executor.submit(ping, None)
+    assert quick.future.result(timeout=30) != pids[0] and time.monotonic() - t0 < 2.0
+    assert not lingering.freed.done() and dask_executor.in_flight() == 1
+    lingering.freed.result(timeout=20)
+    assert time.monotonic() - t0 >= 2.0 and dask_executor.in_flight() == 0
 
 
 def _until_workers(ex: DaskExecutor, n: int, timeout: float = 30.0) -> None:

@@ -12,11 +12,16 @@ maps Dask's outcomes onto the local pool's::
 
 Differences from the local pool, all due to Dask:
 
-- Dask cannot kill a running task.  On a timeout or a cancel the task's future
-  is released and the caller gets its answer at once; the worker then sees its
-  task in Dask's ``cancelled`` state, which is the engine's cancel flag
+- Dask cannot kill a running task.  On a timeout or a cancel the caller gets its
+  answer at once and the running task is told to stop: a flag set in its worker
+  process (``Client.run``), which is the engine's cancel flag
   (:mod:`worker.engine.support.stop`), so the task returns within a fraction of a
-  second, except inside a native call that never returns.
+  second.  Its Dask future is kept until then, so that the scheduler still counts
+  its worker busy and places new work elsewhere, and the task's worker counts as
+  free (``Task.freed``) only once it returned: a cancelled reach set's parts no
+  longer free slots that its next parts (cancelled a moment later) would fill.
+  A task still running ``stop_grace_s`` later (a native call that never returns)
+  is released and abandoned; a task that had not started is released at once.
 - Lanes: the service submits interactive tasks with a higher Dask priority, so
   they run before queued bulk tasks as soon as a worker thread is free.
 - A worker lost mid-task makes the scheduler run the task again elsewhere (up
@@ -51,6 +56,8 @@ log = logging.getLogger("reachavoid.executor")
 
 _TOPIC = "reachavoid-task"
 _LIMITS: Any = None      # keeps the worker process's threadpoolctl limits alive
+_RUNNING: set[str] = set()      # the tasks running in this worker process
+_STOPPING: set[str] = set()     # those of them the service told to stop
 
 
 # --- the worker side -------------------------------------------------------------------------
@@ -58,27 +65,40 @@ _LIMITS: Any = None      # keeps the worker process's threadpoolctl limits alive
 
 def _event(task_id: str, kind: str, value: Any) -> None:
     try:
-        get_worker().log_event(_TOPIC, {"task": task_id, "kind": kind, "value": value})
+        worker = get_worker()
+        worker.log_event(_TOPIC, {"task": task_id, "kind": kind, "value": value, "worker": worker.address})
     except Exception:  # progress is best effort: never fail a computation over it
         log.debug("task event lost", exc_info=True)
 
 
+def _stop_task(task_id: str) -> None:
+    """Runs in a Dask worker (``Client.run``): tell the task, if it runs here, to stop."""
+    if task_id in _RUNNING:
+        _STOPPING.add(task_id)
+
+
 def _invoke(fn: Callable[..., Any], payload: Any, task_id: str, report: bool, deadline_s: float | None) -> Any:
     """Runs on a Dask worker: one BLAS thread, a start event, then ``fn`` under the task's stop (its
-    deadline, and Dask's ``cancelled`` state of this task as the cancel flag)."""
+    deadline; the cancel flag: the service's :func:`_stop_task`, or Dask's ``cancelled`` state of a
+    released task)."""
     global _LIMITS
     if _LIMITS is None:
         _LIMITS = limit_blas_threads()
     worker = get_worker()
     state = worker.state.tasks.get(worker.get_current_task())
-    stop.begin(deadline_s, None if state is None else lambda: state.state == "cancelled")
+    _RUNNING.add(task_id)
+    stop.begin(deadline_s, lambda: task_id in _STOPPING or (state is not None and state.state == "cancelled"))
     try:
         _event(task_id, START, os.getpid())
         if not report:
             return fn(payload)
         return fn(payload, progress=Reporter(task_id, _event))
+    except stop.Cancelled:      # what a cancelled task returns is dropped: not an error for Dask to log
+        return None
     finally:
         stop.end()
+        _RUNNING.discard(task_id)
+        _STOPPING.discard(task_id)
 
 
 # --- the service side ------------------------------------------------------------------------
@@ -89,10 +109,12 @@ class DaskExecutor(TaskBook):
 
     ``workers`` is the cluster's total thread count when ``start()`` connects (one
     task per thread); ``capacity = workers + queue_size``.  ``start()`` waits up to
-    ``connect_timeout`` seconds for the scheduler and at least one worker.
+    ``connect_timeout`` seconds for the scheduler and at least one worker.  A task told
+    to stop is abandoned when it still runs ``stop_grace_s`` later.
     """
 
-    def __init__(self, address: str, queue_size: int = 128, connect_timeout: float = 30.0) -> None:
+    def __init__(self, address: str, queue_size: int = 128, connect_timeout: float = 30.0,
+                 stop_grace_s: float = 10.0) -> None:
         super().__init__()
         self.address = address
         self.queue_size = max(0, queue_size)
@@ -103,6 +125,9 @@ class DaskExecutor(TaskBook):
         self._inner: dict[str, Any] = {}
         self._timeouts: dict[str, float] = {}
         self._timers: dict[str, threading.Timer] = {}
+        self._where: dict[str, str] = {}           # task -> the address of the worker running it
+        self._stopping: dict[str, threading.Timer] = {}    # tasks told to stop -> their abandon timers
+        self.stop_grace_s = stop_grace_s
 
     # lifecycle
 
@@ -171,32 +196,71 @@ class DaskExecutor(TaskBook):
             task.inner = inner
             self._inner[task.id] = inner
         inner.add_done_callback(lambda f: self._done(task, f))
-        task.future.add_done_callback(lambda f: self._release(task) if f.cancelled() else None)
+        task.future.add_done_callback(lambda f: self._stop(task) if f.cancelled() else None)
         return task
 
     def _running(self) -> bool:
         return self._client is not None
 
     def _forget(self, task_id: str) -> None:
-        """Drop the task's bookkeeping, its Dask future and its timer (the caller holds the lock)."""
+        """Drop the task's bookkeeping, its Dask future and its timers (the caller holds the lock)."""
         super()._forget(task_id)
         self._inner.pop(task_id, None)
         self._timeouts.pop(task_id, None)
-        timer = self._timers.pop(task_id, None)
-        if timer is not None:
-            timer.cancel()
+        self._where.pop(task_id, None)
+        for timers in (self._timers, self._stopping):
+            timer = timers.pop(task_id, None)
+            if timer is not None:
+                timer.cancel()
 
-    def _release(self, task: Task) -> None:
-        """The task's future was cancelled or timed out: release it on the cluster."""
+    def _stop(self, task: Task) -> None:
+        """The task was cancelled: one running on a worker is told to stop (it is freed when it returns,
+        :meth:`_done`, or abandoned ``stop_grace_s`` later); any other is released on the cluster."""
         with self._lock:
             inner = self._inner.get(task.id)
+            where = self._where.get(task.id)
+            if inner is None or task.id in self._stopping:
+                return
+            running = task.started and where is not None and not inner.done()
+            if running:
+                timer = threading.Timer(self.stop_grace_s, self._abandon, args=(task, inner))
+                timer.daemon = True
+                self._stopping[task.id] = timer
+        if not running:
+            self._abandon(task, inner)
+            return
+        timer.start()
+        client = self._client
+        if client is not None and where is not None:
+            threading.Thread(target=self._tell_stop, args=(client, task.id, where), daemon=True).start()
+
+    @staticmethod
+    def _tell_stop(client: Client, task_id: str, where: str) -> None:
+        """Set the task's stop flag in the worker process that runs it (a round trip: off the caller's thread)."""
+        try:
+            client.run(_stop_task, task_id, workers=[where])
+        except Exception:  # the worker is gone (then so is the task) or the client closed
+            log.debug("could not tell %s to stop", task_id, exc_info=True)
+
+    def _abandon(self, task: Task, inner: Any) -> None:
+        """Release the task on the cluster and free its slot: it had not started, outran its timeout, or still
+        runs ``stop_grace_s`` after it was told to stop (Dask cannot kill it; it runs on in the background)."""
+        with self._lock:
+            if inner is None or self._inner.get(task.id) is not inner:
+                return
+            if task.id in self._stopping:
+                log.warning("task %s still ran %g s after it was told to stop; abandoned on its Dask worker",
+                            task.id, self.stop_grace_s)
             self._forget(task.id)
         task.free()
-        if inner is not None:
-            try:
-                inner.cancel()
-            except Exception:
-                log.debug("could not cancel %s", task.id, exc_info=True)
+        self._cancel(task, inner)
+
+    @staticmethod
+    def _cancel(task: Task, inner: Any) -> None:
+        try:
+            inner.cancel()
+        except Exception:
+            log.debug("could not cancel %s", task.id, exc_info=True)
 
     def _done(self, task: Task, inner: Any) -> None:
         """Client thread: map Dask's outcome onto the task's future."""
@@ -206,7 +270,8 @@ class DaskExecutor(TaskBook):
             self._forget(task.id)
         task.free()
         outer = task.future
-        if outer.done():
+        if outer.done():            # cancelled or timed out, and now stopped: drop what it left on the cluster
+            self._cancel(task, inner)
             return
         status = inner.status
         if status == "cancelled":
@@ -235,11 +300,17 @@ class DaskExecutor(TaskBook):
             task.future.set_exception(TaskTimeout(timeout, stopped=False))
         except Exception:   # finished meanwhile
             return
-        self._release(task)
+        with self._lock:
+            inner = self._inner.get(task.id)
+        self._abandon(task, inner)
 
     def _on_event(self, event: tuple[float, dict[str, Any]]) -> None:
         """Client event loop: a worker's start or progress event."""
         msg = event[1]
+        if msg["kind"] == START and msg.get("worker"):
+            with self._lock:
+                if msg["task"] in self._inner:
+                    self._where[msg["task"]] = msg["worker"]
         self._deliver(msg["task"], msg["kind"], msg["value"])
 
     def _on_start_locked(self, task: Task) -> None:
