@@ -29,15 +29,15 @@ from worker.testing import exact
 
 Case = tuple[exact.Decoupled, np.ndarray | exact.GaussianStart, np.ndarray]
 
-# name -> (case builder, plan given?, method, extra options, time-ordered estimator forced?)
-CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float], bool]] = {}
+# name -> (case builder, plan given?, method, extra options, time-ordered estimator forced?, task deadline in s)
+CONFIGS: dict[str, tuple[Callable[[], Case], bool, str, dict[str, float], bool, float | None]] = {}
 
 
 def _add(name: str, build: Callable[[], Case], method: str = "ftbu", optimized: bool = True,
-         time_ordered: bool = False, **options: float) -> None:
-    CONFIGS[f"{name} given"] = (build, True, method, options, time_ordered)
+         time_ordered: bool = False, stop_s: float | None = None, **options: float) -> None:
+    CONFIGS[f"{name} given"] = (build, True, method, options, time_ordered, stop_s)
     if optimized:
-        CONFIGS[f"{name} optimized"] = (build, False, method, options, time_ordered)
+        CONFIGS[f"{name} optimized"] = (build, False, method, options, time_ordered, stop_s)
 
 
 _add("prioritized n=10 (se~1e-9)", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5))
@@ -53,6 +53,11 @@ _add("boole n=10", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5), method="ch
 _add("sampled laplace", lambda: exact.scalar_case(exact.laplace(0.05, 0.2), a=0.9), tolerance=1e-2)
 _add("sampled uniform", lambda: exact.scalar_case(exact.uniform(-0.4, 0.5)), tolerance=1e-2)
 _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3.0), a=0.9), tolerance=1e-2)
+# final sets sized for seconds (tolerance 1e-5) and cut by the task's deadline: certified on the points finished
+_add("cut final n=3", lambda: exact.gaussian_case(3, (0.1, 0.15), 0.5), optimized=False, stop_s=0.3,
+     tolerance=1e-5, max_points=1 << 22)
+_add("cut final n=10 (se~1e-9)", lambda: exact.gaussian_case(10, (0.05, 0.1), 0.5), optimized=False, stop_s=0.3,
+     tolerance=1e-5, max_points=1 << 22)
 
 
 # name -> coverage over (confidence, seeds) of the closed-loop and reach-set certificates (issue 21):
@@ -80,13 +85,13 @@ def _run(job: tuple[str, float, int]) -> str:
     limit_blas_threads()
     if name in OTHERS:
         return "\n".join(_line(name + label, conf, c) for label, c in OTHERS[name](conf, seeds))
-    build, given, method, options, time_ordered = CONFIGS[name]
+    build, given, method, options, time_ordered, stop_s = CONFIGS[name]
     case, x0, U = build()
     prioritized = ftbu.prioritized
     if time_ordered:          # the fallback past MAX_ROWS rows, on a problem small enough to run
         ftbu.prioritized = lambda *args: None     # type: ignore[assignment]
     try:
-        c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options)
+        c = exact.coverage(case, x0, U if given else None, conf, seeds, method, options, stop_s)
     finally:
         ftbu.prioritized = prioritized            # type: ignore[assignment]
     return _line(name, conf, c)

@@ -9,15 +9,18 @@ Starts ``python -m service --workers 2`` (loopback, a temporary data directory, 
    queries in flight: the two p50s and their ratio;
 3. deadlines: DP (grid 0.005, input 0.002, time_limit_s 2), affine (mc_samples 1e7, time_limit_s 2),
    reach sets of 1024 directions (time_limit_s 2, 20 and the default 30), FTBU n = 100, N = 100
-   (time_limit_s 10): seconds to the answer, its status, and whether the worker processes are the same;
-4. cancel: DELETE of a running reach-set job: seconds until it is cancelled, workers unchanged, and
-   the seconds of a query right after;
+   (time_limit_s 10), and two more that stop inside long computations: FTBU n = 40 certifying a given
+   plan at tolerance 1e-5 (a final set of seconds, time_limit_s 10) and DP on a 4-D grid of 3.7 million
+   cells (time_limit_s 2): seconds to the answer, its status, and whether the worker processes are the same;
+4. cancel: DELETE of a running job (a reach set of 1024 directions, FTBU's final certificate of that
+   given plan, the 4-D DP inside a step): seconds until it is cancelled, workers unchanged,
+   and the seconds of a double-integrator query sent right after;
 5. dask (``--dask``): a real ``LocalCluster`` (2 workers, 1 thread each) behind the service: a 256-point
    batch against the local pool's bounds, a reach set, an affine query and a job cancel.
 
 Pass figures (issue 18): p50 <= 60 ms and p99 <= 250 ms with no errors while the long client finishes
 work; the flooded p50 within 2.5x of solo; every deadline within its limit + 1.5 s with the same
-workers; the cancel within 1.5 s, the query after it < 0.3 s.
+workers; each cancel within 1.5 s with the same workers, the query right after it < 0.3 s.
 
 Usage: python -m bench.lanes [--only mixed fair deadlines cancel dask] [--dask]
 """
@@ -38,7 +41,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.testing.servers import ServerProcess
+from service.testing.servers import ServerProcess, timed_request
 from worker.engine.model.reference import X1, as_request, chain_problem, double_integrator
 
 KEYS = {"planner": "tok-planner", "bulk": "tok-bulk", "flood": "tok-flood"}
@@ -175,6 +178,21 @@ DEADLINES = [
 ]
 
 
+def certify_plan(seconds: float) -> dict[str, Any]:
+    """FTBU on the n = 40 chain certifying a given plan at tolerance 1e-5: pilots, then one final set of seconds."""
+    return timed_request(seconds) | {"input_sequence": [[0.0]] * 10}
+
+
+def dp_4d(seconds: float) -> dict[str, Any]:
+    """DP on the 4-D chain, grid 0.07 (44^4 = 3.7 million cells, near the server's max_dp_cells), 3 inputs."""
+    return as_request(chain_problem(4, 1.0, 0.5), np.zeros(4), method="dp",
+                      options={"grid_spacing": 0.07, "input_spacing": 1.0, "time_limit_s": seconds})
+
+
+DEADLINES += [("FTBU n = 40, a given plan at tolerance 1e-5", "/v1/underapprox", certify_plan(10.0), 10.0),
+              ("DP 4-D, grid 0.07", "/v1/underapprox", dp_4d(2.0), 2.0)]
+
+
 def _status(r: httpx.Response) -> str:
     body = r.json()
     if r.status_code != 200:
@@ -197,28 +215,50 @@ def deadlines(url: str, server_pid: int) -> None:
                   f"{'unchanged' if same else 'CHANGED'} -> {'PASS' if ok else 'FAIL'} (<= {limit + 1.5:g} s)")
 
 
+CANCELS = [("a reach set of 1024 directions", reach(1024) | {"kind": "reach_set"}, 1.0),
+           ("FTBU's final certificate (n = 40, tolerance 1e-5)", certify_plan(60.0), 6.0),
+           ("DP 4-D, grid 0.07, inside a step", dp_4d(60.0), 2.0)]
+
+
+def running(http: httpx.Client) -> float:
+    """Tasks running on workers in every lane (/metrics): a cancelled task counts until its worker is free."""
+    return sum(float(line.split()[-1]) for line in http.get("/metrics").text.splitlines()
+               if line.startswith("reachavoid_lane_tasks{") and 'state="running"' in line)
+
+
+def cancel_job(http: httpx.Client, body: dict[str, Any], after_s: float) -> tuple[float, float, float, int]:
+    """Submit a job, DELETE it ``after_s`` seconds after it started running, and send a double-integrator
+    query as soon as it is cancelled: (seconds to cancelled, seconds until its workers are free, seconds of
+    that query, its status code)."""
+    job = http.post("/v1/jobs", json=body).json()["id"]
+    while http.get(f"/v1/jobs/{job}").json()["status"] != "running":
+        time.sleep(0.05)
+    time.sleep(after_s)
+    t0 = time.perf_counter()
+    http.delete(f"/v1/jobs/{job}")
+    while http.get(f"/v1/jobs/{job}").json()["status"] not in ("cancelled", "failed", "succeeded"):
+        time.sleep(0.02)
+    ended = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    r = http.post("/v1/underapprox", json=query())
+    after = time.perf_counter() - t1
+    while running(http) > 0:
+        time.sleep(0.02)
+    return ended, time.perf_counter() - t0, after, r.status_code
+
+
 def cancel(url: str, server_pid: int) -> None:
     warm(url, "planner")
     with httpx.Client(base_url=url, headers=auth("planner"), timeout=60) as http:
-        before = descendants(server_pid)
-        job = http.post("/v1/jobs", json=reach(1024) | {"kind": "reach_set"}).json()["id"]
-        while http.get(f"/v1/jobs/{job}").json()["status"] != "running":
-            time.sleep(0.05)
-        time.sleep(1.0)
-        t0 = time.perf_counter()
-        http.delete(f"/v1/jobs/{job}")
-        while http.get(f"/v1/jobs/{job}").json()["status"] not in ("cancelled", "failed", "succeeded"):
-            time.sleep(0.02)
-        ended = time.perf_counter() - t0
-        time.sleep(0.5)      # the rays still stopping free their workers
-        t1 = time.perf_counter()
-        r = http.post("/v1/underapprox", json=query())
-        after_s = time.perf_counter() - t1
-        same = descendants(server_pid) == before
-        ok = ended <= 1.5 and same and after_s < 0.3 and r.status_code == 200
-        print(f"cancel: DELETE of a running reach-set job: cancelled after {ended:.2f} s, workers "
-              f"{'unchanged' if same else 'CHANGED'}, the next query {after_s * 1000:.0f} ms -> "
-              f"{'PASS' if ok else 'FAIL'} (<= 1.5 s, < 300 ms)")
+        for label, body, after_s in CANCELS:
+            before = descendants(server_pid)
+            ended, freed, after, code = cancel_job(http, body, after_s)
+            time.sleep(2.0)      # a worker that was killed would be replaced by now
+            same = descendants(server_pid) == before
+            ok = freed <= 1.5 and same and after < 0.3 and code == 200
+            print(f"cancel: DELETE of {label}: cancelled after {ended:.2f} s, its workers free after {freed:.2f} s "
+                  f"and {'unchanged' if same else 'CHANGED'}, the query right after {after * 1000:.0f} ms -> "
+                  f"{'PASS' if ok else 'FAIL'} (free <= 1.5 s, < 300 ms)")
 
 
 def dask(data: Path, keys: Path, local_url: str) -> None:
@@ -243,22 +283,10 @@ def dask(data: Path, keys: Path, local_url: str) -> None:
         r = http.post("/v1/underapprox", json=query("affine"))
         print(f"dask: affine query: {_status(r)}, bound {r.json()['results'][0]['lower_bound']:.4f} "
               f"in {time.perf_counter() - t0:.2f} s")
-        job = http.post("/v1/jobs", json=reach(1024) | {"kind": "reach_set"}).json()["id"]
-        while http.get(f"/v1/jobs/{job}").json()["status"] != "running":
-            time.sleep(0.05)
-        time.sleep(1.0)
-        t0 = time.perf_counter()
-        http.delete(f"/v1/jobs/{job}")
-        while http.get(f"/v1/jobs/{job}").json()["status"] != "cancelled":
-            time.sleep(0.02)
-        ended = time.perf_counter() - t0
-        time.sleep(0.5)
-        t1 = time.perf_counter()
-        r = http.post("/v1/underapprox", json=query())
-        after_s = time.perf_counter() - t1
-        ok = ended <= 1.5 and after_s < 0.3 and r.status_code == 200
-        print(f"dask: job cancel: cancelled after {ended:.2f} s, the next query {after_s * 1000:.0f} ms "
-              f"-> {'PASS' if ok else 'FAIL'}")
+        ended, freed, after_s, code = cancel_job(http, reach(1024) | {"kind": "reach_set"}, 1.0)
+        ok = freed <= 1.5 and after_s < 0.3 and code == 200
+        print(f"dask: job cancel: cancelled after {ended:.2f} s, its workers free after {freed:.2f} s, the query "
+              f"right after {after_s * 1000:.0f} ms -> {'PASS' if ok else 'FAIL'}")
 
 
 def main() -> None:

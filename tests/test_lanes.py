@@ -21,6 +21,7 @@ import pytest
 
 from service.keys import read_keys
 from service.testing.servers import LiveServer, di_request, timed_request
+from worker.engine.model.reference import as_request, chain_problem
 
 pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
@@ -126,6 +127,52 @@ def test_dp_stops_inside_a_step_at_its_deadline(server: LiveServer) -> None:
     assert job["error"]["code"] == "timeout" and "steps done" in job["error"]["message"]
     assert took < 1.0 + 1.5
     assert pid is not None and _alive(pid)
+
+
+def _certify_plan(seconds: float) -> dict[str, Any]:
+    """FTBU certifying a given plan of the n = 40 chain at tolerance 1e-5: pilots, then one final set sized for
+    the whole time limit (seconds of weights; the point set alone is over 256 MB, so it is drawn piece by piece)."""
+    return timed_request(seconds) | {"input_sequence": [[0.0]] * 10}
+
+
+def _dp_4d() -> dict[str, Any]:
+    """DP on the 4-D chain at grid 0.07 (3.7 million cells, near the server's max_dp_cells): seconds per step."""
+    return as_request(chain_problem(4, 1.0, 0.5), [0.0] * 4, method="dp",
+                      options={"grid_spacing": 0.07, "input_spacing": 1.0, "time_limit_s": 60.0})
+
+
+@pytest.mark.parametrize(("body", "after_s"), [(_certify_plan(60.0), 3.0), (_dp_4d(), 1.5)],
+                         ids=["ftbu-final-certificate", "dp-inside-a-step"])
+def test_a_cancel_stops_a_long_computation_inside_and_its_worker_lives_on(
+        server: LiveServer, body: dict[str, Any], after_s: float) -> None:
+    """Cancelled inside FTBU's final certificate (one native call of tens of seconds before) or inside a DP
+    value-iteration step, the job's worker is free again at once (the issue asks 0.5 s; a loaded machine adds
+    its slack), not killed 10 s later: the same request runs next on the same process."""
+    with _http(server, "alice") as alice:
+        job_id = alice.post("/v1/jobs", json=body).json()["id"]
+        _wait(alice, job_id, ("running",))
+        time.sleep(after_s)
+        pid = server.jobs.task_pid(job_id)
+        assert pid is not None
+        t0 = time.monotonic()
+        assert alice.delete(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
+        again = alice.post("/v1/jobs", json=body).json()["id"]
+        _wait(alice, again, ("running",))
+        assert time.monotonic() - t0 < 3.0 and server.jobs.task_pid(again) == pid and _alive(pid)
+        alice.delete(f"/v1/jobs/{again}")
+
+
+def test_a_final_certificate_past_its_deadline_answers_on_time_from_the_points_finished(server: LiveServer) -> None:
+    """The final set outgrows its time limit (the pilots cannot predict what drawing its points costs): it
+    stops at the deadline and the bound comes from the points finished; the worker lives on."""
+    with _http(server, "alice") as alice:
+        t0 = time.monotonic()
+        r = alice.post("/v1/underapprox", json=_certify_plan(4.0))
+        took = time.monotonic() - t0
+        assert r.status_code == 200, r.text
+        res = r.json()["results"][0]
+        assert took < 4.0 + 1.5 and res["status"] == "time_limit" and res["bound_source"] == "sampled"
+        assert 0.9 < res["lower_bound"] < res["estimate"] < 1.0 and res["samples"] % (8 * 256) == 0
 
 
 def test_keys_authenticate_and_limit(server: LiveServer) -> None:

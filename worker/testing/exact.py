@@ -333,14 +333,17 @@ class Coverage:
 
 
 def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | None, confidence: float, seeds: int,
-             method: str = DEFAULT, options: dict[str, float] | None = None) -> Coverage:
+             method: str = DEFAULT, options: dict[str, float] | None = None, stop_s: float | None = None) -> Coverage:
     """Violations (``lower_bound`` above the exact probability of the returned plan) over seeds; a
-    :class:`GaussianStart` asks with a belief and compares with :meth:`Decoupled.belief_truth`."""
+    :class:`GaussianStart` asks with a belief and compares with :meth:`Decoupled.belief_truth`.  With
+    ``stop_s`` each query runs under a task deadline that many seconds from its start, as in a worker
+    (:func:`worker.engine.support.stop.begin`): a computation sized for longer is cut there."""
     import time
 
     from worker import Options, solve
     from worker.engine.methods import get
     from worker.engine.model.belief import Belief
+    from worker.engine.support import stop
     problem = case.problem()
     reads = get(method).options
     start: np.ndarray | Belief = x0
@@ -357,7 +360,11 @@ def coverage(case: Decoupled, x0: np.ndarray | GaussianStart, U: np.ndarray | No
         o = Options(seed=s, **({"confidence": confidence} if "confidence" in reads else {}))   # Boole's is exact
         for k, v in (options or {}).items():
             setattr(o, k, v)
-        r = solve(problem, start, method, o, input_sequence=U).results[0]
+        stop.begin(stop_s)
+        try:
+            r = solve(problem, start, method, o, input_sequence=U).results[0]
+        finally:
+            stop.end()
         times.append(time.perf_counter() - t0)
         plan = np.asarray(r.input_sequence, float)
         key = plan.tobytes()
