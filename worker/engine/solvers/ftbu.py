@@ -141,11 +141,12 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
                     deadline: float | None = None, keep: bool = True) -> Estimate | None:
     """The RQMC estimate of ``f`` on ``size`` points per randomization of ``stream``.
 
-    Computed in pieces of about ``_PIECE_S`` seconds (``per_point``: the predicted seconds a point's
-    weight takes; a set predicted quicker than that is one call), the task's stop looked at between
-    pieces: a cancel raises :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the
-    task's own), the estimate of the points finished in every randomization (the first m of each, m
-    a multiple of ``_BLOCK``), or None when not one block is; with no ``deadline``,
+    Computed in pieces of about ``_PIECE_S`` seconds, each the next blocks of every randomization
+    (``per_point``: the predicted seconds a point's weight takes; a set predicted quicker than that is
+    one call), the task's stop looked at before each randomization's part of a piece: a cancel raises
+    :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the task's own), the
+    estimate of the points finished in every randomization (the first m of each, m a multiple of
+    ``_BLOCK``), or None when not one block is; with no ``deadline``,
     :func:`~.stop.stopped` is raised instead.  The weights are summed per block of ``_BLOCK`` points
     and the block sums added in one fixed order, so an estimate depends on ``size`` and the points
     counted alone, never on the pieces.  A set not in the point cache is drawn piece by piece too,
@@ -164,7 +165,7 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
             return _estimate(sums, size)
     draws = None if ps is not None else points.draws(f.dims, stream, size, keep or f.normals)
     kept = np.empty((2, R * size, max(f.dims, 1))) if draws is not None and keep else None   # points, normals
-    step = max(1, int(_PIECE_S / (max(drawing, 1e-9) * _BLOCK)))     # blocks per piece
+    step = max(1, int(_PIECE_S / (max(drawing, 1e-9) * R * _BLOCK)))     # blocks of every randomization per piece
     done = 0
     while done < blocks:
         end = min(blocks, done + step)
@@ -187,7 +188,7 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
             _block_sums(f.weigh(piece, normals if f.normals else None)[None, :], sums[r:r + 1], done)
         done = end
         measured = (time.perf_counter() - t0) / (R * (hi - lo))        # seconds a point, drawing included
-        step = max(1, int(_PIECE_S / (max(measured, 1e-9) * _BLOCK)))
+        step = max(1, int(_PIECE_S / (max(measured, 1e-9) * R * _BLOCK)))
     if kept is not None:
         points.keep(f.dims, stream, size, PointSet(kept[0], R, kept[1]))
     return _estimate(sums, size)
