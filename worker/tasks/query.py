@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -24,10 +25,11 @@ from ..engine.model.problem import Options, Problem, System
 from ..engine.model.sets import Box, ConvexSet, Polytope
 from ..engine.solve import solve
 from ..engine.solvers.affine import Given, given_policy
+from ..engine.support.cache import ByteCache
 from .context import left_until, running
 from .payloads import Answer, Query
 
-__all__ = ["Built", "build", "build_problem", "build_set", "plain", "solve_query"]
+__all__ = ["PROBLEMS", "Built", "build", "build_problem", "build_set", "plain", "solve_query"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,16 +86,32 @@ def build_problem(spec: Mapping[str, Any]) -> Problem:
 
 
 def build(payload: Query) -> Built:
-    """The payload as engine objects; :class:`InvalidProblem` (naming the field) when inconsistent."""
-    problem = build_problem(payload.problem)
+    """The payload as engine objects; :class:`InvalidProblem` (naming the field) when inconsistent.
+
+    Built problems are kept by their spec's pickled bytes (in :data:`PROBLEMS`, in the worker and in the
+    service's validation alike): a planner asks about one system many times, and building it (checking
+    and stacking its matrices, the disturbance's factorization) cost 0.2-0.4 ms of a 1 ms small query."""
+    key = pickle.dumps(payload.problem, protocol=pickle.HIGHEST_PROTOCOL)
+    problem, _ = PROBLEMS.get_or_build(key, lambda: build_problem(payload.problem), _problem_bytes)
     U, Us, spec = payload.input_sequence, payload.input_sequences, payload.policy
     return Built(problem, initial_states(payload.x0, problem.n), payload.method, Options(**payload.options),
                  None if U is None else np.asarray(U, dtype=float), None if Us is None else np.asarray(Us, dtype=float),
                  None if spec is None else given_policy(problem, spec))
 
 
+PROBLEMS = ByteCache(64 * 2**20)
+"""Built problems by spec, at most 64 MiB of them per process (their per-step matrices)."""
+
+
+def _problem_bytes(problem: Problem) -> int:
+    return problem.As.nbytes + problem.Bs.nbytes + problem.Fs.nbytes + 4096 * (len(problem.tube) + 2)
+
+
 def plain(value: Any) -> Any:
-    """``value`` as JSON-ready Python data: numpy to lists and scalars, NaN and +-inf to ``None``."""
+    """``value`` as JSON-ready Python data: dataclasses to dicts, numpy to lists and scalars, NaN and +-inf
+    to ``None`` (a float is the common case: it is tested first)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, dict):
         return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -104,8 +122,10 @@ def plain(value: Any) -> Any:
         return bool(value)
     if isinstance(value, int | np.integer):
         return int(value)
-    if isinstance(value, float | np.floating):
+    if isinstance(value, np.floating):
         return float(value) if math.isfinite(value) else None
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     return value
 
 
@@ -119,9 +139,9 @@ def solve_query(payload: Query, progress: Callable[[float], None] | None = None)
         res = solve(q.problem, q.x0, q.method, q.options, q.input_sequence, progress, q.input_sequences, q.policy)
     body = {
         "method": res.method,
-        "results": [dataclasses.asdict(r) for r in res.results],
-        "timing": dataclasses.asdict(res.timing),
+        "results": res.results,
+        "timing": res.timing,
         "cache": {"hit": res.cache_hit, "key": res.cache_key},
-        "grid": None if res.grid is None else dataclasses.asdict(res.grid),
+        "grid": res.grid,
     }
     return Answer(plain(body), task.worker, res.cache_hit)

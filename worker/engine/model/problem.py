@@ -124,7 +124,14 @@ class Problem:
         return self.Fs.shape[2]
 
     def key(self) -> str:
-        """Content hash of (system, horizon, sets): the precomputation cache key."""
+        """Content hash of (system, horizon, sets): the precomputation cache key (computed once)."""
+        known = self.__dict__.get("_key")
+        if known is None:
+            known = self._hash()
+            object.__setattr__(self, "_key", known)
+        return known
+
+    def _hash(self) -> str:
         h = hashlib.sha256()
         for part in (self.As, self.Bs, self.Fs):
             h.update(np.ascontiguousarray(part).tobytes())
