@@ -109,8 +109,8 @@ def _problem_bytes(problem: Problem) -> int:
 
 def plain(value: Any) -> Any:
     """``value`` as JSON-ready Python data: dataclasses to dicts, numpy to lists and scalars, NaN and +-inf
-    to ``None`` (a float is the common case: it is tested first)."""
-    if isinstance(value, float):
+    to ``None`` (a Python float is the common case: it is tested first)."""
+    if type(value) is float:
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
         return {str(k): plain(v) for k, v in value.items()}
