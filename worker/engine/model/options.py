@@ -32,7 +32,7 @@ class Options:
     optimizer_points: int = 32       # points per randomization while optimizing
     min_points: int = 64             # points per randomization to start certifying
     max_points: int = 1 << 18        # cap on points per randomization when certifying (tolerance 1e-5 fits)
-    max_iterations: int = 200
+    max_iterations: int = 500
     mc_samples: int = 0              # > 0: also report a plain Monte Carlo check
     grid_spacing: float | list[float] = 0.05   # DP only
     input_spacing: float | list[float] = 0.1   # DP only

@@ -50,7 +50,9 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
     A first pass gives each initial state an equal share of the time left, so the time a quick one
     leaves passes to the ones after it; a second pass spends what the last ones leave on those the
     first pass cut short (status ``time_limit``), weakest bound first, each solved again with an
-    equal share of the rest, and keeps the better answer.  A
+    equal share of the rest; the second answer replaces the first when it was not cut short.  (Which
+    answer is kept never looks at the bounds: keeping the larger of two bounds, each at confidence c,
+    would hold only at 1 - 2 (1 - c).)  A
     solve is deterministic given its deadline, so a batch whose limit does not bind gives the
     same answers however it is ordered or split.  An initial state reached just after the time
     limit still gets the quick answer of a zero budget (Boole's bound at the warm start); once
@@ -88,7 +90,7 @@ def run_batch(problem: Problem, x0s: Collection[S], options: Options, start: flo
         if now >= end:
             break
         again = _solved(problem, options, solve_one, i, items[i], now + (end - now) / (len(cut) - j))
-        if (again.lower_bound or 0.0) >= (results[i].lower_bound or 0.0):
+        if again.status != "time_limit":
             results[i] = again
     return results
 
