@@ -21,6 +21,7 @@ from engine import timed  # (bench/engine.py: a script's own folder is on sys.pa
 from worker import Options, Problem, solve
 from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
 from worker.engine.solvers.affine import (
+    Draws,
     Policy,
     closed_loop_monte_carlo,
     draw_normals,
@@ -80,8 +81,8 @@ def chains(args) -> None:
         _compare(f"n={n} T=[-{t},{t}]^n", chain_problem(n, 1.5, t), np.zeros(n), 1)
 
 
-def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray) -> tuple[float, float]:
-    """Best of the LQR-shaped innovation gains on the normals ``Z`` (the search's first stage): (rho, hit rate)."""
+def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: Draws) -> tuple[float, float]:
+    """Best of the LQR-shaped innovation gains on the draws ``Z`` (the search's first stage): (rho, hit rate)."""
     e_mean = np.zeros((problem.horizon, problem.n))
     Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
     _, half = input_box(problem)
@@ -109,7 +110,7 @@ def structure(args) -> None:
 
 def _trajectories(problem: Problem, x0: np.ndarray, policy: Policy, runs: int, seed: int) -> np.ndarray:
     """States (runs, N + 1, n) of the saturated loop u_k = clip(d_k + sum_j K_kj e_j)."""
-    E = innovations(problem, draw_normals(problem, np.random.default_rng(seed), runs))
+    E = innovations(problem, draw_normals(problem, np.random.default_rng(seed), runs).Z)
     N, m = problem.horizon, problem.m
     lo, hi = problem.input_set.lower, problem.input_set.upper
     xs = [np.tile(x0, (runs, 1))]

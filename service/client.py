@@ -395,8 +395,9 @@ class PolicyRunner:
             u = runner.input(x)          # x_k as observed -> u_k, always inside the input set
             x = plant(x, u)              # the real system moves (disturbed)
 
-    ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j)`` with the innovations ``e_j = x_{j+1} - A_j x_j - B_j u_j``
-    computed from the observed states and the inputs actually applied; ``sat`` is the map the
+    ``u_k = sat(d_k + X_k x_0 + sum_{j<k} K_{k,j} e_j)`` with the innovations ``e_j = x_{j+1} - A_j x_j - B_j u_j``
+    computed from the observed states and the inputs actually applied, and ``X_k`` the policy's
+    ``x0_feedback`` on the observed initial state (an answer for a belief x0 has one); ``sat`` is the map the
     answer certifies (its ``saturation``): clipping for a box input set, for a polytope the pull
     toward the ``centre`` the answer gives.  Needs numpy, imported here.
     """
@@ -415,6 +416,11 @@ class PolicyRunner:
         self._n = self._A.shape[1]
         if self._K.shape != (N * m, N * self._n):
             raise ValueError(f"policy.feedback: expected {N * m} x {N * self._n}, got {self._K.shape}")
+        X = body.get("x0_feedback")
+        self._X = np.zeros((N * m, self._n)) if X is None else np.asarray(X, dtype=float)
+        if self._X.shape != (N * m, self._n):
+            raise ValueError(f"policy.x0_feedback: expected {N * m} x {self._n}, got {self._X.shape}")
+        self._x0: Any = None
         s = input_set.model_dump() if isinstance(input_set, BaseModel) else input_set
         self._H: np.ndarray | None
         if s.get("H") is not None:
@@ -462,7 +468,9 @@ class PolicyRunner:
         if self._last is not None:
             x_prev, u_prev = self._last
             self._e[(k - 1) * n:k * n] = x - self._A[k - 1] @ x_prev - self._B[k - 1] @ u_prev
-        v = self._d[k] + self._K[k * m:(k + 1) * m] @ self._e
+        else:
+            self._x0 = x
+        v = self._d[k] + self._X[k * m:(k + 1) * m] @ self._x0 + self._K[k * m:(k + 1) * m] @ self._e
         u = self._saturate(v)
         self._last = (x, u)
         self._k += 1

@@ -297,6 +297,8 @@ class FeedbackPolicy(_Model):
 
     offsets: Matrix = Field(description="N rows of m: d_k.")
     feedback: Matrix = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k (causal).")
+    x0_feedback: Matrix | None = Field(None, description="(N m) x n: block k = X_k, the reaction of u_k to the "
+                                       "observed initial state x_0 (null: none; as returned for a belief x0).")
     saturation: Literal["clip", "radial"] | None = Field(None, description="As returned: `clip` (a box input "
                                                          "set) or `radial` (a polytope); must match the input set.")
     centre: Vector | None = Field(None, description="As returned: the polytope's Chebyshev centre (m entries).")
@@ -336,7 +338,7 @@ class UnderapproxRequest(ProblemSpec):
         Discriminator(_point_or_batch),
         BeforeValidator(_not_mixed),
         Field(description="One initial state, or a list of them (a batch shares all precomputation); each "
-              "may be a Gaussian belief `{mean, cov}` instead of a point (methods ftbu and chance)."),
+              "may be a Gaussian belief `{mean, cov}` instead of a point (methods ftbu, chance and affine)."),
     ]
     input_sequence: Matrix | None = Field(None, description="N rows of m inputs: certify this plan instead "
                                           "of optimizing (methods ftbu and chance).")
@@ -401,11 +403,14 @@ strips them, and a disturbance type tag right after ``disturbance``."""
 
 
 class Policy(BaseModel):
-    """`u_k = sat(offsets[k] + sum_{j<k} K_{k,j} e_j)`, `e_j = x_{j+1} - A_j x_j - B_j u_j` the observed
-    innovation, `sat` clipping to a box input set (a polytope: the pull toward its Chebyshev centre)."""
+    """`u_k = sat(offsets[k] + X_k x_0 + sum_{j<k} K_{k,j} e_j)`, `e_j = x_{j+1} - A_j x_j - B_j u_j` the
+    observed innovation, `sat` clipping to a box input set (a polytope: the pull toward its Chebyshev centre)."""
 
     offsets: list[list[float]] = Field(description="N rows of m: d_k.")
     feedback: list[list[float]] = Field(description="(N m) x (N n): block (k, j) = K_{k,j}, zero for j >= k.")
+    x0_feedback: list[list[float]] | None = Field(None, description="(N m) x n: block k = X_k, the reaction of "
+                                                  "u_k to the observed initial state x_0; null (zero) for a point "
+                                                  "x0, whose X_k x_0 is in the offsets.")
     saturation: Literal["clip", "radial"] = Field("clip", description="The map into the input set the bound is "
                                                   "certified with: clipping (a box) or the radial pull toward "
                                                   "`centre` (a polytope).")

@@ -224,9 +224,11 @@ def _check_given_policy(e: _Errors, req: UnderapproxRequest, N: int, n: int, m: 
             e.add(("policy", "centre"), f"expected {m} entries (m), got {len(pol.centre)}")
     shapes: dict[str, tuple[int, ...]] = (
         {"u_ref": (N, m), "x_ref": (N, n), "gain": (N, m, n)} if isinstance(pol, TrackingPolicy)
-        else {"offsets": (N, m), "feedback": (N * m, N * n)})
+        else {"offsets": (N, m), "feedback": (N * m, N * n), "x0_feedback": (N * m, n)})
     for name, shape in shapes.items():
         value = getattr(pol, name)
+        if value is None:
+            continue
         if len(value) != shape[0]:
             e.add(("policy", name), f"expected {shape[0]} rows, got {len(value)}")
             continue
@@ -578,6 +580,9 @@ def _check_policy(e: _Errors, req: TrajectoriesRequest, N: int, n: int, m: int) 
             e.add(loc + (r,), f"must be causal: the input at step {r // m} may use innovations before it only "
                   f"(entries from column {(r // m) * n} on must be 0)")
             return
+    X = req.policy.x0_feedback
+    if X is not None and (len(X) != N * m or any(len(row) != n for row in X)):
+        e.add(("policy", "x0_feedback"), f"expected {N * m} rows (horizon * m) of {n} entries (n)")
 
 
 def prepare_trajectories(req: TrajectoriesRequest, limits: Settings) -> Trajectories:

@@ -1,7 +1,7 @@
 """Sampled trajectories of an open-loop plan or an affine disturbance-feedback policy, for pictures.
 
 Each run draws w_0..w_{N-1} with the problem's own sampler, applies
-``u_k = sat(offsets[k] + sum_{j<k} K_{k,j} e_j)`` (``e_j = F_j w_j``, the innovation;
+``u_k = sat(offsets[k] + X_k x_0 + sum_{j<k} K_{k,j} e_j)`` (``e_j = F_j w_j``, the innovation;
 an open-loop plan is K = 0 and needs no saturation) and records x_0..x_N; it is *safe*
 when x0 lies in the initial set (if any) and x_k in K_k for k = 1..N, tested with the
 original sets as the plain Monte Carlo check does.  The nominal path is the run with every
@@ -45,6 +45,8 @@ def sample_trajectories(problem: Problem, x0: np.ndarray, policy: Policy, sample
 def _run(problem: Problem, x0: np.ndarray, policy: Policy, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     S, N, n = E.shape
     KE = (E.reshape(S, N * n) @ policy.feedback.T).reshape(S, N, -1)
+    if policy.x0_feedback is not None:      # the initial-state feedback: a constant from a point x0
+        KE += (policy.x0_feedback @ np.asarray(x0, float)).reshape(N, -1)
     xs = np.empty((S, N + 1, n))
     xs[:, 0] = x0
     inside = problem.initial_set is None or bool(problem.initial_set.contains(np.asarray(x0, float)))

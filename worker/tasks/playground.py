@@ -37,7 +37,7 @@ def trajectories(payload: Trajectories, progress: Callable[[float], None] | None
     problem = build_problem(payload.problem)
     spec = payload.policy
     policy = (open_loop(np.asarray(payload.input_sequence, float), problem.n) if spec is None
-              else Policy(np.asarray(spec["offsets"], float), np.asarray(spec["feedback"], float)))
+              else Policy.from_dict(spec))
     with running(Options(**payload.options), payload.seconds) as task:
         t0 = time.perf_counter()
         runs = sample_trajectories(problem, np.asarray(payload.x0, float), policy, payload.samples, payload.seed)

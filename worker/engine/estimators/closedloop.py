@@ -1,8 +1,10 @@
 """Compiled simulation of a saturated affine closed loop (numba): hit flags, and the smoothed objective.
 
-The loop is ``u_k = sat(d_k + sum_{j<k} K_{k,j} e_j + S_k x_k)`` (S a state feedback: tracking
-controllers), ``e_k = G_k z_k + ebar_k`` (z standard normal), ``x_{k+1} = A_k x_k + B_k u_k + e_k``,
-success when every x_{k+1} keeps the interval rows of its tube set.  In numpy every step is a
+The loop is ``u_k = sat(d_k + X_k x_0 + sum_{j<k} K_{k,j} e_j + S_k x_k)`` (X a feedback on the initial
+state, S a state feedback: tracking controllers), ``e_k = G_k z_k + ebar_k`` (z standard normal),
+``x_{k+1} = A_k x_k + B_k u_k + e_k``, success when every x_{k+1} keeps the interval rows of its tube
+set.  A Gaussian belief about x0 starts each trajectory from its own ``x_0 = mean + R_0 z_0`` (z_0
+standard normal, part of the trajectory's draws), which must then keep the rows of K_0 too.  In numpy every step is a
 dozen array passes over all trajectories; here one scalar loop per trajectory does the whole
 horizon, stops at the first violated row and never materializes the innovations (measured on a
 shared machine, against the numpy loop given the innovations: 1.8-1.9x on CWH and the double
@@ -48,6 +50,9 @@ class Loop:
     H: np.ndarray        # (p, m) polytope rows (polytope only)
     g: np.ndarray        # (p,)
     centre: np.ndarray   # (m,)
+    C0: np.ndarray       # (q0, n) interval rows of K_0 (the initial set; none: q0 = 0), checked for a belief
+    lo0: np.ndarray      # (q0,)
+    hi0: np.ndarray
 
 
 def loop_data(problem: Problem, centre: np.ndarray) -> Loop:
@@ -64,28 +69,41 @@ def loop_data(problem: Problem, centre: np.ndarray) -> Loop:
     for k, iv in enumerate(ivs):
         C[k, :iv.C.shape[0]], lo[k, :iv.lo.size], hi[k, :iv.hi.size] = iv.C, iv.lo, iv.hi
     q = np.array([iv.C.shape[0] for iv in ivs], dtype=np.int64)
+    iv0 = intervals_of(problem.initial_set) if problem.initial_set is not None else None
+    initial = (np.zeros((0, n)), np.zeros(0), np.zeros(0)) if iv0 is None else (iv0.C, iv0.lo, iv0.hi)
     s = problem.input_set
     if isinstance(s, Box):
         return Loop(np.ascontiguousarray(problem.As), np.ascontiguousarray(problem.Bs), G, ebar, C, lo, hi, q,
-                    True, s.lower.copy(), s.upper.copy(), np.zeros((0, m)), np.zeros(0), np.asarray(centre, float))
+                    True, s.lower.copy(), s.upper.copy(), np.zeros((0, m)), np.zeros(0), np.asarray(centre, float),
+                    *initial)
     assert isinstance(s, Polytope)
     return Loop(np.ascontiguousarray(problem.As), np.ascontiguousarray(problem.Bs), G, ebar, C, lo, hi, q,
-                False, np.zeros(m), np.zeros(m), s.H.copy(), s.g.copy(), np.asarray(centre, float))
+                False, np.zeros(m), np.zeros(m), s.H.copy(), s.g.copy(), np.asarray(centre, float), *initial)
 
 
 def hits(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray | None, Z: np.ndarray,
-         gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+         gain: np.ndarray | None = None, x0_feedback: np.ndarray | None = None, root: np.ndarray | None = None,
+         Z0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(tube kept, tube kept with no input saturated) per trajectory of the standard normals Z (S, N, r).
 
-    The unsaturated input is ``offsets[k] + sum_{j<k} K_{k,j} e_j`` (``feedback``, (N m, N n);
-    None: none) ``+ gain[k] @ x_k`` (a state feedback on the state actually reached, (N, m, n);
-    None: none), so tracking controllers run as flown, saturation feeding back through x.
+    The unsaturated input is ``offsets[k] + X_k x_0`` (``x0_feedback``, (N m, n); None: none)
+    ``+ sum_{j<k} K_{k,j} e_j`` (``feedback``, (N m, N n); None: none) ``+ gain[k] @ x_k`` (a state
+    feedback on the state actually reached, (N, m, n); None: none), so tracking controllers run as
+    flown, saturation feeding back through x.  A belief (``root``, n x r0, with the normals ``Z0``,
+    (S, r0)) starts trajectory s at ``x0 + root @ Z0[s]``, which must lie in K_0; without one every
+    trajectory starts at the point ``x0`` (its K_0 membership is the caller's).
     """
     S, N = Z.shape[0], Z.shape[1]
     n, m = x0.size, offsets.shape[1]
     ok, unsat = np.empty(S, np.bool_), np.empty(S, np.bool_)
+    belief = root is not None and root.shape[1] > 0
+    assert not belief or (Z0 is not None and Z0.shape == (S, root.shape[1]))  # type: ignore[union-attr]
     _hits(loop.A, loop.B, loop.G, loop.ebar, loop.C, loop.lo, loop.hi, loop.q, loop.box, loop.ulo, loop.uhi,
-          loop.H, loop.g, loop.centre, np.asarray(x0, float), np.ascontiguousarray(offsets, dtype=float),
+          loop.H, loop.g, loop.centre, loop.C0, loop.lo0, loop.hi0, np.asarray(x0, float),
+          np.ascontiguousarray(root, dtype=float) if belief else np.zeros((n, 0)),
+          np.ascontiguousarray(Z0, dtype=float) if belief else np.zeros((S, 0)),
+          np.ascontiguousarray(offsets, dtype=float),
+          np.zeros((N * m, 0)) if x0_feedback is None else np.ascontiguousarray(x0_feedback, dtype=float),
           np.zeros((N * m, 0)) if feedback is None else np.ascontiguousarray(feedback, dtype=float),
           np.zeros((N, m, 0)) if gain is None else np.ascontiguousarray(gain, dtype=float).reshape(N, m, n),
           np.ascontiguousarray(Z), ok, unsat)
@@ -109,11 +127,13 @@ def _advance(A: np.ndarray, B: np.ndarray, e: np.ndarray, x: np.ndarray, u: np.n
 @numba.njit(cache=True, fastmath=FAST)
 def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.ndarray, lo: np.ndarray,
           hi: np.ndarray, q: np.ndarray, box: bool, ulo: np.ndarray, uhi: np.ndarray, H: np.ndarray, g: np.ndarray,
-          c: np.ndarray, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, gain: np.ndarray, Z: np.ndarray,
-          ok: np.ndarray, unsat: np.ndarray) -> None:
+          c: np.ndarray, C0: np.ndarray, lo0: np.ndarray, hi0: np.ndarray, x0: np.ndarray, root: np.ndarray,
+          Z0: np.ndarray, offsets: np.ndarray, x0_feedback: np.ndarray, feedback: np.ndarray, gain: np.ndarray,
+          Z: np.ndarray, ok: np.ndarray, unsat: np.ndarray) -> None:
     S, N, r = Z.shape
     n, m = x0.size, offsets.shape[1]
-    innovation, state = feedback.shape[1] > 0, gain.shape[2] > 0
+    r0 = root.shape[1]
+    innovation, state, initial = feedback.shape[1] > 0, gain.shape[2] > 0, x0_feedback.shape[1] > 0
     p = H.shape[0]
     slack = np.empty(p)
     for i in range(p):
@@ -122,13 +142,29 @@ def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.n
             acc -= H[i, j] * c[j]
         slack[i] = acc
     e = np.zeros((N, n))
-    x, xn, v, u = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
+    x, xs, xn, v, u = np.empty(n), np.empty(n), np.empty(n), np.empty(m), np.empty(m)
     for s in range(S):
-        x[:] = x0
+        for h in range(n):
+            acc = x0[h]
+            for t_ in range(r0):
+                acc += root[h, t_] * Z0[s, t_]
+            xs[h] = acc
+        x[:] = xs
         good, free = True, True
-        for k in range(N):
+        if r0 > 0:                  # a sampled x0 must lie in K_0
+            for i in range(C0.shape[0]):
+                y = 0.0
+                for j in range(n):
+                    y += C0[i, j] * xs[j]
+                if not (y >= lo0[i] and y <= hi0[i]):
+                    good = False
+                    break
+        for k in range(N if good else 0):
             for i in range(m):
                 acc = offsets[k, i]
+                if initial:
+                    for h in range(n):
+                        acc += x0_feedback[k * m + i, h] * xs[h]
                 if innovation:
                     row = k * m + i
                     for j in range(k):
@@ -183,20 +219,23 @@ def _hits(A: np.ndarray, B: np.ndarray, G: np.ndarray, ebar: np.ndarray, C: np.n
         unsat[s] = good and free
 
 
-def smoothed(loop: Loop, x0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, E: np.ndarray,
-             hu: np.ndarray, h_rows: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """``log mean_s prod_i sigmoid(margin_si / h_i)`` of the soft-clipped loop on innovations E (S, N, n),
-    and its gradients in the offsets (N, m) and the feedback (N m, N n; block strictly lower part only).
+def smoothed(loop: Loop, X0: np.ndarray, offsets: np.ndarray, feedback: np.ndarray, x0_feedback: np.ndarray,
+             E: np.ndarray, hu: np.ndarray, h_rows: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """``log mean_s prod_i sigmoid(margin_si / h_i)`` of the soft-clipped loop on initial states X0 (S, n)
+    and innovations E (S, N, n), and its gradients in the offsets (N, m), the feedback (N m, N n; block
+    strictly lower part only) and the initial-state feedback (N m, n): ``v_k = d_k + X_k x_0 + sum K e``.
 
     Box input sets: clipping becomes ``lo + hu softplus((v - lo)/hu) - hu softplus((v - hi)/hu)``
-    (one-sided for a half-infinite side); rows of width ``h_rows`` (N, qmax).
+    (one-sided for a half-infinite side); rows of width ``h_rows`` (N, qmax).  Whether x_0 lies in K_0
+    does not depend on the policy: the caller passes the initial states that do.
     """
     N, m = offsets.shape
-    gd, gK = np.zeros((N, m)), np.zeros_like(feedback)
+    gd, gK, gX = np.zeros((N, m)), np.zeros_like(feedback), np.zeros_like(x0_feedback)
     value = _smoothed(loop.A, loop.B, loop.C, loop.lo, loop.hi, loop.q, loop.ulo, loop.uhi, hu, h_rows,
-                      np.asarray(x0, float), np.ascontiguousarray(offsets), np.ascontiguousarray(feedback),
-                      np.ascontiguousarray(E), gd, gK)
-    return value, gd, gK
+                      np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(offsets),
+                      np.ascontiguousarray(feedback), np.ascontiguousarray(x0_feedback, dtype=float),
+                      np.ascontiguousarray(E), gd, gK, gX)
+    return value, gd, gK, gX
 
 
 @numba.njit(cache=True)
@@ -214,8 +253,8 @@ def _soft(t: float) -> tuple[float, float]:
 
 @numba.njit(cache=True, fastmath=FAST)
 def _smoothed(A: np.ndarray, B: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: np.ndarray, q: np.ndarray,
-              ulo: np.ndarray, uhi: np.ndarray, hu: np.ndarray, hrow: np.ndarray, x0: np.ndarray, d: np.ndarray,
-              K: np.ndarray, E: np.ndarray, gd: np.ndarray, gK: np.ndarray) -> float:
+              ulo: np.ndarray, uhi: np.ndarray, hu: np.ndarray, hrow: np.ndarray, X0: np.ndarray, d: np.ndarray,
+              K: np.ndarray, P: np.ndarray, E: np.ndarray, gd: np.ndarray, gK: np.ndarray, gP: np.ndarray) -> float:
     S, N, n = E.shape
     m = d.shape[1]
     qmax = C.shape[1]
@@ -224,12 +263,14 @@ def _smoothed(A: np.ndarray, B: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: n
     gy = np.zeros((S, N, qmax))
     x, xn, v, u = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
     for s in range(S):
-        x[:] = x0
+        x[:] = X0[s]
         lp = 0.0
         for k in range(N):
             for i in range(m):
                 acc = d[k, i]
                 row = k * m + i
+                for h in range(n):
+                    acc += P[row, h] * X0[s, h]
                 for j in range(k):
                     for h in range(n):
                         acc += K[row, j * n + h] * E[s, j, h]
@@ -290,6 +331,8 @@ def _smoothed(A: np.ndarray, B: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: n
                 gv[i] = acc * dsat[s, k, i]
                 gd[k, i] += gv[i]
                 row = k * m + i
+                for h in range(n):
+                    gP[row, h] += gv[i] * X0[s, h]
                 for j in range(k):
                     for h in range(n):
                         gK[row, j * n + h] += gv[i] * E[s, j, h]

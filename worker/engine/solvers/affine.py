@@ -31,6 +31,14 @@ which certificates run, the saturated Monte Carlo simulating the loop as flown (
 controller's feedback acts on the state reached) and the joint event using the exact innovation
 form of its unsaturated law (the loops coincide wherever nothing saturates).
 
+A Gaussian belief x0 ~ N(m, S0) (:class:`~worker.engine.model.belief.Belief`): the probability is over
+x0 and the disturbance together, x0 in K_0 included.  The innovations do not see x0 (e_j = F_j w_j),
+so a policy reacts to the observed initial state through its own term ``X_k x_0``
+(``Policy.x0_feedback``): u_k = sat(d_k + X_k x_0 + sum_{j<k} K_{k,j} e_j).  Every simulated
+trajectory starts from its own x_0 = m + R_0 z_0 (its z_0 drawn with its disturbance, on the
+stream of its purpose: search, validation, certificate, check) and fails when x_0 is outside K_0;
+the joint event gains the rows of K_0 and the x_0 columns of every row.
+
 The search space and its stages are measured choices: see ``docs/affine.md``.
 """
 
@@ -52,6 +60,7 @@ from ..estimators.dense import MAX_ROWS, estimate_dense, factor_rows
 from ..estimators.gaussian import Estimate
 from ..estimators.montecarlo import MonteCarlo
 from ..estimators.sampled import clopper_pearson_lower
+from ..model.belief import Belief, InitialState, mean_of
 from ..model.errors import InvalidProblem
 from ..model.problem import Gaussian, Options, Problem, QueryResult
 from ..model.sets import Box, Polytope, intervals_of
@@ -62,8 +71,8 @@ from ..support.batch import run_batch
 from ..support.precompute import Precomputed, cached_precompute, held_bytes
 from .ftbu import Points, certify_estimator, solve_open_loop
 
-__all__ = ["Policy", "Tracking", "Given", "given_policy", "open_loop", "saturate", "draw_normals", "innovations",
-           "simulate", "closed_loop_monte_carlo",
+__all__ = ["Policy", "Tracking", "Given", "Draws", "given_policy", "open_loop", "saturate", "draw_normals",
+           "innovations", "simulate", "closed_loop_monte_carlo",
            "input_box", "nominal_trajectory", "state_weights", "lqr_gains", "innovation_form", "joint_bound",
            "solve_affine"]
 
@@ -83,17 +92,30 @@ _JOINT_SEED = 0x5AFF1E          # joint-event point sets: a seed apart from FTBU
 
 @dataclass(frozen=True)
 class Policy:
-    """``u_k = sat(offsets[k] + sum_{j<k} feedback[k m:(k+1) m, j n:(j+1) n] @ e_j)``."""
+    """``u_k = sat(offsets[k] + x0_feedback[k m:(k+1) m] @ x_0 + sum_{j<k} feedback[k m:(k+1) m, j n:(j+1) n] @ e_j)``.
+
+    ``x0_feedback`` (None: zero) reacts to the observed initial state: it matters for a belief about
+    x0 only (for a point x_0 it is a constant, folded into the offsets).
+    """
 
     offsets: np.ndarray     # (N, m)
     feedback: np.ndarray    # (N m, N n), block strictly lower triangular
+    x0_feedback: np.ndarray | None = None   # (N m, n)
 
     def as_dict(self, problem: Problem) -> dict[str, Any]:
         """The policy as the answer gives it, with the saturation map it is certified with (:func:`saturate`):
         ``"clip"`` for a box input set, ``"radial"`` toward ``centre`` for a polytope."""
         radial = isinstance(problem.input_set, Polytope)
         return {"offsets": self.offsets.tolist(), "feedback": self.feedback.tolist(),
+                "x0_feedback": None if self.x0_feedback is None else self.x0_feedback.tolist(),
                 "saturation": "radial" if radial else "clip", "centre": _centre(problem).tolist() if radial else None}
+
+    @classmethod
+    def from_dict(cls, spec: dict[str, Any]) -> Policy:
+        """The policy of an answer's (or a checked request's) ``{"offsets", "feedback", "x0_feedback"}``."""
+        X = spec.get("x0_feedback")
+        return cls(np.asarray(spec["offsets"], float), np.asarray(spec["feedback"], float),
+                   None if X is None else np.asarray(X, float))
 
 
 def open_loop(U: np.ndarray, n: int) -> Policy:
@@ -110,15 +132,17 @@ class Tracking:
     x_ref: np.ndarray       # (N, n)
     gain: np.ndarray        # (N, m, n)
 
-    def innovation_form(self, problem: Problem, x0: np.ndarray) -> Policy:
+    def innovation_form(self, problem: Problem, start: InitialState) -> Policy:
         """The unsaturated law written exactly on innovations (DESIGN 5e): equal to it on every
         trajectory on which no input saturates.  The reference's own drift
-        c_k = x_ref[k+1] - A_k x_ref[k] - B_k u_ref[k] enters the offsets, delta_0 = x0 - x_ref[0]."""
+        c_k = x_ref[k+1] - A_k x_ref[k] - B_k u_ref[k] enters the offsets, delta_0 = x0 - x_ref[0]:
+        for a point x0 a constant, for a belief the x0 feedback X_k = K_k M_{k-1} ... M_0."""
         N = problem.horizon
         drift = np.zeros((N, problem.n))
         for k in range(N - 1):
             drift[k] = self.x_ref[k + 1] - problem.As[k] @ self.x_ref[k] - problem.Bs[k] @ self.u_ref[k]
-        return _feedback_form(problem, list(self.gain), self.u_ref, drift, np.asarray(x0, float) - self.x_ref[0])
+        point = None if isinstance(start, Belief) else np.asarray(start, float)
+        return _feedback_form(problem, list(self.gain), self.u_ref, drift, self.x_ref[0], point)
 
 
 Given = Policy | Tracking
@@ -152,7 +176,9 @@ def given_policy(problem: Problem, spec: dict[str, Any]) -> Given:
     if np.any(feedback[~causal] != 0.0):
         raise InvalidProblem("policy.feedback", "block (k, j) must be zero for j >= k (u_k can only react to "
                              "the innovations e_0..e_{k-1} already observed)")
-    return Policy(offsets, feedback)
+    X = None if spec.get("x0_feedback") is None else array("x0_feedback", (N * m, n),
+                                                          f"{N * m} x {n} (horizon m x n)")
+    return Policy(offsets, feedback, X)
 
 
 def saturate(problem: Problem, V: np.ndarray) -> np.ndarray:
@@ -192,11 +218,37 @@ def input_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return c, np.maximum(half, 1e-12)
 
 
-def draw_normals(problem: Problem, rng: np.random.Generator, samples: int) -> np.ndarray:
-    """Standard normals z of ``samples`` trajectories, shape (S, N, r): e_k = F_k (mean + L z_k)."""
+@dataclass(frozen=True)
+class Draws:
+    """The standard normals of S trajectories: the disturbance's ``Z`` (S, N, r), e_k = F_k (mean + L z_k),
+    and a belief's ``Z0`` (S, r0), x_0 = m + R_0 z_0 (r0 = 0 for a point)."""
+
+    Z: np.ndarray
+    Z0: np.ndarray
+
+    def initial_states(self, start: InitialState) -> np.ndarray:
+        """x_0 of every trajectory: (S, n)."""
+        x0, root = _start(start)
+        return x0 + self.Z0 @ root.T
+
+
+def _start(start: InitialState) -> tuple[np.ndarray, np.ndarray]:
+    """(the point or the belief's mean, the belief's square root R_0; n x 0 for a point)."""
+    if isinstance(start, Belief):
+        return start.mean, start.root
+    x0 = np.asarray(start, float)
+    return x0, np.zeros((x0.size, 0))
+
+
+def draw_normals(problem: Problem, rng: np.random.Generator, samples: int,
+                 start: InitialState | None = None) -> Draws:
+    """The normals of ``samples`` trajectories from ``start`` (a point, or None: no x0 draws; a belief: its z_0
+    after the disturbance's, from the same generator)."""
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
-    return rng.standard_normal((samples, problem.horizon, d.sqrt().shape[1]))
+    Z = rng.standard_normal((samples, problem.horizon, d.sqrt().shape[1]))
+    r0 = start.root.shape[1] if isinstance(start, Belief) else 0
+    return Draws(Z, rng.standard_normal((samples, r0)) if r0 else np.zeros((samples, 0)))
 
 
 def innovations(problem: Problem, Z: np.ndarray) -> np.ndarray:
@@ -210,47 +262,56 @@ def _loop(problem: Problem) -> Loop:
     return cached_precompute(problem)[0].derived("affine.loop", lambda: loop_data(problem, _centre(problem)))
 
 
-def simulate(problem: Problem, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The saturated closed loop on the normals Z (S, N, r) (:func:`draw_normals`), compiled
+def simulate(problem: Problem, start: InitialState, policy: Given, draws: Draws) -> tuple[np.ndarray, np.ndarray]:
+    """The saturated closed loop on ``draws`` (:func:`draw_normals`), compiled
     (:mod:`worker.engine.estimators.closedloop`): per trajectory (tube kept, joint event), the joint
     event also asking every unsaturated input to lie in U (saturation inactive).  A tracking
-    controller runs as flown: its feedback acts on the state reached, saturation included."""
-    return _hits(_loop(problem), x0, policy, Z)
+    controller runs as flown: its feedback acts on the state reached, saturation included.  From a
+    belief each trajectory starts at its own x_0, which must lie in K_0; a point's K_0 membership is
+    the caller's."""
+    return _hits(_loop(problem), start, policy, draws)
 
 
-def _hits(loop: Loop, x0: np.ndarray, policy: Given, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _hits(loop: Loop, start: InitialState, policy: Given, draws: Draws) -> tuple[np.ndarray, np.ndarray]:
+    x0, root = _start(start)
     if isinstance(policy, Tracking):      # u = (u_ref - K x_ref) + K x
         offsets = policy.u_ref - np.einsum("kij,kj->ki", policy.gain, policy.x_ref)
-        return hits(loop, x0, offsets, None, Z, policy.gain)
-    return hits(loop, x0, policy.offsets, policy.feedback, Z)
+        return hits(loop, x0, offsets, None, draws.Z, policy.gain, root=root, Z0=draws.Z0)
+    return hits(loop, x0, policy.offsets, policy.feedback, draws.Z, x0_feedback=policy.x0_feedback, root=root,
+                Z0=draws.Z0)
 
 
-def closed_loop_monte_carlo(problem: Problem, x0: np.ndarray, policy: Given, samples: int,
+def closed_loop_monte_carlo(problem: Problem, start: InitialState, policy: Given, samples: int,
                             seed: int = 0, deadline: float = math.inf) -> MonteCarlo:
-    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check); past ``deadline`` it
-    stops after the current chunk and reports the trajectories drawn."""
-    hits_, done = _count(problem, x0, policy, samples, np.random.default_rng(seed), deadline)
+    """Plain Monte Carlo of the saturated closed loop (the ``mc_samples`` check; a belief draws x0 on every
+    trajectory); past ``deadline`` it stops after the current chunk and reports the trajectories drawn."""
+    hits_, done = _count(problem, start, policy, samples, np.random.default_rng(seed), deadline)
     p = hits_ / max(done, 1)
     return MonteCarlo(p, float(np.sqrt(p * (1.0 - p) / max(done, 1))), done)
 
 
-def _count(problem: Problem, x0: np.ndarray, policy: Given, samples: int, rng: np.random.Generator,
+def _count(problem: Problem, start: InitialState, policy: Given, samples: int, rng: np.random.Generator,
            deadline: float = math.inf) -> tuple[int, int]:
     """(hits, trajectories simulated): ``samples``, or fewer when stopped (past ``deadline`` or the task's
     stop, after at least one chunk; the stopping time never depends on the hits)."""
-    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+    if (not isinstance(start, Belief) and problem.initial_set is not None
+            and not bool(problem.initial_set.contains(start))):
         return 0, samples
     loop = _loop(problem)
-    # chunks of about 1 MB of normals, drawn into one reused buffer (a fresh array per chunk
+    r0 = start.root.shape[1] if isinstance(start, Belief) else 0
+    # chunks of about 1 MB of normals, drawn into reused buffers (a fresh array per chunk
     # costs its page faults: measured 2.3x slower to fill)
-    size = int(min(CHUNK, samples, max(1024, (1 << 17) // (problem.horizon * loop.G.shape[2]))))
-    Z = np.empty((size, problem.horizon, loop.G.shape[2]))
+    size = int(min(CHUNK, samples, max(1024, (1 << 17) // (problem.horizon * loop.G.shape[2] + r0))))
+    Z, Z0 = np.empty((size, problem.horizon, loop.G.shape[2])), np.empty((size, r0))
     total = done = 0
     while done < samples and not (done and stop.past(deadline)):
-        chunk = Z[:min(size, samples - done)]
-        rng.standard_normal(out=chunk)
-        total += int(_hits(loop, x0, policy, chunk)[0].sum())
-        done += chunk.shape[0]
+        k = min(size, samples - done)
+        draws = Draws(Z[:k], Z0[:k])
+        rng.standard_normal(out=draws.Z)
+        if r0:
+            rng.standard_normal(out=draws.Z0)
+        total += int(_hits(loop, start, policy, draws)[0].sum())
+        done += k
     return total, done
 
 
@@ -296,17 +357,22 @@ def lqr_gains(problem: Problem, Qs: list[np.ndarray], R: np.ndarray) -> list[np.
     return gains[::-1]
 
 
-def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_mean: np.ndarray) -> Policy:
-    """The unsaturated policy ``u_k = U_k + K_k (x_k - xbar_k)`` (xbar the mean trajectory under U)
-    written exactly on innovations: deviations obey delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k."""
-    return _feedback_form(problem, gains, U, e_mean, np.zeros(problem.n))
+def innovation_form(problem: Problem, gains: list[np.ndarray], U: np.ndarray, e_mean: np.ndarray,
+                    belief: Belief | None = None) -> Policy:
+    """The unsaturated policy ``u_k = U_k + K_k (x_k - xbar_k)`` (xbar the mean trajectory under U; from a
+    ``belief``, from its mean) written exactly on innovations: deviations obey
+    delta_{k+1} = (A_k + B_k K_k) delta_k + e_k - E e_k, delta_0 = 0 for a point, x_0 - mean for a belief."""
+    if belief is None:
+        return _feedback_form(problem, gains, U, e_mean, np.zeros(problem.n), np.zeros(problem.n))
+    return _feedback_form(problem, gains, U, e_mean, belief.mean, None)
 
 
 def _feedback_form(problem: Problem, gains: list[np.ndarray], u_ref: np.ndarray, drift: np.ndarray,
-                   delta0: np.ndarray) -> Policy:
-    """``u_k = u_ref_k + K_k delta_k`` with delta_{k+1} = M_k delta_k + e_k - drift_k (M_k = A_k + B_k K_k)
-    on innovations: block (k, j) = K_k M_{k-1} ... M_{j+1}, offsets u_ref_k + K_k mu_k with the
-    deterministic part mu_0 = delta0, mu_{k+1} = M_k mu_k - drift_k."""
+                   x_ref0: np.ndarray, x0: np.ndarray | None) -> Policy:
+    """``u_k = u_ref_k + K_k delta_k`` with delta_0 = x_0 - x_ref0, delta_{k+1} = M_k delta_k + e_k - drift_k
+    (M_k = A_k + B_k K_k) on innovations: block (k, j) = K_k M_{k-1} ... M_{j+1}, offsets u_ref_k + K_k mu_k
+    with the deterministic part mu_{k+1} = M_k mu_k - drift_k.  For a point ``x0``, mu_0 = x0 - x_ref0;
+    for None (x_0 random, a belief) mu_0 = -x_ref0 and x_0 is fed back: X_k = K_k M_{k-1} ... M_0."""
     N, n, m = problem.horizon, problem.n, problem.m
     feedback = np.zeros((N * m, N * n))
     for j in range(N - 1):
@@ -315,28 +381,36 @@ def _feedback_form(problem: Problem, gains: list[np.ndarray], u_ref: np.ndarray,
             feedback[k * m:(k + 1) * m, j * n:(j + 1) * n] = gains[k] @ T
             T = (problem.As[k] + problem.Bs[k] @ gains[k]) @ T
     offsets = np.array(u_ref, float)
-    mu = np.asarray(delta0, float)
+    mu = (np.asarray(x0, float) if x0 is not None else 0.0) - np.asarray(x_ref0, float)
+    X = None if x0 is not None else np.zeros((N * m, n))
+    T = np.eye(n)                          # maps x_0 to delta_k
     for k in range(N):
+        M = problem.As[k] + problem.Bs[k] @ gains[k]
         offsets[k] += gains[k] @ mu
-        mu = (problem.As[k] + problem.Bs[k] @ gains[k]) @ mu - drift[k]
-    return Policy(offsets, feedback)
+        mu = M @ mu - drift[k]
+        if X is not None:
+            X[k * m:(k + 1) * m] = gains[k] @ T
+            T = M @ T
+    return Policy(offsets, feedback, X)
 
 
 @dataclass
 class _Search:
-    """The optimizer's common draws (normals Z and their innovations E) and the best policy found on them."""
+    """The optimizer's common draws (normals, their innovations E and initial states X0) and the best policy
+    found on them."""
 
     problem: Problem
-    x0: np.ndarray
-    Z: np.ndarray
+    start: InitialState
+    draws: Draws
     E: np.ndarray
+    X0: np.ndarray
     best: Policy
     hits: int
     evaluations: int = 0
 
-    def score(self, offsets: np.ndarray, feedback: np.ndarray) -> int:
+    def score(self, policy: Policy) -> int:
         self.evaluations += 1
-        return int(hits(_loop(self.problem), self.x0, offsets, feedback, self.Z)[0].sum())
+        return int(_hits(_loop(self.problem), self.start, policy, self.draws)[0].sum())
 
     def consider(self, policy: Policy, hits: int) -> None:
         if hits > self.hits:
@@ -356,10 +430,10 @@ def _pattern(search: _Search, policy: Policy, hits: int, half: np.ndarray, centr
         return trial
 
     def score(flat: np.ndarray) -> float:
-        return search.score(flat.reshape(d.shape), policy.feedback)
+        return search.score(dataclasses.replace(policy, offsets=flat.reshape(d.shape)))
 
     offsets, best, _ = pattern_search(d, score, hits, np.tile(half, (d.shape[0], 1)), within, _HALVINGS, deadline)
-    return Policy(offsets, policy.feedback), int(best)
+    return dataclasses.replace(policy, offsets=offsets), int(best)
 
 
 def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarray, deadline: float,
@@ -369,75 +443,93 @@ def _ascent(search: _Search, policy: Policy, centre: np.ndarray, half: np.ndarra
     log mean_s prod_i sigmoid(margin_si / h_i), with clipping replaced by the soft clip
     lo + h_u softplus((v - lo)/h_u) - h_u softplus((v - hi)/h_u); reverse-mode gradients
     through the loop (compiled: :func:`worker.engine.estimators.closedloop.smoothed`), K kept
-    block strictly lower triangular by a mask.
+    block strictly lower triangular by a mask.  From a belief the initial-state feedback X is a
+    variable too, with the offsets taken at the mean (d' = d + X m: the bounds stay about the inputs
+    there), on the trajectories whose x_0 lies in K_0 (the others fail whatever the policy).
     """
-    problem, E, x0 = search.problem, search.E, search.x0
+    problem = search.problem
     assert isinstance(problem.input_set, Box)
+    belief = isinstance(search.start, Belief)
+    inside = problem.initial_set.contains(search.X0) if belief and problem.initial_set is not None else \
+        np.ones(search.X0.shape[0], bool)
+    if not inside.any():
+        return policy
+    E, X0 = search.E[inside], search.X0[inside]
+    mean = mean_of(search.start)
     loop = _loop(problem)
     N, n, m = problem.horizon, problem.n, problem.m
     S = E.shape[0]
     mask = np.kron(np.tril(np.ones((N, N)), -1), np.ones((m, n))).astype(bool)
     hu = _SOFT_INPUT * half
     sd = np.sqrt(np.einsum("snk,snk->nk", E - E.mean(0), E - E.mean(0)) / S)   # (N, n) innovation scale
+    sd0 = X0.std(axis=0)                                                         # x_0's (zero for a point)
     h_rows = np.ones(loop.lo.shape)
     for k in range(N):
         C = loop.C[k, :loop.q[k]]
-        h_rows[k, :loop.q[k]] = np.maximum(_SOFT_ROWS * np.sqrt((C ** 2) @ (sd[:k + 1] ** 2).sum(0)), 1e-12)
-    nd = N * m
+        spread = (sd[:k + 1] ** 2).sum(0) + sd0 ** 2
+        h_rows[k, :loop.q[k]] = np.maximum(_SOFT_ROWS * np.sqrt((C ** 2) @ spread), 1e-12)
+    nd, nK = N * m, int(mask.sum())
 
-    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         K = np.zeros((N * m, N * n))
-        K[mask] = z[nd:]
-        return z[:nd].reshape(N, m), K
+        K[mask] = z[nd:nd + nK]
+        X = z[nd + nK:].reshape(N * m, n) if belief else np.zeros((N * m, n))
+        return z[:nd].reshape(N, m) - (X @ mean).reshape(N, m), K, X
 
     def neg(z: np.ndarray) -> tuple[float, np.ndarray]:
         if stop.past(deadline):
             raise _Stop
-        d, K = unpack(z)
-        value, gd, gK = smoothed(loop, x0, d, K, E, hu, h_rows)
-        return -value, -np.concatenate([gd.ravel(), gK[mask]])
+        d, K, X = unpack(z)
+        value, gd, gK, gX = smoothed(loop, X0, d, K, X, E, hu, h_rows)
+        grad = [gd.ravel(), gK[mask]]
+        if belief:                   # d = d' - X m: X moves d too
+            grad.append((gX - gd.reshape(-1, 1) * mean).ravel())
+        return -value, -np.concatenate(grad)
 
-    z0 = np.concatenate([policy.offsets.ravel(), policy.feedback[mask]])
+    X_start = policy.x0_feedback if policy.x0_feedback is not None else np.zeros((N * m, n))
+    z0 = np.concatenate([policy.offsets.ravel() + (X_start @ mean if belief else 0.0), policy.feedback[mask]]
+                        + ([X_start.ravel()] if belief else []))
     bounds = ([(c - _OFFSET_RANGE * h, c + _OFFSET_RANGE * h) for c, h in zip(np.tile(centre, N), np.tile(half, N),
                                                                              strict=True)]
-              + [(None, None)] * int(mask.sum()))
+              + [(None, None)] * (z0.size - nd))
     best = z0
     try:
         best = minimize(neg, z0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter}).x
     except _Stop:
         pass
-    d, K = unpack(best)
-    return Policy(d, K)
+    d, K, X = unpack(best)
+    return Policy(d, K, X if belief else None)
 
 
 class _Stop(Exception):
     pass
 
 
-def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_mean: np.ndarray,
+def _optimize(problem: Problem, start: InitialState, U: np.ndarray, draws: Draws, e_mean: np.ndarray,
               deadline: float) -> tuple[_Search, int, bool]:
     """(search state, open-loop hits on the same draws, timed out)."""
     base = open_loop(U, problem.n)
-    search = _Search(problem, x0, Z, innovations(problem, Z), base, 0)
-    ol_hits = search.score(base.offsets, base.feedback)
+    search = _Search(problem, start, draws, innovations(problem, draws.Z), draws.initial_states(start), base, 0)
+    ol_hits = search.score(base)
     search.hits = ol_hits
     centre, half = input_box(problem)
-    Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
+    Qs = state_weights(problem, nominal_trajectory(problem, mean_of(start), U, e_mean))
     R = np.diag(1.0 / half ** 2)
+    belief = start if isinstance(start, Belief) else None
     scored = []
     for rho in _RHOS:
-        pol = innovation_form(problem, lqr_gains(problem, Qs, rho * R), U, e_mean)
-        hits_ = search.score(pol.offsets, pol.feedback)
+        pol = innovation_form(problem, lqr_gains(problem, Qs, rho * R), U, e_mean, belief)
+        hits_ = search.score(pol)
         search.consider(pol, hits_)
         scored.append((hits_, float(rho), pol))
         if stop.past(deadline):
             return search, ol_hits, True
-    hits_, _rho, start = max(scored, key=lambda t: t[0])
+    hits_, _rho, first = max(scored, key=lambda t: t[0])
     if isinstance(problem.input_set, Box):
-        pol = _ascent(search, start, centre, half, deadline, _ASCENT_ITERATIONS)
-        search.consider(pol, search.score(pol.offsets, pol.feedback))
+        pol = _ascent(search, first, centre, half, deadline, _ASCENT_ITERATIONS)
+        search.consider(pol, search.score(pol))
     else:
-        polished, h = _pattern(search, start, hits_, half, centre, deadline)
+        polished, h = _pattern(search, first, hits_, half, centre, deadline)
         search.consider(polished, h)
     return search, ol_hits, stop.past(deadline)
 
@@ -445,9 +537,12 @@ def _optimize(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray, e_
 # --- certificates --------------------------------------------------------------------------------
 
 
-def _stacked_rows(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy,
+def _stacked_rows(pre: Precomputed, problem: Problem, start: InitialState, policy: Policy,
                   d: Gaussian) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(mean, L, lo, hi): tube rows and unsaturated-input rows as ``mean + L z``, z ~ N(0, I)."""
+    """(mean, L, lo, hi): tube rows and unsaturated-input rows as ``mean + L z``, z ~ N(0, I).
+
+    From a belief, z also holds x_0's normals z_0 (x_0 = m + R_0 z_0, the last columns of L): each row
+    sees x_0 through the dynamics and through the policy's X x_0, and the rows of K_0 come first."""
     N, n = problem.horizon, problem.n
     Lw = d.sqrt()
     r = Lw.shape[1]
@@ -463,27 +558,36 @@ def _stacked_rows(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Po
             if k + 1 < N:
                 T = problem.As[k + 1] @ T
     C = np.zeros((pre.rows.lo.size, N * n))
-    start = 0
+    top = 0
     for k, st in enumerate(pre.steps):
         q = st.intervals.C.shape[0]
-        C[start:start + q, k * n:(k + 1) * n] = st.intervals.C
-        start += q
+        C[top:top + q, k * n:(k + 1) * n] = st.intervals.C
+        top += q
     Hbar = np.vstack([pre.mean_U[k] for k in range(N)])
     K = policy.feedback
+    x0, root = _start(start)
+    X = policy.x0_feedback if policy.x0_feedback is not None else np.zeros((N * problem.m, n))
     toX = C @ (Hbar @ K + Gbar)
-    tube_mean = pre.rows.x0_map @ x0 + pre.rows.U_map @ policy.offsets.ravel() + toX @ e_mean
+    inputs = policy.offsets.ravel() + X @ x0           # the inputs' part that the noise does not move
+    tube_mean = pre.rows.x0_map @ x0 + pre.rows.U_map @ inputs + toX @ e_mean
     s = problem.input_set
     Iu = intervals_of(s)
     In = np.kron(np.eye(N), Iu.C)
-    in_mean = In @ (policy.offsets.ravel() + K @ e_mean)
+    in_mean = In @ (inputs + K @ e_mean)
     mean = np.concatenate([tube_mean, in_mean])
-    L = np.vstack([toX @ G_hat, In @ K @ G_hat])
+    L = np.hstack([np.vstack([toX @ G_hat, In @ K @ G_hat]),
+                   np.vstack([(pre.rows.x0_map + pre.rows.U_map @ X) @ root, In @ X @ root])])
     lo = np.concatenate([pre.rows.lo, np.tile(Iu.lo, N)])
     hi = np.concatenate([pre.rows.hi, np.tile(Iu.hi, N)])
+    if isinstance(start, Belief) and problem.initial_set is not None:      # x_0 in K_0
+        iv = intervals_of(problem.initial_set)
+        mean = np.concatenate([iv.C @ x0, mean])
+        L = np.vstack([np.hstack([np.zeros((iv.C.shape[0], N * r)), iv.C @ root]), L])
+        lo, hi = np.concatenate([iv.lo, lo]), np.concatenate([iv.hi, hi])
     return mean, L, lo, hi
 
 
-def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy, options: Options,
+def joint_bound(pre: Precomputed, problem: Problem, start: InitialState, policy: Policy, options: Options,
                 deadline: float) -> tuple[float, float, float, int] | None:
     """Certified P(tube kept and no input saturated): (lower bound, estimate, std error, samples),
     or None when there are too many rows for the prioritized estimator.
@@ -494,7 +598,7 @@ def joint_bound(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Poli
     """
     d = problem.system.disturbance
     assert isinstance(d, Gaussian)
-    mean, L, lo, hi = _stacked_rows(pre, problem, x0, policy, d)
+    mean, L, lo, hi = _stacked_rows(pre, problem, start, policy, d)
     sd = np.linalg.norm(L, axis=1)
     det = sd <= 1e-12 * (1.0 + np.abs(mean))
     if np.any(det & ((mean < lo) | (mean > hi))):
@@ -522,26 +626,26 @@ def _cert_samples(p_hat: float, options: Options, confidence: float) -> int:
     return int(np.clip(np.ceil(need), _MIN_CERT, _MAX_CERT))
 
 
-def _saturated_bound(problem: Problem, x0: np.ndarray, policy: Given, options: Options, confidence: float,
+def _saturated_bound(problem: Problem, start: InitialState, policy: Given, options: Options, confidence: float,
                      p_hat: float, per_sample: float, deadline: float, index: int) -> tuple[float, float, int, bool]:
     """(Clopper-Pearson bound, estimate, trajectories, timed out) on fresh draws."""
     need = _cert_samples(p_hat, options, confidence)
     budget = max(deadline - time.perf_counter(), 0.0) / max(per_sample, 1e-9)
     n = int(min(need, max(_MIN_CERT, budget)))
     rng = np.random.default_rng(np.random.SeedSequence([options.seed, _SAT_STREAM, index]))
-    hits, n = _count(problem, x0, policy, n, rng, deadline)
+    hits, n = _count(problem, start, policy, n, rng, deadline)
     return clopper_pearson_lower(hits, n, confidence), hits / n, n, n < need
 
 
 # --- the method ----------------------------------------------------------------------------------
 
 
-def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, deadline: float,
+def _one(problem: Problem, pre: Precomputed, start: InitialState, options: Options, deadline: float,
          index: int) -> QueryResult:
     t_start = time.perf_counter()
     budget = max(deadline - t_start, 0.0)
     sub = dataclasses.replace(options, time_limit_s=max(_FTBU_SHARE * budget, 1e-3), mc_samples=0)
-    ol = solve_open_loop(problem, x0[None, :], sub)[0][0]
+    ol = solve_open_loop(problem, [start], sub)[0][0]
     if ol.input_sequence is None or np.size(ol.input_sequence) == 0:   # its share of the time ran out first
         ol.message = "no open-loop plan within this initial state's share of the time limit"
         return ol
@@ -556,14 +660,15 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
     assert isinstance(d, Gaussian)
     e_mean = np.array([problem.Fs[k] @ d.mean for k in range(problem.horizon)])
     Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _OPT_STREAM])),
-                     _OPT_SAMPLES)
-    search, ol_hits, timed_out = _optimize(problem, x0, U, Z, e_mean, t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
+                     _OPT_SAMPLES, start)
+    search, ol_hits, timed_out = _optimize(problem, start, U, Z, e_mean,
+                                           t_start + (_FTBU_SHARE + _SEARCH_SHARE) * budget)
     # decide on fresh draws (still the optimizer's side: the certificates draw their own)
     Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM])),
-                     VAL_SAMPLES)
-    hit_ol = simulate(problem, x0, open_loop(U, problem.n), Z)[0]
+                     VAL_SAMPLES, start)
+    hit_ol = simulate(problem, start, open_loop(U, problem.n), Z)[0]
     t0 = time.perf_counter()
-    hit_fb, hit_joint = simulate(problem, x0, search.best, Z)
+    hit_fb, hit_joint = simulate(problem, start, search.best, Z)
     per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
     diff = hit_fb.astype(float) - hit_ol
     p_ol, p_sat, p_joint = float(hit_ol.mean()), float(hit_fb.mean()), float(hit_joint.mean())
@@ -579,9 +684,9 @@ def _one(problem: Problem, pre: Precomputed, x0: np.ndarray, options: Options, d
         ol.solve_s = time.perf_counter() - t_start
         return ol
     policy = search.best
-    cert = _certify(pre, problem, x0, policy, policy, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
-                    per_sample)
-    return QueryResult(x0=x0.tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
+    cert = _certify(pre, problem, start, policy, policy, options, deadline, index, p_sat, pred_sat, pred_joint,
+                    noise, per_sample)
+    return QueryResult(x0=mean_of(start).tolist(), status="time_limit" if (timed_out or cert.timed_out) else "optimal",
                        lower_bound=cert.lower, estimate=cert.estimate, std_error=cert.std_error,
                        bound_source=cert.source, chance_bound=ol.chance_bound, samples=cert.samples,
                        iterations=search.evaluations, policy=policy.as_dict(problem),
@@ -612,7 +717,7 @@ class _Certificate:
     split: str              # a note for the message when both certificates ran
 
 
-def _certify(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy, flown: Given, options: Options,
+def _certify(pre: Precomputed, problem: Problem, start: InitialState, policy: Policy, flown: Given, options: Options,
              deadline: float, index: int, p_sat: float, pred_sat: float, pred_joint: float, noise: float,
              per_sample: float) -> _Certificate:
     """The certificates worth running (decided from the pilot's predictions alone), on fresh samples:
@@ -627,14 +732,14 @@ def _certify(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy,
     timed_out = False
     if use_joint:
         share = 0.5 if use_sat else 1.0
-        jb = joint_bound(pre, problem, x0, policy, half,
+        jb = joint_bound(pre, problem, start, policy, half,
                          time.perf_counter() + share * max(deadline - time.perf_counter(), 0.0))
         if jb is not None:
             candidates.append((jb[0], jb[1], jb[2], jb[3], "joint"))
         elif not use_sat:          # too many rows: fall back on simulation at full confidence
             use_sat, conf = True, options.confidence
     if use_sat:
-        lb, est, n, timed_out = _saturated_bound(problem, x0, flown, options, conf, p_sat, per_sample, deadline,
+        lb, est, n, timed_out = _saturated_bound(problem, start, flown, options, conf, p_sat, per_sample, deadline,
                                                  index)
         candidates.append((lb, est, float(np.sqrt(est * (1.0 - est) / n)), n, "saturated_mc"))
     lower, est_v, se, samples, source = max(candidates, key=lambda c: c[0])
@@ -642,26 +747,28 @@ def _certify(pre: Precomputed, problem: Problem, x0: np.ndarray, policy: Policy,
     return _Certificate(lower, est_v, se, samples, source, timed_out, split)
 
 
-def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, options: Options, deadline: float,
+def _given(problem: Problem, pre: Precomputed, start: InitialState, given: Given, options: Options, deadline: float,
            index: int) -> QueryResult:
     """Certify a given policy: a pilot on its own stream decides which certificates run, then
     :func:`_certify` on fresh samples.  The answer's policy is the innovation form (for a tracking
     controller: of its unsaturated law, the loops agree wherever no input saturates)."""
     t_start = time.perf_counter()
-    policy = given.innovation_form(problem, x0) if isinstance(given, Tracking) else given
-    if problem.initial_set is not None and not bool(problem.initial_set.contains(x0)):
+    policy = given.innovation_form(problem, start) if isinstance(given, Tracking) else given
+    x0 = mean_of(start)
+    if (not isinstance(start, Belief) and problem.initial_set is not None
+            and not bool(problem.initial_set.contains(x0))):
         return QueryResult(x0=x0.tolist(), status="infeasible", lower_bound=0.0, estimate=0.0, std_error=0.0,
                            bound_source="joint", samples=0, policy=policy.as_dict(problem),
                            message="x0 lies outside the safe set: the probability is 0 for every policy")
     Z = draw_normals(problem, np.random.default_rng(np.random.SeedSequence([options.seed, _VAL_STREAM, index])),
-                     VAL_SAMPLES)
+                     VAL_SAMPLES, start)
     t0 = time.perf_counter()
-    hit, free = simulate(problem, x0, given, Z)
+    hit, free = simulate(problem, start, given, Z)
     per_sample = (time.perf_counter() - t0) / VAL_SAMPLES
     p_sat, p_joint = float(hit.mean()), float(free.mean())
     noise = 3.0 * max(float((hit.astype(float) - free).std()), 1.0 / VAL_SAMPLES) / np.sqrt(VAL_SAMPLES)
     pred_sat, pred_joint = _predicted(options, p_sat, p_joint, per_sample, deadline)
-    cert = _certify(pre, problem, x0, policy, given, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
+    cert = _certify(pre, problem, start, policy, given, options, deadline, index, p_sat, pred_sat, pred_joint, noise,
                     per_sample)
     form = "tracking controller (state feedback, saturated as flown)" if isinstance(given, Tracking) else \
         "innovation-form policy"
@@ -673,11 +780,11 @@ def _given(problem: Problem, pre: Precomputed, x0: np.ndarray, given: Given, opt
                        solve_s=time.perf_counter() - t_start)
 
 
-def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
+def solve_affine(problem: Problem, x0s: list[InitialState], options: Options,
                  progress: Callable[[float], None] | None = None,
                  policy: Given | None = None) -> tuple[list[QueryResult], bool, float]:
     """Affine disturbance-feedback policies and their certified bounds for a batch of initial states
-    (``policy``: certify that one instead of optimizing)."""
+    (points or Gaussian beliefs; ``policy``: certify that one instead of optimizing)."""
     _centre(problem)
     start = time.perf_counter()
     pre, hit = cached_precompute(problem)
@@ -693,7 +800,7 @@ def solve_affine(problem: Problem, x0s: np.ndarray, options: Options,
         for x0, res in zip(x0s, results, strict=True):
             pol = res.policy
             assert pol is not None
-            flown = policy or Policy(np.array(pol["offsets"]), np.array(pol["feedback"]))
+            flown = policy or Policy.from_dict(pol)
             mc = closed_loop_monte_carlo(problem, x0, flown, options.mc_samples, seed=options.seed + 7,
                                          deadline=start + options.time_limit_s)
             res.mc_estimate, res.mc_std_error = mc.probability, mc.std_error
