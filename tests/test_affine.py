@@ -12,11 +12,13 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from worker import Box, Gaussian, Laplace, Options, Polytope, Problem, System, solve
+from worker.engine.model.belief import Belief
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, X2, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, joint_bound
 from worker.engine.support.precompute import cached_precompute
-from worker.testing.exact import LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
+from worker.testing.exact import LOOP_BELIEF, LOOP_X0, allowed, closed_loop_1d, closed_loop_problem
+from worker.testing.exact import affine_coverage as exact_affine_coverage
 
 pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
@@ -50,8 +52,9 @@ def _inside(s, x: np.ndarray) -> np.ndarray:
 
 
 def _closed_loop_mc(problem: Problem, x0: np.ndarray, offsets: np.ndarray, K: np.ndarray, runs: int,
-                    seed: int) -> tuple[float, float]:
-    """Plain simulation of u_k = sat(d_k + sum_j K_kj e_j), e_j = x_{j+1} - A x_j - B u_j."""
+                    seed: int, cov: np.ndarray | None = None, X: np.ndarray | None = None) -> tuple[float, float]:
+    """Plain simulation of u_k = sat(d_k + X_k x_0 + sum_j K_kj e_j), e_j = x_{j+1} - A x_j - B u_j; with ``cov``
+    from x_0 ~ N(x0, cov) (its own Cholesky factor), which must lie in the initial set."""
     rng = np.random.default_rng(seed)
     d = problem.system.disturbance
     vals, vecs = np.linalg.eigh(d.cov)
@@ -59,9 +62,15 @@ def _closed_loop_mc(problem: Problem, x0: np.ndarray, offsets: np.ndarray, K: np
     N, n, m = problem.horizon, problem.n, problem.m
     x = np.tile(x0, (runs, 1))
     ok = np.ones(runs, bool)
+    if cov is not None:
+        x = x + rng.standard_normal((runs, n)) @ np.linalg.cholesky(cov).T
+        ok = _inside(problem.initial_set, x)
+    start = x.copy()
     innovations = np.zeros((runs, N * n))
     for k in range(N):
         v = offsets[k] + innovations @ K[k * m:(k + 1) * m].T
+        if X is not None:
+            v = v + start @ X[k * m:(k + 1) * m].T
         u = _saturate(problem.input_set, v)
         assert np.all(_inside(problem.input_set, u))
         w = d.mean + rng.standard_normal((runs, d.dim)) @ root.T
@@ -167,6 +176,53 @@ def test_exact_1d_quadrature_matches_simulation() -> None:
     assert closed_loop_1d(offsets, K, False) == pytest.approx(p, abs=4 * se)
 
 
+def test_exact_1d_quadrature_from_a_belief_matches_simulation() -> None:
+    """The belief version of the quadrature (x0 ~ N(0.3, 0.2^2) integrated too, its feedback X in the loop)
+    converges and agrees with this file's Monte Carlo, x0 drawn."""
+    offsets, K = np.array([[-0.2], [0.1], [0.0]]), np.zeros((3, 3))
+    K[1, 0], K[2, 0], K[2, 1] = -0.7, -0.5, -0.9
+    X = np.array([[-0.6], [-0.3], [-0.2]])
+    exact = closed_loop_1d(offsets, K, x0=LOOP_BELIEF, x0_feedback=X)
+    assert exact == pytest.approx(closed_loop_1d(offsets, K, x0=LOOP_BELIEF, x0_feedback=X, nodes=240, x0_nodes=32),
+                                  abs=1e-5)
+    p, se = _closed_loop_mc(closed_loop_problem(), LOOP_BELIEF.mean, offsets, K, 400_000, 12,
+                            cov=np.diag(LOOP_BELIEF.std ** 2), X=X)
+    assert exact == pytest.approx(p, abs=4 * se)
+    assert abs(exact - closed_loop_1d(offsets, K, x0=LOOP_BELIEF)) > 0.01     # X matters
+
+
+def test_coverage_of_the_optimized_policy_from_a_belief() -> None:
+    """From x0 ~ N(0.3, 0.2^2), 30 seeds at confidence 0.9: the optimized policy's bound (its x0 feedback
+    included) above the exact probability of that policy within the binomial limit, nearly all within 0.01,
+    and above the open-loop bound from the same belief."""
+    c = exact_affine_coverage(0.5, 0.9, 30, LOOP_BELIEF, tolerance=0.004)
+    assert c.passed and c.close >= 0.9 * c.seeds, (c.violations, c.close)
+    belief = Belief(LOOP_BELIEF.mean, np.diag(LOOP_BELIEF.std ** 2))
+    res = solve(closed_loop_problem(), belief, "affine", Options(confidence=0.9, tolerance=0.01)).results[0]
+    ftbu = solve(closed_loop_problem(), belief, "ftbu", Options(confidence=0.9, tolerance=0.01)).results[0]
+    assert res.lower_bound > ftbu.lower_bound + 0.02 and np.any(res.policy["x0_feedback"])
+
+
+def test_optimized_from_a_belief_against_monte_carlo() -> None:
+    """The double integrator from x0 ~ N(X1, diag(0.1, 0.05)^2) and from a wide N(0, 0.2^2 I): the bound below a
+    Monte Carlo of the returned policy written here (x0 drawn, its feedback on x0 applied) and within 0.01 of
+    it, above the open-loop bound from the belief; from the wide belief the feedback on x0 is worth much (the
+    same policy with X x0 replaced by X mean, on the same draws, does far worse)."""
+    problem = double_integrator()
+    for mean, cov in ((np.asarray(X1, float), np.diag([0.01, 0.0025])), (np.zeros(2), 0.04 * np.eye(2))):
+        belief = Belief(mean, cov)
+        res = solve(problem, belief, "affine", Options(time_limit_s=60.0)).results[0]
+        offsets, K = _policy(res)
+        X = np.asarray(res.policy["x0_feedback"], float)
+        p, se = _closed_loop_mc(problem, mean, offsets, K, 400_000, 31, cov=cov, X=X)
+        assert p - 0.01 <= res.lower_bound <= p + 4 * se, (res.lower_bound, p)
+        ftbu = solve(problem, belief, "ftbu", Options(time_limit_s=60.0)).results[0]
+        assert res.lower_bound >= ftbu.lower_bound + 0.02, (res.lower_bound, ftbu.lower_bound)
+    folded = offsets + (X @ mean).reshape(offsets.shape)                  # X at the mean, not on x0
+    blind, _ = _closed_loop_mc(problem, mean, folded, K, 400_000, 31, cov=cov)
+    assert blind < p - 0.05, (blind, p)          # measured: 0.75 against 0.90
+
+
 def test_coverage_of_the_certificates_on_an_exact_1d_case() -> None:
     """Over seeds, the certified bounds at confidence 0.9 exceed the exact value of their own policy
     at most about 10% of the time (with no margin they would about half the time); feedback helps.
@@ -270,6 +326,49 @@ def test_api_end_to_end(tmp_path) -> None:
         with pytest.raises(InvalidRequestError) as err:
             client.underapprox(given)
         assert err.value.detail[0]["field"] == "input_sequence"
+
+
+def test_api_from_a_belief(tmp_path) -> None:
+    """Over HTTP (a real server): method affine with a belief x0 answers 200 with a bound below its Monte Carlo
+    check (x0 drawn) and above the open-loop bound from the belief; the returned policy (its x0 feedback
+    included) is what PolicyRunner flies and certifies again when sent back; a bad covariance is a 422."""
+    import httpx
+
+    from service.client import Client, InvalidRequestError, PolicyRunner
+    from service.testing.servers import LiveServer, di_request
+
+    belief = {"mean": [0.0, 0.0], "cov": [[0.04, 0.0], [0.0, 0.04]]}
+    body = {**di_request("affine", mc_samples=100_000), "x0": belief}
+    with LiveServer(tmp_path, workers=1) as server, Client(server.url, timeout=120) as client:
+        raw = httpx.post(server.url + "/v1/underapprox", json=body, timeout=120)
+        assert raw.status_code == 200, raw.text
+        res = client.underapprox(body).results[0]
+        assert res.x0 == belief["mean"] and res.x0_cov == belief["cov"] and res.status == "optimal"
+        assert res.lower_bound <= res.mc_estimate + 4 * res.mc_std_error
+        ftbu = client.underapprox({**body, "method": "ftbu", "options": {}}).results[0]
+        assert res.lower_bound >= ftbu.lower_bound + 0.1, (res.lower_bound, ftbu.lower_bound)   # 0.90 vs 0.62
+        offsets, K = np.array(res.policy.offsets), np.array(res.policy.feedback)
+        X = np.array(res.policy.x0_feedback)
+        assert X.shape == (10, 2) and np.any(X)
+        # the client's runner applies u_k = clip(d_k + X_k x_0 + sum_j K_kj e_j) on the observed states
+        problem = double_integrator()
+        rng = np.random.default_rng(6)
+        for _ in range(50):
+            runner = PolicyRunner.from_request(res.policy, body)
+            x0 = rng.multivariate_normal(belief["mean"], belief["cov"])
+            x, e = x0.copy(), np.zeros(20)
+            for k in range(10):
+                u = np.array(runner.input(x))
+                assert np.allclose(u, np.clip(offsets[k] + X[k] @ x0 + K[k] @ e, -1.0, 1.0), atol=1e-15)
+                w = rng.normal(0.0, 0.1, 2)
+                x = problem.As[k] @ x + problem.Bs[k] @ u + w
+                e[2 * k:2 * k + 2] = w
+        again = client.certify_policy({**body, "options": {"seed": 4}}, res.policy).results[0]
+        assert again.status == "checked" and abs(again.lower_bound - res.lower_bound) < 0.01
+        bad = {**body, "x0": {"mean": [0.0, 0.0], "cov": [[0.04, 0.0], [0.0, -0.04]]}}
+        with pytest.raises(InvalidRequestError) as err:
+            client.underapprox(bad)
+        assert err.value.detail[0]["field"] == "x0.cov"
 
 
 def test_time_limit_returns_a_certified_policy() -> None:

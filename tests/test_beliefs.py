@@ -125,8 +125,8 @@ def test_belief_errors_name_the_field() -> None:
     with pytest.raises(InvalidProblem) as err:
         solve(problem, [{"mean": start.mean, "cov": np.eye(3)}, start.mean])
     assert err.value.loc == "x0" and "mix" in err.value.msg
-    with pytest.raises(InvalidProblem) as err:
-        solve(problem, {"mean": start.mean, "cov": np.eye(3)}, "affine")
+    with pytest.raises(InvalidProblem, match="ftbu, chance and affine") as err:
+        solve(problem, {"mean": start.mean, "cov": np.eye(3)}, "dp")
     assert err.value.loc == "x0"
 
 

@@ -100,3 +100,14 @@ def test_a_method_declares_only_real_options_and_a_time_estimate() -> None:
         assert 0.0 < m.cost(p, Options(), 1) <= Options().time_limit_s       # the lanes' time model
         assert all(nd.bytes >= 0 for nd in m.memory(p, Options(), 2))
         assert sum(nd.bytes for nd in m.result_size(p, Options(), 2)) > 0
+
+
+def test_affine_sizes_count_a_belief() -> None:
+    """A belief x0 adds to the affine estimates: its covariance and the policy's x0 feedback (N m x n numbers)
+    in the response, x0's draws and rows in working memory."""
+    from worker.engine.support.sizes import JSON_NUMBER_BYTES
+    p = double_integrator()
+    m = REGISTRY["affine"]
+    point, belief = (sum(nd.bytes for nd in m.result_size(p, Options(), 3, b)) for b in (False, True))
+    assert belief - point >= 3 * JSON_NUMBER_BYTES * (p.horizon * p.m * p.n + p.n * p.n)
+    assert sum(nd.bytes for nd in m.memory(p, Options(), 3, True)) > sum(nd.bytes for nd in m.memory(p, Options(), 3))

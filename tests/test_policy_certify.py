@@ -16,14 +16,13 @@ import time
 
 import numpy as np
 import pytest
-from numpy.polynomial.legendre import leggauss
-from scipy.stats import norm
 
 from worker import Box, Gaussian, Options, Problem, System, solve
+from worker.engine.model.belief import Belief
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
-from worker.testing.exact import allowed
+from worker.testing.exact import GaussianStart, allowed, tracking_1d
 
 pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
@@ -35,8 +34,9 @@ def _inside(s, x: np.ndarray) -> np.ndarray:
 
 
 def tracking_mc(problem: Problem, x0: np.ndarray, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray,
-                runs: int, seed: int, chunk: int = 250_000) -> tuple[float, float]:
-    """The saturated loop u_k = clip(u_ref_k + K_k (x_k - x_ref_k)) simulated from the system as given."""
+                runs: int, seed: int, chunk: int = 250_000, cov: np.ndarray | None = None) -> tuple[float, float]:
+    """The saturated loop u_k = clip(u_ref_k + K_k (x_k - x_ref_k)) simulated from the system as given; with
+    ``cov``, from x_0 ~ N(x0, cov) (its own Cholesky factor), which must lie in the initial set."""
     rng = np.random.default_rng(seed)
     d = problem.system.disturbance
     vals, vecs = np.linalg.eigh(d.cov)
@@ -48,6 +48,9 @@ def tracking_mc(problem: Problem, x0: np.ndarray, u_ref: np.ndarray, x_ref: np.n
         size = min(chunk, runs - start)
         x = np.tile(x0, (size, 1))
         ok = np.ones(size, bool)
+        if cov is not None:
+            x = x + rng.standard_normal((size, len(x0))) @ np.linalg.cholesky(cov).T
+            ok = _inside(problem.initial_set, x)
         for k in range(problem.horizon):
             u = np.clip(u_ref[k] + (x - x_ref[k]) @ gain[k].T, lo, hi)
             x = x @ A.T + u @ B.T + d.mean + rng.standard_normal((size, d.dim)) @ root.T
@@ -178,52 +181,29 @@ def test_given_policy_is_checked() -> None:
 A1, B1, SIGMA1, SAFE1, TARGET1, UMAX1 = 1.0, 1.0, 0.25, 1.0, 0.5, 0.3
 
 
-def _one_d(horizon: int) -> Problem:
+BELIEF1 = GaussianStart(np.array([0.6]), np.array([0.15]))     # 0.3% of it beyond the safe edge at 1
+
+
+def _one_d(horizon: int, u_max: float = UMAX1) -> Problem:
     system = System([[A1]], [[B1]], Gaussian(np.zeros(1), np.array([[SIGMA1 ** 2]])))
-    return Problem.reach_avoid(system, horizon, Box([-UMAX1], [UMAX1]), Box([-SAFE1], [SAFE1]),
+    return Problem.reach_avoid(system, horizon, Box([-u_max], [u_max]), Box([-SAFE1], [SAFE1]),
                                Box([-TARGET1], [TARGET1]))
 
 
-def _panels(lo: float, hi: float, cuts: list[float], nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Legendre nodes and weights on [lo, hi] split at ``cuts`` and into panels of width <= SIGMA1."""
-    edges = sorted({lo, hi, *(c for c in cuts if lo < c < hi)})
-    t, w = leggauss(nodes)
-    xs, ws = [], []
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
-        pieces = int(np.ceil((b - a) / SIGMA1))
-        for i in range(pieces):
-            p, q = a + (b - a) * i / pieces, a + (b - a) * (i + 1) / pieces
-            xs.append(0.5 * (q - p) * t + 0.5 * (p + q))
-            ws.append(0.5 * (q - p) * w)
-    return np.concatenate(xs), np.concatenate(ws)
+def exact_tracking_1d(x0: float | GaussianStart, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray,
+                      nodes: int = 24, u_max: float = UMAX1) -> float:
+    """P(|x_k| <= SAFE1 for k < N, |x_N| <= TARGET1) for x_{k+1} = A1 x_k + B1 clip(u_k + g_k (x_k - r_k)) + w_k
+    (:func:`worker.testing.exact.tracking_1d`: the density propagated on panels split where the input saturates),
+    from a point or, for a :class:`GaussianStart`, from its density on the safe interval."""
+    return tracking_1d(A1, B1, SIGMA1, u_max, SAFE1, TARGET1, u_ref, x_ref, gain, x0, nodes)
 
 
-def exact_tracking_1d(x0: float, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray, nodes: int = 24) -> float:
-    """P(|x_k| <= SAFE1 for k < N, |x_N| <= TARGET1) for x_{k+1} = A1 x_k + B1 clip(u_k + g_k (x_k - r_k)) + w_k:
-    the sub-density of x_k on the safe interval, propagated on panels split where the input saturates
-    (the integrand is analytic on each panel), and the normal cdf for the last step."""
-    def mean_next(x: np.ndarray, k: int) -> np.ndarray:
-        return A1 * x + B1 * np.clip(u_ref[k] + gain[k] * (x - x_ref[k]), -UMAX1, UMAX1)
-
-    N = len(u_ref)
-    prev_x, prev_f, prev_w = np.array([x0]), np.array([1.0]), np.array([1.0])     # a point mass at x0
-    for k in range(1, N):
-        kinks = [x_ref[k] + (s - u_ref[k]) / gain[k] for s in (-UMAX1, UMAX1)] if gain[k] != 0 else []
-        y, wy = _panels(-SAFE1, SAFE1, kinks, nodes)
-        m = mean_next(prev_x, k - 1)
-        f = (norm.pdf((y[:, None] - m[None, :]) / SIGMA1) / SIGMA1) @ (prev_w * prev_f)
-        prev_x, prev_f, prev_w = y, f, wy
-    m = mean_next(prev_x, N - 1)
-    last = norm.cdf((TARGET1 - m) / SIGMA1) - norm.cdf((-TARGET1 - m) / SIGMA1)
-    return float((prev_w * prev_f) @ last)
-
-
-def _case_1d(gentle: bool) -> tuple[Problem, float, Tracking]:
+def _case_1d(gentle: bool, u_max: float = UMAX1) -> tuple[Problem, float, Tracking]:
     N = 5
     u = np.array([-0.2, -0.15, -0.1, 0.0, 0.0])
     xr = np.array([0.6, 0.4, 0.25, 0.15, 0.15])
     g = np.full(N, -0.2 if gentle else -0.9)
-    return _one_d(N), 0.6, Tracking(u[:, None], xr[:, None], g[:, None, None])
+    return _one_d(N, u_max), 0.6, Tracking(u[:, None], xr[:, None], g[:, None, None])
 
 
 def test_exact_1d_tracking_truth() -> None:
@@ -255,6 +235,93 @@ def test_coverage_of_the_policy_certificate_on_an_exact_1d_case() -> None:
         assert violations <= allowed(seeds, confidence), (gentle, violations)
         assert estimates_above >= 3, gentle           # the margin, not a biased estimate, keeps them below
         assert "joint" in sources if gentle else sources == {"saturated_mc"}, sources
+
+
+# --------------------------------------------------------------------------- from a Gaussian belief about x0
+
+
+def test_exact_1d_tracking_truth_from_a_belief() -> None:
+    """The quadrature started from the belief's density converges and agrees with simulation (x0 drawn),
+    saturating and linear (u_max = inf: a Gaussian event)."""
+    for u_max in (UMAX1, np.inf):
+        problem, _, tr = _case_1d(gentle=False, u_max=u_max)
+        args = (BELIEF1, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
+        exact = exact_tracking_1d(*args, u_max=u_max)
+        assert exact == pytest.approx(exact_tracking_1d(*args, nodes=48, u_max=u_max), abs=1e-10)
+        p, se = tracking_mc(problem, BELIEF1.mean, tr.u_ref, tr.x_ref, tr.gain, 400_000, 4,
+                            cov=np.diag(BELIEF1.std ** 2))
+        assert exact == pytest.approx(p, abs=4 * se)
+        assert exact < exact_tracking_1d(0.6, *args[1:], u_max=u_max)   # the spread of x0 costs
+
+
+def test_coverage_of_the_belief_policy_certificate_on_an_exact_1d_case() -> None:
+    """From x0 ~ N(0.6, 0.15^2), over 40 seeds at confidence 0.9: bounds above the exact probability (over x0 and
+    the disturbance, x0 in K_0 included) within the binomial limit, for the saturating gain (saturated Monte
+    Carlo, x0 drawn per trajectory) and the linear loop with no input bound (the joint event with x0's rows);
+    nearly all within 0.01 of the truth."""
+    confidence, seeds = 0.9, 40
+    belief = Belief(BELIEF1.mean, np.diag(BELIEF1.std ** 2))
+    for u_max, source in ((UMAX1, "saturated_mc"), (np.inf, "joint")):
+        problem, _, tr = _case_1d(gentle=False, u_max=u_max)
+        truth = exact_tracking_1d(BELIEF1, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0], u_max=u_max)
+        violations = estimates_above = close = 0
+        sources = set()
+        for seed in range(seeds):
+            res = solve(problem, belief, "affine", Options(confidence=confidence, seed=seed, tolerance=0.004),
+                        policy=tr).results[0]
+            violations += res.lower_bound > truth
+            estimates_above += res.estimate > truth
+            close += abs(res.lower_bound - truth) <= 0.01
+            sources.add(res.bound_source)
+        assert violations <= allowed(seeds, confidence), (u_max, violations)
+        assert estimates_above >= 4, u_max            # the margin, not a biased estimate, keeps them below
+        assert close >= 0.9 * seeds and source in sources, (close, sources)
+
+
+def test_tiny_belief_agrees_with_the_point() -> None:
+    """A belief with covariance 1e-14 I answers as the point does, within the certificates' margins: the LQR
+    tracking loop (saturated Monte Carlo) and, with no input bound, its joint event; its innovation form
+    feeds x0 back exactly where the point's folds it into the offsets."""
+    base = double_integrator()
+    tr = lqr_tracking(base, X1, 10.0)
+    free = Problem(base.system, base.horizon, Box([-np.inf], [np.inf]), base.tube, base.initial_set)
+    tiny = Belief(np.asarray(X1, float), 1e-14 * np.eye(2))
+    for problem, source in ((base, "saturated_mc"), (free, "joint")):
+        point = solve(problem, X1, "affine", Options(seed=2), policy=tr).results[0]
+        blur = solve(problem, tiny, "affine", Options(seed=2), policy=tr).results[0]
+        assert point.bound_source == blur.bound_source == source
+        assert blur.x0 == point.x0 and blur.x0_cov is not None and point.policy.get("x0_feedback") is None
+        assert abs(blur.lower_bound - point.lower_bound) <= 0.01
+        assert abs(blur.estimate - point.estimate) <= 4 * np.hypot(blur.std_error, point.std_error) + 1e-4
+        X = np.array(blur.policy["x0_feedback"])
+        folded = np.array(blur.policy["offsets"]) + (X @ np.asarray(X1, float)).reshape(-1, 1)
+        assert np.allclose(folded, point.policy["offsets"], atol=1e-12)
+
+
+def test_belief_tracking_bound_against_an_independent_monte_carlo() -> None:
+    """An LQR tracking gain around FTBU's plan on the double integrator from x0 ~ N(X1, diag(0.1, 0.05)^2):
+    the bound against 10^6 runs of the saturated state-feedback loop written here (x0 drawn with its own
+    Cholesky factor, x0 in S counted), the service's own Monte Carlo check (x0 drawn) against the same; with
+    no input bound the joint certificate (x0's rows and columns) against the same kind of simulation."""
+    base = double_integrator()
+    cov = np.diag([0.01, 0.0025])
+    belief = Belief(np.asarray(X1, float), cov)
+    tr = lqr_tracking(base, X1, 10.0)
+    free = Problem(base.system, base.horizon, Box([-np.inf], [np.inf]), base.tube, base.initial_set)
+    for problem, source in ((base, "saturated_mc"), (free, "joint")):
+        solve(problem, belief, "affine", Options(), policy=tr)                  # compiled kernels loaded
+        t0 = time.perf_counter()
+        res = solve(problem, belief, "affine", Options(), policy=tr).results[0]
+        elapsed = time.perf_counter() - t0
+        p, se = tracking_mc(problem, np.asarray(X1, float), tr.u_ref, tr.x_ref, tr.gain, 1_000_000, 23, cov=cov)
+        point = tracking_mc(problem, np.asarray(X1, float), tr.u_ref, tr.x_ref, tr.gain, 200_000, 24)[0]
+        assert res.status == "checked" and res.bound_source == source
+        assert p - 0.01 <= res.lower_bound <= p + 4 * se, (source, res.lower_bound, p, se)
+        assert p < point - 0.01                       # the belief matters here: it is not the point's answer
+        assert elapsed < 2.0, elapsed                 # about 0.2 s idle; generous for a shared machine
+    checked = solve(base, belief, "affine", Options(seed=5, mc_samples=200_000), policy=tr).results[0]
+    p, se = tracking_mc(base, np.asarray(X1, float), tr.u_ref, tr.x_ref, tr.gain, 400_000, 25, cov=cov)
+    assert checked.mc_estimate == pytest.approx(p, abs=4 * np.hypot(se, checked.mc_std_error))
 
 
 # --------------------------------------------------------------------------- the API, live

@@ -150,9 +150,15 @@ CASES: list[tuple[str, Callable[[dict], Any], str, str]] = [
      "x0", "not a mix"),
     ("belief with dp", lambda b: b.update(method="dp", x0={"mean": [0.1, 0.9], "cov": [[0.01, 0.0], [0.0, 0.01]]}),
      "x0", "point initial states"),
-    ("belief with affine", lambda b: b.update(method="affine", x0={"mean": [0.1, 0.9],
-                                                                   "cov": [[0.01, 0.0], [0.0, 0.01]]}),
-     "x0", "point initial states"),
+    ("belief cov with affine", lambda b: b.update(method="affine", x0={"mean": [0.1, 0.9],
+                                                                       "cov": [[0.01, 0.0], [0.0, -0.01]]}),
+     "x0.cov", "positive semidefinite"),
+    ("policy x0_feedback rows", lambda b: b.update(method="affine", policy={
+        "offsets": [[0.0]] * 10, "feedback": [[0.0] * 20] * 10, "x0_feedback": [[0.0, 0.0]] * 9}),
+     "policy.x0_feedback", "10 rows"),
+    ("policy x0_feedback entries", lambda b: b.update(method="affine", policy={
+        "offsets": [[0.0]] * 10, "feedback": [[0.0] * 20] * 10, "x0_feedback": [[0.0]] * 10}),
+     "policy.x0_feedback[0]", "2 entries"),
     ("candidate rows", _set("input_sequences", [[[0.0]] * 10, [[0.0]] * 9]), "input_sequences[1]", "10 rows"),
     ("candidate inputs", _set("input_sequences", [[[0.0]] * 9 + [[0.0, 1.0]]]), "input_sequences[0][9]", "1 inputs"),
     ("candidate outside U", _set("input_sequences", [[[0.0]] * 10, [[0.0]] * 9 + [[2.0]]]), "input_sequences[1]",

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -29,7 +30,7 @@ from worker import Box, Gaussian, Laplace, Polytope, Problem, StudentT, System, 
 from worker.engine.methods import DEFAULT
 
 __all__ = ["Noise", "gaussian", "laplace", "uniform", "student_t", "tube_probability", "belief_probability",
-           "Decoupled"]
+           "tracking_1d", "Decoupled"]
 
 
 @dataclass(frozen=True)
@@ -382,56 +383,118 @@ def closed_loop_problem(u_max: float = 0.5) -> Problem:
 
 
 def closed_loop_1d(offsets: np.ndarray, K: np.ndarray, joint: bool = False, u_max: float = 0.5,
-                   x0: float = LOOP_X0, nodes: int = 160) -> float:
-    """The exact probability of the saturated policy ``u_k = clip(d_k + sum_j K_kj e_j)`` on
+                   x0: float | GaussianStart = LOOP_X0, nodes: int = 160, x0_feedback: np.ndarray | None = None,
+                   x0_nodes: int = 16) -> float:
+    """The exact probability of the saturated policy ``u_k = clip(d_k + X_k x_0 + sum_j K_kj e_j)`` on
     :func:`closed_loop_problem` from ``x0``: Gauss-Legendre over (x_1, x_2) with the policy in the loop
     (e_0, e_1 are functions of x_1, x_2) and the normal cdf for x_3.  ``joint`` also asks the
-    unsaturated inputs to lie in [-u_max, u_max] (the joint event of the affine certificate)."""
+    unsaturated inputs to lie in [-u_max, u_max] (the joint event of the affine certificate).
+
+    From a belief x_0 ~ N(mean, std^2) (a :class:`GaussianStart`), x_0 in [-1, 1] included: that
+    value integrated against the density of x_0 on panels of at most its std split where u_0 saturates
+    (``x0_nodes`` Gauss-Legendre nodes each); ``x0_feedback`` (3 x 1) is X."""
+    X = np.zeros(3) if x0_feedback is None else np.asarray(x0_feedback, float).reshape(3)
+    if not isinstance(x0, GaussianStart):
+        return float(_closed_loop_values(offsets, K, X, joint, u_max, np.array([float(x0)]), nodes)[0])
+    m, sd = float(x0.mean[0]), float(x0.std[0])
+    cuts = np.array([(c - offsets[0, 0]) / X[0] for c in (-u_max, u_max)]) if X[0] != 0 else np.zeros(0)
+    pan = _panels(-LOOP_SAFE, LOOP_SAFE, cuts, sd, x0_nodes)
+    xs, ws = pan.nodes.ravel(), pan.weights.ravel()
+    values = np.concatenate([_closed_loop_values(offsets, K, X, joint, u_max, xs[i:i + 8], nodes)
+                             for i in range(0, xs.size, 8)])
+    return float((ws * stats.norm.pdf(xs, m, sd)) @ values)
+
+
+def _closed_loop_values(offsets: np.ndarray, K: np.ndarray, X: np.ndarray, joint: bool, u_max: float,
+                        x0: np.ndarray, nodes: int) -> np.ndarray:
+    """:func:`closed_loop_1d` from each point of ``x0`` (P,): Gauss-Legendre over (x_1, x_2), arrays (P, Q, Q)."""
     from numpy.polynomial.legendre import leggauss
     norm = stats.norm
     t, wts = leggauss(nodes)
     x1, w1 = LOOP_SAFE * t, LOOP_SAFE * wts
-    d0 = offsets[0, 0]
+    a = x0[:, None, None]
+    d0 = offsets[0, 0] + X[0] * a
     u0 = np.clip(d0, -u_max, u_max)
-    if joint and abs(d0) > u_max:
-        return 0.0
-    e0 = x1 - x0 - u0
-    v1 = offsets[1, 0] + K[1, 0] * e0
+    e0 = x1[None, :, None] - a - u0                                     # (P, Q, 1): x_1 on axis 1
+    v1 = offsets[1, 0] + X[1] * a + K[1, 0] * e0
     u1 = np.clip(v1, -u_max, u_max)
-    X1g, X2g = np.meshgrid(x1, x1, indexing="ij")
-    e1 = X2g - X1g - u1[:, None]
-    v2 = offsets[2, 0] + K[2, 0] * e0[:, None] + K[2, 1] * e1
+    e1 = x1[None, None, :] - x1[None, :, None] - u1                     # (P, Q, Q): x_2 on axis 2
+    v2 = offsets[2, 0] + X[2] * a + K[2, 0] * e0 + K[2, 1] * e1
     u2 = np.clip(v2, -u_max, u_max)
-    m3 = X2g + u2
+    m3 = x1[None, None, :] + u2
     s = LOOP_SIGMA
     p3 = norm.cdf((LOOP_TARGET - m3) / s) - norm.cdf((-LOOP_TARGET - m3) / s)
-    dens = norm.pdf((x1 - x0 - u0) / s)[:, None] / s * norm.pdf(e1 / s) / s
-    integrand = dens * p3
+    integrand = norm.pdf(e0 / s) / s * norm.pdf(e1 / s) / s * p3
     if joint:
-        integrand = integrand * ((np.abs(v1) <= u_max)[:, None] & (np.abs(v2) <= u_max))
-    return float(w1 @ integrand @ w1)
+        integrand = integrand * ((np.abs(d0) <= u_max) & (np.abs(v1) <= u_max) & (np.abs(v2) <= u_max))
+    return np.einsum("q,pqr,r->p", w1, integrand, w1)
 
 
-def affine_coverage(u_max: float, confidence: float, seeds: int) -> Coverage:
+LOOP_BELIEF = GaussianStart(np.array([LOOP_X0]), np.array([0.2]))
+"""An uncertain initial state for the 1-D closed loop: x0 ~ N(0.3, 0.2^2) (all but 0.04% of it inside [-1, 1])."""
+
+
+def affine_coverage(u_max: float, confidence: float, seeds: int, start: GaussianStart | None = None,
+                    tolerance: float = 0.01) -> Coverage:
     """Violations of method ``affine`` on :func:`closed_loop_problem`: a ``lower_bound`` above the exact
     probability (:func:`closed_loop_1d`) of the returned saturated policy.  u_max = 5: inputs never
-    saturate and both certificates run (each at half the risk); u_max = 0.5: the saturated loop's alone."""
+    saturate and both certificates run (each at half the risk); u_max = 0.5: the saturated loop's alone.
+    ``start``: from that belief instead of the point LOOP_X0 (the policy's initial-state feedback included)."""
     import time
 
     from worker import Options, solve
     from worker.engine.methods.affine import METHOD
+    from worker.engine.model.belief import Belief
     problem = closed_loop_problem(u_max)
+    x0: list[Any] = [LOOP_X0] if start is None else [Belief(start.mean, np.diag(start.std ** 2))]
     violations, close, times, sources = 0, 0, [], set()
     for s in range(seeds):
         t0 = time.perf_counter()
-        r = solve(problem, [LOOP_X0], METHOD.name, Options(seed=s, confidence=confidence, tolerance=0.01)).results[0]
+        r = solve(problem, x0, METHOD.name, Options(seed=s, confidence=confidence, tolerance=tolerance)).results[0]
         times.append(time.perf_counter() - t0)
         assert r.policy is not None
-        truth = closed_loop_1d(np.array(r.policy["offsets"]), np.array(r.policy["feedback"]), u_max=u_max)
+        truth = closed_loop_1d(np.array(r.policy["offsets"]), np.array(r.policy["feedback"]), u_max=u_max,
+                               x0=LOOP_X0 if start is None else start, x0_feedback=r.policy["x0_feedback"])
         violations += int(float(r.lower_bound or 0.0) > truth)
         close += int(abs(float(r.lower_bound or 0.0) - truth) <= 0.01)
         sources.add(str(r.bound_source))
     return Coverage(violations, seeds, allowed(seeds, confidence), float(np.median(times)), sources, close)
+
+
+def tracking_1d(a: float, b: float, sigma: float, u_max: float, safe: float, target: float, u_ref: np.ndarray,
+                x_ref: np.ndarray, gain: np.ndarray, start: float | GaussianStart, nodes: int = 24) -> float:
+    """P(|x_k| <= safe for 0 < k < N, |x_N| <= target; from a belief also |x_0| <= safe) for the tracking loop
+    ``x_{k+1} = a x_k + b clip(u_ref_k + g_k (x_k - r_k), -u_max, u_max) + w_k``, w_k ~ N(0, sigma^2), from the
+    point ``start`` or x_0 ~ N(start.mean, start.std^2).
+
+    The sub-density of x_k on the safe interval is propagated on Gauss-Legendre panels (at most sigma
+    wide; x_0's at most its std) split where the input saturates, so the integrand is analytic on each,
+    and the last step is the normal cdf.  u_max = inf: the linear loop (a Gaussian event)."""
+    u_ref, x_ref, gain = (np.asarray(v, float).reshape(-1) for v in (u_ref, x_ref, gain))
+
+    def kinks(k: int) -> np.ndarray:
+        if gain[k] == 0 or not np.isfinite(u_max):
+            return np.zeros(0)
+        return np.array([x_ref[k] + (c - u_ref[k]) / gain[k] for c in (-u_max, u_max)])
+
+    def mean_next(x: np.ndarray, k: int) -> np.ndarray:
+        return a * x + b * np.clip(u_ref[k] + gain[k] * (x - x_ref[k]), -u_max, u_max)
+
+    if isinstance(start, GaussianStart):
+        m, sd = float(start.mean[0]), float(start.std[0])
+        pan = _panels(-safe, safe, kinks(0), min(sigma, sd), nodes)
+        x, w = pan.nodes.ravel(), pan.weights.ravel()
+        f = stats.norm.pdf(x, m, sd)
+    else:
+        x, f, w = np.array([float(start)]), np.array([1.0]), np.array([1.0])     # a point mass at x0
+    for k in range(1, len(u_ref)):
+        pan = _panels(-safe, safe, kinks(k), sigma, nodes)
+        y = pan.nodes.ravel()
+        f = (stats.norm.pdf((y[:, None] - mean_next(x, k - 1)[None, :]) / sigma) / sigma) @ (w * f)
+        x, w = y, pan.weights.ravel()
+    mu = mean_next(x, len(u_ref) - 1)
+    last = stats.norm.cdf((target - mu) / sigma) - stats.norm.cdf((-target - mu) / sigma)
+    return float((w * f) @ last)
 
 
 def reach_case() -> Decoupled:

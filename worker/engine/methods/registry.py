@@ -150,8 +150,9 @@ class Method:
         """Why no initial state may be a belief (None if one may)."""
         if self.beliefs:
             return None
-        takers = " and ".join(m.name for m in REGISTRY.values() if m.beliefs)
-        return f"method {self.name} takes point initial states; a belief ({{mean, cov}}) is for methods {takers}"
+        takers = [m.name for m in REGISTRY.values() if m.beliefs]
+        listed = " and ".join([", ".join(takers[:-1]), takers[-1]] if len(takers) > 1 else takers)
+        return f"method {self.name} takes point initial states; a belief ({{mean, cov}}) is for methods {listed}"
 
 
 REGISTRY: dict[str, Method] = {}
