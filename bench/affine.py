@@ -1,6 +1,6 @@
 """Affine disturbance feedback (method "affine") against the open-loop FTBU plan and the DP value.
 
-    python bench/affine.py [--only cwh|di|chains|structure|figures] [--repeats 3]
+    python bench/affine.py [--only cwh|di|chains|structure|beliefs|figures] [--repeats 3]
 
 Every certified bound is printed with a plain Monte Carlo of the saturated closed loop
 (fresh draws).  Times are wall-clock seconds on this (shared, noisy) machine, median of
@@ -18,11 +18,13 @@ from pathlib import Path
 import numpy as np
 from engine import timed  # (bench/engine.py: a script's own folder is on sys.path)
 
-from worker import Options, Problem, solve
+from worker import Box, Options, Problem, solve
+from worker.engine.model.belief import Belief, InitialState
 from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
 from worker.engine.solvers.affine import (
     Draws,
     Policy,
+    Tracking,
     closed_loop_monte_carlo,
     draw_normals,
     innovation_form,
@@ -41,11 +43,11 @@ MC = 400_000
 
 
 def _policy(res) -> Policy:
-    return Policy(np.asarray(res.policy["offsets"], float), np.asarray(res.policy["feedback"], float))
+    return Policy.from_dict(res.policy)
 
 
-def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: float | None = None,
-             **options) -> None:
+def _compare(name: str, problem: Problem, x0: InitialState, repeats: int, dp: float | None = None,
+             **options) -> Policy:
     opts = Options(**options)
     solve(problem, x0, "affine", opts)                       # warm: compiled kernels, caches
     ol, t_ol = timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
@@ -58,6 +60,7 @@ def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: floa
         gap = (af.lower_bound - ol.lower_bound) / (dp - ol.lower_bound)
         line += f" | DP {dp:.4f}: {100 * gap:.0f}% of the open-loop-to-DP gap closed"
     print(line, flush=True)
+    return _policy(af)
 
 
 def cwh_case(args) -> None:
@@ -179,15 +182,56 @@ def figures(args) -> None:
     print("wrote bench/figures/affine_di.png and bench/figures/affine_cwh.png")
 
 
+def _lqr_tracking(problem: Problem, x0: np.ndarray, q: float) -> Tracking:
+    """FTBU's plan from x0, its mean trajectory as the reference, a finite-horizon LQR gain (Q = q I, R = I)."""
+    U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence, float)
+    A, B = problem.As[0], problem.Bs[0]
+    xs = [np.asarray(x0, float)]
+    for k in range(problem.horizon - 1):
+        xs.append(A @ xs[-1] + B @ U[k])
+    P, gains = q * np.eye(problem.n), []
+    for _ in range(problem.horizon):
+        K = -np.linalg.solve(np.eye(problem.m) + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = q * np.eye(problem.n) + A.T @ P @ (A + B @ K)
+    return Tracking(U, np.array(xs), np.array(gains[::-1]))
+
+
+def beliefs(args) -> None:
+    print("== From a Gaussian belief about x0 (double integrator): optimized policies (with their feedback on x0, "
+          "and without it on the same draws) and an LQR tracking gain around FTBU's plan ==")
+    problem = double_integrator()
+    free = Problem(problem.system, problem.horizon, Box([-np.inf], [np.inf]), problem.tube, problem.initial_set)
+    for label, mean, cov in (("N(X1, diag(0.1, 0.05)^2)", np.asarray(X1, float), np.diag([0.01, 0.0025])),
+                             ("N(0, 0.2^2 I)", np.zeros(2), 0.04 * np.eye(2))):
+        belief = Belief(mean, cov)
+        pol = _compare(label, problem, belief, args.repeats)
+        assert pol.x0_feedback is not None
+        blind = Policy(pol.offsets + (pol.x0_feedback @ mean).reshape(pol.offsets.shape), pol.feedback)
+        mc = closed_loop_monte_carlo(problem, belief, blind, MC, seed=12345)       # the same draws
+        print(f"  the same policy reacting to the mean instead of x0: MC {mc.probability:.4f}", flush=True)
+    _compare("the point X1", problem, X1, args.repeats)
+    tr = _lqr_tracking(problem, X1, 10.0)
+    for label, prob in (("box inputs", problem), ("no input bound", free)):
+        for start_label, start in (("N(X1, diag(0.1, 0.05)^2)", Belief(np.asarray(X1, float),
+                                                                        np.diag([0.01, 0.0025]))), ("X1", X1)):
+            solve(prob, start, "affine", Options(), policy=tr)
+            res, t = timed(lambda p=prob, x=start: solve(p, x, "affine", Options(), policy=tr).results[0],
+                           args.repeats)
+            mc = closed_loop_monte_carlo(prob, start, tr, 1_000_000, seed=54321)
+            print(f"LQR tracking, {label}, from {start_label}: {res.lower_bound:.4f} [{res.bound_source}] ({t:.2f} s)"
+                  f" | MC of the loop as flown {mc.probability:.4f} +- {mc.std_error:.4f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--only", choices=["cwh", "di", "chains", "structure", "figures"])
+    ap.add_argument("--only", choices=["cwh", "di", "chains", "structure", "beliefs", "figures"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--grid", type=int, default=9, help="points per axis of the DI figure's grid")
     args = ap.parse_args()
     _threads = limit_blas_threads()  # noqa: F841  (keep alive: one BLAS thread, as in a worker)
     for name, fn in (("cwh", cwh_case), ("di", di_case), ("chains", chains), ("structure", structure),
-                     ("figures", figures)):
+                     ("beliefs", beliefs), ("figures", figures)):
         if args.only in (None, name):
             fn(args)
 

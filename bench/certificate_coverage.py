@@ -9,7 +9,8 @@ consistent with the nominal rate 1 - confidence: at most the binomial 99.9%
 upper limit (34 of 200 at 0.9, 8 of 200 at 0.99); the column "<=0.01" is the share of
 bounds within 0.01 of the truth.  Sampled configurations use
 ``tolerance = 1e-2`` (Clopper-Pearson needs ~z^2 p (1-p) / tolerance^2 trajectories).
-The affine rows check method ``affine``'s policy against the exact 1-D closed-loop quadrature;
+The affine rows check method ``affine``'s policy against the exact 1-D closed-loop quadrature (from a point or
+a Gaussian belief about x0), the tracking rows a given tracking controller against its exact 1-D truth;
 the reach-set rows check every vertex of a decoupled 2-D reach set (K = 4) against the product
 of its exact 1-D values, per set at 1 - c and per vertex at (1 - c)/K.
 """
@@ -60,6 +61,14 @@ _add("sampled student_t", lambda: exact.scalar_case(exact.student_t(0.0, 0.09, 3
 OTHERS: dict[str, Callable[[float, int], list[tuple[str, exact.Coverage]]]] = {
     "affine 1-D u=5 (both certificates)": lambda c, s: [("", exact.affine_coverage(5.0, c, s))],
     "affine 1-D u=0.5 (saturated mc)": lambda c, s: [("", exact.affine_coverage(0.5, c, s))],
+    "affine 1-D belief u=5 (both)": lambda c, s: [("", exact.affine_coverage(5.0, c, s, exact.LOOP_BELIEF))],
+    "affine 1-D belief u=0.5 (saturated mc)": lambda c, s: [("", exact.affine_coverage(0.5, c, s,
+                                                                                      exact.LOOP_BELIEF))],
+    "tracking 1-D given": lambda c, s: [("", exact.tracking_coverage(False, c, s))],
+    "tracking 1-D belief given": lambda c, s: [("", exact.tracking_coverage(False, c, s,
+                                                                         start=exact.TRACK_BELIEF))],
+    "tracking 1-D belief linear given": lambda c, s: [("", exact.tracking_coverage(False, c, s, np.inf,
+                                                                                exact.TRACK_BELIEF))],
     "reach-set 2-D K=4": lambda c, s: _reach(c, s),
 }
 

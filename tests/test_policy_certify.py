@@ -22,7 +22,7 @@ from worker.engine.model.belief import Belief
 from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
-from worker.testing.exact import GaussianStart, allowed, tracking_1d
+from worker.testing import exact
 
 pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
@@ -178,80 +178,37 @@ def test_given_policy_is_checked() -> None:
 
 # --------------------------------------------------------------------------- an exact 1-D closed loop
 
-A1, B1, SIGMA1, SAFE1, TARGET1, UMAX1 = 1.0, 1.0, 0.25, 1.0, 0.5, 0.3
-
-
-BELIEF1 = GaussianStart(np.array([0.6]), np.array([0.15]))     # 0.3% of it beyond the safe edge at 1
-
-
-def _one_d(horizon: int, u_max: float = UMAX1) -> Problem:
-    system = System([[A1]], [[B1]], Gaussian(np.zeros(1), np.array([[SIGMA1 ** 2]])))
-    return Problem.reach_avoid(system, horizon, Box([-u_max], [u_max]), Box([-SAFE1], [SAFE1]),
-                               Box([-TARGET1], [TARGET1]))
-
-
-def exact_tracking_1d(x0: float | GaussianStart, u_ref: np.ndarray, x_ref: np.ndarray, gain: np.ndarray,
-                      nodes: int = 24, u_max: float = UMAX1) -> float:
-    """P(|x_k| <= SAFE1 for k < N, |x_N| <= TARGET1) for x_{k+1} = A1 x_k + B1 clip(u_k + g_k (x_k - r_k)) + w_k
-    (:func:`worker.testing.exact.tracking_1d`: the density propagated on panels split where the input saturates),
-    from a point or, for a :class:`GaussianStart`, from its density on the safe interval."""
-    return tracking_1d(A1, B1, SIGMA1, u_max, SAFE1, TARGET1, u_ref, x_ref, gain, x0, nodes)
-
-
-def _case_1d(gentle: bool, u_max: float = UMAX1) -> tuple[Problem, float, Tracking]:
-    N = 5
-    u = np.array([-0.2, -0.15, -0.1, 0.0, 0.0])
-    xr = np.array([0.6, 0.4, 0.25, 0.15, 0.15])
-    g = np.full(N, -0.2 if gentle else -0.9)
-    return _one_d(N, u_max), 0.6, Tracking(u[:, None], xr[:, None], g[:, None, None])
+def _tracking(gentle: bool, u_max: float = exact.TRACK_UMAX) -> tuple[Problem, Tracking]:
+    problem, u_ref, x_ref, gain = exact.tracking_case(gentle, u_max)
+    return problem, Tracking(u_ref[:, None], x_ref[:, None], gain[:, None, None])
 
 
 def test_exact_1d_tracking_truth() -> None:
-    """The quadrature converges (nodes doubled) and agrees with plain simulation of the loop."""
-    problem, x0, tr = _case_1d(gentle=False)
-    args = (x0, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
-    exact = exact_tracking_1d(*args)
-    assert exact == pytest.approx(exact_tracking_1d(*args, nodes=48), abs=1e-10)
-    p, se = tracking_mc(problem, np.array([x0]), tr.u_ref, tr.x_ref, tr.gain, 400_000, 2)
-    assert exact == pytest.approx(p, abs=4 * se)
-    assert 0.2 < exact < 0.9
+    """The quadrature (worker/testing/exact.py: the state's density propagated on panels split where the
+    input saturates) converges (nodes doubled) and agrees with plain simulation of the loop, from the point
+    and from the belief (x0 drawn), saturating and linear (u_max = inf: a Gaussian event)."""
+    for u_max, start in ((exact.TRACK_UMAX, exact.TRACK_X0), (exact.TRACK_UMAX, exact.TRACK_BELIEF),
+                         (np.inf, exact.TRACK_BELIEF)):
+        problem, tr = _tracking(False, u_max)
+        truth = exact.tracking_truth(False, u_max, start)
+        assert truth == pytest.approx(exact.tracking_truth(False, u_max, start, nodes=48), abs=1e-10)
+        belief = isinstance(start, exact.GaussianStart)
+        mean = start.mean if belief else np.array([start])
+        p, se = tracking_mc(problem, mean, tr.u_ref, tr.x_ref, tr.gain, 400_000, 2,
+                            cov=np.diag(start.std ** 2) if belief else None)
+        assert truth == pytest.approx(p, abs=4 * se)
+        assert 0.2 < truth < 0.9 if not belief else truth < exact.tracking_truth(False, u_max)   # the spread costs
 
 
 def test_coverage_of_the_policy_certificate_on_an_exact_1d_case() -> None:
     """Over seeds at confidence 0.9, the bound exceeds the exact probability of the given loop no more
     often than the nominal 10% allows (P(Bin >= k) > 1e-3): the saturating gain (saturated Monte Carlo)
     and the gentle one (rarely saturating: the joint certificate runs too)."""
-    confidence, seeds = 0.9, 30
     for gentle in (False, True):
-        problem, x0, tr = _case_1d(gentle)
-        truth = exact_tracking_1d(x0, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
-        violations, estimates_above, sources = 0, 0, set()
-        for seed in range(seeds):
-            res = solve(problem, np.array([x0]), "affine", Options(confidence=confidence, seed=seed, tolerance=0.004),
-                        policy=tr).results[0]
-            violations += res.lower_bound > truth
-            estimates_above += res.estimate > truth
-            sources.add(res.bound_source)
-        assert violations <= allowed(seeds, confidence), (gentle, violations)
-        assert estimates_above >= 3, gentle           # the margin, not a biased estimate, keeps them below
-        assert "joint" in sources if gentle else sources == {"saturated_mc"}, sources
-
-
-# --------------------------------------------------------------------------- from a Gaussian belief about x0
-
-
-def test_exact_1d_tracking_truth_from_a_belief() -> None:
-    """The quadrature started from the belief's density converges and agrees with simulation (x0 drawn),
-    saturating and linear (u_max = inf: a Gaussian event)."""
-    for u_max in (UMAX1, np.inf):
-        problem, _, tr = _case_1d(gentle=False, u_max=u_max)
-        args = (BELIEF1, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0])
-        exact = exact_tracking_1d(*args, u_max=u_max)
-        assert exact == pytest.approx(exact_tracking_1d(*args, nodes=48, u_max=u_max), abs=1e-10)
-        p, se = tracking_mc(problem, BELIEF1.mean, tr.u_ref, tr.x_ref, tr.gain, 400_000, 4,
-                            cov=np.diag(BELIEF1.std ** 2))
-        assert exact == pytest.approx(p, abs=4 * se)
-        assert exact < exact_tracking_1d(0.6, *args[1:], u_max=u_max)   # the spread of x0 costs
+        c = exact.tracking_coverage(gentle, 0.9, 30)
+        assert c.passed, (gentle, c.violations)
+        assert c.estimates_above >= 3, gentle        # the margin, not a biased estimate, keeps them below
+        assert "joint" in c.sources if gentle else c.sources == {"saturated_mc"}, c.sources
 
 
 def test_coverage_of_the_belief_policy_certificate_on_an_exact_1d_case() -> None:
@@ -259,23 +216,11 @@ def test_coverage_of_the_belief_policy_certificate_on_an_exact_1d_case() -> None
     the disturbance, x0 in K_0 included) within the binomial limit, for the saturating gain (saturated Monte
     Carlo, x0 drawn per trajectory) and the linear loop with no input bound (the joint event with x0's rows);
     nearly all within 0.01 of the truth."""
-    confidence, seeds = 0.9, 40
-    belief = Belief(BELIEF1.mean, np.diag(BELIEF1.std ** 2))
-    for u_max, source in ((UMAX1, "saturated_mc"), (np.inf, "joint")):
-        problem, _, tr = _case_1d(gentle=False, u_max=u_max)
-        truth = exact_tracking_1d(BELIEF1, tr.u_ref[:, 0], tr.x_ref[:, 0], tr.gain[:, 0, 0], u_max=u_max)
-        violations = estimates_above = close = 0
-        sources = set()
-        for seed in range(seeds):
-            res = solve(problem, belief, "affine", Options(confidence=confidence, seed=seed, tolerance=0.004),
-                        policy=tr).results[0]
-            violations += res.lower_bound > truth
-            estimates_above += res.estimate > truth
-            close += abs(res.lower_bound - truth) <= 0.01
-            sources.add(res.bound_source)
-        assert violations <= allowed(seeds, confidence), (u_max, violations)
-        assert estimates_above >= 4, u_max            # the margin, not a biased estimate, keeps them below
-        assert close >= 0.9 * seeds and source in sources, (close, sources)
+    for u_max, source in ((exact.TRACK_UMAX, "saturated_mc"), (np.inf, "joint")):
+        c = exact.tracking_coverage(False, 0.9, 40, u_max, exact.TRACK_BELIEF)
+        assert c.passed, (u_max, c.violations)
+        assert c.estimates_above >= 4, u_max          # the margin, not a biased estimate, keeps them below
+        assert c.close >= 0.9 * c.seeds and source in c.sources, (c.close, c.sources)
 
 
 def test_tiny_belief_agrees_with_the_point() -> None:

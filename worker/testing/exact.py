@@ -327,6 +327,7 @@ class Coverage:
     median_s: float
     sources: set[str]
     close: int = 0          # bounds within 0.01 of the truth
+    estimates_above: int = 0   # estimates above the truth (about half: the margin, not a bias, keeps bounds below)
 
     @property
     def passed(self) -> bool:
@@ -495,6 +496,58 @@ def tracking_1d(a: float, b: float, sigma: float, u_max: float, safe: float, tar
     mu = mean_next(x, len(u_ref) - 1)
     last = stats.norm.cdf((target - mu) / sigma) - stats.norm.cdf((-target - mu) / sigma)
     return float((w * f) @ last)
+
+
+TRACK_SIGMA, TRACK_SAFE, TRACK_TARGET, TRACK_UMAX, TRACK_X0 = 0.25, 1.0, 0.5, 0.3, 0.6
+TRACK_BELIEF = GaussianStart(np.array([TRACK_X0]), np.array([0.15]))
+"""x0 ~ N(0.6, 0.15^2) for :func:`tracking_case` (0.4% of it beyond the safe edge at 1)."""
+
+
+def tracking_case(gentle: bool, u_max: float = TRACK_UMAX) -> tuple[Problem, np.ndarray, np.ndarray, np.ndarray]:
+    """A 1-D tracking loop with an exact truth (:func:`tracking_truth`): ``x_{k+1} = x_k + u_k + w_k``,
+    w ~ N(0, 0.25^2), N = 5, |u| <= u_max (inf: the linear loop), |x_k| <= 1, |x_5| <= 0.5, and the
+    controller u_k = clip(u_ref_k + g (x_k - x_ref_k)) with g = -0.2 (gentle, rarely saturating) or -0.9:
+    (problem, u_ref, x_ref, gain), each of N rows."""
+    system = System([[1.0]], [[1.0]], Gaussian(np.zeros(1), np.array([[TRACK_SIGMA ** 2]])))
+    problem = Problem.reach_avoid(system, 5, Box([-u_max], [u_max]), Box([-TRACK_SAFE], [TRACK_SAFE]),
+                                  Box([-TRACK_TARGET], [TRACK_TARGET]))
+    return (problem, np.array([-0.2, -0.15, -0.1, 0.0, 0.0]), np.array([0.6, 0.4, 0.25, 0.15, 0.15]),
+            np.full(5, -0.2 if gentle else -0.9))
+
+
+def tracking_truth(gentle: bool, u_max: float = TRACK_UMAX, start: float | GaussianStart = TRACK_X0,
+                   nodes: int = 24) -> float:
+    """The exact probability of :func:`tracking_case`'s loop from ``start`` (:func:`tracking_1d`)."""
+    _, u_ref, x_ref, gain = tracking_case(gentle, u_max)
+    return tracking_1d(1.0, 1.0, TRACK_SIGMA, u_max, TRACK_SAFE, TRACK_TARGET, u_ref, x_ref, gain, start, nodes)
+
+
+def tracking_coverage(gentle: bool, confidence: float, seeds: int, u_max: float = TRACK_UMAX,
+                      start: GaussianStart | None = None, tolerance: float = 0.004) -> Coverage:
+    """Violations of method ``affine`` certifying :func:`tracking_case`'s controller as given (``policy``), from
+    TRACK_X0 or the belief ``start``: a ``lower_bound`` above :func:`tracking_truth`."""
+    import time
+
+    from worker import Options, solve
+    from worker.engine.model.belief import Belief
+    from worker.engine.solvers.affine import Tracking
+    problem, u_ref, x_ref, gain = tracking_case(gentle, u_max)
+    policy = Tracking(u_ref[:, None], x_ref[:, None], gain[:, None, None])
+    x0: Any = np.array([TRACK_X0]) if start is None else Belief(start.mean, np.diag(start.std ** 2))
+    truth = tracking_truth(gentle, u_max, TRACK_X0 if start is None else start)
+    c = Coverage(0, seeds, allowed(seeds, confidence), 0.0, set())
+    times = []
+    for s in range(seeds):
+        t0 = time.perf_counter()
+        r = solve(problem, x0, "affine", Options(seed=s, confidence=confidence, tolerance=tolerance),
+                  policy=policy).results[0]
+        times.append(time.perf_counter() - t0)
+        c.violations += int(float(r.lower_bound or 0.0) > truth)
+        c.close += int(abs(float(r.lower_bound or 0.0) - truth) <= 0.01)
+        c.estimates_above += int(float(r.estimate or 0.0) > truth)
+        c.sources.add(str(r.bound_source))
+    c.median_s = float(np.median(times))
+    return c
 
 
 def reach_case() -> Decoupled:
