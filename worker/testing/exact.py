@@ -529,6 +529,7 @@ def tracking_coverage(gentle: bool, confidence: float, seeds: int, u_max: float 
     import time
 
     from worker import Options, solve
+    from worker.engine.methods.affine import METHOD
     from worker.engine.model.belief import Belief
     from worker.engine.solvers.affine import Tracking
     problem, u_ref, x_ref, gain = tracking_case(gentle, u_max)
@@ -539,7 +540,7 @@ def tracking_coverage(gentle: bool, confidence: float, seeds: int, u_max: float 
     times = []
     for s in range(seeds):
         t0 = time.perf_counter()
-        r = solve(problem, x0, "affine", Options(seed=s, confidence=confidence, tolerance=tolerance),
+        r = solve(problem, x0, METHOD.name, Options(seed=s, confidence=confidence, tolerance=tolerance),
                   policy=policy).results[0]
         times.append(time.perf_counter() - t0)
         c.violations += int(float(r.lower_bound or 0.0) > truth)
