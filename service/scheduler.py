@@ -7,9 +7,10 @@ what the workers measured): ``interactive`` below ``interactive_max_s``,
 worker processes, the bulk ones at a lower CPU priority) and hands it a task
 only when one of its workers is free, so nothing waits inside a backend behind
 work it cannot overtake.  Within a lane every client (an API key's name, or the
-remote address) has its own queue and the lane serves the clients round-robin,
-one task each in turn, so a client with many tasks queued delays another
-client's next task by at most one task per worker.
+remote address) has its own queue; a free worker takes the next task of the
+waiting client with the fewest tasks running in the lane (round-robin among
+equals), so a client that floods the lane holds at most the workers nobody else
+is waiting for, and another client's next task starts at the first free worker.
 
 :class:`Scheduler` is itself an :class:`~worker.execution.base.Executor` (the
 service's code submits to it as to a backend), with ``lane`` and ``client`` on
@@ -86,13 +87,14 @@ class _Lane:
     busy: int = 0
     queues: dict[str, deque[_Item]] = field(default_factory=dict)
     turn: deque[str] = field(default_factory=deque)     # clients with a queued task, in serving order
+    running: dict[str, int] = field(default_factory=dict)   # tasks of each client its workers run now
 
     def queued(self) -> int:
         return sum(len(q) for q in self.queues.values())
 
 
 class Scheduler:
-    """Per-lane queues, round-robin over clients, and no more tasks in a backend than it has free workers.
+    """Per-lane queues, the fewest-running client first, and no more tasks in a backend than it has free workers.
 
     ``lanes`` maps a lane to its executor and the number of tasks it may run at once
     (its workers; with one shared Dask cluster both lanes use the same executor, which
@@ -210,9 +212,12 @@ class Scheduler:
     # internals
 
     def _next(self, lane: _Lane) -> _Item | None:
-        """The next task of the lane, round-robin over its clients (the caller holds the lock)."""
+        """The next task of the lane (the caller holds the lock): from the waiting client with the fewest
+        tasks running in the lane, the first in serving order among those, which then goes to the back."""
         while lane.turn and lane.busy < lane.slots:
-            client = lane.turn.popleft()
+            fewest = min(lane.running.get(c, 0) for c in lane.turn)
+            client = next(c for c in lane.turn if lane.running.get(c, 0) == fewest)
+            lane.turn.remove(client)
             queue = lane.queues.get(client)
             if not queue:
                 lane.queues.pop(client, None)
@@ -225,6 +230,7 @@ class Scheduler:
             if item.task.future.done():         # cancelled while it waited
                 continue
             lane.busy += 1
+            lane.running[client] = lane.running.get(client, 0) + 1
             return item
         return None
 
@@ -239,7 +245,7 @@ class Scheduler:
                 inner = lane.executor.submit(item.fn, item.payload, **item.kwargs)
             except BaseException as exc:      # a full or stopped backend: the task fails, the lane goes on
                 with self._lock:
-                    lane.busy -= 1
+                    _leave(lane, item.client)
                 self._finish(item)
                 if not item.task.future.done():
                     item.task.future.set_exception(exc)
@@ -258,7 +264,7 @@ class Scheduler:
     def _freed(self, lane: _Lane, item: _Item) -> None:
         """A worker of the lane is free again (the task ended, or a cancelled one stopped)."""
         with self._lock:
-            lane.busy -= 1
+            _leave(lane, item.client)
             self._inner.pop(item.task.id, None)
         self._finish(item)
         self._dispatch(lane)
@@ -284,6 +290,14 @@ class Scheduler:
         with self._lock:
             return {name: {"running": lane.busy, "queued": lane.queued(), "clients": len(lane.queues)}
                     for name, lane in self._lanes.items()}
+
+
+def _leave(lane: _Lane, client: str) -> None:
+    """A task of ``client`` no longer holds a worker of ``lane`` (the caller holds the lock)."""
+    lane.busy -= 1
+    left = lane.running.pop(client, 1) - 1
+    if left:
+        lane.running[client] = left
 
 
 def _relay(inner: Future[Any], task: Task) -> None:

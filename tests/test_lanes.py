@@ -95,6 +95,23 @@ def test_clients_of_a_lane_are_served_round_robin(server: LiveServer) -> None:
     assert starts[1] < _started(mine)          # after alice's second: she was in the ring before bob
 
 
+def test_a_client_with_nothing_running_gets_the_next_free_worker(tmp_path: Path) -> None:
+    """Two interactive workers, both running alice's jobs, two more of hers queued; then bob's: it takes the
+    first worker that frees up (round-robin alone would give it to alice, ahead of bob in the ring)."""
+    keys = tmp_path / "keys"
+    keys.write_text("alice tok-alice-1\nbob tok-bob-2\n")
+    with LiveServer(tmp_path, workers=1, interactive_workers=2, keys_file=keys) as s, \
+            _http(s, "alice") as alice, _http(s, "bob") as bob:
+        ids = [alice.post("/v1/jobs", json=timed_request(0.6)).json()["id"] for _ in range(4)]
+        for i in ids[:2]:
+            _wait(alice, i, ("running",))
+        theirs = bob.post("/v1/jobs", json=timed_request(0.6)).json()["id"]
+        jobs = [_wait(alice, i, ("succeeded",)) for i in ids]
+        mine = _wait(bob, theirs, ("succeeded",))
+    later = sorted(_started(j) for j in jobs)[2:]
+    assert _started(mine) < later[0], (later, _started(mine))
+
+
 def test_a_cancelled_job_stops_cooperatively_and_its_worker_lives_on(server: LiveServer) -> None:
     with _http(server, "alice") as alice:
         job_id = alice.post("/v1/jobs", json=timed_request(60.0)).json()["id"]
