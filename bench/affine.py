@@ -24,7 +24,6 @@ from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, do
 from worker.engine.solvers.affine import (
     Draws,
     Policy,
-    Tracking,
     closed_loop_monte_carlo,
     draw_normals,
     innovation_form,
@@ -37,6 +36,7 @@ from worker.engine.solvers.affine import (
     state_weights,
 )
 from worker.execution.threads import limit_blas_threads
+from worker.testing.planners import lqr_tracking
 
 OUT = Path(__file__).resolve().parent / "figures"
 MC = 400_000
@@ -182,21 +182,6 @@ def figures(args) -> None:
     print("wrote bench/figures/affine_di.png and bench/figures/affine_cwh.png")
 
 
-def _lqr_tracking(problem: Problem, x0: np.ndarray, q: float) -> Tracking:
-    """FTBU's plan from x0, its mean trajectory as the reference, a finite-horizon LQR gain (Q = q I, R = I)."""
-    U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence, float)
-    A, B = problem.As[0], problem.Bs[0]
-    xs = [np.asarray(x0, float)]
-    for k in range(problem.horizon - 1):
-        xs.append(A @ xs[-1] + B @ U[k])
-    P, gains = q * np.eye(problem.n), []
-    for _ in range(problem.horizon):
-        K = -np.linalg.solve(np.eye(problem.m) + B.T @ P @ B, B.T @ P @ A)
-        gains.append(K)
-        P = q * np.eye(problem.n) + A.T @ P @ (A + B @ K)
-    return Tracking(U, np.array(xs), np.array(gains[::-1]))
-
-
 def beliefs(args) -> None:
     print("== From a Gaussian belief about x0 (double integrator): optimized policies (with their feedback on x0, "
           "and without it on the same draws) and an LQR tracking gain around FTBU's plan ==")
@@ -211,7 +196,7 @@ def beliefs(args) -> None:
         mc = closed_loop_monte_carlo(problem, belief, blind, MC, seed=12345)       # the same draws
         print(f"  the same policy reacting to the mean instead of x0: MC {mc.probability:.4f}", flush=True)
     _compare("the point X1", problem, X1, args.repeats)
-    tr = _lqr_tracking(problem, X1, 10.0)
+    tr = lqr_tracking(problem, X1, 10.0)
     for label, prob in (("box inputs", problem), ("no input bound", free)):
         for start_label, start in (("N(X1, diag(0.1, 0.05)^2)", Belief(np.asarray(X1, float),
                                                                         np.diag([0.01, 0.0025]))), ("X1", X1)):

@@ -23,6 +23,7 @@ from worker.engine.model.errors import InvalidProblem
 from worker.engine.model.reference import CWH_X0, X1, cwh, double_integrator
 from worker.engine.solvers.affine import Policy, Tracking, draw_normals, given_policy, simulate
 from worker.testing import exact
+from worker.testing.planners import lqr_tracking
 
 pytestmark = pytest.mark.slow   # live servers, process pools or statistical runs: the full suite only
 
@@ -58,21 +59,6 @@ def tracking_mc(problem: Problem, x0: np.ndarray, u_ref: np.ndarray, x_ref: np.n
         hits += int(ok.sum())
     p = hits / runs
     return p, float(np.sqrt(p * (1 - p) / runs))
-
-
-def lqr_tracking(problem: Problem, x0: np.ndarray, q: float) -> Tracking:
-    """FTBU's plan, its mean trajectory as the reference, and a finite-horizon LQR gain (Q = q I, R = I)."""
-    U = np.asarray(solve(problem, x0, "ftbu").results[0].input_sequence, float)
-    A, B = np.asarray(problem.system.A, float), np.asarray(problem.system.B, float)
-    xs = [np.asarray(x0, float)]
-    for k in range(problem.horizon - 1):
-        xs.append(A @ xs[-1] + B @ U[k] + problem.system.disturbance.mean)
-    P, gains = q * np.eye(problem.n), []
-    for _ in range(problem.horizon):
-        K = -np.linalg.solve(np.eye(problem.m) + B.T @ P @ B, B.T @ P @ A)
-        gains.append(K)
-        P = q * np.eye(problem.n) + A.T @ P @ (A + B @ K)
-    return Tracking(U, np.array(xs), np.array(gains[::-1]))
 
 
 @pytest.mark.parametrize("name", ["double integrator", "cwh"])
