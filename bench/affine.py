@@ -1,6 +1,6 @@
 """Affine disturbance feedback (method "affine") against the open-loop FTBU plan and the DP value.
 
-    python bench/affine.py [--only cwh|di|chains|structure|figures] [--repeats 3]
+    python bench/affine.py [--only cwh|di|chains|structure|beliefs|figures] [--repeats 3]
 
 Every certified bound is printed with a plain Monte Carlo of the saturated closed loop
 (fresh draws).  Times are wall-clock seconds on this (shared, noisy) machine, median of
@@ -18,9 +18,11 @@ from pathlib import Path
 import numpy as np
 from engine import timed  # (bench/engine.py: a script's own folder is on sys.path)
 
-from worker import Options, Problem, solve
+from worker import Box, Options, Problem, solve
+from worker.engine.model.belief import Belief, InitialState
 from worker.engine.model.reference import CWH_X0, X1, X2, chain_problem, cwh, double_integrator
 from worker.engine.solvers.affine import (
+    Draws,
     Policy,
     closed_loop_monte_carlo,
     draw_normals,
@@ -34,17 +36,18 @@ from worker.engine.solvers.affine import (
     state_weights,
 )
 from worker.execution.threads import limit_blas_threads
+from worker.testing.planners import lqr_tracking
 
 OUT = Path(__file__).resolve().parent / "figures"
 MC = 400_000
 
 
 def _policy(res) -> Policy:
-    return Policy(np.asarray(res.policy["offsets"], float), np.asarray(res.policy["feedback"], float))
+    return Policy.from_dict(res.policy)
 
 
-def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: float | None = None,
-             **options) -> None:
+def _compare(name: str, problem: Problem, x0: InitialState, repeats: int, dp: float | None = None,
+             **options) -> Policy:
     opts = Options(**options)
     solve(problem, x0, "affine", opts)                       # warm: compiled kernels, caches
     ol, t_ol = timed(lambda: solve(problem, x0, "ftbu", opts).results[0], repeats)
@@ -57,6 +60,7 @@ def _compare(name: str, problem: Problem, x0: np.ndarray, repeats: int, dp: floa
         gap = (af.lower_bound - ol.lower_bound) / (dp - ol.lower_bound)
         line += f" | DP {dp:.4f}: {100 * gap:.0f}% of the open-loop-to-DP gap closed"
     print(line, flush=True)
+    return _policy(af)
 
 
 def cwh_case(args) -> None:
@@ -80,8 +84,8 @@ def chains(args) -> None:
         _compare(f"n={n} T=[-{t},{t}]^n", chain_problem(n, 1.5, t), np.zeros(n), 1)
 
 
-def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: np.ndarray) -> tuple[float, float]:
-    """Best of the LQR-shaped innovation gains on the normals ``Z`` (the search's first stage): (rho, hit rate)."""
+def _structured(problem: Problem, x0: np.ndarray, U: np.ndarray, Z: Draws) -> tuple[float, float]:
+    """Best of the LQR-shaped innovation gains on the draws ``Z`` (the search's first stage): (rho, hit rate)."""
     e_mean = np.zeros((problem.horizon, problem.n))
     Qs = state_weights(problem, nominal_trajectory(problem, x0, U, e_mean))
     _, half = input_box(problem)
@@ -109,7 +113,7 @@ def structure(args) -> None:
 
 def _trajectories(problem: Problem, x0: np.ndarray, policy: Policy, runs: int, seed: int) -> np.ndarray:
     """States (runs, N + 1, n) of the saturated loop u_k = clip(d_k + sum_j K_kj e_j)."""
-    E = innovations(problem, draw_normals(problem, np.random.default_rng(seed), runs))
+    E = innovations(problem, draw_normals(problem, np.random.default_rng(seed), runs).Z)
     N, m = problem.horizon, problem.m
     lo, hi = problem.input_set.lower, problem.input_set.upper
     xs = [np.tile(x0, (runs, 1))]
@@ -178,15 +182,41 @@ def figures(args) -> None:
     print("wrote bench/figures/affine_di.png and bench/figures/affine_cwh.png")
 
 
+def beliefs(args) -> None:
+    print("== From a Gaussian belief about x0 (double integrator): optimized policies (with their feedback on x0, "
+          "and without it on the same draws) and an LQR tracking gain around FTBU's plan ==")
+    problem = double_integrator()
+    free = Problem(problem.system, problem.horizon, Box([-np.inf], [np.inf]), problem.tube, problem.initial_set)
+    for label, mean, cov in (("N(X1, diag(0.1, 0.05)^2)", np.asarray(X1, float), np.diag([0.01, 0.0025])),
+                             ("N(0, 0.2^2 I)", np.zeros(2), 0.04 * np.eye(2))):
+        belief = Belief(mean, cov)
+        pol = _compare(label, problem, belief, args.repeats)
+        assert pol.x0_feedback is not None
+        blind = Policy(pol.offsets + (pol.x0_feedback @ mean).reshape(pol.offsets.shape), pol.feedback)
+        mc = closed_loop_monte_carlo(problem, belief, blind, MC, seed=12345)       # the same draws
+        print(f"  the same policy reacting to the mean instead of x0: MC {mc.probability:.4f}", flush=True)
+    _compare("the point X1", problem, X1, args.repeats)
+    tr = lqr_tracking(problem, X1, 10.0)
+    for label, prob in (("box inputs", problem), ("no input bound", free)):
+        for start_label, start in (("N(X1, diag(0.1, 0.05)^2)", Belief(np.asarray(X1, float),
+                                                                        np.diag([0.01, 0.0025]))), ("X1", X1)):
+            solve(prob, start, "affine", Options(), policy=tr)
+            res, t = timed(lambda p=prob, x=start: solve(p, x, "affine", Options(), policy=tr).results[0],
+                           args.repeats)
+            mc = closed_loop_monte_carlo(prob, start, tr, 1_000_000, seed=54321)
+            print(f"LQR tracking, {label}, from {start_label}: {res.lower_bound:.4f} [{res.bound_source}] ({t:.2f} s)"
+                  f" | MC of the loop as flown {mc.probability:.4f} +- {mc.std_error:.4f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--only", choices=["cwh", "di", "chains", "structure", "figures"])
+    ap.add_argument("--only", choices=["cwh", "di", "chains", "structure", "beliefs", "figures"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--grid", type=int, default=9, help="points per axis of the DI figure's grid")
     args = ap.parse_args()
     _threads = limit_blas_threads()  # noqa: F841  (keep alive: one BLAS thread, as in a worker)
     for name, fn in (("cwh", cwh_case), ("di", di_case), ("chains", chains), ("structure", structure),
-                     ("figures", figures)):
+                     ("beliefs", beliefs), ("figures", figures)):
         if args.only in (None, name):
             fn(args)
 
