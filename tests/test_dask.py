@@ -180,6 +180,25 @@ def test_exceptions_from_fn_come_back(executor: Executor) -> None:
 # --- Dask only -------------------------------------------------------------------------------
 
 
+def test_a_cancelled_task_holds_its_worker_until_it_stopped_and_new_work_goes_to_a_free_one(
+        dask_executor: DaskExecutor) -> None:
+    """Told to stop, a task that takes 3 s to return keeps its worker (its slot is not freed, the scheduler
+    still counts the worker busy): a task submitted right after the cancel runs on the other worker at once.
+    (It runs before the tests that kill workers: after losing a worker mid-task, the scheduler may count the
+    reruns as still processing on the new worker, which skews where it places work.)"""
+    _until_workers(dask_executor, 2)
+    pids: list[int] = []
+    lingering = dask_executor.submit(slow_to_stop, 3.0, on_start=pids.append)
+    _wait(pids)                               # its start event also told where it runs
+    t0 = time.monotonic()
+    assert lingering.cancel()
+    quick = dask_executor.submit(ping, None)
+    assert quick.future.result(timeout=30) != pids[0] and time.monotonic() - t0 < 2.0
+    assert not lingering.freed.done() and dask_executor.in_flight() == 1
+    lingering.freed.result(timeout=20)
+    assert time.monotonic() - t0 >= 2.0 and dask_executor.in_flight() == 0
+
+
 def test_a_worker_killed_mid_task_is_retried_and_others_complete(dask_executor: DaskExecutor) -> None:
     pids: list[int] = []
     victim = dask_executor.submit(nap, 4.0, timeout=30, on_start=pids.append)
@@ -201,23 +220,6 @@ def test_a_task_that_keeps_killing_workers_fails_with_worker_died(dask_executor:
     assert isinstance(fine.future.result(timeout=60), int)
     _until_workers(dask_executor, 2)
     assert dask_executor.submit(abs, -2).future.result(timeout=30) == 2
-
-
-def test_a_cancelled_task_holds_its_worker_until_it_stopped_and_new_work_goes_to_a_free_one(
-        dask_executor: DaskExecutor) -> None:
-    """Told to stop, a task that takes 3 s to return keeps its worker (its slot is not freed, the scheduler
-    still counts the worker busy): a task submitted right after the cancel runs on the other worker at once."""
-    _until_workers(dask_executor, 2)
-    pids: list[int] = []
-    lingering = dask_executor.submit(slow_to_stop, 3.0, on_start=pids.append)
-    _wait(pids)                               # its start event also told where it runs
-    t0 = time.monotonic()
-    assert lingering.cancel()
-    quick = dask_executor.submit(ping, None)
-    assert quick.future.result(timeout=30) != pids[0] and time.monotonic() - t0 < 2.0
-    assert not lingering.freed.done() and dask_executor.in_flight() == 1
-    lingering.freed.result(timeout=20)
-    assert time.monotonic() - t0 >= 2.0 and dask_executor.in_flight() == 0
 
 
 def _until_workers(ex: DaskExecutor, n: int, timeout: float = 30.0) -> None:
