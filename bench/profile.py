@@ -47,31 +47,24 @@ def in_process(queries: int, seed: int) -> dict[str, float]:
     from worker.engine.solvers import ftbu
 
     spent: dict[str, float] = defaultdict(float)
-    stream = {"last": -1}
 
     def timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             t0 = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
-            finally:
-                spent[stage if stage != "sets" else ("pilots" if stream["last"] in (
+            finally:     # a point set's estimate: estimate_points(integrand, points, stream, size, ...)
+                spent[stage if stage != "sets" else ("pilots" if args[2] in (
                     ftbu._PILOT_STREAM, ftbu._PILOT2_STREAM) else "certify")] += time.perf_counter() - t0
         return wrapper
 
     originals = {name: getattr(ftbu, name) for names in _STAGES.values() for name in names}
     originals |= {"estimate_points": ftbu.estimate_points}
-    get = ftbu.Points.get
-
-    def spy_get(self: Any, dim: int, which: int, per: int) -> Any:
-        stream["last"] = which
-        return get(self, dim, which, per)
     try:
         for stage, names in _STAGES.items():
             for name in names:
                 setattr(ftbu, name, timed(stage, originals[name]))
         ftbu.estimate_points = timed("sets", originals["estimate_points"])
-        ftbu.Points.get = spy_get           # type: ignore[method-assign]
         problem = double_integrator()
         solve(problem, np.array([0.1, 0.9]), "ftbu", Options())       # warm: caches, point sets
         rows: dict[str, list[float]] = defaultdict(list)
@@ -87,7 +80,6 @@ def in_process(queries: int, seed: int) -> dict[str, float]:
     finally:
         for name, fn in originals.items():
             setattr(ftbu, name, fn)
-        ftbu.Points.get = get               # type: ignore[method-assign]
     return {k: 1000 * statistics.median(v) for k, v in rows.items()}
 
 
