@@ -31,7 +31,7 @@ __all__ = ["BITS", "Sobol", "scrambled_sobol"]
 BITS = 30          # binary digits per coordinate, as scipy's default
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=16)
 def _directions(d: int, m: int) -> np.ndarray:
     """The first ``m`` direction numbers of each of ``d`` coordinates as ``BITS``-bit integers, shape (d, m)."""
     engine = qmc.Sobol(d, scramble=False, bits=BITS)
