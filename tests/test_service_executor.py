@@ -41,6 +41,15 @@ def test_hard_timeout_stops_the_worker(executor: PoolExecutor) -> None:
     assert executor.submit(abs, -1).future.result(timeout=30) == 1
 
 
+def test_a_payload_that_cannot_be_pickled_fails_its_task_only(executor: PoolExecutor) -> None:
+    """Pickling happens in the pool's monitor thread (never the submitter's): the error comes on the future."""
+    task = executor.submit(abs, lambda: 1)
+    with pytest.raises(Exception, match="pickle"):
+        task.future.result(timeout=10)
+    assert task.freed.result(timeout=10) is None
+    assert executor.submit(abs, -3).future.result(timeout=30) == 3
+
+
 def test_a_dying_worker_fails_only_its_task(executor: PoolExecutor) -> None:
     slow = executor.submit(time.sleep, 1.0)
     with pytest.raises(WorkerDied, match="exited with code 3") as info:

@@ -2,12 +2,13 @@
 and cooperative stops.
 
 Implements :class:`worker.execution.base.Executor`; the outcomes a task's future can end in are
-listed there.  A task costs one pickled message to an idle worker and one back: the submitting
-thread writes it straight to the worker's pipe, and one monitor thread reads every worker's
-answers, starts and progress, and watches the processes (their sentinels) and the hard timeouts.
-A general-purpose pool (pebble, which this replaced) puts a dispatcher thread, a pipe shared by
-all workers with a lock and an acknowledgement, and a separate event queue in between: measured
-2.0 ms against 0.8 ms for the round trip of a small query (``bench/service_cost.py``).
+listed there.  A task costs one pickled message to an idle worker and one back.  One monitor
+thread does all of it: ``submit`` only queues the call and wakes the monitor (so a large payload is
+never pickled on the caller's thread, the service's event loop), which pickles it onto an idle
+worker's pipe, reads every worker's answers, starts and progress, and watches the processes (their
+sentinels) and the hard timeouts.  A general-purpose pool (pebble, which this replaced) puts a
+dispatcher thread, a pipe shared by all workers with a lock and an acknowledgement, and a separate
+event queue in between: measured 2.0 ms against 0.8 ms for the round trip of a small query.
 """
 
 from __future__ import annotations
@@ -115,7 +116,7 @@ class _Worker:
 @dataclass(eq=False)
 class _Pending:
     task: Task
-    message: bytes
+    call: tuple[Any, ...]       # what the worker runs: (fn, payload, task id, report, slot, deadline_s)
     timeout: float | None
     slot: int
 
@@ -155,6 +156,8 @@ class PoolExecutor(TaskBook):
         self._restarts: list[float] = []            # monotonic times at which to start a replacement
         self._started = False
         self._monitor: threading.Thread | None = None
+        self._wake_r, self._wake_w = os.pipe()       # submit -> monitor: work is queued
+        os.set_blocking(self._wake_w, False)
 
     # lifecycle
 
@@ -241,23 +244,22 @@ class PoolExecutor(TaskBook):
         with self._lock:
             self._admit(task, on_start, on_progress)
             slot = self._free_slots.pop() if self._free_slots else -1
-            try:
-                message = bytes(ForkingPickler.dumps((fn, payload, task.id, report, slot, deadline_s)))
-            except BaseException:
-                self._forget(task.id)
-                if slot >= 0:
-                    self._free_slots.append(slot)
-                raise
-            self._pending.append(_Pending(task, message, timeout, slot))
-            dropped = self._assign()
-        _free(dropped)
+            self._pending.append(_Pending(task, (fn, payload, task.id, report, slot, deadline_s), timeout, slot))
+        self._wake()
         task.future.add_done_callback(lambda f: self._stop(task) if f.cancelled() else None)
         return task
 
-    def _assign(self) -> list[Task]:
-        """Hand queued tasks to idle workers (the caller holds the lock); the cancelled ones it dropped,
-        to :meth:`Task.free` once the lock is released (freeing one may submit the next task)."""
-        dropped = []
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"!")
+        except BlockingIOError:          # the pipe is full: the monitor has been woken already
+            pass
+
+    def _assign(self) -> list[tuple[Task, BaseException | None]]:
+        """Hand queued tasks to idle workers (the monitor, holding the lock); the ones it dropped (cancelled
+        while they waited, or not picklable), to end once the lock is released (:func:`_end`: freeing
+        one may submit the next task)."""
+        dropped: list[tuple[Task, BaseException | None]] = []
         while self._pending:
             idle = next((w for w in self._pool if w.ready and w.task is None and not w.killed), None)
             if idle is None:
@@ -265,12 +267,18 @@ class PoolExecutor(TaskBook):
             item = self._pending.popleft()
             if item.task.future.done():          # cancelled while it waited
                 self._release(item.task, item.slot)
-                dropped.append(item.task)
+                dropped.append((item.task, None))
+                continue
+            try:
+                message = bytes(ForkingPickler.dumps(item.call))
+            except Exception as exc:             # fn or payload cannot be pickled: the task fails
+                self._release(item.task, item.slot)
+                dropped.append((item.task, exc))
                 continue
             if item.slot >= 0:
                 self._flags[item.slot] = 0
             try:
-                idle.conn.send_bytes(item.message)
+                idle.conn.send_bytes(message)
             except OSError:                      # the worker just died: the monitor replaces it
                 idle.ready = False
                 self._pending.appendleft(item)
@@ -323,7 +331,13 @@ class PoolExecutor(TaskBook):
                 now = time.monotonic()
                 due = min([_POLL_S] + [min(w.timeout_at, w.kill_at) - now for w in workers]
                           + [t - now for t in self._restarts])
-            ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers], max(due, 0.0))
+            ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers] + [self._wake_r],
+                         max(due, 0.0))
+            if self._wake_r in ready:
+                os.read(self._wake_r, 4096)
+                with self._lock:
+                    dropped = self._assign()
+                _end(dropped)
             for w in workers:
                 if w.conn in ready and not w.gone:
                     self._receive(w)
@@ -356,7 +370,7 @@ class PoolExecutor(TaskBook):
             with self._lock:
                 w.ready = True
                 dropped = self._assign()
-            _free(dropped)
+            _end(dropped)
         elif kind == _DONE:
             with self._lock:
                 task = w.task
@@ -370,7 +384,8 @@ class PoolExecutor(TaskBook):
                     task.future.set_result(rest[0])
                 else:
                     task.future.set_exception(rest[0])
-            _free([task, *dropped])
+            task.free()
+            _end(dropped)
         else:                           # START or PROGRESS
             self._deliver(task_id, kind, value)
 
@@ -403,8 +418,11 @@ class PoolExecutor(TaskBook):
         task.free()
 
 
-def _free(tasks: list[Task]) -> None:
-    for task in tasks:
+def _end(dropped: list[tuple[Task, BaseException | None]]) -> None:
+    """Tasks :meth:`PoolExecutor._assign` dropped: a pickling error onto the future, then freed."""
+    for task, error in dropped:
+        if error is not None and not task.future.done():
+            task.future.set_exception(error)
         task.free()
 
 
