@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from worker.engine.estimators import normal
-from worker.engine.estimators.dense import _weights, factor_rows, weights_grad_kernel
+from worker.engine.estimators.dense import _weights, factor_rows, weights_grad_kernel, weights_grad_sum
 from worker.engine.estimators.gaussian import point_set
 from worker.engine.estimators.normal_fit import QMIN, fit
 from worker.engine.solvers.ftbu import ROUNDING
@@ -123,21 +123,29 @@ def test_truncated_mass_and_draw(a: float, b: float, u: float, infinite: float |
     assert ROUNDING >= 4 * EPS
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_vector_weights_match_the_scalar_kernel(seed: int) -> None:
-    """The vector kernel's weights equal the scalar kernel's (which calls scipy's functions) to 1e-13,
-    on random correlated rows, some loose, some singular (exact checks), blocks not multiples of 64."""
+def _random_factor(seed: int):  # type: ignore[no-untyped-def]
+    """Random correlated rows, some loose, some one-sided, some singular (exact checks)."""
     rng = np.random.default_rng(seed)
     R, r = 14, 11
     F = rng.normal(size=(R, r))
-    cov = F @ F.T
     mid = rng.normal(0.0, 2.0, R)
     half = rng.choice([0.3, 1.0, 3.0, 40.0], R)
     lo, hi = mid - half, mid + half
     lo[rng.random(R) < 0.3] = -np.inf
-    f = factor_rows(cov, lo, hi, np.zeros(1))
+    return factor_rows(F @ F.T, lo, hi, np.zeros(1)), rng
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vector_weights_match_the_scalar_kernel(seed: int) -> None:
+    """The vector kernels' weights equal the scalar kernel's (which calls scipy's functions) to 1e-13, and
+    the optimizer's gradient sum equals the sum of its per-sample gradients, on blocks not multiples of 64."""
+    f, rng = _random_factor(seed)
     ps = point_set(f.dims, 300, 3, seed)
-    w = _weights(f.L, f.lo, f.hi, f.rank, ps.points, ps.normals)
-    ref, _ = weights_grad_kernel(f.L, f.lo, f.hi, f.rank, np.zeros((R, 1)), ps.points, True)
-    assert f.rank < R and np.mean(ref > 0) > 0.2
+    G = rng.normal(0.0, 0.5, (f.rows, 4))
+    ref, dlogw = weights_grad_kernel(f.L, f.lo, f.hi, f.rank, G, ps.points)
+    assert f.rank < f.rows and np.mean(ref > 0) > 0.2
+    assert np.max(np.abs(_weights(f.L, f.lo, f.hi, f.rank, ps.points, ps.normals) - ref)) <= 1e-13
+    w, total = weights_grad_sum(f.L, f.lo, f.hi, f.rank, G, ps.points, ps.normals)
     assert np.max(np.abs(w - ref)) <= 1e-13
+    expected = (ref[:, None] * dlogw).sum(axis=0)
+    assert np.allclose(total, expected, rtol=1e-10, atol=1e-12)

@@ -35,16 +35,17 @@ from ..support.precompute import Precomputed
 from ..support.sizes import MAX_ROWS
 from .gaussian import Estimate, PointSet
 from .kernel import FAST, LOOSE, ndtr, ndtri, pdf, truncated_draw
-from .normal import VECTOR_MATH, truncated_block
+from .normal import VECTOR_MATH, exp_neg, truncated_block
 
 __all__ = ["MAX_ROWS", "Factor", "row_covariance", "factor_rows", "prioritized", "shifted", "weights", "weights_grad",
-           "weights_grad_kernel",
+           "weights_grad_kernel", "weights_grad_sum",
            "estimate_dense"]
 
 _SINGULAR_TOL = 1e-10        # a residual variance (correlation units) below this times the stage: no new variable
 _SHRINK_SD = 9.0             # exact checks hold except with probability 2 Phi(-9) ~ 2e-19 per row
 _RESIDUAL_FLOOR = 1e-12      # the smallest residual variance assumed (rounding of the elimination)
 _DETERMINISTIC_SLACK = 1e-9  # relative slack of a noise-free row's check (rounding of its mean)
+_INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
 
@@ -241,12 +242,12 @@ def shifted(pre: Precomputed, factor: Factor, U: np.ndarray) -> tuple[np.ndarray
 
 @numba.njit(cache=True, fastmath=FAST)
 def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray,
-                        pts: np.ndarray, per_sample: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Weights and d log w / dU (forward mode) for bounds lo + G dU, hi + G dU.
+                        pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (M,) and d log w / dU (M, P) of every sample (forward mode) for bounds lo + G dU, hi + G dU.
 
-    ``per_sample``: the gradients as an (M, P) array; otherwise one row, the sum over the samples of
-    w d log w (the gradient of the mean weight times M, all an optimizer needs), skipping samples
-    whose d log w is not finite (a mass that underflowed).
+    One sample at a time with scipy's special functions: the reference the vector kernels are tested
+    against, and the per-sample gradients of :func:`weights_grad` (the optimizer takes the sums of
+    :func:`weights_grad_sum`).
 
     ``pts`` has ``rank`` columns: rows from ``rank`` on are exact checks (no variable, no gradient).
     A row whose interval reaches past ``LOOSE`` on both sides has mass 1 and the untruncated draw
@@ -257,7 +258,7 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
     n = L.shape[0]
     P = G.shape[1]
     out = np.zeros(M)
-    grad = np.zeros((M if per_sample else 1, P))
+    grad = np.zeros((M, P))
     y = np.empty(n)
     dy = np.empty((n, P))
     dacc = np.empty(P)
@@ -309,16 +310,9 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
             active[na] = k
             na += 1
         out[s] = w
-        if w > 0.0 and per_sample:
+        if w > 0.0:
             for p in range(P):
                 grad[s, p] = dlogw[p]
-        elif w > 0.0:
-            finite = True
-            for p in range(P):
-                finite = finite and math.isfinite(dlogw[p])
-            if finite:
-                for p in range(P):
-                    grad[0, p] += w * dlogw[p]
     return out, grad
 
 
@@ -404,6 +398,148 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
     return out
 
 
+_GRAD_LANES = 64   # a block's gradients, rank x P x 64 numbers, stay within the second-level cache
+
+
+@numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
+def _pdf(x: float) -> float:
+    return exp_neg(-0.5 * x * x) * _INV_SQRT2PI
+
+
+@numba.njit(cache=True, fastmath=VECTOR_MATH, error_model="numpy")
+def weights_grad_sum(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G: np.ndarray, pts: np.ndarray,
+                     normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (M,) and the sum over the samples of w d log w / dU (P,): the optimizer's surrogate and
+    its gradient (the mean weight's gradient times M), in vector code.
+
+    The same recursion as :func:`weights_grad_kernel` (which gives per-sample gradients), a block
+    of ``_GRAD_LANES`` samples at a time as :func:`_weights` does: the tight intervals' masses and
+    draws packed into :func:`~.normal.truncated_block`, the forward-mode derivatives in loops over
+    the block's samples.  A row loose for a sample (mass 1, the untruncated draw from ``normals``)
+    carries no derivative; a row loose for every sample of the block is left out of later rows'
+    sums.  A sample whose d log w is not finite (a mass that underflowed) is left out of the sum.
+    1.6x the scalar kernel on the double integrator's optimizer sets (64 against 104 us for 64
+    points, 20 rows, 10 inputs), which is most of the optimizer's time.
+    """
+    M = pts.shape[0]
+    n = L.shape[0]
+    P = G.shape[1]
+    m = max(min(n, rank), 1)
+    out = np.zeros(M)
+    total = np.zeros(P)
+    B = _GRAD_LANES
+    y = np.zeros((m, B))
+    dy = np.zeros(m * P * B)                    # d y[j] / dU[p] of sample s at (j P + p) B + s
+    dlogw = np.empty(P * B)                     # d log w / dU[p] of sample s at p B + s
+    dacc = np.empty(P * B)
+    w = np.empty(B)
+    acc = np.empty(B)
+    lane_mass = np.empty(B)
+    grow = np.empty(B)                          # d log mass / d(bound shift): (phi(b) - phi(a)) / mass
+    gdraw = np.empty(B)                         # d z / d(bound shift)
+    drawn = np.zeros(n, dtype=np.bool_)         # rows tight for some sample of the block
+    room = B + _VECTOR
+    lane = np.empty(room, dtype=np.int64)
+    work = np.empty((6, room))
+    first, last, u, mass = work[0], work[1], work[2], work[3]
+    ua = np.empty(room)                         # the coordinates and phi at both ends, kept past the draw
+    fa = np.empty(room)
+    fb = np.empty(room)
+    for start in range(0, M, B):
+        nb = min(B, M - start)
+        for s in range(nb):
+            w[s] = 1.0
+        dlogw[:] = 0.0
+        for k in range(n):
+            drawn[k] = False
+            for s in range(nb):
+                acc[s] = 0.0
+            for j in range(min(k, rank)):
+                Lkj = L[k, j]
+                if Lkj != 0.0:
+                    yj = y[j]
+                    for s in range(nb):
+                        acc[s] += Lkj * yj[s]
+            lok = lo[k]
+            hik = hi[k]
+            if k >= rank:                           # an exact check: no variable, no derivative
+                for s in range(nb):
+                    w[s] = w[s] if lok <= acc[s] <= hik else 0.0
+                continue
+            yk = y[k]
+            for s in range(B):                      # lanes past nb too: their (unused) derivatives stay 0
+                lane_mass[s] = 1.0
+                grow[s] = 0.0
+                gdraw[s] = 0.0
+            nt = 0
+            for s in range(nb):
+                a = lok - acc[s]
+                b = hik - acc[s]
+                loose = a < -LOOSE and b > LOOSE
+                yk[s] = min(max(normals[start + s, k], a), b)
+                lane[nt] = s
+                first[nt] = a
+                last[nt] = b
+                u[nt] = pts[start + s, k]
+                nt += 0 if loose or not w[s] > 0.0 else 1
+            if nt > 0:
+                drawn[k] = True
+                padded = -(-nt // _VECTOR) * _VECTOR
+                for t in range(nt, padded):
+                    first[t] = -1.0
+                    last[t] = 1.0
+                    u[t] = 0.5
+                for t in range(padded):
+                    ua[t] = u[t]
+                    fa[t] = _pdf(first[t])
+                    fb[t] = _pdf(last[t])
+                truncated_block(work, padded, True)
+                for t in range(padded):
+                    fz = _pdf(u[t])
+                    mass[t] = mass[t] if mass[t] > 0.0 else 0.0
+                    first[t] = (fb[t] - fa[t]) / mass[t] if mass[t] > 0.0 else 0.0
+                    last[t] = (fa[t] * (1.0 - ua[t]) + fb[t] * ua[t]) / fz if fz > 0.0 else 0.0
+                for t in range(nt):
+                    s = lane[t]
+                    yk[s] = u[t]
+                    lane_mass[s] = mass[t]
+                    grow[s] = first[t]
+                    gdraw[s] = last[t]
+                PB = P * B                          # flat arrays, offsets by hand: long unit-stride loops
+                for p in range(P):
+                    Gkp = G[k, p]
+                    for s in range(B):
+                        dacc[p * B + s] = Gkp
+                for j in range(k):
+                    Lkj = L[k, j]
+                    if drawn[j] and Lkj != 0.0:
+                        jp = j * PB
+                        for i in range(PB):
+                            dacc[i] -= Lkj * dy[jp + i]          # d a / dU = d b / dU
+                for p in range(P):
+                    dp = p * B
+                    kp = k * PB + dp
+                    for s in range(B):
+                        dlogw[dp + s] += grow[s] * dacc[dp + s]
+                        dy[kp + s] = gdraw[s] * dacc[dp + s]
+                for s in range(nb):
+                    w[s] = w[s] * lane_mass[s]
+            alive = 0
+            for s in range(nb):
+                alive += 1 if w[s] > 0.0 else 0
+            if alive == 0:
+                break
+        for s in range(nb):
+            out[start + s] = w[s]
+            finite = w[s] > 0.0
+            for p in range(P):
+                finite = finite and math.isfinite(dlogw[p * B + s])
+            if finite:
+                for p in range(P):
+                    total[p] += w[s] * dlogw[p * B + s]
+    return out, total
+
+
 def weights(factor: Factor, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """Weights (M,) at the factor's own plan; ``normals``, the points' normal quantiles, save work
     when given (a cached point set keeps them)."""
@@ -416,8 +552,7 @@ def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
                  points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weights (M,) and d log w / dU (N*m, M) at plan ``U`` in ``factor``'s fixed ordering."""
     lo, hi, G = shifted(pre, factor, U)
-    w, g = weights_grad_kernel(factor.L, lo, hi, factor.rank, np.ascontiguousarray(G), np.ascontiguousarray(points),
-                               True)
+    w, g = weights_grad_kernel(factor.L, lo, hi, factor.rank, np.ascontiguousarray(G), np.ascontiguousarray(points))
     return w, g.T
 
 

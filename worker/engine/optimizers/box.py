@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from ..estimators.dense import weights_grad_kernel
+from ..estimators.dense import weights_grad_sum
 from ..estimators.kernel import FAST, ndtr, pdf
 from ..model.problem import Problem
 from ..model.sets import Box
@@ -47,7 +47,8 @@ _EMPTY2 = np.zeros((0, 0))
 @dataclass(frozen=True)
 class AffineRows:
     """Bounds ``lo0 + G U``, ``hi0 + G U`` of the rows an objective integrates (U flattened), and for
-    :data:`LOG_MEAN_WEIGHT` the factor ``L`` with its ``rank`` and the fixed points (C-contiguous)."""
+    :data:`LOG_MEAN_WEIGHT` the factor ``L`` with its ``rank`` and the fixed points and their normal quantiles
+    (C-contiguous)."""
 
     kind: int
     lo0: np.ndarray
@@ -56,6 +57,7 @@ class AffineRows:
     L: np.ndarray = field(default_factory=lambda: _EMPTY2)
     rank: int = 0
     points: np.ndarray = field(default_factory=lambda: _EMPTY2)
+    normals: np.ndarray = field(default_factory=lambda: _EMPTY2)
 
 
 @numba.njit(cache=True)
@@ -77,7 +79,7 @@ def _mills(x: float, log_cdf: float) -> float:
 
 @numba.njit(cache=True, fastmath=FAST)
 def _evaluate(kind: int, x: np.ndarray, lo0: np.ndarray, hi0: np.ndarray, G: np.ndarray, L: np.ndarray, rank: int,
-              pts: np.ndarray, g: np.ndarray) -> float:
+              pts: np.ndarray, normals: np.ndarray, g: np.ndarray) -> float:
     """The objective at ``x``; its gradient into ``g``."""
     R, P = G.shape
     lo = np.empty(R)
@@ -91,12 +93,12 @@ def _evaluate(kind: int, x: np.ndarray, lo0: np.ndarray, hi0: np.ndarray, G: np.
     for p in range(P):
         g[p] = 0.0
     if kind == LOG_MEAN_WEIGHT:
-        w, gs = weights_grad_kernel(L, lo, hi, rank, G, pts, False)
+        w, gs = weights_grad_sum(L, lo, hi, rank, G, pts, normals)
         total = w.sum()
         if not total > 0.0:
             return -1e300
         for p in range(P):
-            g[p] = gs[0, p] / total
+            g[p] = gs[p] / total
         return math.log(total / w.size)
     value = 0.0
     for i in range(R):
@@ -207,7 +209,7 @@ def _direction(g: np.ndarray, free: np.ndarray, S: np.ndarray, Y: np.ndarray, co
 
 @numba.njit(cache=True, fastmath=FAST)
 def _ascend(kind: int, x0: np.ndarray, xl: np.ndarray, xu: np.ndarray, lo0: np.ndarray, hi0: np.ndarray,
-            G: np.ndarray, L: np.ndarray, rank: int, pts: np.ndarray, max_iter: int, tol: float,
+            G: np.ndarray, L: np.ndarray, rank: int, pts: np.ndarray, normals: np.ndarray, max_iter: int, tol: float,
             in_probability: bool, deadline: float,
             check_every: int) -> tuple[np.ndarray, float, int, bool, bool, int]:
     """Maximize ``_evaluate(kind, ...)`` over ``xl <= x <= xu`` from ``x0``: (x, f, iterations, converged,
@@ -215,7 +217,7 @@ def _ascend(kind: int, x0: np.ndarray, xl: np.ndarray, xu: np.ndarray, lo0: np.n
     P = x0.size
     x = np.minimum(np.maximum(x0, xl), xu)
     g = np.empty(P)
-    f = _evaluate(kind, x, lo0, hi0, G, L, rank, pts, g)
+    f = _evaluate(kind, x, lo0, hi0, G, L, rank, pts, normals, g)
     evals = 1
     S = np.zeros((_MEMORY, P))
     Y = np.zeros((_MEMORY, P))
@@ -265,7 +267,7 @@ def _ascend(kind: int, x0: np.ndarray, xl: np.ndarray, xu: np.ndarray, lo0: np.n
                 gain += g[p] * (xn[p] - x[p])
             if not gain > 0.0:
                 break
-            fn = _evaluate(kind, xn, lo0, hi0, G, L, rank, pts, gn)
+            fn = _evaluate(kind, xn, lo0, hi0, G, L, rank, pts, normals, gn)
             evals += 1
             if fn >= f + _ARMIJO * gain and np.isfinite(fn):
                 accepted = True
@@ -304,7 +306,7 @@ def evaluate(rows: AffineRows, U: np.ndarray) -> tuple[float, np.ndarray]:
     """The objective of ``rows`` and its gradient (U flattened) at the plan ``U``."""
     g = np.empty(rows.G.shape[1])
     f = _evaluate(rows.kind, np.ascontiguousarray(U, dtype=float).ravel(), rows.lo0, rows.hi0, rows.G, rows.L,
-                  rows.rank, rows.points, g)
+                  rows.rank, rows.points, rows.normals, g)
     return float(f), g
 
 
@@ -320,6 +322,6 @@ def ascend(rows: AffineRows, U0: np.ndarray, lower: np.ndarray, upper: np.ndarra
     x, f, it, converged, timed_out, _ = _ascend(
         rows.kind, np.ascontiguousarray(U0, dtype=float).ravel(), np.ascontiguousarray(lower, dtype=float).ravel(),
         np.ascontiguousarray(upper, dtype=float).ravel(), rows.lo0, rows.hi0, rows.G, rows.L, rows.rank, rows.points,
-        max(int(max_iter), 0),
+        rows.normals, max(int(max_iter), 0),
         float(tol), in_probability, float(deadline), 16 if cheap else 1)
     return Outcome(x.reshape(shape), float(f), int(it), bool(converged), bool(timed_out))

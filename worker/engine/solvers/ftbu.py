@@ -374,7 +374,8 @@ def _surrogate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, options: Options
         ps = points.get(factor.dims, _OPT_STREAM, pow2(options.optimizer_points // _DENSE_POINTS_DIVISOR))
         G = np.ascontiguousarray(-factor.scale[:, None] * pre.rows.U_map[factor.perm])
         shift = G @ factor.U
-        rows = AffineRows(LOG_MEAN_WEIGHT, factor.lo - shift, factor.hi - shift, G, factor.L, factor.rank, ps.points)
+        rows = AffineRows(LOG_MEAN_WEIGHT, factor.lo - shift, factor.hi - shift, G, factor.L, factor.rank, ps.points,
+                          ps.normals)
         return (lambda Ux: evaluate(rows, Ux)), rows
     ps = points.get(pre.dim, _OPT_STREAM, pow2(options.optimizer_points))
 
