@@ -7,7 +7,6 @@ import logging
 import math
 import threading
 import time
-import uuid
 from collections.abc import Awaitable, Callable
 from concurrent.futures import CancelledError
 from typing import Any, overload
@@ -22,7 +21,7 @@ from worker.tasks.payloads import Answer, Query, Reach, ReachAnswer, Trajectorie
 from . import fanout
 from .errors import ApiError
 from .keys import KeyLimits, TooMany
-from .logs import client
+from .logs import client, random_id
 from .metrics import Metrics
 from .models import ReachSetRequest, TrajectoriesRequest, UnderapproxRequest
 from .scheduler import BULK, INTERACTIVE, Calibration, Scheduler
@@ -87,7 +86,7 @@ class Compute:
         """
         who = client.get() or "unknown"
         route = fanout.Route(self.settings.timeout_grace_s, STOP_ALLOWANCE_S, self.lane(payload), who)
-        task_id = task_id or uuid.uuid4().hex
+        task_id = task_id or random_id()
         try:
             self.limits.enter(who)
         except TooMany as exc:

@@ -10,7 +10,7 @@ import re
 import time
 from typing import Any
 
-__all__ = ["JsonFormatter", "client", "configure_logging", "new_request_id", "request_id"]
+__all__ = ["JsonFormatter", "client", "configure_logging", "new_request_id", "random_id", "request_id"]
 
 request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 client: contextvars.ContextVar[str | None] = contextvars.ContextVar("client", default=None)
@@ -27,6 +27,12 @@ def new_request_id(given: str | None) -> str:
     """
     if given and _CLIENT_ID.match(given):
         return given
+    return random_id()
+
+
+def random_id() -> str:
+    """128 random bits as hex from ``random``: unique, not secret (``os.urandom``, as ``uuid.uuid4`` uses,
+    took 0.14 ms a call in the server under load; a job's id, which is its capability, keeps uuid4)."""
     return f"{random.getrandbits(128):032x}"
 
 

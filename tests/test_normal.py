@@ -149,3 +149,18 @@ def test_vector_weights_match_the_scalar_kernel(seed: int) -> None:
     assert np.max(np.abs(w - ref)) <= 1e-13
     expected = (ref[:, None] * dlogw).sum(axis=0)
     assert np.allclose(total, expected, rtol=1e-10, atol=1e-12)
+
+
+def test_a_set_split_over_a_borrowed_core_gives_the_same_weights() -> None:
+    from worker.engine.estimators.dense import weights
+    from worker.engine.support import cores
+
+    f, _ = _random_factor(4)
+    ps = point_set(f.dims, 2048, 3, 4)
+    try:
+        alone = weights(f, ps.points, ps.normals)
+        cores.lend(lambda: 1)
+        split = weights(f, ps.points, ps.normals)
+    finally:
+        cores.lend(lambda: 0)
+    assert np.array_equal(alone, split)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from collections.abc import Iterator
 
@@ -81,3 +82,27 @@ def test_shutdown_cancels_what_is_left() -> None:
     assert not ex.ready()
     with pytest.raises(RuntimeError):
         ex.submit(abs, -1)
+
+
+def quiet_cores(_payload: object = None) -> int:
+    """What a task sees of the other workers (run in a worker)."""
+    from worker.engine.support import cores
+    return cores.idle()
+
+
+def nap(seconds: float, progress: object = None) -> None:
+    time.sleep(seconds)
+
+
+def test_a_task_borrows_the_cores_of_quiet_workers_only(executor: PoolExecutor) -> None:
+    """Another worker without a task for a while lends its core (worker.engine.support.cores); one running a
+    task does not."""
+    time.sleep(0.05)
+    assert executor.submit(quiet_cores, None).future.result(10) == 1
+    started = threading.Event()
+    slow = executor.submit(nap, 1.0, on_start=lambda _pid: started.set())
+    assert started.wait(10)
+    assert executor.submit(quiet_cores, None).future.result(10) == 0
+    assert slow.future.result(10) is None
+    time.sleep(0.05)
+    assert executor.submit(quiet_cores, None).future.result(10) == 1

@@ -30,7 +30,7 @@ from multiprocessing.process import BaseProcess
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
-from ..engine.support import stop
+from ..engine.support import cores, stop
 from .base import START, OnProgress, OnStart, Reporter, Task, TaskBook, TaskTimeout, WorkerDied
 from .lifeline import die_with
 from .threads import limit_blas_threads
@@ -43,24 +43,29 @@ _READY, _DONE = "ready", "done"     # besides START and PROGRESS, what a worker 
 _POLL_S = 0.1                        # the monitor's longest wait: how late a timeout or a stop's last resort fires
 _STOPPING_S = 0.5                    # at a shutdown, how long tasks already cancelled get to stop
 _RESTART_DELAY_S = 1.0               # a worker that died before it was ready is replaced after this
+_QUIET_S = 0.005                     # a worker this long without a task lends its core
 
 # --- the worker side -------------------------------------------------------------------------
 
 
-def _serve(conn: Connection, flags: Any, initializer: Callable[[], None] | None, service_pid: int,
-           nice: int) -> None:
+def _serve(conn: Connection, flags: Any, quiet: Any, index: int, initializer: Callable[[], None] | None,
+           service_pid: int, nice: int) -> None:
     """A worker process: set up, say it is ready, then run one task at a time until the pipe closes.
 
     Setup: exit with the service, at once on SIGTERM (a worker holds nothing to clean up, and
     Python-level handlers do not run inside a long native call), the CPU priority (``nice``), one
     BLAS thread, the user initializer.  Each task runs under its stop (its deadline and its cancel
-    flag, one byte of ``flags``; :mod:`worker.engine.support.stop`).
+    flag, one byte of ``flags``; :mod:`worker.engine.support.stop`).  Its entry of ``quiet`` (shared
+    by the pool's workers) holds since when it has had no task (0 while it runs one), so that a task
+    can borrow the cores of workers quiet for a while (:mod:`worker.engine.support.cores`).
     """
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with(service_pid)
     if nice:
         os.nice(nice)
     limits = limit_blas_threads()   # noqa: F841  (kept alive for the process's life)
+    cores.lend(lambda: _quiet_others(quiet, index))
+    quiet[index] = time.monotonic()
     if initializer is not None:
         initializer()
     pid = os.getpid()
@@ -71,6 +76,7 @@ def _serve(conn: Connection, flags: Any, initializer: Callable[[], None] | None,
         except (EOFError, OSError):
             return
         stop.begin(deadline_s, _flag(flags, slot))
+        quiet[index] = 0.0
         try:
             if report:
                 conn.send((START, task_id, pid))
@@ -82,11 +88,19 @@ def _serve(conn: Connection, flags: Any, initializer: Callable[[], None] | None,
             exc.traceback = traceback.format_exc()      # type: ignore[attr-defined]
             reply = (_DONE, task_id, False, exc)
         finally:
+            quiet[index] = time.monotonic()
             stop.end()
         try:
             conn.send(reply)
         except Exception as exc:        # an answer that cannot be pickled
             conn.send((_DONE, task_id, False, RuntimeError(f"the task's answer could not be sent back: {exc!r}")))
+
+
+def _quiet_others(quiet: Any, index: int) -> int:
+    """The other workers without a task for at least ``_QUIET_S``: under load a worker waits for its next
+    task a millisecond or so, which does not count (its core is about to be busy again)."""
+    now = time.monotonic()
+    return sum(1 for i, since in enumerate(quiet[:]) if i != index and 0.0 < since <= now - _QUIET_S)
 
 
 def _flag(flags: Any, slot: int) -> Callable[[], bool] | None:
@@ -103,6 +117,7 @@ class _Worker:
 
     process: BaseProcess
     conn: Connection
+    index: int                       # its entry of the pool's quiet times
     ready: bool = False
     task: Task | None = None
     slot: int = -1
@@ -149,6 +164,7 @@ class PoolExecutor(TaskBook):
         self.nice = nice
         self.stop_grace_s = stop_grace_s
         self._flags: Any = self._ctx.RawArray(ctypes.c_ubyte, self.capacity)
+        self._quiet: Any = self._ctx.RawArray(ctypes.c_double, self.workers)   # per worker: no task since (0: busy)
         self._free_slots = list(range(self.capacity))
         self._pool: list[_Worker] = []
         self._pending: deque[_Pending] = deque()
@@ -167,7 +183,9 @@ class PoolExecutor(TaskBook):
             self._ctx.set_forkserver_preload(self._preload)
         with self._lock:
             self._closed = False
-            self._pool = [self._spawn() for _ in range(self.workers)]
+            self._pool = []
+            for _ in range(self.workers):
+                self._pool.append(self._spawn())
         for w in list(self._pool):
             if not w.conn.poll(300):
                 raise RuntimeError("a worker process did not start within 300 s")
@@ -314,12 +332,17 @@ class PoolExecutor(TaskBook):
     # the monitor thread
 
     def _spawn(self) -> _Worker:
+        """A new worker process, on the first entry of the quiet times no live worker holds (a dead one's
+        is cleared: not quiet until the new one says so)."""
+        index = min(set(range(self.workers)) - {w.index for w in self._pool})
+        self._quiet[index] = 0.0
         parent, child = self._ctx.Pipe()
         process = self._ctx.Process(target=_serve, name="reachavoid-worker", daemon=True,
-                                    args=(child, self._flags, self._initializer, os.getpid(), self.nice))
+                                    args=(child, self._flags, self._quiet, index, self._initializer, os.getpid(),
+                                          self.nice))
         process.start()
         child.close()
-        return _Worker(process, parent)
+        return _Worker(process, parent, index)
 
     def _watch(self) -> None:
         """Read the workers' messages, notice dead workers, enforce timeouts and last resorts, replace workers."""

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 from scipy import special
 
+from ..support import cores
 from ..support.precompute import Precomputed
 from ..support.sizes import MAX_ROWS
 from .gaussian import Estimate, PointSet
@@ -317,10 +318,11 @@ def weights_grad_kernel(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int
 
 
 _LANES = 64   # samples advanced together through the rows of L
+_SPLIT_ROWS = 2048   # a set this large is worth the hand-off to a borrowed core (about 1 ms of weights)
 _VECTOR = 16  # the packed loops run to a multiple of this (LLVM's vector width times its interleave)
 
 
-@numba.njit(cache=True, fastmath=VECTOR_MATH, error_model="numpy")
+@numba.njit(cache=True, nogil=True, fastmath=VECTOR_MATH, error_model="numpy")
 def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.ndarray,
              normals: np.ndarray) -> np.ndarray:
     """The weights of :func:`weights_grad_kernel` without gradients, ``_LANES`` samples at a time.
@@ -542,10 +544,12 @@ def weights_grad_sum(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G
 
 def weights(factor: Factor, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """Weights (M,) at the factor's own plan; ``normals``, the points' normal quantiles, save work
-    when given (a cached point set keeps them)."""
+    when given (a cached point set keeps them).  A large set is split with an idle worker's core
+    (:func:`~worker.engine.support.cores.split`: the same weights)."""
     pts = np.ascontiguousarray(points)
-    return _weights(factor.L, factor.lo, factor.hi, factor.rank, pts,
-                    np.ascontiguousarray(normals) if normals is not None else special.ndtri(pts))
+    nrm = np.ascontiguousarray(normals) if normals is not None else special.ndtri(pts)
+    return cores.split(lambda a, b: _weights(factor.L, factor.lo, factor.hi, factor.rank, pts[a:b], nrm[a:b]),
+                       pts.shape[0], _SPLIT_ROWS)
 
 
 def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
