@@ -5,10 +5,11 @@ Implements :class:`worker.execution.base.Executor`; the outcomes a task's future
 listed there.  A task costs one pickled message to an idle worker and one back.  One monitor
 thread does all of it: ``submit`` only queues the call and wakes the monitor (so a large payload is
 never pickled on the caller's thread, the service's event loop), which pickles it onto an idle
-worker's pipe, reads every worker's answers, starts and progress, and watches the processes (their
-sentinels) and the hard timeouts.  A general-purpose pool (pebble, which this replaced) puts a
-dispatcher thread, a pipe shared by all workers with a lock and an acknowledgement, and a separate
-event queue in between: measured 2.0 ms against 0.8 ms for the round trip of a small query.
+worker's pipe (and announces the task's start), reads every worker's answers and progress, and
+watches the processes (their sentinels) and the hard timeouts.  A general-purpose pool (pebble,
+which this replaced) puts a dispatcher thread, a pipe shared by all workers with a lock and an
+acknowledgement, and a separate event queue in between: measured 2.0 ms against 0.8 ms for the
+round trip of a small query.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ __all__ = ["PoolExecutor"]
 
 log = logging.getLogger("reachavoid.executor")
 
-_READY, _DONE = "ready", "done"     # besides START and PROGRESS, what a worker sends
+_READY, _DONE = "ready", "done"     # besides PROGRESS, what a worker sends
 _POLL_S = 0.1                        # the monitor's longest wait: how late a timeout or a stop's last resort fires
 _STOPPING_S = 0.5                    # at a shutdown, how long tasks already cancelled get to stop
 _RESTART_DELAY_S = 1.0               # a worker that died before it was ready is replaced after this
@@ -79,7 +80,6 @@ def _serve(conn: Connection, flags: Any, quiet: Any, index: int, initializer: Ca
         quiet[index] = 0.0
         try:
             if report:
-                conn.send((START, task_id, pid))
                 value = fn(payload, progress=Reporter(task_id, lambda t, kind, v: conn.send((kind, t, v))))
             else:
                 value = fn(payload)
@@ -169,6 +169,7 @@ class PoolExecutor(TaskBook):
         self._pool: list[_Worker] = []
         self._pending: deque[_Pending] = deque()
         self._on: dict[str, _Worker] = {}           # task id -> the worker running it
+        self._handed: list[tuple[str, int]] = []    # tasks handed to a worker, their start not yet announced
         self._restarts: list[float] = []            # monotonic times at which to start a replacement
         self._started = False
         self._monitor: threading.Thread | None = None
@@ -252,13 +253,13 @@ class PoolExecutor(TaskBook):
         """Queue ``fn(payload)`` with a hard ``timeout`` (seconds from the start of its run) and the
         engine's own ``deadline_s`` (the same; ``priority`` is the scheduler's business here).
 
-        With ``on_start`` or ``on_progress`` the call is ``fn(payload, progress=cb)``, and
-        ``on_start(pid)`` / ``on_progress(fraction)`` run in the monitor thread; events still in
-        flight when the task finishes are dropped.  ``fn`` and ``payload`` must be picklable
-        and ``fn`` importable by the workers.
+        With ``on_progress`` the call is ``fn(payload, progress=cb)``.  ``on_start(pid)`` (when the
+        monitor has handed the task to worker ``pid``) and ``on_progress(fraction)`` run in the
+        monitor thread; events still in flight when the task finishes are dropped.  ``fn`` and
+        ``payload`` must be picklable and ``fn`` importable by the workers.
         """
         task = self._new_task(task_id)
-        report = on_start is not None or on_progress is not None
+        report = on_progress is not None
         with self._lock:
             self._admit(task, on_start, on_progress)
             slot = self._free_slots.pop() if self._free_slots else -1
@@ -306,7 +307,17 @@ class PoolExecutor(TaskBook):
             item.task.started = True
             self._pids[item.task.id] = idle.process.pid or 0
             self._on[item.task.id] = idle
+            self._handed.append((item.task.id, idle.process.pid or 0))
         return dropped
+
+    def _settle(self, dropped: list[tuple[Task, BaseException | None]]) -> None:
+        """After :meth:`_assign`, with the lock released: end the dropped tasks, announce the started ones
+        (their ``on_start``; a task's start is its hand-over, with no message from the worker)."""
+        _end(dropped)
+        with self._lock:
+            handed, self._handed = self._handed, []
+        for task_id, pid in handed:
+            self._deliver(task_id, START, pid)
 
     def _stop(self, task: Task) -> None:
         """A cancelled task: drop it if it waits, else set its flag and arm the last resort."""
@@ -360,7 +371,7 @@ class PoolExecutor(TaskBook):
                 os.read(self._wake_r, 4096)
                 with self._lock:
                     dropped = self._assign()
-                _end(dropped)
+                self._settle(dropped)
             for w in workers:
                 if w.conn in ready and not w.gone:
                     self._receive(w)
@@ -393,7 +404,7 @@ class PoolExecutor(TaskBook):
             with self._lock:
                 w.ready = True
                 dropped = self._assign()
-            _end(dropped)
+            self._settle(dropped)
         elif kind == _DONE:
             with self._lock:
                 task = w.task
@@ -408,8 +419,8 @@ class PoolExecutor(TaskBook):
                 else:
                     task.future.set_exception(rest[0])
             task.free()
-            _end(dropped)
-        else:                           # START or PROGRESS
+            self._settle(dropped)
+        else:                           # PROGRESS
             self._deliver(task_id, kind, value)
 
     def _died(self, w: _Worker) -> None:
