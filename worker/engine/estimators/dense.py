@@ -322,6 +322,15 @@ _SPLIT_ROWS = 2048   # a set this large is worth the hand-off to a borrowed core
 _VECTOR = 16  # the packed loops run to a multiple of this (LLVM's vector width times its interleave)
 
 
+@numba.njit(inline="always")
+def _alive(w: np.ndarray, count: int) -> bool:
+    """Whether any of the block's first ``count`` samples still has a positive weight."""
+    for s in range(count):
+        if w[s] > 0.0:
+            return True
+    return False
+
+
 @numba.njit(cache=True, nogil=True, fastmath=VECTOR_MATH, error_model="numpy")
 def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.ndarray,
              normals: np.ndarray) -> np.ndarray:
@@ -390,10 +399,7 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
             for t in range(nt):
                 s = lane[t]
                 w[s] = w[s] * mass[t] if mass[t] > 0.0 else 0.0
-            alive = 0
-            for s in range(nb):
-                alive += 1 if w[s] > 0.0 else 0
-            if alive == 0:
+            if not _alive(w, nb):
                 break
         for s in range(nb):
             out[start + s] = w[s]
@@ -526,10 +532,7 @@ def weights_grad_sum(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G
                         dy[kp + s] = gdraw[s] * dacc[dp + s]
                 for s in range(nb):
                     w[s] = w[s] * lane_mass[s]
-            alive = 0
-            for s in range(nb):
-                alive += 1 if w[s] > 0.0 else 0
-            if alive == 0:
+            if not _alive(w, nb):
                 break
         for s in range(nb):
             out[start + s] = w[s]
