@@ -339,9 +339,10 @@ def _weights(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, pts: np.n
     Per row of L, the block's samples still alive whose interval is tight (not past ``LOOSE`` on
     both sides: those have mass 1 and the untruncated draw, from ``normals``, the points'
     quantiles) are packed together and their masses and draws computed by
-    :func:`~.normal.truncated_block`, in vector code (1.8x the old one-sample-at-a-time loop,
-    which called scipy's special functions: 0.48 against 0.87 us a sample on the double
-    integrator's final sets).  The last row, which no row after it depends on, needs no draw.
+    :func:`~.normal.truncated_block`, in vector code (the loop it replaced called scipy's special
+    functions sample by sample: 0.87 against 0.48 us a sample on the double integrator's final sets;
+    ``python -m bench.kernels`` times both against the scalar reference).  The last row, which no
+    row after it depends on, needs no draw.
     """
     M = pts.shape[0]
     n = L.shape[0]
@@ -426,8 +427,8 @@ def weights_grad_sum(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, rank: int, G
     the block's samples.  A row loose for a sample (mass 1, the untruncated draw from ``normals``)
     carries no derivative; a row loose for every sample of the block is left out of later rows'
     sums.  A sample whose d log w is not finite (a mass that underflowed) is left out of the sum.
-    1.6x the scalar kernel on the double integrator's optimizer sets (64 against 104 us for 64
-    points, 20 rows, 10 inputs), which is most of the optimizer's time.
+    1.5x the scalar kernel on the double integrator's 64-point optimizer sets with 10 inputs
+    (``python -m bench.kernels``), which is most of the optimizer's time.
     """
     M = pts.shape[0]
     n = L.shape[0]
