@@ -6,7 +6,9 @@ pool) reports how many of its other workers are idle (:func:`lend`), and a large
 computation is then split over a helper thread (:func:`split`).  The split is by rows of
 independent results, so the answer is the same bit for bit whether it was split or not.  A task
 that starts on another worker meanwhile shares its core with the helper for the rest of that one
-computation (a few milliseconds); under load no worker is idle and nothing is split.
+computation (the certificate looks again at every piece of its final set: at most half a piece,
+about 25 ms, and a millisecond or two for the double integrator); under load no worker is idle and
+nothing is split.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 __all__ = ["idle", "lend", "split"]
+
 
 def _none() -> int:
     return 0
