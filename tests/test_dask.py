@@ -246,5 +246,9 @@ def test_service_end_to_end_on_dask(cluster: LocalCluster, tmp_path: Path) -> No
             time.sleep(0.05)
         assert job.status == "succeeded" and job.progress == 1.0
         for r in job.result.results:     # what a 1 s limit reaches under load is a figure: bench/time_limits.py
-            assert r.status in ("optimal", "time_limit") and 0.0 <= r.lower_bound <= r.estimate <= 1.0
+            assert r.status in ("optimal", "time_limit") and 0.0 <= r.lower_bound and r.estimate <= 1.0
+            # a sampled bound lies below its estimate; Boole's exact bound (near-certain events: W* ~ 0.999)
+            # may lie above the sampled estimate by that estimate's noise and rounding (400 factors of 4 eps)
+            slack = 0.0 if r.bound_source == "sampled" else 4 * (r.std_error or 0.0) + 400 * 4 * 2.0 ** -52
+            assert r.lower_bound <= r.estimate + slack, (r.bound_source, r.lower_bound, r.estimate, r.std_error)
         assert server.jobs.task_pid(job_id) is None

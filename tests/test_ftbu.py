@@ -144,9 +144,9 @@ def test_a_capped_final_set_says_why_its_margin_misses_the_tolerance():
     assert full.estimate - full.lower_bound <= 1e-3 and full.message is None
 
 
-@pytest.mark.parametrize(("tolerance", "per_randomization"), [(1e-4, 5120), (8e-4, 640)])
+@pytest.mark.parametrize(("tolerance", "per_randomization"), [(1e-4, 4608), (8e-4, 640)])
 def test_a_final_set_over_the_memory_budget_is_drawn_piece_by_piece_not_capped(tolerance, per_randomization):
-    """The same points drawn in pieces instead of kept: the same estimate and bound, to the last bit (20 blocks
+    """The same points drawn in pieces instead of kept: the same estimate and bound, to the last bit (18 blocks
     of 256 points per randomization; 2 and a half)."""
     problem = double_integrator()
     U = np.asarray(solve(problem, X1, "ftbu", Options(seed=0)).results[0].input_sequence)

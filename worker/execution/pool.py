@@ -73,11 +73,12 @@ def _serve(conn: Connection, flags: Any, quiet: Any, index: int, initializer: Ca
     conn.send((_READY, None, pid))
     while True:
         try:
-            fn, payload, task_id, report, slot, deadline_s = conn.recv()
+            message = conn.recv_bytes()
         except (EOFError, OSError):
             return
+        quiet[index] = 0.0              # busy from here: unpickling may import fn's module first
+        fn, payload, task_id, report, slot, deadline_s = ForkingPickler.loads(message)
         stop.begin(deadline_s, _flag(flags, slot))
-        quiet[index] = 0.0
         try:
             if report:
                 value = fn(payload, progress=Reporter(task_id, lambda t, kind, v: conn.send((kind, t, v))))
@@ -280,9 +281,11 @@ class PoolExecutor(TaskBook):
         one may submit the next task)."""
         dropped: list[tuple[Task, BaseException | None]] = []
         while self._pending:
-            idle = next((w for w in self._pool if w.ready and w.task is None and not w.killed), None)
-            if idle is None:
+            free = [w for w in self._pool if w.ready and w.task is None and not w.killed]
+            if not free:
                 break
+            idle = min(free, key=lambda w: self._quiet[w.index])    # the longest without a task: sequential
+            # queries take turns, so every worker has the caches of what is asked before a burst comes
             item = self._pending.popleft()
             if item.task.future.done():          # cancelled while it waited
                 self._release(item.task, item.slot)

@@ -567,5 +567,5 @@ def weights_grad(pre: Precomputed, factor: Factor, U: np.ndarray,
 def estimate_dense(factor: Factor, ps: PointSet) -> Estimate:
     """RQMC estimate and standard error over the randomizations for a prioritized factor."""
     w = weights(factor, ps.points, ps.normals)
-    means = w.reshape(ps.randomizations, -1).mean(axis=1)
+    means = ps.means(w)
     return Estimate(float(means.mean()), float(means.std(ddof=1) / np.sqrt(ps.randomizations)), ps.size)

@@ -19,8 +19,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtri
-from scipy.stats import t as student_t
+from scipy.special import ndtri, stdtrit
 
 from ..support import stop
 from ..support.precompute import Precomputed
@@ -34,8 +33,10 @@ _U_EPS = 1e-15
 
 @dataclass(frozen=True)
 class PointSet:
-    """``R`` randomizations of a scrambled Sobol set, stacked: shape (R * M, D), and the points'
-    standard normal quantiles (the untruncated draws, computed once instead of per use)."""
+    """``R`` randomizations of a scrambled Sobol set, interleaved point by point: row ``i * R + r`` of
+    ``points`` (shape (M * R, D)) is point i of randomization r, so the first m points of every
+    randomization are the first m * R rows (:meth:`prefix`, a view); and the points' standard normal
+    quantiles (the untruncated draws, computed once instead of per use)."""
 
     points: np.ndarray
     randomizations: int
@@ -46,12 +47,25 @@ class PointSet:
         return self.points.shape[0]
 
     @property
+    def per_randomization(self) -> int:
+        return self.size // self.randomizations
+
+    @property
     def nbytes(self) -> int:
         return self.points.nbytes + self.normals.nbytes
 
+    def prefix(self, per_randomization: int) -> PointSet:
+        """The first ``per_randomization`` points of every randomization (a set of that size)."""
+        rows = per_randomization * self.randomizations
+        return PointSet(self.points[:rows], self.randomizations, self.normals[:rows])
+
+    def means(self, w: np.ndarray) -> np.ndarray:
+        """The per-randomization means of weights ``w`` (one a row)."""
+        return w.reshape(-1, self.randomizations).mean(axis=0)
+
 
 def point_set(dim: int, per_randomization: int, randomizations: int, seed: int | np.random.SeedSequence) -> PointSet:
-    """Independent scrambled Sobol point sets of ``per_randomization`` points each (:mod:`.sobol`).
+    """Independent scrambled Sobol point sets of ``per_randomization`` points each (:mod:`.sobol`), interleaved.
 
     A size that is not a power of two takes the first points of the next power of two: every
     scrambled point is still uniform on the cube (the estimate stays unbiased and the randomizations
@@ -61,23 +75,22 @@ def point_set(dim: int, per_randomization: int, randomizations: int, seed: int |
     """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     d = max(dim, 1)
-    pts = np.empty((randomizations * per_randomization, d))    # filled in place: no stacked copies
+    pts = np.empty((per_randomization, randomizations, d))    # filled in place: no stacked copies
     normals = np.empty_like(pts)
-    for i, child in enumerate(ss.spawn(randomizations)):
+    block = np.empty((per_randomization, d))
+    for r, child in enumerate(ss.spawn(randomizations)):
         if stop.past():
             raise stop.stopped(f"the point sets ({randomizations} x {per_randomization} points in {d} dimensions) "
                                "were not drawn within the time limit")
-        rows = slice(i * per_randomization, (i + 1) * per_randomization)
-        block = pts[rows]
         scrambled_sobol(block, np.random.default_rng(child))
-        np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
-        ndtri(block, out=normals[rows])
-    return PointSet(pts, randomizations, normals)
+        np.clip(block, _U_EPS, 1.0 - _U_EPS, out=pts[:, r])
+        ndtri(pts[:, r], out=normals[:, r])
+    return PointSet(pts.reshape(-1, d), randomizations, normals.reshape(-1, d))
 
 
 class Draws:
     """The points of ``point_set(dim, per_randomization, randomizations, seed)``, drawn piece by piece:
-    :meth:`next` continues randomization ``r`` where its last piece ended.
+    :meth:`next` continues every randomization where its last piece ended.
 
     For point sets too large to draw at once (the final certificate of a large problem): the work
     between two looks at the task's stop is one piece.  :data:`DRAW_COST` learns what a point costs.
@@ -87,22 +100,25 @@ class Draws:
                  normals: bool) -> None:
         self.dim = max(dim, 1)
         self._size = per_randomization
-        self._children = seed.spawn(randomizations)
-        self._sets: list[Sobol | None] = [None] * randomizations
+        self._sets = [Sobol(self.dim, per_randomization, np.random.default_rng(child))
+                      for child in seed.spawn(randomizations)]
         self._normals = normals
 
-    def next(self, r: int, count: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """The next ``count`` points of randomization ``r`` and (when asked for) their normal quantiles."""
+    def next(self, count: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The next ``count`` points of every randomization, interleaved (``count * R`` rows), and (when
+        asked for) their normal quantiles."""
         t0 = time.perf_counter()
-        sobol = self._sets[r]
-        if sobol is None:
-            sobol = self._sets[r] = Sobol(self.dim, self._size, np.random.default_rng(self._children[r]))
+        R = len(self._sets)
+        out = np.empty((count, R, self.dim))
         block = np.empty((count, self.dim))
-        sobol.fill(block)
-        np.clip(block, _U_EPS, 1.0 - _U_EPS, out=block)
-        normals = ndtri(block) if self._normals else None
-        DRAW_COST.observe(self._normals, (time.perf_counter() - t0) / block.size)
-        return block, normals
+        for r, sobol in enumerate(self._sets):
+            sobol.fill(block)
+            out[:, r] = block
+        flat = out.reshape(-1, self.dim)
+        np.clip(flat, _U_EPS, 1.0 - _U_EPS, out=flat)
+        normals = ndtri(flat) if self._normals else None
+        DRAW_COST.observe(self._normals, (time.perf_counter() - t0) / flat.size)
+        return flat, normals
 
 
 class _DrawCost:
@@ -141,13 +157,14 @@ class Estimate:
 
 
 def t_quantile(confidence: float, randomizations: int) -> float:
-    """One-sided Student-t quantile with R - 1 degrees of freedom."""
-    return float(student_t.ppf(confidence, randomizations - 1))
+    """One-sided Student-t quantile with R - 1 degrees of freedom (scipy's ufunc: ``stats.t.ppf`` is the
+    same number through 75 us of argument handling, per query)."""
+    return float(stdtrit(randomizations - 1, confidence))
 
 
 def estimate(pre: Precomputed, x0: np.ndarray, U: np.ndarray, ps: PointSet) -> Estimate:
     """RQMC estimate of r(x0, U) and its standard error over the randomizations."""
     w, _ = genz(pre, x0, U, ps.points)
-    means = w.reshape(ps.randomizations, -1).mean(axis=1)
+    means = ps.means(w)
     se = float(means.std(ddof=1) / np.sqrt(ps.randomizations)) if ps.randomizations > 1 else float("inf")
     return Estimate(float(means.mean()), se, ps.size)

@@ -25,9 +25,11 @@ Per initial state:
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,17 +63,19 @@ ROUNDING = 4.0 * np.finfo(float).eps   # per truncated-normal factor of a weight
 _DENSE_POINTS_DIVISOR = 4   # the prioritized surrogate needs fewer optimizer points (measured: ~50x lower variance)
 _NEGLIGIBLE = 0.1      # stop optimizing when what is left to gain moves p by less than this times the tolerance
 _BLOCK = 256           # points per randomization summed on their own: an estimate never depends on how it was split
-_PIECE_S = 0.05        # seconds of weights between two looks at the task's stop
+_PIECE_S = 0.02        # seconds of weights between two looks at the task's stop
 _KEEP_BYTES = 256 * 2**20   # larger final sets (or larger than the memory budget left) are drawn piece by piece
 _OVERRUN_S = 0.25      # seconds a final set may run past the query's deadline (the time a point takes is noisy)
 
 
 class Points:
-    """Point sets by (stream, size), drawn once per process and shared by every query.
+    """Point sets by (stream, power of two), drawn once per process and shared by every query.
 
-    Streams keep the optimizer's points independent of the certification points;
-    reusing a stream across queries is harmless (each bound is valid on its own).
-    They live in the worker's byte-bounded cache (:mod:`worker.engine.support.cache`).
+    A set of M points per randomization is the first M points of every randomization of the
+    stream's set for the power of two at or above M (interleaved: a prefix, no copy), so the sizes
+    between two powers of two cost one draw.  Streams keep the optimizer's points independent of
+    the certification points; reusing a stream across queries is harmless (each bound is valid on
+    its own).  They live in the worker's byte-bounded cache (:mod:`worker.engine.support.cache`).
     """
 
     def __init__(self, options: Options) -> None:
@@ -79,26 +83,28 @@ class Points:
 
     def _key(self, dim: int, stream: int, per_randomization: int) -> tuple[Any, ...]:
         o = self.options
-        return ("points", dim, o.seed, o.randomizations, stream, per_randomization)
+        return ("points", dim, o.seed, o.randomizations, stream, pow2(per_randomization))
 
     def _seed(self, stream: int, per_randomization: int) -> np.random.SeedSequence:
-        return np.random.SeedSequence([self.options.seed, stream, per_randomization])
+        return np.random.SeedSequence([self.options.seed, stream, pow2(per_randomization)])
 
     def get(self, dim: int, stream: int, per_randomization: int) -> PointSet:
-        R = self.options.randomizations
-        ps, _ = CACHE.get_or_build(self._key(dim, stream, per_randomization),
-                                   lambda: point_set(dim, per_randomization, R, self._seed(stream, per_randomization)),
-                                   lambda p: p.nbytes)
-        return ps
+        ps = self.cached(dim, stream, per_randomization)
+        if ps is None:
+            full = pow2(per_randomization)
+            ps = point_set(dim, full, self.options.randomizations, self._seed(stream, full))
+            CACHE.put(self._key(dim, stream, full), ps, ps.nbytes)
+        return ps.prefix(per_randomization)
 
     def cached(self, dim: int, stream: int, per_randomization: int) -> PointSet | None:
         """The set :meth:`get` would return, if it is drawn already."""
         ps: PointSet | None = CACHE.get(self._key(dim, stream, per_randomization))
-        return ps
+        return ps.prefix(per_randomization) if ps is not None and ps.per_randomization >= per_randomization else None
 
-    def keep(self, dim: int, stream: int, per_randomization: int, ps: PointSet) -> None:
-        """Keep a set drawn piece by piece (:meth:`draws`, with normals) for :meth:`get`."""
-        CACHE.put(self._key(dim, stream, per_randomization), ps, ps.nbytes)
+    def keep(self, dim: int, stream: int, ps: PointSet) -> None:
+        """Keep a set drawn piece by piece (:meth:`draws`, with normals; maybe shorter than its power of
+        two) for :meth:`get`."""
+        CACHE.put(self._key(dim, stream, ps.per_randomization), ps, ps.nbytes)
 
     def draws(self, dim: int, stream: int, per_randomization: int, normals: bool) -> Draws:
         """The points of :meth:`get` with the same arguments, drawn piece by piece."""
@@ -143,7 +149,7 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
 
     Computed in pieces of about ``_PIECE_S`` seconds, each the next blocks of every randomization
     (``per_point``: the predicted seconds a point's weight takes; a set predicted quicker than that is
-    one call), the task's stop looked at before each randomization's part of a piece: a cancel raises
+    one call), the task's stop looked at before each piece: a cancel raises
     :class:`~worker.engine.support.stop.Cancelled`; past ``deadline`` (or the task's own), the
     estimate of the points finished in every randomization (the first m of each, m a multiple of
     ``_BLOCK``), or None when not one block is; with no ``deadline``,
@@ -161,45 +167,45 @@ def estimate_points(f: Integrand, points: Points, stream: int, size: int, per_po
         ps = ps if ps is not None else points.get(f.dims, stream, size) if keep else None
         if ps is not None:
             w = f.weigh(ps.points, ps.normals if f.normals else None)
-            _block_sums(w.reshape(R, size), sums, 0)
+            _block_sums(w.reshape(size, R).T, sums, 0)
             return _estimate(sums, size)
     draws = None if ps is not None else points.draws(f.dims, stream, size, keep or f.normals)
     kept = np.empty((2, R * size, max(f.dims, 1))) if draws is not None and keep else None   # points, normals
     step = max(1, int(_PIECE_S / (max(drawing, 1e-9) * R * _BLOCK)))     # blocks of every randomization per piece
     done = 0
     while done < blocks:
+        if stop.past(math.inf if deadline is None else deadline):
+            if deadline is None or stop.cancelled():
+                raise stop.stopped(f"the estimate on {R} x {size} points was stopped")
+            return _estimate(sums, done * _BLOCK) if done else None
         end = min(blocks, done + step)
         lo, hi = done * _BLOCK, min(size, end * _BLOCK)
+        rows = slice(lo * R, hi * R)             # the points lo..hi of every randomization (interleaved)
         t0 = time.perf_counter()
-        for r in range(R):
-            if stop.past(math.inf if deadline is None else deadline):
-                if deadline is None or stop.cancelled():
-                    raise stop.stopped(f"the estimate on {R} x {size} points was stopped")
-                return _estimate(sums, done * _BLOCK) if done else None
-            rows = slice(r * size + lo, r * size + hi)
-            normals: np.ndarray | None
-            if ps is not None:
-                piece, normals = ps.points[rows], ps.normals[rows]
-            else:
-                assert draws is not None
-                piece, normals = draws.next(r, hi - lo)
-                if kept is not None:
-                    kept[0, rows], kept[1, rows] = piece, normals
-            _block_sums(f.weigh(piece, normals if f.normals else None)[None, :], sums[r:r + 1], done)
+        normals: np.ndarray | None
+        if ps is not None:
+            piece, normals = ps.points[rows], ps.normals[rows]
+        else:
+            assert draws is not None
+            piece, normals = draws.next(hi - lo)
+            if kept is not None:
+                kept[0, rows], kept[1, rows] = piece, normals
+        _block_sums(f.weigh(piece, normals if f.normals else None).reshape(hi - lo, R).T, sums, done)
         done = end
         measured = (time.perf_counter() - t0) / (R * (hi - lo))        # seconds a point, drawing included
         step = max(1, int(_PIECE_S / (max(measured, 1e-9) * R * _BLOCK)))
     if kept is not None:
-        points.keep(f.dims, stream, size, PointSet(kept[0], R, kept[1]))
+        points.keep(f.dims, stream, PointSet(kept[0], R, kept[1]))
     return _estimate(sums, size)
 
 
 def keeps(f: Integrand, size: int, options: Options, reserved_bytes: int) -> bool:
-    """Whether ``size`` points per randomization of ``f`` are drawn through the point cache: not a set
-    the memory budget left (``reserved_bytes`` are taken) cannot hold, nor one too large to be worth
-    keeping (those are drawn piece by piece: the same points, not kept)."""
+    """Whether ``size`` points per randomization of ``f`` are drawn through the point cache (which draws
+    the power of two at or above it): not a set the memory budget left (``reserved_bytes`` are taken)
+    cannot hold, nor one too large to be worth keeping (those are drawn piece by piece: the same
+    points, not kept)."""
     room = options.memory_mb * 2**20 - reserved_bytes
-    return point_set_bytes(f.dims, size, options.randomizations) <= min(_KEEP_BYTES, room)
+    return point_set_bytes(f.dims, pow2(size), options.randomizations) <= min(_KEEP_BYTES, room)
 
 
 def _estimate(sums: np.ndarray, counted: int) -> Estimate:
@@ -250,22 +256,22 @@ def unseen_share(confidence: float, samples: int) -> float:
     return min(1.0, float(-np.log1p(-confidence) / samples))
 
 
-def _ladder(m0: int, cap: int) -> list[int]:
-    """Final set sizes per randomization, ascending from ``m0`` to ``cap`` (powers of two) in quarter
-    steps between powers of two: a set is at most 1.25x the smallest that meets the target, not 2x."""
+@functools.cache
+def _ladder(m0: int, cap: int) -> tuple[int, ...]:
+    """Final set sizes per randomization, ascending from ``m0`` to ``cap`` (powers of two) in eighth
+    steps between powers of two: a set is at most 1.125x the smallest that meets the target, not 2x."""
     sizes = {cap}
     M = m0
     while M < cap:
-        sizes.update(M * (4 + j) // 4 for j in range(4))
+        sizes.update(M * (8 + j) // 8 for j in range(8))
         M *= 2
-    return sorted(sizes)
+    return tuple(sorted(sizes))
 
 
-def _largest(ladder: list[int], room: float) -> int:
+def _largest(ladder: Sequence[int], room: float) -> int:
     """The largest size on the ladder at most ``room``, never below its first (the small pilot's size,
     since the t margin assumes roughly normal means)."""
-    fitting = [M for M in ladder if M <= room]
-    return fitting[-1] if fitting else ladder[0]
+    return ladder[max(bisect.bisect_right(ladder, room) - 1, 0)]
 
 
 def _margin(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, M: int) -> float:
@@ -276,9 +282,11 @@ def _margin(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Opti
 
 
 def _final_size(pilot: Estimate, m_pilot: int, rate: float, tq: float, options: Options, target: float,
-                ladder: list[int]) -> int:
-    """The smallest size on the ladder whose predicted margin meets ``target`` (else the largest)."""
-    return next((M for M in ladder if _margin(pilot, m_pilot, rate, tq, options, M) <= target), ladder[-1])
+                ladder: Sequence[int]) -> int:
+    """The smallest size on the ladder whose predicted margin meets ``target`` (else the largest); the
+    margin falls as the size grows, so a bisection finds it."""
+    i = bisect.bisect_left(ladder, True, key=lambda M: _margin(pilot, m_pilot, rate, tq, options, M) <= target)
+    return ladder[min(i, len(ladder) - 1)]
 
 
 def certify_estimator(f: Integrand, points: Points, options: Options, deadline: float, reserved_bytes: int,

@@ -7,7 +7,7 @@ computation is then split over a helper thread (:func:`split`).  The split is by
 independent results, so the answer is the same bit for bit whether it was split or not.  A task
 that starts on another worker meanwhile shares its core with the helper for the rest of that one
 computation (the certificate looks again at every piece of its final set: at most half a piece,
-about 25 ms, and a millisecond or two for the double integrator); under load no worker is idle and
+about 10 ms, and a millisecond or two for the double integrator); under load no worker is idle and
 nothing is split.
 """
 

@@ -48,15 +48,18 @@ def pow2(x: float) -> int:
 
 
 def tube_rows(problem: Problem) -> list[int]:
-    """Interval rows per step of the tube (what the constraint matrices are sized by)."""
-    seen: dict[bytes, int] = {}
-    out = []
-    for s in problem.tube:
-        key = s.key()
-        if key not in seen:
-            seen[key] = intervals_of(s).C.shape[0]
-        out.append(seen[key])
-    return out
+    """Interval rows per step of the tube (what the constraint matrices are sized by); kept on the problem
+    (a built problem serves every query of its system: the sets' interval forms cost 20 us a call)."""
+    known: tuple[int, ...] | None = problem.__dict__.get("_tube_rows")
+    if known is None:
+        seen: dict[bytes, int] = {}
+        for s in problem.tube:
+            key = s.key()
+            if key not in seen:
+                seen[key] = intervals_of(s).C.shape[0]
+        known = tuple(seen[s.key()] for s in problem.tube)
+        object.__setattr__(problem, "_tube_rows", known)
+    return list(known)
 
 
 def point_set_bytes(dim: int, per_randomization: int, randomizations: int) -> int:
