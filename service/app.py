@@ -25,6 +25,7 @@ from .middleware import RequestContext
 from .offload import Offload
 from .routes import docs, health, jobs, playground, reach_sets, systems, trajectories, underapprox
 from .scheduler import BULK, INTERACTIVE, Scheduler
+from .server import freeze_heap
 from .settings import Settings
 from .systems import SystemStore
 
@@ -88,6 +89,7 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
             manager.begin_shutdown()
             pool.cancel_all()
         app.state.stop_work = stop_work
+        freeze_heap()
         log.info("ready", extra={"workers": pool.workers, "capacity": pool.capacity,
                                  "data_dir": str(settings.data_dir)})
         try:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
+import gc
 import json
 import logging
 import resource
@@ -44,7 +45,7 @@ from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 from .logs import new_request_id
 from .settings import Settings
 
-__all__ = ["GuardedHttp", "Server", "bind", "config", "return_freed_memory"]
+__all__ = ["GuardedHttp", "Server", "bind", "config", "freeze_heap", "return_freed_memory"]
 
 log = logging.getLogger("reachavoid.server")
 
@@ -240,6 +241,16 @@ def return_freed_memory() -> None:
             libc.mallopt(-3, 1 << 20)      # M_MMAP_THRESHOLD (a fixed value also stops the adaptation)
     except OSError:
         pass
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive (the imported modules, the app, the pool: about 140,000)
+    to the garbage collector's permanent generation, which its full collections do not scan.  A full
+    collection of that heap took 70 ms, and stalled every request in flight: clusters of answers
+    100 ms late in the load test at concurrency 8.  The same for a worker, after its warm-up
+    (:func:`worker.tasks.initialize`)."""
+    gc.collect()
+    gc.freeze()
 
 
 def bind(settings: Settings) -> socket.socket:

@@ -107,11 +107,3 @@ def test_a_task_borrows_the_cores_of_quiet_workers_only(executor: PoolExecutor) 
     time.sleep(0.05)
     assert executor.submit(quiet_cores, None).future.result(10) == 1
 
-
-def test_tasks_one_after_another_take_turns_on_the_workers(executor: PoolExecutor) -> None:
-    """A free worker is the one that has been without a task longest, so sequential tasks alternate over
-    the pool's workers (each has the caches of what was asked before a burst comes), not all on the first."""
-    time.sleep(0.05)
-    pids = [executor.submit(ping, None).future.result(10) for _ in range(6)]
-    assert len(set(pids)) == 2
-    assert all(a != b for a, b in zip(pids, pids[1:], strict=False))

@@ -281,11 +281,9 @@ class PoolExecutor(TaskBook):
         one may submit the next task)."""
         dropped: list[tuple[Task, BaseException | None]] = []
         while self._pending:
-            free = [w for w in self._pool if w.ready and w.task is None and not w.killed]
-            if not free:
+            idle = next((w for w in self._pool if w.ready and w.task is None and not w.killed), None)
+            if idle is None:
                 break
-            idle = min(free, key=lambda w: self._quiet[w.index])    # the longest without a task: sequential
-            # queries take turns, so every worker has the caches of what is asked before a burst comes
             item = self._pending.popleft()
             if item.task.future.done():          # cancelled while it waited
                 self._release(item.task, item.slot)

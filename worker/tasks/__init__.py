@@ -7,6 +7,7 @@ task kinds; each runs inside the one per-task wrapper, :func:`worker.tasks.conte
 
 from __future__ import annotations
 
+import gc
 import importlib
 
 import numpy as np
@@ -15,6 +16,7 @@ from ..engine.methods import REGISTRY
 from ..engine.model.disturbances import Gaussian
 from ..engine.model.problem import Options, Problem, System
 from ..engine.model.sets import Box
+from ..engine.optimizers.box import clock
 from ..engine.solve import solve
 
 __all__ = ["ENGINE_MODULES", "initialize"]
@@ -35,3 +37,6 @@ def initialize() -> None:
                    Box(np.array([-1.0]), np.array([1.0])), (square, square))
     for method in REGISTRY:
         solve(warm, np.zeros(2), method, Options(seed=0))
+    clock()     # the compiled ascent's clock: its object-mode block cost a worker's first real query 60 ms
+    gc.collect()
+    gc.freeze()     # the engines' heap (150,000 objects, 75 ms a full collection) out of every later collection

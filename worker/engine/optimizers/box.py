@@ -125,7 +125,9 @@ def _evaluate(kind: int, x: np.ndarray, lo0: np.ndarray, hi0: np.ndarray, G: np.
 
 
 @numba.njit(cache=True)
-def _clock() -> float:
+def clock() -> float:
+    """``time.perf_counter()`` inside compiled code (an object-mode block: compiled at its first call in a
+    process, never cached; :func:`worker.tasks.initialize` makes that call)."""
     with numba.objmode(t="float64"):
         t = time.perf_counter()
     return t
@@ -236,7 +238,7 @@ def _ascend(kind: int, x0: np.ndarray, xl: np.ndarray, xu: np.ndarray, lo0: np.n
         if _negligible(f, _fw_gap(x, g, xl, xu), tol, in_probability):
             converged = True
             break
-        if it % check_every == 0 and _clock() > deadline:
+        if it % check_every == 0 and clock() > deadline:
             timed_out = True
             break
         gnorm = 0.0
