@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import linprog
 from scipy.special import log_ndtr, ndtr
 
 from ..model.problem import Problem
@@ -25,7 +24,8 @@ from ..model.sets import Box, Polytope
 from ..support import stop
 from ..support.precompute import Precomputed
 from .box import LOG_PRODUCT, VIOLATION_SUM, AffineRows, ascend
-from .inputs import Outcome, box_bounds, interior_point, make_feasible, maximize
+from .inputs import Outcome, interior_point, make_feasible, maximize
+from .lp import maximize_linear
 
 __all__ = ["boole_bound", "maximize_boole", "max_margin_plan"]
 
@@ -145,19 +145,17 @@ def max_margin_plan(problem: Problem, pre: Precomputed, x0: np.ndarray,
         blocks.append(np.hstack([sign * r.U_map / s[:, None], t_col])[finite])
         rhs.append((sign * (side - base) / s)[finite])
     ins = problem.input_set
-    bounds: list[tuple[float | None, float | None]]
     if isinstance(ins, Polytope):
         blocks.append(np.hstack([np.kron(np.eye(N), ins.H), np.zeros((N * ins.H.shape[0], 1))]))
         rhs.append(np.tile(ins.g, N))
-        bounds = [(None, None)] * (N * m)
+        lower, upper = np.full(N * m, -np.inf), np.full(N * m, np.inf)
     else:
-        bounds = box_bounds(problem)
-    cost = np.zeros(N * m + 1)
-    cost[-1] = -1.0
-    with np.errstate(invalid="ignore"):
-        res = linprog(cost, A_ub=np.vstack(blocks), b_ub=np.concatenate(rhs),
-                      bounds=bounds + [(-_MAX_MARGIN, _MAX_MARGIN)], method="highs",
-                      options={"time_limit": max(stop.left(deadline), 1e-3)})
-    if res.status != 0:
+        assert isinstance(ins, Box)
+        lower, upper = np.tile(ins.lower, N), np.tile(ins.upper, N)
+    gain = np.zeros(N * m + 1)
+    gain[-1] = 1.0
+    x = maximize_linear(gain, np.vstack(blocks), np.concatenate(rhs), np.append(lower, -_MAX_MARGIN),
+                        np.append(upper, _MAX_MARGIN), max(stop.left(deadline), 1e-3))
+    if x is None:
         return None
-    return make_feasible(problem, res.x[:-1].reshape(N, m)), float(res.x[-1])
+    return make_feasible(problem, x[:-1].reshape(N, m)), float(x[-1])
