@@ -16,7 +16,8 @@ A task's future ends in one of::
     any other exception  raised by ``fn`` itself (pickled back from the worker)
 
 A task's ``freed`` future is done once no worker runs it any more: with its
-outcome, or later for a cancelled task that is still stopping.  A scheduler hands
+outcome (the local pool frees it just before, so that a scheduler's next task
+reaches the worker first), or later for a cancelled task that is still stopping.  A scheduler hands
 a backend no more tasks than it has workers free (:mod:`service.scheduler`).
 
 ``submit`` itself raises :class:`QueueFull` when ``capacity`` tasks are

@@ -6,7 +6,9 @@ listed there.  A task costs one pickled message to an idle worker and one back. 
 thread does all of it: ``submit`` only queues the call and wakes the monitor (so a large payload is
 never pickled on the caller's thread, the service's event loop), which pickles it onto an idle
 worker's pipe (and announces the task's start), reads every worker's answers and progress, and
-watches the processes (their sentinels) and the hard timeouts.  A general-purpose pool (pebble,
+watches the processes (their sentinels) and the hard timeouts.  A task that ends frees its worker
+before its outcome is delivered: the scheduler's next task, submitted from the monitor itself
+(no wake-up), goes straight onto that worker's pipe.  A general-purpose pool (pebble,
 which this replaced) puts a dispatcher thread, a pipe shared by all workers with a lock and an
 acknowledgement, and a separate event queue in between: measured 2.0 ms against 0.8 ms for the
 round trip of a small query.
@@ -265,7 +267,8 @@ class PoolExecutor(TaskBook):
             self._admit(task, on_start, on_progress)
             slot = self._free_slots.pop() if self._free_slots else -1
             self._pending.append(_Pending(task, (fn, payload, task.id, report, slot, deadline_s), timeout, slot))
-        self._wake()
+        if threading.current_thread() is not self._monitor:    # the monitor assigns what it queued itself
+            self._wake()
         task.future.add_done_callback(lambda f: self._stop(task) if f.cancelled() else None)
         return task
 
@@ -381,6 +384,10 @@ class PoolExecutor(TaskBook):
                     while not w.gone and w.conn.poll():     # what it sent before it died
                         self._receive(w)
                     self._died(w)
+            if self._pending:                                # queued from this thread (a freed task's successor)
+                with self._lock:
+                    dropped = self._assign()
+                self._settle(dropped)
             now = time.monotonic()
             with self._lock:
                 for w in self._pool:
@@ -413,14 +420,15 @@ class PoolExecutor(TaskBook):
                     return
                 self._release(task, w.slot)
                 w.task, w.slot, w.timeout_at, w.kill_at = None, -1, math.inf, math.inf
+            task.free()         # a scheduler submits its next task now, from this thread: it is handed
+            with self._lock:    # to the worker before the answer is delivered (whose callbacks take a while)
                 dropped = self._assign()
+            self._settle(dropped)
             if not task.future.done():
                 if value:
                     task.future.set_result(rest[0])
                 else:
                     task.future.set_exception(rest[0])
-            task.free()
-            self._settle(dropped)
         else:                           # PROGRESS
             self._deliver(task_id, kind, value)
 
