@@ -109,13 +109,16 @@ def _problem_bytes(problem: Problem) -> int:
 
 def plain(value: Any) -> Any:
     """``value`` as JSON-ready Python data: dataclasses to dicts, numpy to lists and scalars, NaN and +-inf
-    to ``None`` (a Python float is the common case: it is tested first)."""
-    if type(value) is float:
+    to ``None`` (a Python float, the elements of the plans, is the common case: it is tested first)."""
+    kind = type(value)
+    if kind is float:
         return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
+    if kind is list or kind is tuple:
         return [plain(v) for v in value]
+    if kind is str or kind is int or kind is bool or value is None:
+        return value
+    if kind is dict:
+        return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
         return plain(value.tolist())
     if isinstance(value, bool | np.bool_):
@@ -125,8 +128,19 @@ def plain(value: Any) -> Any:
     if isinstance(value, np.floating):
         return float(value) if math.isfinite(value) else None
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {name: plain(getattr(value, name)) for name in _field_names(kind)}
     return value
+
+
+_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(kind: type) -> tuple[str, ...]:
+    """A dataclass's field names (``dataclasses.fields`` builds them anew at every call)."""
+    names = _FIELDS.get(kind)
+    if names is None:
+        names = _FIELDS[kind] = tuple(f.name for f in dataclasses.fields(kind))
+    return names
 
 
 def solve_query(payload: Query, progress: Callable[[float], None] | None = None) -> Answer:
