@@ -14,14 +14,13 @@
   vx = vy = 0 with 20 directions (default options).
 
 Wall-clock seconds measured by the client (the load generator shares the machine's cores), with the
-machine's load average printed beside each section.
+machine's load average and CPU calibration (:mod:`bench.machine`) printed beside each section.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import statistics
 import tempfile
 import time
@@ -32,6 +31,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from bench.machine import conditions
 from service.testing.servers import ServerProcess
 from worker import Options, solve
 from worker.engine.model.reference import CWH_X0, X1, as_request, chain_problem, cwh, double_integrator
@@ -39,10 +39,6 @@ from worker.engine.reach import coordinate_slice
 from worker.execution.threads import limit_blas_threads
 
 __all__ = ["main"]
-
-
-def _load() -> str:
-    return f"  [load average {os.getloadavg()[0]:.1f}]"
 
 
 def _ms(values: list[float], q: float) -> float:
@@ -58,7 +54,7 @@ def _post(http: httpx.Client, path: str, body: dict[str, Any]) -> tuple[float, d
 
 
 def di(url: str, queries: int) -> None:
-    print("== double integrator, x0 uniform in [-0.8, 0.8]^2, FTBU" + _load())
+    print("== double integrator, x0 uniform in [-0.8, 0.8]^2, FTBU" + conditions())
     base = as_request(double_integrator(), method="ftbu")
     bodies = [base | {"x0": x.tolist()} for x in np.random.default_rng(7).uniform(-0.8, 0.8, (queries, 2))]
     with httpx.Client(base_url=url, timeout=60) as http:
@@ -88,7 +84,7 @@ def di(url: str, queries: int) -> None:
 
 
 def chain(url: str) -> None:
-    print("== chain n = 40 from x0 = 2.5 * 1, FTBU" + _load())
+    print("== chain n = 40 from x0 = 2.5 * 1, FTBU" + conditions())
     body = as_request(chain_problem(40, 10.0, 8.0), [2.5] * 40, method="ftbu")
 
     async def first_two() -> list[tuple[float, float, int]]:
@@ -109,7 +105,7 @@ def chain(url: str) -> None:
 
 
 def figure2(url: str) -> None:
-    print("== Figure 2 batch: 1681 x0, FTBU, default options" + _load())
+    print("== Figure 2 batch: 1681 x0, FTBU, default options" + conditions())
     axis = np.round(np.arange(-1.0, 1.0 + 1e-9, 0.05), 10)
     X = np.array([[a, b] for a in axis for b in axis])
     body = as_request(double_integrator(), method="ftbu") | {"x0": X.tolist()}
@@ -127,7 +123,7 @@ def figure2(url: str) -> None:
 
 
 def affine(url: str) -> None:
-    print("== affine feedback" + _load())
+    print("== affine feedback" + conditions())
     cases = {"CWH": as_request(cwh(), CWH_X0.tolist(), method="affine"),
              "double integrator": as_request(double_integrator(), list(X1), method="affine"),
              "chain n = 10": as_request(chain_problem(10, 10.0, 8.0), [2.5] * 10, method="affine")}
@@ -141,7 +137,7 @@ def affine(url: str) -> None:
 
 
 def reach(url: str) -> None:
-    print("== reach sets" + _load())
+    print("== reach sets" + conditions())
     E, f = coordinate_slice(4, {2: 0.0, 3: 0.0})
     cases = {"double integrator, theta 0.4, 16 directions":
              as_request(double_integrator(), threshold=0.4, directions=16),

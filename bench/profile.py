@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.machine import conditions
 from worker.execution.threads import limit_blas_threads
 
 __all__ = ["in_process", "over_http"]
@@ -126,7 +127,7 @@ def main() -> None:
     args = ap.parse_args()
     limit_blas_threads()
     m = in_process(args.queries, args.seed)
-    print(f"double integrator, {args.queries} x0 uniform in [-0.8, 0.8]^2, in process (medians, ms):")
+    print(f"double integrator, {args.queries} x0 uniform in [-0.8, 0.8]^2, in process (medians, ms):" + conditions())
     print("  " + "  ".join(f"{k} {m[k]:.2f}" for k in ("optimize", "pilots", "certify", "other", "total")))
     if not args.skip_http:
         h = over_http(args.queries, args.seed)
