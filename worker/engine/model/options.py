@@ -77,11 +77,14 @@ class Interval(Constraint):
             return f"must be {'an integer' if self.kind is int else 'a number'}, got {value!r}"
         if not math.isfinite(value):
             return f"must be finite, got {value!r}"
-        for op, bound in self.bounds().items():
-            ok = {"ge": value >= bound, "gt": value > bound, "le": value <= bound, "lt": value < bound}[op]
-            if not ok:
-                word = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}[op]
-                return f"must be {word} {bound:g}, got {value:g}"
+        if self.low is not None:
+            closed = self.closed in ("both", "left")
+            if value < self.low or (value == self.low and not closed):
+                return f"must be {'>=' if closed else '>'} {self.low:g}, got {value:g}"
+        if self.high is not None:
+            closed = self.closed in ("both", "right")
+            if value > self.high or (value == self.high and not closed):
+                return f"must be {'<=' if closed else '<'} {self.high:g}, got {value:g}"
         return None
 
 
