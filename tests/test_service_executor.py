@@ -106,4 +106,3 @@ def test_a_task_borrows_the_cores_of_quiet_workers_only(executor: PoolExecutor) 
     assert slow.future.result(10) is None
     time.sleep(0.05)
     assert executor.submit(quiet_cores, None).future.result(10) == 1
-

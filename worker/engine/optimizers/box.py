@@ -31,7 +31,7 @@ from ..model.problem import Problem
 from ..model.sets import Box
 from .inputs import Outcome
 
-__all__ = ["LOG_PRODUCT", "VIOLATION_SUM", "LOG_MEAN_WEIGHT", "AffineRows", "limits", "evaluate", "ascend"]
+__all__ = ["LOG_PRODUCT", "VIOLATION_SUM", "LOG_MEAN_WEIGHT", "AffineRows", "limits", "evaluate", "ascend", "clock"]
 
 LOG_PRODUCT = 0       # sum_i log P(lo_i < Z < hi_i) over independent rows: Boole's smooth first stage
 VIOLATION_SUM = 1     # minus sum_i (Phi(lo_i) + Phi(-hi_i)): Boole's bound minus 1
