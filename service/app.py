@@ -52,14 +52,16 @@ def lanes(settings: Settings, executor: Executor | None = None) -> Scheduler:
 
         executor = DaskExecutor(settings.scheduler, settings.queue_size, stop_grace_s=settings.timeout_grace_s)
     if executor is not None:
-        return Scheduler({INTERACTIVE: (executor, executor.workers), BULK: (executor, executor.workers)}, capacity)
+        return Scheduler({INTERACTIVE: (executor, executor.workers), BULK: (executor, executor.workers)}, capacity,
+                         settings.anticipate_s)
     interactive = settings.interactive_workers or settings.workers
 
     def pool(workers: int, nice: int) -> PoolExecutor:
         return PoolExecutor(workers, workers, settings.mp_context, initializer=tasks.initialize,
                             preload=tasks.ENGINE_MODULES, nice=nice, stop_grace_s=settings.timeout_grace_s)
     return Scheduler({INTERACTIVE: (pool(interactive, 0), interactive), BULK: (pool(settings.workers, 10),
-                                                                               settings.workers)}, capacity)
+                                                                               settings.workers)}, capacity,
+                     settings.anticipate_s)
 
 
 def create_app(settings: Settings | None = None, executor: Executor | None = None) -> FastAPI:

@@ -12,6 +12,14 @@ waiting client with the fewest tasks running in the lane (round-robin among
 equals), so a client that floods the lane holds at most the workers nobody else
 is waiting for, and another client's next task starts at the first free worker.
 
+A client whose task just ended is usually about to send the next one (a planner
+asks in a loop).  For ``anticipate_s`` after its task ended, such a client keeps
+a worker in reserve: a client that already runs tasks does not take the last
+free workers the recently served clients may want back at once.  Without it a
+flood would take every worker in the few milliseconds between a planner's answer
+and its next request, and the planner would always wait for a flood task to end.
+A client with nothing running always takes a free worker.
+
 :class:`Scheduler` is itself an :class:`~worker.execution.base.Executor` (the
 service's code submits to it as to a backend), with ``lane`` and ``client`` on
 ``submit``.
@@ -23,6 +31,7 @@ import itertools
 import logging
 import math
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -88,6 +97,20 @@ class _Lane:
     queues: dict[str, deque[_Item]] = field(default_factory=dict)
     turn: deque[str] = field(default_factory=deque)     # clients with a queued task, in serving order
     running: dict[str, int] = field(default_factory=dict)   # tasks of each client its workers run now
+    ended: dict[str, float] = field(default_factory=dict)   # when each client's last task here ended (monotonic)
+    wake: threading.Timer | None = None                 # a dispatch when the reserve lapses
+
+    def reserved(self, now: float, anticipate_s: float) -> tuple[int, float]:
+        """Clients that had a task end within ``anticipate_s`` and have none running or queued now, and
+        when the first of those reserves lapses (the caller holds the lock)."""
+        count, lapse = 0, math.inf
+        for client, at in list(self.ended.items()):
+            if now - at >= anticipate_s:
+                del self.ended[client]
+            elif client not in self.running and client not in self.queues:
+                count += 1
+                lapse = min(lapse, at + anticipate_s)
+        return count, lapse
 
     def queued(self) -> int:
         return sum(len(q) for q in self.queues.values())
@@ -99,12 +122,14 @@ class Scheduler:
     ``lanes`` maps a lane to its executor and the number of tasks it may run at once
     (its workers; with one shared Dask cluster both lanes use the same executor, which
     orders its own queue by the tasks' priorities).  ``capacity`` tasks may be queued
-    or running in all (past it :class:`QueueFull`).
+    or running in all (past it :class:`QueueFull`).  ``anticipate_s``: how long a client
+    whose task ended keeps a worker in reserve (0: never).
     """
 
-    def __init__(self, lanes: dict[str, tuple[Executor, int]], capacity: int) -> None:
+    def __init__(self, lanes: dict[str, tuple[Executor, int]], capacity: int, anticipate_s: float = 0.0) -> None:
         self._lanes = {name: _Lane(name, ex, max(1, slots)) for name, (ex, slots) in lanes.items()}
         self.capacity = capacity
+        self.anticipate_s = anticipate_s
         self._lock = threading.Lock()
         self._count = 0
         self._ids = itertools.count(1)
@@ -149,6 +174,9 @@ class Scheduler:
         with self._lock:
             self._closed = True
             waiting = [item for lane in self._lanes.values() for q in lane.queues.values() for item in q]
+            for lane in self._lanes.values():
+                if lane.wake is not None:
+                    lane.wake.cancel()
         for item in waiting:
             item.task.future.cancel()
         executors = self._executors()
@@ -213,9 +241,12 @@ class Scheduler:
 
     def _next(self, lane: _Lane) -> _Item | None:
         """The next task of the lane (the caller holds the lock): from the waiting client with the fewest
-        tasks running in the lane, the first in serving order among those, which then goes to the back."""
+        tasks running in the lane, the first in serving order among those, which then goes to the back;
+        none for a client already running tasks while the free workers are all reserved."""
         while lane.turn and lane.busy < lane.slots:
             fewest = min(lane.running.get(c, 0) for c in lane.turn)
+            if fewest and lane.ended and not self._spare(lane):
+                return None
             client = next(c for c in lane.turn if lane.running.get(c, 0) == fewest)
             lane.turn.remove(client)
             queue = lane.queues.get(client)
@@ -233,6 +264,23 @@ class Scheduler:
             lane.running[client] = lane.running.get(client, 0) + 1
             return item
         return None
+
+    def _spare(self, lane: _Lane) -> bool:
+        """Whether a free worker of the lane is beyond the reserve of its recently served clients; if not,
+        a dispatch is due when the first reserve lapses (the caller holds the lock)."""
+        reserved, lapse = lane.reserved(time.monotonic(), self.anticipate_s)
+        if lane.slots - lane.busy > reserved:
+            return True
+        if lane.wake is None and not self._closed:
+            lane.wake = threading.Timer(max(0.0, lapse - time.monotonic()), self._lapsed, (lane,))
+            lane.wake.daemon = True
+            lane.wake.start()
+        return False
+
+    def _lapsed(self, lane: _Lane) -> None:
+        with self._lock:
+            lane.wake = None
+        self._dispatch(lane)
 
     def _dispatch(self, lane: _Lane) -> None:
         """Hand the lane's executor tasks while it has free workers."""
@@ -266,6 +314,8 @@ class Scheduler:
         with self._lock:
             _leave(lane, item.client)
             self._inner.pop(item.task.id, None)
+            if self.anticipate_s > 0 and lane.slots > 1:
+                lane.ended[item.client] = time.monotonic()
         self._finish(item)
         self._dispatch(lane)
 

@@ -46,7 +46,7 @@ _READY, _DONE = "ready", "done"     # besides PROGRESS, what a worker sends
 _POLL_S = 0.1                        # the monitor's longest wait: how late a timeout or a stop's last resort fires
 _STOPPING_S = 0.5                    # at a shutdown, how long tasks already cancelled get to stop
 _RESTART_DELAY_S = 1.0               # a worker that died before it was ready is replaced after this
-_QUIET_S = 0.005                     # a worker this long without a task lends its core
+_QUIET_S = 0.02                      # a worker this long without a task lends its core
 
 # --- the worker side -------------------------------------------------------------------------
 
