@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import copy
-import multiprocessing
 import platform
 import statistics
 import tempfile
@@ -117,46 +116,33 @@ def sequential(url: str, who: str, n: int) -> tuple[list[float], int]:
     return times, errors
 
 
-async def keep_in_flight(url: str, who: str, bodies: list[tuple[str, dict[str, Any]]], stop: Any) -> dict[str, int]:
-    """One loop per body: send it again as soon as its answer comes, until ``stop`` (an Event) is set."""
-    counts: dict[str, int] = {"done": 0}
+async def keep_in_flight(url: str, who: str, bodies: list[tuple[str, dict[str, Any]]], until: asyncio.Event,
+                         counts: dict[str, int]) -> None:
+    """One loop per body: send it again as soon as its answer comes, until ``until`` is set."""
     async with httpx.AsyncClient(base_url=url, headers=auth(who), timeout=300) as http:
         async def loop(path: str, body: dict[str, Any]) -> None:
-            while not stop.is_set():
+            while not until.is_set():
                 r = await http.post(path, json=body)
                 key = "done" if r.status_code == 200 else f"status {r.status_code}"
                 counts[key] = counts.get(key, 0) + 1
         await asyncio.gather(*(loop(p, b) for p, b in bodies))
-    return counts
-
-
-def _background(url: str, who: str, bodies: list[tuple[str, dict[str, Any]]], started: Any, stop: Any,
-                out: Any) -> None:
-    started.set()
-    out.put(asyncio.run(keep_in_flight(url, who, bodies, stop)))
 
 
 def with_background(url: str, who: str, bodies: list[tuple[str, dict[str, Any]]], settle_s: float,
                     measure: Any) -> tuple[Any, dict[str, int]]:
-    """``measure()`` while ``who`` keeps ``bodies`` in flight (started ``settle_s`` before).
-
-    The background client runs in a process of its own, as another planner would: in a thread of this
-    process its event loop would hold the GIL the measured client needs after every socket call, and
-    the figure would be this process's contention (a flooded p50 of 15-20 ms where a separate process
-    measures 5-8 ms), not the service's.
-    """
-    ctx = multiprocessing.get_context("spawn")
-    started, stop, out = ctx.Event(), ctx.Event(), ctx.Queue()
-    proc = ctx.Process(target=_background, args=(url, who, bodies, started, stop, out), daemon=True)
-    proc.start()
-    started.wait(timeout=60)
+    """``measure()`` while ``who`` keeps ``bodies`` in flight (started ``settle_s`` before)."""
+    counts: dict[str, int] = {"done": 0}
+    loop = asyncio.new_event_loop()
+    until = asyncio.Event()
+    thread = threading.Thread(target=loop.run_until_complete,
+                              args=(keep_in_flight(url, who, bodies, until, counts),), daemon=True)
+    thread.start()
     time.sleep(settle_s)
     try:
         result = measure()
     finally:
-        stop.set()
-    counts: dict[str, int] = out.get(timeout=600)
-    proc.join(timeout=60)
+        loop.call_soon_threadsafe(until.set)
+    thread.join(timeout=600)
     return result, counts
 
 
