@@ -14,7 +14,12 @@ These versions are polynomials, a few comparisons and bit manipulations of the e
   in ln r (q below 1e-300 is taken as 1e-300: a mass that small makes its weight 0 in effect).
 
 ``g`` and ``h`` are degree-28 polynomials fitted in 50-digit arithmetic (:mod:`.normal_fit`, tables
-in :mod:`.normal_tables`).  Measured against mpmath (tests/test_normal.py): relative error of
+in :mod:`.normal_tables`).  Every polynomial is evaluated as four interleaved Horner chains in x^4
+(:func:`_poly`): the loops are bound by the latency of dependent multiply-adds, not by their number,
+so four chains of a quarter of the length take about a quarter of the time; likewise
+:func:`lower_quantile` takes ln r as ln(r^2) / 2, so that the square root and the second logarithm
+run side by side (measured on the double integrator's truncated intervals: 118-128 against 162-167 ns
+per interval).  Measured against mpmath (tests/test_normal.py): relative error of
 :func:`lower_tail` within 4 eps (relative), :func:`lower_quantile` within 4 eps of max(1, |z|).
 Every function here must be called from code compiled with ``error_model="numpy"`` (no
 zero-division branch, which would keep a loop from vectorizing) and without ``reassoc``
@@ -68,6 +73,30 @@ _EXP_TAYLOR = np.array([1.0 / math.factorial(j) for j in range(14)])
 _EXP_FLOOR = -708.0                                   # exp(-708) ~ 3e-308, still a normal number
 
 
+def _quarters(coefficients: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A polynomial's coefficients c_0, c_1, ... as the four lists c_{4i+j}, j = 0..3 (for :func:`_poly`)."""
+    return tuple(np.ascontiguousarray(coefficients[j::4]) for j in range(4))
+
+
+@numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
+def _horner(c: np.ndarray, y: float) -> float:
+    p = c[c.size - 1]
+    for j in range(c.size - 2, -1, -1):
+        p = p * y + c[j]
+    return p
+
+
+@numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
+def _poly(c: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], x: float) -> float:
+    """sum_i c_i x^i from its coefficients in quarters (:func:`_quarters`): four Horner chains in x^4."""
+    x2 = x * x
+    x4 = x2 * x2
+    return (_horner(c[0], x4) + x * _horner(c[1], x4)) + x2 * (_horner(c[2], x4) + x * _horner(c[3], x4))
+
+
+_EXP = _quarters(_EXP_TAYLOR)
+
+
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
 def exp_neg(v: float, low: float = 0.0) -> float:
     """exp(v + low) for v + low <= 0, ``low`` a small correction kept out of the rounding of the sum."""
@@ -75,9 +104,7 @@ def exp_neg(v: float, low: float = 0.0) -> float:
     shifted = vc * _LOG2E + _ROUND
     k = shifted - _ROUND                              # round((v + low) / ln 2), exactly
     r = ((v - k * _LN2_HI) + low) - k * _LN2_LO       # |r| <= ln(2) / 2; v - k * _LN2_HI is exact
-    p = _EXP_TAYLOR[13]
-    for j in range(12, -1, -1):
-        p = p * r + _EXP_TAYLOR[j]
+    p = _poly(_EXP, r)
     scale = _float((_bits(shifted) - _ROUND_BITS + 1023) << 52)   # 2^k from its exponent bits
     return p * scale if v + low >= _EXP_FLOOR else 0.0
 
@@ -86,7 +113,7 @@ _MANTISSA = (1 << 52) - 1
 _ONE_BITS = 1023 << 52
 _TWO52_BITS = 0x4330000000000000                      # the bits of 2^52: OR-ing in an integer < 2^52 adds it
 _SQRT_HALF = math.sqrt(0.5)
-_ATANH = np.array([2.0 / (2 * k + 1) for k in range(12)])   # ln m = sum 2 s^(2k+1) / (2k+1), s = (m-1)/(m+1)
+_ATANH = _quarters(np.array([2.0 / (2 * k + 1) for k in range(1, 12)]))   # ln m = 2 s + sum_k>=1 2 s^(2k+1) / (2k+1)
 
 
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
@@ -99,30 +126,15 @@ def log_pos(x: float) -> float:
     e = e + 1.0 if big else e
     s = (m - 1.0) / (m + 1.0)
     s2 = s * s
-    p = _ATANH[11]
-    for j in range(10, 0, -1):
-        p = p * s2 + _ATANH[j]
+    p = _poly(_ATANH, s2)       # s = (m - 1) / (m + 1)
     return e * _LN2_HI + (2.0 * s + (s * s2 * p + e * _LN2_LO))
 
 
 _C = 2.0 * math.sqrt(2.0)
-_CDF_EVEN, _CDF_ODD = CDF_TAIL[0::2].copy(), CDF_TAIL[1::2].copy()
-_Q_EVEN, _Q_ODD = QUANTILE[0::2].copy(), QUANTILE[1::2].copy()
+_CDF = _quarters(CDF_TAIL)
+_Q = _quarters(QUANTILE)
 _S0, _S1 = log_r_range()
 _QMIN = 1e-300
-
-
-@numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
-def _poly(even: np.ndarray, odd: np.ndarray, x: float) -> float:
-    """sum_j c_j x^j from its even and odd coefficients (two Horner chains: half the latency)."""
-    x2 = x * x
-    e = even[even.size - 1]
-    for j in range(even.size - 2, -1, -1):
-        e = e * x2 + even[j]
-    o = odd[odd.size - 1]
-    for j in range(odd.size - 2, -1, -1):
-        o = o * x2 + odd[j]
-    return e + x * o
 
 
 _TAIL_END = 40.0       # Phi(-40) ~ 4e-350: 0 in double precision
@@ -135,14 +147,14 @@ def lower_tail(y: float) -> float:
     head = float(np.float32(yc))          # 24 bits: head^2 / 2 is exact, so exp's argument loses nothing
     rest = yc - head
     return t * exp_neg(-0.5 * head * head,
-                       _poly(_CDF_EVEN, _CDF_ODD, 2.0 * t - 1.0) - rest * (head + 0.5 * rest))
+                       _poly(_CDF, 2.0 * t - 1.0) - rest * (head + 0.5 * rest))
 
 
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
 def lower_quantile(q: float) -> float:
-    r = math.sqrt(-2.0 * log_pos(max(q, _QMIN)))
-    x = (2.0 * log_pos(r) - (_S0 + _S1)) / (_S1 - _S0)
-    return r * _poly(_Q_EVEN, _Q_ODD, x)
+    w = -2.0 * log_pos(max(q, _QMIN))         # r^2
+    x = (log_pos(w) - (_S0 + _S1)) / (_S1 - _S0)
+    return math.sqrt(w) * _poly(_Q, x)
 
 
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
