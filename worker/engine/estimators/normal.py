@@ -73,9 +73,12 @@ _EXP_TAYLOR = np.array([1.0 / math.factorial(j) for j in range(14)])
 _EXP_FLOOR = -708.0                                   # exp(-708) ~ 3e-308, still a normal number
 
 
-def _quarters(coefficients: np.ndarray) -> tuple[np.ndarray, ...]:
+Quarters = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _quarters(c: np.ndarray) -> Quarters:
     """A polynomial's coefficients c_0, c_1, ... as the four lists c_{4i+j}, j = 0..3 (for :func:`_poly`)."""
-    return tuple(np.ascontiguousarray(coefficients[j::4]) for j in range(4))
+    return (c[0::4].copy(), c[1::4].copy(), c[2::4].copy(), c[3::4].copy())
 
 
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
@@ -87,7 +90,7 @@ def _horner(c: np.ndarray, y: float) -> float:
 
 
 @numba.njit(inline="always", fastmath=VECTOR_MATH, error_model="numpy")
-def _poly(c: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], x: float) -> float:
+def _poly(c: Quarters, x: float) -> float:
     """sum_i c_i x^i from its coefficients in quarters (:func:`_quarters`): four Horner chains in x^4."""
     x2 = x * x
     x4 = x2 * x2
