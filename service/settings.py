@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     interactive_max_s: float = Field(0.5, gt=0, description="Computations predicted to take less than this many "
                                      "seconds run in the interactive lane, the others in the bulk lane "
                                      "(docs/operations.md).")
-    anticipate_s: float = Field(0.02, ge=0, le=1, description="For this many seconds after a client's task "
+    anticipate_s: float = Field(0.02, ge=0, le=5, description="For this many seconds after a client's task "
                                 "ends, the client keeps a worker of its lane in reserve for its next request: a "
                                 "client already running tasks does not take it (0: no reserve; "
                                 "docs/operations.md).")

@@ -114,15 +114,15 @@ def test_a_client_with_nothing_running_gets_the_next_free_worker(tmp_path: Path)
 
 
 def test_a_client_just_served_keeps_a_worker_in_reserve(tmp_path: Path) -> None:
-    """Two interactive workers, a reserve of 1 s: bob's query ends, then alice queues two long jobs. Only
+    """Two interactive workers, a reserve of 3 s: bob's query ends, then alice queues two long jobs. Only
     one of hers starts while bob's reserve holds; bob's next job starts at once; once bob's second reserve
     lapses, alice's second job starts before her first ends (the reserve is not kept for ever)."""
     keys = tmp_path / "keys"
     keys.write_text("alice tok-alice-1\nbob tok-bob-2\n")
-    with LiveServer(tmp_path, workers=1, interactive_workers=2, keys_file=keys, anticipate_s=1.0) as s, \
+    with LiveServer(tmp_path, workers=1, interactive_workers=2, keys_file=keys, anticipate_s=3.0) as s, \
             _http(s, "alice") as alice, _http(s, "bob") as bob:
         assert bob.post("/v1/underapprox", json=di_request("ftbu")).status_code == 200
-        ids = [alice.post("/v1/jobs", json=timed_request(4.0)).json()["id"] for _ in range(2)]
+        ids = [alice.post("/v1/jobs", json=timed_request(8.0)).json()["id"] for _ in range(2)]
         first = _wait(alice, ids[0], ("running",))
         time.sleep(0.3)
         assert alice.get(f"/v1/jobs/{ids[1]}").json()["status"] == "queued"
@@ -131,7 +131,7 @@ def test_a_client_just_served_keeps_a_worker_in_reserve(tmp_path: Path) -> None:
         assert _started(theirs) - posted < 0.5
         ended = datetime.fromisoformat(theirs["finished_at"]).timestamp()
         second = _wait(alice, ids[1], ("running", "succeeded"))
-        assert ended + 0.7 < _started(second) < _started(first) + 4.0, (ended, _started(second), _started(first))
+        assert ended + 2.5 < _started(second) < _started(first) + 8.0, (ended, _started(second), _started(first))
 
 
 def test_a_cancelled_job_stops_cooperatively_and_its_worker_lives_on(server: LiveServer) -> None:

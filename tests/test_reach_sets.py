@@ -173,7 +173,7 @@ def test_unreachable_threshold_gives_an_empty_set_with_the_best_anchor() -> None
 
 def test_time_limit_returns_the_vertices_found_so_far_still_certified() -> None:
     problem = double_integrator()
-    rs = reach.reach_set(problem, THETA_DI, directions=64, options=Options(time_limit_s=0.5, tolerance=5e-3))
+    rs = reach.reach_set(problem, THETA_DI, directions=256, options=Options(time_limit_s=0.5, tolerance=5e-3))
     assert rs.status == "time_limit"
     for v in rs.vertices:
         assert v.lower_bound >= THETA_DI
