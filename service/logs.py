@@ -83,7 +83,13 @@ def _handler(fmt: str) -> logging.Handler:
 
 
 def configure_logging(level: str = "info", fmt: str = "json") -> None:
-    """Route the service's and uvicorn's loggers to stderr in ``fmt``."""
+    """Route the service's and uvicorn's loggers to stderr in ``fmt``.
+
+    Neither format writes where a line was logged from, nor its thread or process, so the records
+    do not look them up: finding the caller walks the stack, about 20 us of the 44 us an access log
+    line cost under the ASGI stack."""
+    logging._srcfile = None          # type: ignore[attr-defined]  # the documented switch (logging's docs, "Optimization")
+    logging.logThreads = logging.logProcesses = logging.logMultiprocessing = False
     root = logging.getLogger()
     for h in list(root.handlers):
         root.removeHandler(h)
