@@ -86,7 +86,7 @@ def configure_logging(level: str = "info", fmt: str = "json") -> None:
     """Route the service's and uvicorn's loggers to stderr in ``fmt``.
 
     Neither format writes where a line was logged from, nor its thread or process, so the records
-    do not look them up: finding the caller walks the stack, about 20 us of the 44 us an access log
+    do not look them up: finding the caller walks the stack, about 10 of the 44 us an access log
     line cost under the ASGI stack."""
     logging._srcfile = None          # type: ignore[attr-defined]  # the documented switch (logging's docs, "Optimization")
     logging.logThreads = logging.logProcesses = logging.logMultiprocessing = False
