@@ -117,7 +117,9 @@ def create_app(settings: Settings | None = None, executor: Executor | None = Non
     app.state.jobs = app.state.stop_work = None
     app.state.offload = offload
     install_handlers(app)
-    auth = [Depends(bearer)] if limits.keyring else []     # the OpenAPI declares bearer auth only when it is on
+    # the OpenAPI declares bearer auth only when it is on; a declaration only (the middleware checks the key),
+    # which the routes' direct call of their endpoint does not run (service.offload._direct_call)
+    auth = [Depends(bearer)] if limits.keyring else []
     for module in (underapprox, reach_sets, trajectories, jobs, systems):
         app.include_router(module.router, dependencies=auth)
     app.include_router(health.router)

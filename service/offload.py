@@ -23,6 +23,7 @@ import asyncio
 import contextvars
 import functools
 import gc
+import inspect
 import json
 import re
 import threading
@@ -207,15 +208,66 @@ class JSONBodyRoute(APIRoute):
         if field is None:
             return handler
 
+        direct = _direct_call(self.dependant, field)
+
         async def parse_then_handle(request: Request) -> Response:
             body = await request.body()
             if body and not _is_json(request):
                 raise ApiError(415, "unsupported_media_type", "the body must be JSON (Content-Type: "
                                f"application/json), not {request.headers.get('content-type', '')[:100]!r}")
             request.state.body_size = len(body)
-            if body:
-                offload: Offload = request.app.state.offload
-                request._json = await offload.run_for(len(body), _parse, body, field)
+            if not body:
+                return await handler(request)
+            offload: Offload = request.app.state.offload
+            value = await offload.run_for(len(body), _parse, body, field)
+            if direct is not None:
+                return await direct(request, value)
+            request._json = value
             return await handler(request)
 
         return parse_then_handle
+
+
+def _direct_call(dependant: Any, field: Any) -> Callable[[Request, Any], Coroutine[Any, Any, Response]] | None:
+    """The endpoint called with its validated body, past FastAPI's per-request dependency machinery (its
+    content-type parsing, telemetry hooks and dependency solving: 0.13 ms of the 0.75 ms a small query
+    spent in the app), for an async endpoint that returns a :class:`Response` and takes, besides its
+    body, only the request and dependencies that themselves take only the request (the app's state).
+    Dependencies given to ``include_router`` are not the route's own (FastAPI keeps them on the included
+    router) and are not run here: the app gives it only the bearer declaration, which checks nothing.
+    None for any other endpoint: FastAPI's own handler serves it."""
+    if len(dependant.body_params) != 1 or _takes_more_than_the_request(dependant) \
+            or not inspect.iscoroutinefunction(dependant.call):
+        return None
+    returns = inspect.signature(dependant.call, eval_str=True).return_annotation
+    if not (isinstance(returns, type) and issubclass(returns, Response)):
+        return None
+    deps: list[tuple[str | None, Callable[..., Any], str]] = []
+    for dep in dependant.dependencies:
+        awaitable = inspect.iscoroutinefunction(dep.call) or inspect.iscoroutinefunction(type(dep.call).__call__)
+        if dep.body_params or dep.dependencies or _takes_more_than_the_request(dep) \
+                or dep.request_param_name is None or not awaitable:
+            return None
+        deps.append((dep.name, dep.call, dep.request_param_name))
+    endpoint, body_name, request_name = dependant.call, field.name, dependant.request_param_name
+
+    async def call(request: Request, value: Any) -> Response:
+        kwargs: dict[str, Any] = {body_name: value}
+        if request_name is not None:
+            kwargs[request_name] = request
+        for name, dep_call, param in deps:
+            result = await dep_call(**{param: request})
+            if name is not None:
+                kwargs[name] = result
+        response: Response = await endpoint(**kwargs)
+        return response
+
+    return call
+
+
+def _takes_more_than_the_request(dependant: Any) -> bool:
+    """Whether a FastAPI dependant has parameters other than its body, the request and dependencies."""
+    return bool(dependant.path_params or dependant.query_params or dependant.header_params
+                or dependant.cookie_params or dependant.response_param_name or dependant.websocket_param_name
+                or dependant.background_tasks_param_name or dependant.http_connection_param_name
+                or dependant.security_scopes_param_name)
