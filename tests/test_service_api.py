@@ -11,17 +11,21 @@ import sqlite3
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pytest
+from fastapi import APIRouter, Depends, FastAPI, Header, Request, Response
+from fastapi.responses import JSONResponse
 from fastapi.testclient import TestClient
+from pydantic import BaseModel
 
 import service.__main__ as cli
 from service import openapi
 from service.app import create_app
 from service.jobs import JobStore
 from service.models import Options as OptionsModel
+from service.offload import JSONBodyRoute, Offload, _direct_call
 from service.settings import Settings
 from service.testing.servers import InlineExecutor, di_request, free_port
 from worker.engine.model.errors import InvalidProblem
@@ -400,3 +404,49 @@ def test_readme_documents_every_setting() -> None:
     readme = (root / "README.md").read_text() + (root / "docs" / "operations.md").read_text()
     for name in Settings.model_fields:
         assert f"`REACHAVOID_{name.upper()}`" in readme, name
+
+
+
+class _Body(BaseModel):
+    x: int
+
+
+async def _seven(request: Request) -> int:
+    return 7 if request.app.state.offload is not None else 0
+
+
+_ROUTER = APIRouter(route_class=JSONBodyRoute)
+
+
+@_ROUTER.post("/direct")
+async def _direct(body: _Body, dep: Annotated[int, Depends(_seven)], request: Request) -> Response:
+    return JSONResponse({"x": body.x, "dep": dep, "path": request.url.path})
+
+
+@_ROUTER.post("/header")
+async def _header(body: _Body, x_tag: Annotated[str, Header()]) -> Response:
+    return JSONResponse({"x": body.x, "tag": x_tag})
+
+
+@_ROUTER.post("/plain")
+async def _plain(body: _Body) -> dict[str, int]:
+    return {"x": body.x}
+
+
+def test_json_body_routes_call_plain_endpoints_directly_and_others_through_fastapi() -> None:
+    """An endpoint taking its body, the request and request-only dependencies is called directly
+    (service.offload._direct_call); one that also takes a header, or returns a plain value for FastAPI
+    to serialize, goes through FastAPI's handler.  Each answers what its own signature asks for."""
+    app = FastAPI()
+    app.include_router(_ROUTER)
+    app.state.offload = Offload(1)
+    routes = {r.path: r for r in _ROUTER.routes if isinstance(r, JSONBodyRoute)}
+    assert _direct_call(routes["/direct"].dependant, routes["/direct"].body_field) is not None
+    assert _direct_call(routes["/header"].dependant, routes["/header"].body_field) is None
+    assert _direct_call(routes["/plain"].dependant, routes["/plain"].body_field) is None
+    with TestClient(app) as c:
+        assert c.post("/direct", json={"x": 3}).json() == {"x": 3, "dep": 7, "path": "/direct"}
+        assert c.post("/header", json={"x": 4}, headers={"x-tag": "t"}).json() == {"x": 4, "tag": "t"}
+        assert c.post("/header", json={"x": 4}).status_code == 422
+        assert c.post("/plain", json={"x": 5}).json() == {"x": 5}
+        assert c.post("/direct", json={"x": "no"}).status_code == 422
