@@ -97,8 +97,19 @@ class _Lane:
     queues: dict[str, deque[_Item]] = field(default_factory=dict)
     turn: deque[str] = field(default_factory=deque)     # clients with a queued task, in serving order
     running: dict[str, int] = field(default_factory=dict)   # tasks of each client its workers run now
-    ended: dict[str, float] = field(default_factory=dict)   # when each client's last task here ended (monotonic)
+    ended: dict[str, float] = field(default_factory=dict)   # when each client's last task here ended, oldest first
     wake: threading.Timer | None = None                 # a dispatch when the reserve lapses
+
+    def just_served(self, client: str, now: float, anticipate_s: float) -> None:
+        """``client``'s task ended at ``now``; entries older than ``anticipate_s`` go (the caller holds the
+        lock), so the map holds only the clients served within the reserve, however many come and go."""
+        self.ended.pop(client, None)
+        self.ended[client] = now
+        while True:
+            oldest, at = next(iter(self.ended.items()))
+            if now - at < anticipate_s:
+                return
+            del self.ended[oldest]
 
     def reserved(self, now: float, anticipate_s: float) -> tuple[int, float]:
         """Clients that had a task end within ``anticipate_s`` and have none running or queued now, and
@@ -315,7 +326,7 @@ class Scheduler:
             _leave(lane, item.client)
             self._inner.pop(item.task.id, None)
             if self.anticipate_s > 0 and lane.slots > 1:
-                lane.ended[item.client] = time.monotonic()
+                lane.just_served(item.client, time.monotonic(), self.anticipate_s)
         self._finish(item)
         self._dispatch(lane)
 

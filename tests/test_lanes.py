@@ -14,12 +14,13 @@ import time
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import httpx
 import pytest
 
 from service.keys import read_keys
+from service.scheduler import _Lane
 from service.testing.servers import LiveServer, di_request, timed_request
 from worker.engine.model.reference import as_request, chain_problem
 
@@ -132,6 +133,17 @@ def test_a_client_just_served_keeps_a_worker_in_reserve(tmp_path: Path) -> None:
         ended = datetime.fromisoformat(theirs["finished_at"]).timestamp()
         second = _wait(alice, ids[1], ("running", "succeeded"))
         assert ended + 2.5 < _started(second) < _started(first) + 8.0, (ended, _started(second), _started(first))
+
+
+def test_the_reserve_remembers_only_the_clients_served_within_it() -> None:
+    """A lane's memory of recently served clients stays as small as the reserve makes it: a client served
+    more than ``anticipate_s`` ago is forgotten, however many distinct clients came before."""
+    lane = _Lane("interactive", cast(Any, None), slots=2)
+    for i in range(10_000):                       # one new client every millisecond for 10 s
+        lane.just_served(f"c{i}", i * 0.001, 0.02)
+    assert len(lane.ended) <= 21 and "c9999" in lane.ended and "c9000" not in lane.ended
+    count, lapse = lane.reserved(10.0, 0.02)     # served at 9.981 ... 9.999 s: about 19 reserves, the first lapses
+    assert 18 <= count <= 20 and 10.0 - 1e-9 <= lapse <= 10.001 + 1e-9    # at 10.001 s (float rounding aside)
 
 
 def test_a_cancelled_job_stops_cooperatively_and_its_worker_lives_on(server: LiveServer) -> None:
