@@ -220,7 +220,7 @@ class JSONBodyRoute(APIRoute):
                 return await handler(request)
             offload: Offload = request.app.state.offload
             value = await offload.run_for(len(body), _parse, body, field)
-            if direct is not None:
+            if direct is not None and not request.app.dependency_overrides:     # overrides: FastAPI's to apply
                 return await direct(request, value)
             request._json = value
             return await handler(request)

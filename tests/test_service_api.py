@@ -450,3 +450,5 @@ def test_json_body_routes_call_plain_endpoints_directly_and_others_through_fasta
         assert c.post("/header", json={"x": 4}).status_code == 422
         assert c.post("/plain", json={"x": 5}).json() == {"x": 5}
         assert c.post("/direct", json={"x": "no"}).status_code == 422
+        app.dependency_overrides[_seven] = lambda: 8            # overrides still apply (through FastAPI)
+        assert c.post("/direct", json={"x": 3}).json()["dep"] == 8
