@@ -3,6 +3,7 @@ auth, CORS, request ids, metrics, the job store across restarts, settings, and O
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -96,6 +97,9 @@ def test_plain_results_never_carry_nan_or_infinity() -> None:
                        "d": np.bool_(True), "e": (np.int64(3), -math.inf)})
     assert out == {"a": None, "b": [None, 1.5], "c": [[1, 2]], "d": True, "e": [3, None]}
     assert json.dumps(out, allow_nan=False)
+    nested = plain({"f": collections.OrderedDict(x=np.float64("nan")), "g": collections.namedtuple("T", "p")(np.inf)})
+    assert nested == {"f": {"x": None}, "g": [None]}         # subclasses of dict and tuple too
+    assert json.dumps(nested, allow_nan=False)
 
 
 def test_api_options_match_the_engine_options() -> None:
